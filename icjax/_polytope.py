@@ -1,0 +1,203 @@
+"""Polytopes in H-representation, ``{x : F x <= g}``.
+
+`Polytope` is an immutable pytree: its two leaves ``F`` and ``g`` can be NumPy or JAX
+arrays, so a polytope can be passed through ``jit``/``vmap``/``grad``. The geometric
+operations that need an LP or Qhull (vertices, redundancy removal, Chebyshev centre,
+emptiness and boundedness checks) are offline NumPy/SciPy code and need concrete arrays.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.optimize import linprog
+from scipy.spatial import HalfspaceIntersection
+
+__all__ = ["Polytope"]
+
+_LP_OPTIONS = {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10}
+
+
+def _linprog(c, A_ub, b_ub, bounds=(None, None)):
+    """HiGHS LP, with tight tolerances: the sets feed exactness tests at 1e-9."""
+    return linprog(c, A_ub=A_ub, b_ub=b_ub, bounds=bounds, method="highs", options=_LP_OPTIONS)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Polytope:
+    """The polytope ``{x in R^n : F x <= g}`` (H-representation, as in MPT3).
+
+    Attributes:
+        F: ``(p, n)`` facet normals (rows).
+        g: ``(p,)`` offsets.
+    """
+
+    F: jax.Array | np.ndarray
+    g: jax.Array | np.ndarray
+
+    def __post_init__(self):
+        F, g = self.F, self.g
+        if not (hasattr(F, "shape") and hasattr(g, "shape")):
+            return  # pytree machinery may rebuild us with placeholder leaves
+        if F.ndim != 2:
+            raise ValueError(f"Polytope: F must be a 2-D array (p, n), got shape {np.shape(F)}")
+        if g.ndim != 1 or g.shape[0] != F.shape[0]:
+            raise ValueError(
+                f"Polytope: g must have shape ({F.shape[0]},) to match F {F.shape}, got {np.shape(g)}"
+            )
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_arrays(cls, F, g) -> "Polytope":
+        """Build from array-likes, as float64 NumPy arrays (offline design)."""
+        F = np.atleast_2d(np.asarray(F, dtype=float))
+        g = np.atleast_1d(np.asarray(g, dtype=float)).reshape(-1)
+        return cls(F, g)
+
+    @classmethod
+    def box(cls, lower, upper) -> "Polytope":
+        """The box ``{x : lower <= x <= upper}`` as ``[I; -I] x <= [upper; -lower]``."""
+        lower = np.atleast_1d(np.asarray(lower, dtype=float))
+        upper = np.atleast_1d(np.asarray(upper, dtype=float))
+        if lower.shape != upper.shape or lower.ndim != 1:
+            raise ValueError(f"Polytope.box: lower {lower.shape} and upper {upper.shape} must be equal 1-D shapes")
+        if not np.all(np.isfinite(lower)) or not np.all(np.isfinite(upper)):
+            raise ValueError("Polytope.box: bounds must be finite (an unbounded box is not a polytope)")
+        if np.any(lower > upper):
+            raise ValueError(f"Polytope.box: empty box, lower > upper at indices {np.flatnonzero(lower > upper)}")
+        eye = np.eye(lower.size)
+        return cls(np.vstack([eye, -eye]), np.concatenate([upper, -lower]))
+
+    # ------------------------------------------------------------------ basic queries
+    @property
+    def dim(self) -> int:
+        return self.F.shape[1]
+
+    @property
+    def n_facets(self) -> int:
+        return self.F.shape[0]
+
+    def contains(self, x, tol: float = 1e-9):
+        """``F x <= g + tol`` row-wise; works on a batch ``(..., n)`` and under ``jit``."""
+        x = jnp.asarray(x)
+        return jnp.all(jnp.einsum("pn,...n->...p", self.F, x) <= self.g + tol, axis=-1)
+
+    def violation(self, x):
+        """``max_i (F x - g)_i``: positive outside, <= 0 inside (batched, jit-safe)."""
+        x = jnp.asarray(x)
+        return jnp.max(jnp.einsum("pn,...n->...p", self.F, x) - self.g, axis=-1)
+
+    def shift(self, r) -> "Polytope":
+        """``{x : x - r in self}``."""
+        return Polytope(self.F, self.g + self.F @ r)
+
+    def scale(self, c) -> "Polytope":
+        """``{c x : x in self}`` for ``c > 0``."""
+        return Polytope(self.F, c * self.g)
+
+    # ------------------------------------------------------------------ offline geometry
+    def _np(self):
+        return np.asarray(self.F, dtype=float), np.asarray(self.g, dtype=float)
+
+    def chebyshev_center(self) -> tuple[np.ndarray, float]:
+        """Centre and radius of the largest ball inside: max ``t`` s.t. ``F x + ||F_i|| t <= g``.
+
+        Raises ``ValueError`` if the polytope is empty or unbounded.
+        """
+        F, g = self._np()
+        norms = np.linalg.norm(F, axis=1)
+        n = F.shape[1]
+        c = np.zeros(n + 1)
+        c[-1] = -1.0
+        res = _linprog(c, np.hstack([F, norms[:, None]]), g, bounds=[(None, None)] * n + [(0, None)])
+        if res.status == 3:
+            raise ValueError("polytope is unbounded (its Chebyshev ball is unbounded)")
+        if res.status != 0:
+            raise ValueError(f"polytope is empty (Chebyshev LP: {res.message})")
+        return res.x[:n], float(res.x[-1])
+
+    def is_bounded(self) -> bool:
+        """Bounded iff ``max/min e_i' x`` are finite for every coordinate."""
+        F, g = self._np()
+        n = F.shape[1]
+        for i in range(n):
+            for s in (1.0, -1.0):
+                c = np.zeros(n)
+                c[i] = -s
+                res = _linprog(c, F, g)
+                if res.status == 3:
+                    return False
+        return True
+
+    def validate(self, name: str = "polytope", require_interior: bool = True) -> "Polytope":
+        """Raise ``ValueError`` naming ``name`` if empty, unbounded, or (optionally) flat."""
+        F, g = self._np()
+        if not (np.all(np.isfinite(F)) and np.all(np.isfinite(g))):
+            raise ValueError(f"{name}: F and g must be finite")
+        if np.any(np.all(F == 0, axis=1) & (g < 0)):
+            raise ValueError(f"{name}: is empty (a row 0 x <= g with g < 0)")
+        if not self.is_bounded():
+            raise ValueError(f"{name}: is unbounded; a polytope (bounded) is required")
+        try:
+            _, radius = self.chebyshev_center()
+        except ValueError as err:
+            raise ValueError(f"{name}: {err}") from None
+        if require_interior and radius <= 1e-12:
+            raise ValueError(f"{name}: has an empty interior (Chebyshev radius {radius:.3g})")
+        return self
+
+    def redundant_rows(self, tol: float = 1e-9) -> np.ndarray:
+        """Boolean mask of rows implied by the others (one LP per row, HiGHS).
+
+        Row ``i`` is redundant if ``max F_i x`` over the other rows (and ``F_i x <= g_i + 1``
+        to keep the LP bounded) is ``<= g_i + tol``. Duplicate rows keep their first copy.
+        """
+        F, g = self._np()
+        p = F.shape[0]
+        keep = np.ones(p, dtype=bool)
+        for i in range(p):
+            others = keep.copy()
+            others[i] = False
+            A = np.vstack([F[others], F[i]])
+            b = np.concatenate([g[others], [g[i] + 1.0]])
+            res = _linprog(-F[i], A, b)
+            if res.status == 0 and -res.fun <= g[i] + tol:
+                keep[i] = False
+        return ~keep
+
+    def minimal(self, tol: float = 1e-9) -> "Polytope":
+        """The same set without redundant rows (rows normalised to unit length)."""
+        F, g = self._np()
+        norms = np.linalg.norm(F, axis=1)
+        F, g = F / norms[:, None], g / norms
+        keep = ~Polytope(F, g).redundant_rows(tol)
+        return Polytope(F[keep], g[keep])
+
+    def vertices(self) -> np.ndarray:
+        """Vertices ``(v, n)`` by half-space intersection around the Chebyshev centre (Qhull)."""
+        F, g = self._np()
+        n = F.shape[1]
+        centre, radius = self.chebyshev_center()
+        if radius <= 1e-12:
+            raise ValueError("vertices: the polytope has an empty interior")
+        if n == 1:
+            lo = max((g[i] / F[i, 0] for i in range(len(g)) if F[i, 0] < 0), default=-np.inf)
+            hi = min((g[i] / F[i, 0] for i in range(len(g)) if F[i, 0] > 0), default=np.inf)
+            return np.array([[lo], [hi]])
+        hs = HalfspaceIntersection(np.hstack([F, -g[:, None]]), centre)
+        pts = hs.intersections
+        # Qhull returns one point per simplicial facet of the dual: merge repeated vertices.
+        scale = max(1.0, float(np.max(np.abs(pts))))
+        _, idx = np.unique(np.round(pts / (scale * 1e-9)), axis=0, return_index=True)
+        return pts[np.sort(idx)]
+
+    def support(self, directions) -> np.ndarray:
+        """Support function ``h(a) = max_{x in P} a'x`` for rows ``a`` of ``directions``."""
+        return np.max(np.asarray(directions, dtype=float) @ self.vertices().T, axis=1)
+
+    def __repr__(self) -> str:
+        return f"Polytope(n={self.F.shape[1]}, facets={self.F.shape[0]})"

@@ -1,0 +1,110 @@
+"""The constrained tracking problem, eqs. (1)-(4), and the paper's example, eqs. (44)-(46)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from ._polytope import Polytope
+from ._validate import as_matrix, check_pd, check_psd
+
+__all__ = ["TrackingProblem", "paper_problem", "PAPER_WEIGHTS", "check_stabilizable"]
+
+
+def check_stabilizable(A: np.ndarray, B: np.ndarray, name: str = "(A, B)") -> None:
+    """PBH test: ``rank [A - lambda I, B] = n`` for every eigenvalue with ``|lambda| >= 1``."""
+    n = A.shape[0]
+    for lam in np.linalg.eigvals(A):
+        if abs(lam) >= 1.0 - 1e-12:
+            M = np.hstack([A - lam * np.eye(n), B])
+            if np.linalg.matrix_rank(M, tol=1e-9 * max(1.0, np.abs(M).max())) < n:
+                raise ValueError(
+                    f"{name} is not stabilisable: the mode at eigenvalue {lam:.6g} cannot be moved by B"
+                )
+
+
+def _as_polytope(P, name: str, n: int) -> Polytope:
+    if not isinstance(P, Polytope):
+        raise ValueError(f"{name} must be an icjax.Polytope, got {type(P).__name__}")
+    P = Polytope.from_arrays(P.F, P.g)
+    if P.dim != n:
+        raise ValueError(f"{name} lives in R^{P.dim}, expected R^{n}")
+    return P.validate(name)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackingProblem:
+    """Plant ``x+ = A x + B u``, constraints ``x in X``, ``u in U``, cost (1) with ``Q``, ``R``.
+
+    ``horizon`` is the length ``N`` of the feedforward window (IC) and of the MPC horizon.
+    All arrays are float64 NumPy (offline data); validated when built: shapes, ``Q``
+    symmetric PSD, ``R`` symmetric PD, ``(A, B)`` stabilisable, ``X``/``U`` non-empty and
+    bounded with non-empty interior, and ``0`` in both (the LQR sets are built around 0).
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    X: Polytope
+    U: Polytope
+    Q: np.ndarray
+    R: np.ndarray
+    horizon: int = 150
+
+    def __post_init__(self):
+        A = as_matrix(self.A, "A")
+        n = A.shape[0]
+        if A.shape != (n, n):
+            raise ValueError(f"A must be square, got shape {A.shape}")
+        B = np.asarray(self.B, dtype=float)
+        if B.ndim == 1:
+            B = B.reshape(n, 1)
+        B = as_matrix(B, "B")
+        if B.shape[0] != n:
+            raise ValueError(f"B must have {n} rows to match A {A.shape}, got shape {B.shape}")
+        m = B.shape[1]
+        Q = as_matrix(self.Q, "Q", (n, n))
+        R = as_matrix(self.R, "R", (m, m))
+        check_psd(Q, "Q")
+        check_pd(R, "R")
+        check_stabilizable(A, B)
+        X = _as_polytope(self.X, "X", n)
+        U = _as_polytope(self.U, "U", m)
+        if not X.contains(np.zeros(n)) or not U.contains(np.zeros(m)):
+            raise ValueError("X and U must contain the origin (the LQR invariant sets are built around it)")
+        if int(self.horizon) != self.horizon or self.horizon < 1:
+            raise ValueError(f"horizon must be a positive integer, got {self.horizon!r}")
+        for field, value in dict(A=A, B=B, Q=Q, R=R, X=X, U=U, horizon=int(self.horizon)).items():
+            object.__setattr__(self, field, value)
+
+    @property
+    def n(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def m(self) -> int:
+        return self.B.shape[1]
+
+    def with_horizon(self, horizon: int) -> "TrackingProblem":
+        return dataclasses.replace(self, horizon=horizon)
+
+
+#: Controller weights of eq. (46): high gain (Q, R), low gain (Qv, Rv), eIC middle (Q, 10 R).
+PAPER_WEIGHTS = {
+    "high": (np.eye(2), np.eye(1)),
+    "mid": (np.eye(2), 10.0 * np.eye(1)),
+    "low": (np.diag([1e-2, 5.0**-2]), 10.0 * np.eye(1)),
+}
+
+
+def paper_problem(horizon: int = 150) -> TrackingProblem:
+    """The example of Section V, eqs. (44)-(45), with ``Q = I2``, ``R = 1``."""
+    return TrackingProblem(
+        A=np.array([[1.0, 1.0], [0.0, 1.0]]),
+        B=np.array([[1.0], [0.3]]),
+        X=Polytope.box([-10.0, -5.0], [10.0, 5.0]),
+        U=Polytope.box([-1.0], [1.0]),
+        Q=np.eye(2),
+        R=np.eye(1),
+        horizon=horizon,
+    )

@@ -1,0 +1,48 @@
+"""Design-time input checks that raise ``ValueError`` naming the offending argument."""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["as_matrix", "check_psd", "check_pd", "check_finite"]
+
+
+def as_matrix(value, name: str, shape=None) -> np.ndarray:
+    """``value`` as a finite float64 2-D array, optionally of an exact ``shape``."""
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0:
+        arr = arr.reshape(1, 1)
+    if arr.ndim != 2:
+        raise ValueError(f"{name} must be a 2-D matrix, got shape {arr.shape}")
+    if shape is not None and arr.shape != tuple(shape):
+        raise ValueError(f"{name} must have shape {tuple(shape)}, got {arr.shape}")
+    check_finite(arr, name)
+    return arr
+
+
+def check_finite(arr, name: str) -> None:
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf")
+
+
+def _check_symmetric(M: np.ndarray, name: str) -> None:
+    if M.shape[0] != M.shape[1]:
+        raise ValueError(f"{name} must be square, got shape {M.shape}")
+    if not np.allclose(M, M.T, rtol=1e-10, atol=1e-12 * max(1.0, np.abs(M).max())):
+        raise ValueError(f"{name} must be symmetric")
+
+
+def check_psd(M: np.ndarray, name: str) -> None:
+    """Symmetric positive semidefinite (eigenvalues >= -1e-12 * scale)."""
+    _check_symmetric(M, name)
+    lam = np.linalg.eigvalsh(M)
+    if lam.min() < -1e-12 * max(1.0, abs(lam).max()):
+        raise ValueError(f"{name} must be positive semidefinite (smallest eigenvalue {lam.min():.3g})")
+
+
+def check_pd(M: np.ndarray, name: str) -> None:
+    """Symmetric positive definite."""
+    _check_symmetric(M, name)
+    lam = np.linalg.eigvalsh(M)
+    if lam.min() <= 1e-12 * max(1.0, abs(lam).max()):
+        raise ValueError(f"{name} must be positive definite (smallest eigenvalue {lam.min():.3g})")
