@@ -154,7 +154,7 @@ class Polytope:
         """Boolean mask of rows implied by the others (one LP per row, HiGHS).
 
         Row ``i`` is redundant if ``max F_i x`` over the other rows (and ``F_i x <= g_i + 1``
-        to keep the LP bounded) is ``<= g_i + tol``. Duplicate rows keep their first copy.
+        to keep the LP bounded) is ``<= g_i + tol``. Of duplicate rows exactly one is kept.
         """
         F, g = self._np()
         p = F.shape[0]

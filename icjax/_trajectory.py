@@ -26,6 +26,9 @@ class Trajectory:
             controller's domain); the step used the documented fallback. For MPC: the QP failed.
         filtered: ``(M,)`` bool, the safety filter changed the input (safe variants only).
         solve_time: ``(M,)`` seconds per step (host-side controllers such as MPC), else None.
+        reference_outside: ``(M,)`` bool, ``r_k`` is outside the controller's domain
+            ``Omega_v`` (the paper requires ``r in Omega_v``; the law still runs, but the
+            published IC may then violate X: use a safe variant). None where not applicable.
     """
 
     x: jax.Array
@@ -35,6 +38,7 @@ class Trajectory:
     infeasible: jax.Array
     filtered: jax.Array
     solve_time: Optional[jax.Array] = None
+    reference_outside: Optional[jax.Array] = None
 
 
 def tracking_cost(x, u, r, Q, R):

@@ -1,0 +1,219 @@
+"""Exact closed-form solution of the interpolation LP (24)-(27), for any state dimension.
+
+For polytopes ``P`` and ``O`` with offsets ``p`` and ``o`` the LP
+
+    min c  s.t.  x = z + (x - z),  z in c (P + p),  x - z in (1 - c)(O + o),  0 <= c <= 1
+
+(IC: ``P = Omega_v``, ``p = 0``, ``O = Omega_o``, ``o = r``; with ``z = zv`` it is LP (24)-(27))
+is solved without an iterative solver. The normal fan of ``cP + (1-c)O`` does not change
+with ``c in (0, 1)`` or with translation, so with the facet normals ``a_j`` of ``P + O``
+(Minkowski sum, found offline by Qhull over pairwise vertex sums) and support functions
+``h_P``, ``h_O``:
+
+    x in c(P+p) + (1-c)(O+o)  <=>  num_j <= c den_j  for all j,
+    num_j = a_j'x - h_O(a_j) - a_j'o,   den_j = h_P(a_j) + a_j'p - h_O(a_j) - a_j'o,
+
+    c* = max(0, max_{den_j>0} num_j/den_j),
+    feasible <=> c* <= min(1, min_{den_j<0} num_j/den_j)  and  num_j <= 0 where den_j = 0.
+
+The decomposition follows from the active facet ``j*``: ``x`` lies on the face
+``c F_P(a) + (1-c) F_O(a)``, and every point of that face is a non-negative combination
+
+    z = V_P lam + c p,   x - z = V_O mu + (1-c) o,   1'lam = c,   1'mu = 1 - c
+
+over a *cell*: ``n + 1`` affinely independent vertices taken from the two faces (a basic
+solution of this small feasibility system always exists, Caratheodory). Each facet's cells
+and the pseudo-inverses of their ``(n+2) x (n+1)`` systems are precomputed; online, all cells
+of ``j*`` are evaluated and the one with the largest smallest weight is kept. Everything is
+fixed-size arithmetic: branch-free under ``vmap``, differentiable almost everywhere.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.spatial import ConvexHull, Delaunay, QhullError
+
+from ._polytope import Polytope
+
+__all__ = ["InterpolationPair", "interpolation_pair", "PairSolution", "solve_pair", "max_cells"]
+
+max_cells = 4096  # per facet, before giving up on a (very degenerate) face pair
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class InterpolationPair:
+    """Offline data for interpolating between ``P`` (outer, ``c = 1``) and ``O`` (inner, ``c = 0``).
+
+    Attributes:
+        normals: ``(J, n)`` unit facet normals ``a_j`` of ``P + O``.
+        h_outer: ``(J,)`` ``h_P(a_j)``.
+        h_inner: ``(J,)`` ``h_O(a_j)``.
+        cell_points: ``(J, C, n, n+1)`` the cell's vertices (columns), from ``P`` or ``O``.
+        cell_is_outer: ``(J, C, n+1)`` 1.0 where the column is a vertex of ``P``.
+        cell_pinv: ``(J, C, n+1, n+2)`` pseudo-inverse of ``[V; 1_P'; 1_O']``.
+        cell_valid: ``(J, C)`` False for padding.
+    """
+
+    normals: np.ndarray
+    h_outer: np.ndarray
+    h_inner: np.ndarray
+    cell_points: np.ndarray
+    cell_is_outer: np.ndarray
+    cell_pinv: np.ndarray
+    cell_valid: np.ndarray
+
+    @property
+    def n_facets(self) -> int:
+        return self.normals.shape[0]
+
+    @property
+    def n_cells(self) -> int:
+        return self.cell_valid.shape[1]
+
+
+def _minkowski_normals(Vp: np.ndarray, Vo: np.ndarray) -> np.ndarray:
+    """Unit facet normals of ``conv(Vp) + conv(Vo)`` (Qhull on all pairwise sums, merged)."""
+    sums = np.unique((Vp[:, None, :] + Vo[None, :, :]).reshape(-1, Vp.shape[1]), axis=0)
+    try:
+        hull = ConvexHull(sums)
+    except QhullError:
+        # Many coplanar sums (parallel faces) can defeat Qhull's default merging; allow wide
+        # merges and let interpolation_pair verify every facet it gets.
+        hull = ConvexHull(sums, qhull_options="Qt Q12")
+    normals = hull.equations[:, :-1]
+    normals = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+    # Qhull splits non-simplicial facets into simplices: merge equal normals.
+    _, idx = np.unique(np.round(normals, 9), axis=0, return_index=True)
+    return normals[np.sort(idx)]
+
+
+def _cells(face_p: np.ndarray, face_o: np.ndarray, normal: np.ndarray):
+    """Mixed cells covering ``c face_p + (1-c) face_o`` for every ``c in [0, 1]`` (Cayley trick).
+
+    The Cayley polytope ``conv({(y, 1) : y in face_p} U {(y, 0) : y in face_o})`` (``y`` in
+    coordinates of the facet hyperplane, ``n-1`` of them) is ``n``-dimensional; its slice at
+    height ``c`` is ``c face_p + (1-c) face_o``, so the simplices of any triangulation of it
+    that touch both heights are cells whose slices cover the facet: ``n+1`` affinely
+    independent columns, one block from each face.
+    """
+    n = normal.size
+    basis = np.linalg.svd(normal[None, :])[2][1:]  # (n-1, n), orthonormal basis of normal-perp
+    coords = np.vstack([face_p, face_o]) @ basis.T
+    spread = max(1.0, float(np.ptp(coords))) if coords.size else 1.0
+    height = np.r_[np.ones(len(face_p)), np.zeros(len(face_o))]
+    cayley = np.hstack([coords, spread * height[:, None]])
+    if len(cayley) == n + 1:
+        simplices = [np.arange(n + 1)]
+    else:
+        simplices = Delaunay(cayley, qhull_options="Qbb Qc Qz Q12 Qt").simplices
+    points = np.vstack([face_p, face_o])
+    cells = []
+    for s in simplices:
+        mask = height[s]
+        if mask.all() or not mask.any():
+            continue
+        system = np.vstack([points[s].T, mask, 1.0 - mask])  # (n+2, n+1)
+        sv = np.linalg.svd(system, compute_uv=False)
+        if sv[-1] <= 1e-10 * sv[0]:
+            continue  # a flat simplex of the triangulation covers nothing
+        cells.append((points[s].T, mask, np.linalg.pinv(system)))
+    if len(cells) > max_cells:
+        raise ValueError(f"interpolation: a facet needs {len(cells)} > {max_cells} cells")
+    return cells
+
+
+def interpolation_pair(outer: Polytope, inner: Polytope, tol: float = 1e-9) -> InterpolationPair:
+    """Precompute the closed-form solve for ``x in c outer + (1-c) inner`` (offsets given online).
+
+    ``outer`` and ``inner`` must be bounded, full-dimensional polytopes in the same ``R^n``,
+    ``n >= 2``.
+    """
+    Vp, Vo = outer.vertices(), inner.vertices()
+    n = Vp.shape[1]
+    if n < 2 or Vo.shape[1] != n:
+        raise ValueError("interpolation_pair: both polytopes must live in the same R^n with n >= 2")
+    normals = _minkowski_normals(Vp, Vo)
+    hp_all, ho_all = normals @ Vp.T, normals @ Vo.T
+    h_outer, h_inner = hp_all.max(axis=1), ho_all.max(axis=1)
+    scale = max(1.0, np.abs(Vp).max(), np.abs(Vo).max())
+    per_facet = []
+    for j in range(len(normals)):
+        face_p = Vp[hp_all[j] >= h_outer[j] - tol * scale]
+        face_o = Vo[ho_all[j] >= h_inner[j] - tol * scale]
+        span = np.vstack([face_p[1:] - face_p[0], face_o[1:] - face_o[0]])
+        if np.linalg.matrix_rank(span, tol=1e-7 * scale) != n - 1:
+            raise ValueError(
+                f"interpolation_pair: Qhull returned a facet of P + O that is not (n-1)-dimensional "
+                f"(normal {normals[j]}); the sets are numerically too degenerate"
+            )
+        cells = _cells(face_p, face_o, normals[j])
+        if not cells:
+            raise ValueError(f"interpolation_pair: facet {j} of the Minkowski sum has no cell (degenerate)")
+        per_facet.append(cells)
+    C = max(len(c) for c in per_facet)
+    J = len(normals)
+    points = np.zeros((J, C, n, n + 1))
+    is_outer = np.zeros((J, C, n + 1))
+    pinv = np.zeros((J, C, n + 1, n + 2))
+    valid = np.zeros((J, C), dtype=bool)
+    for j, cells in enumerate(per_facet):
+        for i, (pts, mask, pv) in enumerate(cells):
+            points[j, i], is_outer[j, i], pinv[j, i], valid[j, i] = pts, mask, pv, True
+    return InterpolationPair(normals, h_outer, h_inner, points, is_outer, pinv, valid)
+
+
+class PairSolution(NamedTuple):
+    """Optimum of the pair LP: ``x = z + (x - z)``, ``z = c x_outer``, ``x - z = (1-c) x_inner``."""
+
+    c: jax.Array  # the smallest feasible coefficient (clipped to [0, 1])
+    z: jax.Array  # c * x_outer
+    feasible: jax.Array  # bool
+
+
+def _tolerance(dtype, scale):
+    return 1e3 * jnp.finfo(dtype).eps * scale
+
+
+def solve_pair(pair: InterpolationPair, x, outer_offset, inner_offset) -> PairSolution:
+    """Closed-form optimum of ``min c`` s.t. ``x in c(P + outer_offset) + (1-c)(O + inner_offset)``.
+
+    Pure JAX, fixed cost ``O(J n + C n^2)``. If infeasible, ``feasible`` is False and ``c, z``
+    are still finite (the clipped coefficient and its decomposition attempt).
+    """
+    dtype = x.dtype
+    a = jnp.asarray(pair.normals, dtype)
+    hp = jnp.asarray(pair.h_outer, dtype) + a @ outer_offset
+    ho = jnp.asarray(pair.h_inner, dtype) + a @ inner_offset
+    num = a @ x - ho
+    den = hp - ho
+    tol = _tolerance(dtype, 1.0 + jnp.max(jnp.abs(hp)) + jnp.max(jnp.abs(ho)))
+    pos, neg = den > tol, den < -tol
+    safe_den = jnp.where(pos | neg, den, 1.0)
+    ratio = num / safe_den
+    lower = jnp.where(pos, ratio, -jnp.inf)
+    j_star = jnp.argmax(lower)
+    c_raw = jnp.maximum(lower[j_star], 0.0)
+    upper = jnp.min(jnp.where(neg, ratio, jnp.inf))
+    flat_ok = jnp.all(jnp.where(pos | neg, True, num <= tol))
+    feasible = (c_raw <= jnp.minimum(upper, 1.0) + tol) & flat_ok
+    c = jnp.clip(c_raw, 0.0, 1.0)
+
+    # Decomposition on the active facet j*: weights = pinv @ [x - c p - (1-c) o; c; 1 - c].
+    rhs = jnp.concatenate([x - c * outer_offset - (1.0 - c) * inner_offset, jnp.stack([c, 1.0 - c])])
+    pinv = jnp.asarray(pair.cell_pinv, dtype)[j_star]  # (C, n+1, n+2)
+    weights = pinv @ rhs  # (C, n+1)
+    score = jnp.where(jnp.asarray(pair.cell_valid)[j_star], jnp.min(weights, axis=1), -jnp.inf)
+    best = jnp.argmax(score)
+    w = weights[best]
+    pts = jnp.asarray(pair.cell_points, dtype)[j_star, best]  # (n, n+1)
+    outer_mask = jnp.asarray(pair.cell_is_outer, dtype)[j_star, best]
+    z_face = pts @ (w * outer_mask) + c * outer_offset
+    # c = 0: nothing on the outer side (x - inner_offset in O, the high-gain region).
+    z = jnp.where(c > 0.0, z_face, jnp.zeros_like(x))
+    return PairSolution(c=c, z=z, feasible=feasible)

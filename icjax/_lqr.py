@@ -1,0 +1,218 @@
+"""LQR gains and the tracking feedforward, eqs. (5)-(13), in JAX.
+
+``dlqr`` solves the DARE (5) by the structure-preserving doubling algorithm (pure JAX, a
+fixed number of iterations, so it works under ``jit``/``vmap``) and differentiates it
+implicitly: for ``P = (A+BK)'P(A+BK) + Q + K'RK`` at the optimal ``K`` (envelope theorem),
+
+    dP = Ac' dP Ac + dQ + K' dR K + (dA + dB K)' P Ac + Ac' P (dA + dB K),   Ac = A + B K,
+
+a Stein equation solved exactly (Kronecker form, ``n`` is small).
+
+The tracking law (8) is ``u_k = K x_k + l_k`` with (corrected eqs. (9)-(13))
+
+    l_k = sum_{i=1}^{min(N, M-k)} Lbar_i r_{k+i},   Lbar_i = S^{-1} B' (Ac')^{i-1} Q,   S = R + B'PB.
+
+The paper's (10) writes ``A' + K B'``; it means ``Ac'``. The first term multiplies
+``r_{k+1}`` (not ``r_k``). The window stops at the end of the reference, ``r_M`` included:
+this is exactly the optimum of the unconstrained problem (1) with ``r_k = 0`` beyond ``M``
+and stationary cost-to-go ``x'Px`` (equivalently ``b_{M+1} = 0`` in the recursion (10)).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.linalg
+
+from ._problem import check_stabilizable
+from ._validate import as_matrix, check_pd, check_psd
+
+__all__ = ["dlqr", "tracking_gains", "TrackingLQR", "tracking_lqr", "design_tracking_lqr", "gains_of", "feedforward", "check_lqr_design"]
+
+_SDA_ITERATIONS = 48  # quadratic convergence: error ~ rho(Ac)^(2^k); 48 covers rho = 1 - 1e-12
+
+
+def _is_traced(*arrays) -> bool:
+    return any(isinstance(a, jax.core.Tracer) for a in arrays)
+
+
+def check_lqr_design(A, B, Q, R, names=("A", "B", "Q", "R")) -> tuple[np.ndarray, ...]:
+    """Design-time checks of ``dlqr``'s inputs; raises ``ValueError`` naming the argument."""
+    nA, nB, nQ, nR = names
+    A = as_matrix(A, nA)
+    n = A.shape[0]
+    if A.shape != (n, n):
+        raise ValueError(f"{nA} must be square, got shape {A.shape}")
+    B = as_matrix(np.reshape(np.asarray(B, dtype=float), (n, -1)) if np.ndim(B) == 1 else B, nB)
+    if B.shape[0] != n:
+        raise ValueError(f"{nB} must have {n} rows to match {nA}, got shape {B.shape}")
+    m = B.shape[1]
+    Q = as_matrix(Q, nQ, (n, n))
+    R = as_matrix(R, nR, (m, m))
+    check_psd(Q, nQ)
+    check_pd(R, nR)
+    check_stabilizable(A, B, f"({nA}, {nB})")
+    # Detectability of (Q, A) on the unit circle is needed for a stabilising solution.
+    try:
+        P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    except (np.linalg.LinAlgError, ValueError) as err:
+        raise ValueError(f"no stabilising DARE solution for these {nQ}, {nR}: {err}") from None
+    K = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    rho = max(abs(np.linalg.eigvals(A + B @ K)))
+    if not np.isfinite(rho) or rho >= 1.0:
+        raise ValueError(f"the DARE solution is not stabilising (spectral radius of A+BK = {rho:.6g})")
+    return A, B, Q, R
+
+
+def _sda(A, B, Q, R):
+    """Structure-preserving doubling: ``H_k -> P`` quadratically (Chu, Fan, Lin 2005)."""
+    n = A.shape[0]
+    eye = jnp.eye(n, dtype=A.dtype)
+    G0 = B @ jnp.linalg.solve(R, B.T)
+
+    def step(_, carry):
+        Ak, G, H = carry
+        W = eye + G @ H
+        WiA = jnp.linalg.solve(W, Ak)
+        WiG = jnp.linalg.solve(W, G)
+        G = G + Ak @ WiG @ Ak.T
+        H = H + Ak.T @ H @ WiA
+        return Ak @ WiA, 0.5 * (G + G.T), 0.5 * (H + H.T)
+
+    _, _, P = jax.lax.fori_loop(0, _SDA_ITERATIONS, step, (A, G0, Q))
+    return P
+
+
+def _gain(A, B, R, P):
+    """Eq. (7): ``K = -(R + B'PB)^{-1} B'PA``."""
+    return -jnp.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+
+
+def _solve_stein(Ac, M):
+    """``X = Ac' X Ac + M`` by its Kronecker form (row-major ``vec``)."""
+    n = Ac.shape[0]
+    lhs = jnp.eye(n * n, dtype=Ac.dtype) - jnp.kron(Ac.T, Ac.T)
+    return jnp.linalg.solve(lhs, M.reshape(-1)).reshape(n, n)
+
+
+@jax.custom_jvp
+def _dare(A, B, Q, R):
+    return _sda(A, B, Q, R)
+
+
+@_dare.defjvp
+def _dare_jvp(primals, tangents):
+    A, B, Q, R = primals
+    dA, dB, dQ, dR = tangents
+    P = _dare(A, B, Q, R)
+    K = _gain(A, B, R, P)
+    Ac = A + B @ K
+    dAc = dA + dB @ K
+    M = dQ + K.T @ dR @ K + dAc.T @ P @ Ac + Ac.T @ P @ dAc
+    dP = _solve_stein(Ac, 0.5 * (M + M.T))
+    return P, dP
+
+
+def dlqr(A, B, Q, R):
+    """Infinite-horizon discrete LQR: ``(K, P)`` with ``u = K x`` (the paper's sign, eq. (6)-(7)).
+
+    ``P`` solves the DARE (5). Works under ``jit``/``vmap``; ``jax.grad`` flows to
+    ``A, B, Q, R`` by implicit differentiation. With concrete (untraced) inputs the
+    arguments are validated first (shapes, ``Q`` PSD, ``R`` PD, ``(A, B)`` stabilisable,
+    a stabilising solution exists) and a ``ValueError`` names the culprit. Traced inputs
+    are not checked: a non-stabilisable system then gives non-finite values.
+    """
+    if not _is_traced(A, B, Q, R):
+        A, B, Q, R = check_lqr_design(A, B, Q, R)
+    A, B, Q, R = (jnp.asarray(a) for a in (A, B, Q, R))
+    B = B.reshape(A.shape[0], -1)
+    P = _dare(A, B, Q, R)
+    return _gain(A, B, R, P), P
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class TrackingLQR:
+    """One tracking LQR law ``kappa(x, k) = K x + l_k`` (eq. (8)).
+
+    Attributes:
+        K: ``(m, n)`` state feedback.
+        P: ``(n, n)`` DARE solution.
+        Ac: ``(n, n)`` closed-loop matrix ``A + B K``.
+        ff: ``(m, n)`` ``S^{-1} B'`` with ``S = R + B'PB``.
+        Q: ``(n, n)`` the state weight that defines the feedforward.
+        horizon: feedforward window ``N`` (static).
+    """
+
+    K: jax.Array
+    P: jax.Array
+    Ac: jax.Array
+    ff: jax.Array
+    Q: jax.Array
+    horizon: int = dataclasses.field(metadata=dict(static=True))
+
+
+def _law(A, B, Q, R, P, horizon: int, xp) -> TrackingLQR:
+    """Assemble the law from a DARE solution ``P`` with array module ``xp`` (NumPy or JAX)."""
+    S = R + B.T @ P @ B
+    K = -xp.linalg.solve(S, B.T @ P @ A)
+    return TrackingLQR(K=K, P=P, Ac=A + B @ K, ff=xp.linalg.solve(S, B.T), Q=Q, horizon=int(horizon))
+
+
+def tracking_lqr(A, B, Q, R, horizon: int) -> TrackingLQR:
+    """The tracking LQR law of weights ``(Q, R)`` in JAX (differentiable; see ``dlqr``)."""
+    _, P = dlqr(A, B, Q, R)
+    A, B, Q, R = (jnp.asarray(a) for a in (A, B, Q, R))
+    return _law(A, B.reshape(A.shape[0], -1), Q, R, P, horizon, jnp)
+
+
+def design_tracking_lqr(A, B, Q, R, horizon: int) -> TrackingLQR:
+    """Offline twin of ``tracking_lqr``: float64 NumPy, DARE by ``scipy.linalg`` (validated)."""
+    A, B, Q, R = check_lqr_design(A, B, Q, R)
+    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    return _law(A, B, Q, R, 0.5 * (P + P.T), horizon, np)
+
+
+def tracking_gains(A, B, Q, R, horizon: int):
+    """Feedforward gains ``Lbar``, shape ``(horizon+1, m, n)``, ``Lbar[0] = 0`` (eqs. (12)-(13) corrected)."""
+    return gains_of(tracking_lqr(A, B, Q, R, horizon))
+
+
+def gains_of(law: TrackingLQR):
+    """``Lbar`` of a law, shape ``(horizon+1, m, n)``: ``Lbar_i = S^{-1} B' (Ac')^{i-1} Q``."""
+
+    def power(M, _):
+        return law.Ac.T @ M, law.ff @ M
+
+    _, blocks = jax.lax.scan(power, law.Q, None, length=law.horizon)
+    return jnp.concatenate([jnp.zeros((1,) + blocks.shape[1:], blocks.dtype), blocks])
+
+
+def _feedforward_recursive(law: TrackingLQR, reference):
+    # w_k = -b_k: w_{M+1} = 0, w_k = Ac' w_{k+1} + Q r_k;  l_k = S^{-1} B' w_{k+1}.
+    def back(w, r):
+        w = law.Ac.T @ w + law.Q @ r
+        return w, law.ff @ w
+
+    _, l = jax.lax.scan(back, jnp.zeros_like(reference[0]), reference[1:], reverse=True)
+    return l
+
+
+def feedforward(law: TrackingLQR, reference):
+    """The whole feedforward sequence ``l_0 .. l_{M-1}``, shape ``(M, m)``, of ``reference (M+1, n)``.
+
+    ``l_k`` depends on the reference only, so it is computed once per reference, outside the
+    closed loop: by the backward recursion (10) in ``O(M n^2)`` when the window covers the
+    rest of the reference (``N >= M``), else by the explicit window sum (12).
+    """
+    reference = jnp.asarray(reference)
+    M = reference.shape[0] - 1
+    if law.horizon >= M:
+        return _feedforward_recursive(law, reference)
+    N = law.horizon
+    Lbar = gains_of(law)[1:]  # (N, m, n), Lbar_i for i = 1..N
+    padded = jnp.concatenate([reference, jnp.zeros((N, reference.shape[1]), reference.dtype)])
+    idx = jnp.arange(M)[:, None] + jnp.arange(1, N + 1)[None, :]  # r_{k+i}, zero past r_M
+    return jnp.einsum("imn,kin->km", Lbar, padded[idx])

@@ -1,0 +1,202 @@
+"""dlqr against scipy.linalg, implicit gradients against finite differences, tracking gains."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+
+import icjax
+from icjax._lqr import design_tracking_lqr, gains_of
+
+
+def random_system(n, m, seed):
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((n, n)) * 0.6
+    B = rng.standard_normal((n, m))
+    L = rng.standard_normal((n, n))
+    Q = L @ L.T / n + 0.1 * np.eye(n)
+    S = rng.standard_normal((m, m))
+    R = S @ S.T + 0.5 * np.eye(m)
+    return A, B, Q, R
+
+
+def riccati_residual(A, B, Q, R, P):
+    S = R + B.T @ P @ B
+    return A.T @ P @ A + Q - A.T @ P @ B @ np.linalg.solve(S, B.T @ P @ A) - P
+
+
+@pytest.mark.parametrize("n,m,seed", [(2, 1, 0), (3, 1, 1), (4, 2, 2), (5, 2, 3), (6, 3, 4), (6, 1, 5)])
+def test_dlqr_matches_scipy(n, m, seed):
+    A, B, Q, R = random_system(n, m, seed)
+    K, P = dlqr_np(A, B, Q, R)
+    P_ref = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    K_ref = -np.linalg.solve(R + B.T @ P_ref @ B, B.T @ P_ref @ A)
+    scale = np.abs(P_ref).max()
+    assert np.abs(P - P_ref).max() <= 1e-9 * scale
+    assert np.abs(K - K_ref).max() <= 1e-9 * max(1.0, np.abs(K_ref).max())
+    assert np.abs(riccati_residual(A, B, Q, R, P)).max() <= 1e-9 * scale
+    assert max(abs(np.linalg.eigvals(A + B @ K))) < 1.0
+
+
+def dlqr_np(A, B, Q, R):
+    K, P = icjax.dlqr(A, B, Q, R)
+    return np.asarray(K), np.asarray(P)
+
+
+def test_dlqr_paper_example():
+    p = icjax.paper_problem()
+    K, P = dlqr_np(p.A, p.B, p.Q, p.R)
+    P_ref = scipy.linalg.solve_discrete_are(p.A, p.B, p.Q, p.R)
+    np.testing.assert_allclose(P, P_ref, rtol=1e-12)
+    assert np.abs(riccati_residual(p.A, p.B, p.Q, p.R, P)).max() < 1e-10
+
+
+def test_dlqr_under_jit_and_vmap():
+    A, B, Q, R = random_system(3, 1, 7)
+    scales = jnp.array([0.5, 1.0, 2.0])
+    K_batch, P_batch = jax.jit(jax.vmap(lambda s: icjax.dlqr(A, B, s * Q, R)))(scales)
+    for i, s in enumerate(np.asarray(scales)):
+        P_ref = scipy.linalg.solve_discrete_are(A, B, s * Q, R)
+        np.testing.assert_allclose(P_batch[i], P_ref, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("n,m,seed", [(2, 1, 0), (4, 2, 2)])
+def test_dlqr_gradients_match_central_differences(n, m, seed):
+    A, B, Q, R = random_system(n, m, seed)
+    rng = np.random.default_rng(seed + 100)
+    wK, wP = rng.standard_normal((m, n)), rng.standard_normal((n, n))
+
+    def loss(logq, logr):
+        Qd = Q + jnp.diag(jnp.exp(logq))
+        Rd = R + jnp.diag(jnp.exp(logr))
+        K, P = icjax.dlqr(A, B, Qd, Rd)
+        return jnp.sum(wK * K) + jnp.sum(wP * P)
+
+    x = (jnp.zeros(n), jnp.zeros(m))
+    grads = jax.grad(loss, argnums=(0, 1))(*x)
+    h = 1e-6
+    for arg in range(2):
+        for i in range(x[arg].size):
+            e = np.zeros(x[arg].size)
+            e[i] = h
+            plus = [np.asarray(v) for v in x]
+            minus = [np.asarray(v) for v in x]
+            plus[arg] = plus[arg] + e
+            minus[arg] = minus[arg] - e
+            fd = (loss(*plus) - loss(*minus)) / (2 * h)
+            assert abs(grads[arg][i] - fd) <= 1e-6 * max(1.0, abs(fd)), (arg, i, grads[arg][i], fd)
+
+
+def test_dlqr_gradient_wrt_dynamics():
+    A, B, Q, R = random_system(3, 1, 11)
+    w = np.random.default_rng(1).standard_normal((3, 3))
+    f = lambda A_: jnp.sum(w * icjax.dlqr(A_, B, Q, R)[1])
+    g = jax.grad(f)(jnp.asarray(A))
+    h = 1e-6
+    for i, j in [(0, 0), (1, 2), (2, 1)]:
+        E = np.zeros((3, 3))
+        E[i, j] = h
+        fd = (f(A + E) - f(A - E)) / (2 * h)
+        assert abs(g[i, j] - fd) <= 1e-6 * max(1.0, abs(fd))
+
+
+def test_tracking_gains_direct():
+    """Lbar_i = (R + B'PB)^{-1} B' ((A+BK)')^{i-1} Q, computed here with explicit powers."""
+    A, B, Q, R = random_system(3, 2, 3)
+    L = np.asarray(icjax.tracking_gains(A, B, Q, R, 6))
+    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    S = R + B.T @ P @ B
+    K = -np.linalg.solve(S, B.T @ P @ A)
+    Ac = A + B @ K
+    assert L.shape == (7, 2, 3)
+    np.testing.assert_array_equal(L[0], 0.0)
+    for i in range(1, 7):
+        direct = np.linalg.solve(S, B.T @ np.linalg.matrix_power(Ac.T, i - 1) @ Q)
+        np.testing.assert_allclose(L[i], direct, rtol=1e-10, atol=1e-12)
+
+
+def test_feedforward_recursion_equals_window_sum():
+    A, B, Q, R = random_system(3, 1, 4)
+    rng = np.random.default_rng(0)
+    r = rng.standard_normal((21, 3))
+    law = design_tracking_lqr(A, B, Q, R, horizon=20)
+    l_rec = np.asarray(icjax.feedforward(law, r))  # N >= M: backward recursion
+    Lbar = np.asarray(gains_of(law))
+    l_sum = np.array([sum(Lbar[i] @ r[k + i] for i in range(1, 21 - k)) for k in range(20)])
+    np.testing.assert_allclose(l_rec, l_sum, rtol=1e-10, atol=1e-12)
+    # A short window (N < M) truncates the sum at N and at the end of the reference.
+    short = design_tracking_lqr(A, B, Q, R, horizon=5)
+    l_short = np.asarray(icjax.feedforward(short, r))
+    ref = np.array([sum(Lbar[i] @ r[k + i] for i in range(1, min(5, 20 - k) + 1)) for k in range(20)])
+    np.testing.assert_allclose(l_short, ref, rtol=1e-10, atol=1e-12)
+
+
+def test_tracking_law_solves_the_unconstrained_problem():
+    """u_k = K x_k + l_k is the optimum of (1) without constraints when the cost-to-go after
+    M is x'Px with zero reference: a finite least-squares problem over u_0..u_M, solved here
+    directly from the stacked prediction matrices."""
+    A, B, Q, R = random_system(3, 2, 5)
+    n, m, M = 3, 2, 12
+    rng = np.random.default_rng(2)
+    r = rng.standard_normal((M + 1, n))
+    x0 = rng.standard_normal(n)
+    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    # decision u_0..u_M, states x_1..x_{M+1}; cost sum_{k=0}^{M} |x_k - r_k|_Q^2 + |u_k|_R^2 + x_{M+1}'P x_{M+1}
+    T = M + 1
+    Phi = np.vstack([np.linalg.matrix_power(A, k) for k in range(1, T + 1)])
+    Gam = np.zeros((T * n, T * m))
+    for k in range(1, T + 1):
+        for j in range(k):
+            Gam[(k - 1) * n : k * n, j * m : (j + 1) * m] = np.linalg.matrix_power(A, k - 1 - j) @ B
+    W = scipy.linalg.block_diag(*([Q] * M + [P]))
+    target = np.concatenate([r[1:].reshape(-1), np.zeros(n)])  # r_1..r_M, then 0 (x'Px)
+    H = Gam.T @ W @ Gam + np.kron(np.eye(T), R)
+    g = Gam.T @ W @ (Phi @ x0 - target)
+    u_opt = np.linalg.solve(H, -g).reshape(T, m)
+    # closed loop of the tracking law
+    law = design_tracking_lqr(A, B, Q, R, horizon=M)
+    l = np.asarray(icjax.feedforward(law, r))
+    x = x0
+    for k in range(M):
+        u = law.K @ x + l[k]
+        np.testing.assert_allclose(u, u_opt[k], rtol=1e-9, atol=1e-10)
+        x = A @ x + B @ u
+    np.testing.assert_allclose(law.K @ x, u_opt[M], rtol=1e-9, atol=1e-10)
+
+
+def test_tracking_lqr_jax_equals_design():
+    p = icjax.paper_problem()
+    a = design_tracking_lqr(p.A, p.B, p.Q, p.R, 150)
+    b = icjax.tracking_lqr(p.A, p.B, p.Q, p.R, 150)
+    for f in ("K", "P", "Ac", "ff"):
+        np.testing.assert_allclose(np.asarray(getattr(b, f)), getattr(a, f), rtol=1e-10, atol=1e-13)
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(R=np.array([[0.0]])), "R must be positive definite"),
+        (dict(R=np.array([[-1.0]])), "R must be positive definite"),
+        (dict(Q=np.array([[1.0, 2.0], [0.0, 1.0]])), "Q must be symmetric"),
+        (dict(Q=-np.eye(2)), "Q must be positive semidefinite"),
+        (dict(Q=np.eye(3)), r"Q must have shape \(2, 2\)"),
+        (dict(B=np.array([[1.0], [0.0]]), A=np.array([[1.0, 0.0], [0.0, 1.5]])), "not stabilisable"),
+        (dict(B=np.ones((3, 1))), "B must have 2 rows"),
+        (dict(A=np.ones((2, 3))), "A must be square"),
+        (dict(Q=np.array([[np.nan, 0], [0, 1]])), "Q contains NaN"),
+    ],
+)
+def test_dlqr_bad_input(kwargs, match):
+    args = dict(A=np.array([[1.0, 1.0], [0.0, 1.0]]), B=np.array([[1.0], [0.3]]), Q=np.eye(2), R=np.eye(1))
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        icjax.dlqr(args["A"], args["B"], args["Q"], args["R"])
+
+
+def test_dlqr_no_stabilising_solution():
+    # (A, B) is stabilisable but (Q, A) has an unobservable mode on the unit circle: the
+    # optimal gain leaves that mode at 1, so no stabilising DARE solution exists.
+    A = np.diag([1.0, 0.5])
+    with pytest.raises(ValueError, match="stabilising"):
+        icjax.dlqr(A, np.eye(2), np.diag([0.0, 1.0]), np.eye(2))
