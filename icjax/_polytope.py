@@ -81,15 +81,22 @@ class Polytope:
     def n_facets(self) -> int:
         return self.F.shape[0]
 
+    def _xp(self, x):
+        """NumPy for NumPy inputs (offline checks, no dispatch cost), JAX otherwise."""
+        arrays = (x, self.F, self.g)
+        return np if all(isinstance(a, (np.ndarray, float, int, list, tuple)) for a in arrays) else jnp
+
     def contains(self, x, tol: float = 1e-9):
         """``F x <= g + tol`` row-wise; works on a batch ``(..., n)`` and under ``jit``."""
-        x = jnp.asarray(x)
-        return jnp.all(jnp.einsum("pn,...n->...p", self.F, x) <= self.g + tol, axis=-1)
+        xp = self._xp(x)
+        x = xp.asarray(x)
+        return xp.all(xp.einsum("pn,...n->...p", self.F, x) <= self.g + tol, axis=-1)
 
     def violation(self, x):
         """``max_i (F x - g)_i``: positive outside, <= 0 inside (batched, jit-safe)."""
-        x = jnp.asarray(x)
-        return jnp.max(jnp.einsum("pn,...n->...p", self.F, x) - self.g, axis=-1)
+        xp = self._xp(x)
+        x = xp.asarray(x)
+        return xp.max(xp.einsum("pn,...n->...p", self.F, x) - self.g, axis=-1)
 
     def shift(self, r) -> "Polytope":
         """``{x : x - r in self}``."""

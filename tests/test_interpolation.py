@@ -1,0 +1,121 @@
+"""The closed-form coefficient against SciPy's HiGHS on random (x, r), in 2-D, 3-D and 4-D."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import icjax
+from reference_lp import pair_lp
+from systems import random_plant, weights
+
+
+@pytest.fixture(scope="module")
+def paper_ic():
+    return icjax.design_ic(icjax.paper_problem())
+
+
+@pytest.fixture(scope="module", params=[(3, 1, 1), (4, 1, 3), (3, 2, 1)], ids=["3d", "4d", "3d-2in"])
+def other_ic(request):
+    n, m, seed = request.param
+    p = random_plant(n, m, seed)
+    hi, lo = weights(p)
+    return icjax.design_ic(p, high=hi, low=lo)
+
+
+def random_states(ctrl, count, seed):
+    """States around and beyond Omega_v (some infeasible), references inside Omega_v."""
+    rng = np.random.default_rng(seed)
+    V = ctrl.omega_low.vertices()
+    half = count // 2
+    inside = rng.dirichlet(np.ones(len(V)) * 0.3, half) @ V * rng.uniform(0.3, 1.0, (half, 1))
+    box = rng.uniform(1.2 * V.min(axis=0), 1.2 * V.max(axis=0), (count - half, V.shape[1]))
+    x = np.vstack([inside, box])
+    r = rng.dirichlet(np.ones(len(V)) * 0.3, count) @ V * rng.uniform(0.0, 1.0, (count, 1))
+    return x, r
+
+
+def check_against_highs(ctrl, x, r, outer, inner, outer_off, inner_off, decompose):
+    Fv, gv = np.asarray(outer.F), np.asarray(outer.g)
+    Fo, go = np.asarray(inner.F), np.asarray(inner.g)
+    dec = decompose(jnp.asarray(x), jnp.asarray(r))
+    n_feasible = n_infeasible = 0
+    for i in range(len(x)):
+        ref = pair_lp(Fv, gv, Fo, go, x[i], outer_off(r[i]), inner_off(r[i]))
+        c, z, feasible = float(dec.c[i]), np.asarray(dec.z[i]), bool(dec.feasible[i])
+        assert feasible == (ref is not None), f"feasibility disagrees at sample {i}"
+        if ref is None:
+            n_infeasible += 1
+            assert np.all(np.isfinite(z)) and np.isfinite(c)
+            continue
+        n_feasible += 1
+        assert abs(c - ref[0]) <= 1e-9, (i, c, ref[0])
+        # decomposition x = z + (x - z), z = c x_out, x_out in outer + p, x - z = (1-c) x_in
+        if c > 1e-6:
+            assert outer.violation(z / c - outer_off(r[i])) <= 1e-9
+        if c < 1 - 1e-6:
+            assert inner.violation((x[i] - z) / (1 - c) - inner_off(r[i])) <= 1e-9
+    return n_feasible, n_infeasible
+
+
+def test_paper_example_exact_on_10k_samples(paper_ic):
+    x, r = random_states(paper_ic, 10_000, 0)
+    f = jax.jit(jax.vmap(lambda x, r: icjax.solve_pair(paper_ic.pair, x, jnp.zeros(2), r)))
+    feas, infeas = check_against_highs(
+        paper_ic, x, r, paper_ic.omega_low, paper_ic.omega_high, lambda r: 0 * r, lambda r: r, f
+    )
+    assert feas > 1000 and infeas > 1000  # both cases really exercised
+
+
+def test_other_dimensions_exact(other_ic):
+    n = other_ic.A.shape[0]
+    x, r = random_states(other_ic, 2000, 1)
+    f = jax.jit(jax.vmap(lambda x, r: icjax.solve_pair(other_ic.pair, x, jnp.zeros(n), r)))
+    feas, infeas = check_against_highs(
+        other_ic, x, r, other_ic.omega_low, other_ic.omega_high, lambda r: 0 * r, lambda r: r, f
+    )
+    assert feas > 300 and infeas > 300
+
+
+def test_eic_pairs_exact():
+    eic = icjax.design_eic(icjax.paper_problem())
+    x, r = random_states(eic, 2000, 2)
+    f_vs = jax.jit(jax.vmap(lambda x, r: icjax.solve_pair(eic.pair_low_mid, x, jnp.zeros(2), r)))
+    check_against_highs(eic, x, r, eic.omega_low, eic.omega_mid, lambda r: 0 * r, lambda r: r, f_vs)
+    f_so = jax.jit(jax.vmap(lambda x, r: icjax.solve_pair(eic.pair_mid_high, x, r, r)))
+    check_against_highs(eic, x, r, eic.omega_mid, eic.omega_high, lambda r: r, lambda r: r, f_so)
+
+
+def test_interpolate_decomposition(paper_ic):
+    x, r = random_states(paper_ic, 500, 3)
+    dec = jax.vmap(lambda x, r: icjax.interpolate(paper_ic, x, r))(jnp.asarray(x), jnp.asarray(r))
+    c = np.asarray(dec.c)[:, None]
+    feasible = np.asarray(dec.feasible)
+    recon = c * np.asarray(dec.xv) + (1 - c) * np.asarray(dec.xo)
+    np.testing.assert_allclose(recon[feasible], x[feasible], atol=1e-9)
+    assert np.all(paper_ic.omega_low.violation(np.asarray(dec.xv)[feasible]) <= 1e-9)
+    assert np.all(paper_ic.omega_high.violation(np.asarray(dec.xo)[feasible] - r[feasible]) <= 1e-9)
+    # infeasible: the low-gain fallback, finite values
+    assert np.all(np.asarray(dec.c)[~feasible] == 1.0)
+    np.testing.assert_allclose(np.asarray(dec.xv)[~feasible], x[~feasible])
+
+
+def test_high_gain_region_gives_zero(paper_ic):
+    r = np.array([3.0, 0.0])
+    x = r + 0.5 * paper_ic.omega_high.vertices()[0]
+    dec = icjax.interpolate(paper_ic, jnp.asarray(x), jnp.asarray(r))
+    assert float(dec.c) == 0.0 and bool(dec.feasible)
+
+
+def test_coefficient_gradient_matches_finite_differences(paper_ic):
+    r = jnp.array([2.0, 0.0])
+    x0 = jnp.array([-7.0, 2.5])
+    c_of = lambda x: icjax.interpolate(paper_ic, x, r).c
+    assert 0 < float(c_of(x0)) < 1
+    g = jax.grad(c_of)(x0)
+    h = 1e-6
+    for i in range(2):
+        e = np.zeros(2)
+        e[i] = h
+        fd = (c_of(x0 + e) - c_of(x0 - e)) / (2 * h)
+        assert abs(g[i] - fd) <= 1e-6 * max(1.0, abs(fd))

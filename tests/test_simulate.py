@@ -1,0 +1,124 @@
+"""The jitted closed loop against a plain NumPy + HiGHS loop; vmap, flags and bad input."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import icjax
+from reference_lp import numpy_closed_loop
+
+P = icjax.paper_problem()
+REFS = {name: f(150) for name, f in icjax.references.PAPER_REFERENCES.items()}
+
+
+@pytest.fixture(scope="module")
+def controllers():
+    return {"ic": icjax.design_ic(P), "eic": icjax.design_eic(P), "lqr": icjax.design_lqr(P)}
+
+
+def cost(tr, r):
+    return float(icjax.tracking_cost(tr.x, tr.u, r, P.Q, P.R))
+
+
+@pytest.mark.parametrize("kind", ["ic", "eic"])
+@pytest.mark.parametrize("ref", list(REFS))
+def test_closed_loop_equals_numpy_highs_loop(controllers, kind, ref):
+    ctrl, r = controllers[kind], REFS[ref]
+    tr = icjax.simulate(ctrl, np.zeros(2), r)
+    x_ref, u_ref = numpy_closed_loop(ctrl, kind, np.zeros(2), r)
+    J, J_ref = cost(tr, r), float(icjax.tracking_cost(x_ref, u_ref, r, P.Q, P.R))
+    assert abs(J - J_ref) <= 1e-8 * J_ref, (J, J_ref)
+    np.testing.assert_allclose(np.asarray(tr.x), x_ref, atol=1e-7)
+    # no state or input constraint violated on the paper's references
+    assert np.all(P.X.violation(np.asarray(tr.x)) <= 1e-9)
+    assert np.all(P.U.violation(np.asarray(tr.u)) <= 1e-12)
+
+
+def test_saturated_lqr_is_the_clipped_tracking_law(controllers):
+    ctrl, r = controllers["lqr"], REFS["sine"]
+    tr = icjax.simulate(ctrl, np.zeros(2), r)
+    l = np.asarray(icjax.feedforward(ctrl.law, r))
+    x = np.zeros(2)
+    for k in range(150):
+        u = np.clip(ctrl.law.K @ x + l[k], -1, 1)
+        np.testing.assert_allclose(np.asarray(tr.u[k]), u, atol=1e-10)
+        x = P.A @ x + P.B @ u
+    assert bool(np.any(tr.saturated))
+
+
+def test_trajectory_shapes_and_flags(controllers):
+    r = REFS["step"]
+    tr = icjax.simulate(controllers["eic"], np.zeros(2), r)
+    assert tr.x.shape == (151, 2) and tr.u.shape == (150, 1) and tr.c.shape == (150, 2)
+    assert tr.saturated.shape == tr.infeasible.shape == tr.filtered.shape == (150,)
+    tr = icjax.simulate(controllers["ic"], np.zeros(2), r)
+    assert tr.c.shape == (150,)
+    assert np.all((np.asarray(tr.c) >= 0) & (np.asarray(tr.c) <= 1))
+
+
+@pytest.mark.parametrize("kind", ["ic", "eic", "lqr"])
+def test_vmap_equals_loop_of_single_runs(controllers, kind):
+    ctrl = controllers[kind]
+    rng = np.random.default_rng(0)
+    refs = np.stack([REFS["sine"] * a for a in (0.3, 0.6, 0.9)] + [REFS["step"]])
+    x0s = rng.uniform(-1, 1, (4, 2))
+    batch = jax.jit(jax.vmap(lambda x0, r: icjax.simulate(ctrl, x0, r)))(x0s, refs)
+    for i in range(4):
+        single = icjax.simulate(ctrl, x0s[i], refs[i])
+        np.testing.assert_allclose(np.asarray(batch.x[i]), np.asarray(single.x), atol=1e-12)
+        np.testing.assert_array_equal(np.asarray(batch.infeasible[i]), np.asarray(single.infeasible))
+
+
+def test_start_outside_the_domain_is_flagged_and_finite(controllers):
+    x0 = np.array([9.9, 4.9])  # inside X, outside Omega_v
+    assert not bool(controllers["ic"].omega_low.contains(x0))
+    for kind in ("ic", "eic"):
+        tr = icjax.simulate(controllers[kind], x0, REFS["sine"])
+        assert bool(tr.infeasible[0])
+        assert np.all(np.isfinite(np.asarray(tr.x))) and np.all(np.isfinite(np.asarray(tr.u)))
+
+
+def test_reference_outside_the_domain_is_flagged(controllers):
+    r = REFS["step"].copy()
+    r[100:110] = [9.5, 4.5]  # inside X, outside Omega_v
+    assert not np.any(controllers["ic"].omega_low.contains(r[100:110]))
+    tr = icjax.simulate(controllers["ic"], np.zeros(2), r)
+    np.testing.assert_array_equal(np.flatnonzero(np.asarray(tr.reference_outside)), np.arange(100, 110))
+    ok = icjax.simulate(controllers["ic"], np.zeros(2), REFS["step"])
+    assert not bool(np.any(ok.reference_outside))
+
+
+@pytest.mark.parametrize(
+    "x0,r,match",
+    [
+        (np.zeros(2), np.full((151, 2), np.nan), "reference contains NaN"),
+        (np.zeros(2), np.zeros((151, 3)), r"reference must have shape \(M\+1, 2\)"),
+        (np.zeros(2), np.zeros(151), "reference must have shape"),
+        (np.zeros(3), np.zeros((151, 2)), r"x0 must have shape \(2,\)"),
+        (np.array([np.inf, 0.0]), np.zeros((151, 2)), "x0 contains NaN"),
+    ],
+)
+def test_bad_input(controllers, x0, r, match):
+    with pytest.raises(ValueError, match=match):
+        icjax.simulate(controllers["ic"], x0, r)
+
+
+def test_tracking_cost_is_eq1():
+    rng = np.random.default_rng(0)
+    x, u, r = rng.standard_normal((6, 2)), rng.standard_normal((5, 1)), rng.standard_normal((6, 2))
+    Q, R = np.diag([1.0, 2.0]), np.array([[3.0]])
+    direct = sum((x[k] - r[k]) @ Q @ (x[k] - r[k]) + u[k] @ R @ u[k] for k in range(5))
+    direct += (x[5] - r[5]) @ Q @ (x[5] - r[5])
+    assert float(icjax.tracking_cost(x, u, r, Q, R)) == pytest.approx(direct, rel=1e-12)
+
+
+def test_float32_closed_loop_runs(controllers):
+    ctrl32 = jax.tree_util.tree_map(
+        lambda a: jnp.asarray(a, jnp.float32) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a,
+        controllers["ic"],
+    )
+    tr = icjax.simulate(ctrl32, np.zeros(2, np.float32), REFS["sine"].astype(np.float32))
+    assert tr.x.dtype == jnp.float32
+    tr64 = icjax.simulate(controllers["ic"], np.zeros(2), REFS["sine"])
+    assert cost(tr, REFS["sine"]) == pytest.approx(cost(tr64, REFS["sine"]), rel=1e-3)
