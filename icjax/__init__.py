@@ -13,7 +13,7 @@ from ._lqr import TrackingLQR, dlqr, feedforward, tracking_gains, tracking_lqr
 from ._polytope import Polytope
 from ._problem import PAPER_WEIGHTS, TrackingProblem, paper_problem
 from ._safety import SafetyFilter, apply_filter, safety_filter
-from ._simulate import Decomposition, EICDecomposition, control, interpolate, simulate
+from ._simulate import Decomposition, EICDecomposition, control, interpolate, simulate, simulate_batch
 from ._trajectory import Trajectory, tracking_cost
 
 __all__ = [
@@ -45,6 +45,7 @@ __all__ = [
     "interpolate",
     "control",
     "simulate",
+    "simulate_batch",
     "Decomposition",
     "EICDecomposition",
     "Trajectory",

@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import ConvexHull, Delaunay, QhullError
 
+from ._linalg import matvec
 from ._polytope import Polytope
 
 __all__ = ["InterpolationPair", "interpolation_pair", "PairSolution", "solve_pair", "max_cells"]
@@ -56,8 +57,10 @@ class InterpolationPair:
         h_inner: ``(J,)`` ``h_O(a_j)``.
         cell_points: ``(J, C, n, n+1)`` the cell's vertices (columns), from ``P`` or ``O``.
         cell_is_outer: ``(J, C, n+1)`` 1.0 where the column is a vertex of ``P``.
-        cell_pinv: ``(J, C, n+1, n+2)`` pseudo-inverse of ``[V; 1_P'; 1_O']``.
+        cell_pinv: ``(J, C, n+1, n+2)`` pseudo-inverse of ``[V; 1_P'; 1_O']``: the cell weights.
+        cell_map: ``(J, C, n, n+2)`` ``V diag(1_P) pinv``: ``z - c p`` from the right-hand side.
         cell_valid: ``(J, C)`` False for padding.
+        tol_scale: scalar ``1 + max|h_P| + max|h_O|``, the size that tolerances scale with.
     """
 
     normals: np.ndarray
@@ -66,7 +69,9 @@ class InterpolationPair:
     cell_points: np.ndarray
     cell_is_outer: np.ndarray
     cell_pinv: np.ndarray
+    cell_map: np.ndarray
     cell_valid: np.ndarray
+    tol_scale: np.ndarray
 
     @property
     def n_facets(self) -> int:
@@ -165,7 +170,9 @@ def interpolation_pair(outer: Polytope, inner: Polytope, tol: float = 1e-9) -> I
     for j, cells in enumerate(per_facet):
         for i, (pts, mask, pv) in enumerate(cells):
             points[j, i], is_outer[j, i], pinv[j, i], valid[j, i] = pts, mask, pv, True
-    return InterpolationPair(normals, h_outer, h_inner, points, is_outer, pinv, valid)
+    cell_map = np.einsum("jcnk,jck,jckl->jcnl", points, is_outer, pinv)
+    tol_scale = np.asarray(1.0 + np.abs(h_outer).max() + np.abs(h_inner).max())
+    return InterpolationPair(normals, h_outer, h_inner, points, is_outer, pinv, cell_map, valid, tol_scale)
 
 
 class PairSolution(NamedTuple):
@@ -176,8 +183,12 @@ class PairSolution(NamedTuple):
     feasible: jax.Array  # bool
 
 
-def _tolerance(dtype, scale):
-    return 1e3 * jnp.finfo(dtype).eps * scale
+def _first_argmax(values):
+    """Index of the first maximum. Two plain reductions: XLA's CPU ``argmax`` (a variadic
+    reduce) measured 4x slower than this in the closed loop."""
+    top = jnp.max(values)
+    idx = jnp.arange(values.shape[0])
+    return jnp.min(jnp.where(values == top, idx, values.shape[0] - 1)), top
 
 
 def solve_pair(pair: InterpolationPair, x, outer_offset, inner_offset) -> PairSolution:
@@ -188,32 +199,31 @@ def solve_pair(pair: InterpolationPair, x, outer_offset, inner_offset) -> PairSo
     """
     dtype = x.dtype
     a = jnp.asarray(pair.normals, dtype)
-    hp = jnp.asarray(pair.h_outer, dtype) + a @ outer_offset
-    ho = jnp.asarray(pair.h_inner, dtype) + a @ inner_offset
-    num = a @ x - ho
-    den = hp - ho
-    tol = _tolerance(dtype, 1.0 + jnp.max(jnp.abs(hp)) + jnp.max(jnp.abs(ho)))
-    pos, neg = den > tol, den < -tol
-    safe_den = jnp.where(pos | neg, den, 1.0)
-    ratio = num / safe_den
-    lower = jnp.where(pos, ratio, -jnp.inf)
-    j_star = jnp.argmax(lower)
-    c_raw = jnp.maximum(lower[j_star], 0.0)
-    upper = jnp.min(jnp.where(neg, ratio, jnp.inf))
-    flat_ok = jnp.all(jnp.where(pos | neg, True, num <= tol))
-    feasible = (c_raw <= jnp.minimum(upper, 1.0) + tol) & flat_ok
+    shift = matvec(a, outer_offset - inner_offset)
+    h_outer, h_inner = jnp.asarray(pair.h_outer, dtype), jnp.asarray(pair.h_inner, dtype)
+    num = matvec(a, x - inner_offset) - h_inner
+    den = h_outer - h_inner + shift
+    # One tolerance per pair: offsets (references) live inside the sets, so the set size is the
+    # scale (a per-sample tolerance was measured to cost 20% of the closed loop).
+    tol = 1e3 * jnp.finfo(dtype).eps * jnp.asarray(pair.tol_scale, dtype)
+    pos = den > tol
+    j_star, c_raw = _first_argmax(jnp.where(pos, num / jnp.where(pos, den, 1.0), -jnp.inf))
     c = jnp.clip(c_raw, 0.0, 1.0)
+    # Feasible iff x in c P' + (1-c) O' at the clipped optimum: num_j <= c den_j for all j
+    # (covers den_j < 0, den_j = 0 and c_raw > 1 at once).
+    feasible = jnp.all(num <= c * den + tol)
 
     # Decomposition on the active facet j*: weights = pinv @ [x - c p - (1-c) o; c; 1 - c].
     rhs = jnp.concatenate([x - c * outer_offset - (1.0 - c) * inner_offset, jnp.stack([c, 1.0 - c])])
-    pinv = jnp.asarray(pair.cell_pinv, dtype)[j_star]  # (C, n+1, n+2)
-    weights = pinv @ rhs  # (C, n+1)
-    score = jnp.where(jnp.asarray(pair.cell_valid)[j_star], jnp.min(weights, axis=1), -jnp.inf)
-    best = jnp.argmax(score)
-    w = weights[best]
-    pts = jnp.asarray(pair.cell_points, dtype)[j_star, best]  # (n, n+1)
-    outer_mask = jnp.asarray(pair.cell_is_outer, dtype)[j_star, best]
-    z_face = pts @ (w * outer_mask) + c * outer_offset
+    # Products of tiny per-sample matrices are written as broadcast-and-sum: under vmap a
+    # batched dot of (3 x 4) matrices runs element by element on CPU.
+    if pair.n_cells == 1:
+        best = 0  # generic facets (always in 2-D): one cell, no selection
+    else:
+        weights = jnp.sum(jnp.asarray(pair.cell_pinv, dtype)[j_star] * rhs, axis=-1)  # (C, n+1)
+        score = jnp.where(jnp.asarray(pair.cell_valid)[j_star], jnp.min(weights, axis=1), -jnp.inf)
+        best, _ = _first_argmax(score)
+    z_face = jnp.sum(jnp.asarray(pair.cell_map, dtype)[j_star, best] * rhs, axis=-1) + c * outer_offset
     # c = 0: nothing on the outer side (x - inner_offset in O, the high-gain region).
     z = jnp.where(c > 0.0, z_face, jnp.zeros_like(x))
     return PairSolution(c=c, z=z, feasible=feasible)

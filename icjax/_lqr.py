@@ -21,6 +21,8 @@ and stationary cost-to-go ``x'Px`` (equivalently ``b_{M+1} = 0`` in the recursio
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -29,7 +31,7 @@ import scipy.linalg
 from ._problem import check_stabilizable
 from ._validate import as_matrix, check_pd, check_psd
 
-__all__ = ["dlqr", "tracking_gains", "TrackingLQR", "tracking_lqr", "design_tracking_lqr", "gains_of", "feedforward", "check_lqr_design"]
+__all__ = ["dlqr", "tracking_gains", "TrackingLQR", "tracking_lqr", "design_tracking_lqr", "gains_of", "feedforward", "feedforwards", "check_lqr_design"]
 
 _SDA_ITERATIONS = 48  # quadratic convergence: error ~ rho(Ac)^(2^k); 48 covers rho = 1 - 1e-12
 
@@ -216,3 +218,34 @@ def feedforward(law: TrackingLQR, reference):
     padded = jnp.concatenate([reference, jnp.zeros((N, reference.shape[1]), reference.dtype)])
     idx = jnp.arange(M)[:, None] + jnp.arange(1, N + 1)[None, :]  # r_{k+i}, zero past r_M
     return jnp.einsum("imn,kin->km", Lbar, padded[idx])
+
+
+def feedforwards(laws, reference) -> tuple:
+    """``feedforward`` of several laws, sharing one backward scan; time-major batches allowed.
+
+    ``reference`` is ``(M+1, ..., n)``: any batch axes sit after time, so a batch of
+    references needs no transposition between this scan and the closed loop. Returns one
+    ``(M, ..., m)`` array per law. The recursions of the laws are independent, so they run
+    stacked in a single ``lax.scan`` (the loop, not the arithmetic, is the cost).
+    """
+    reference = jnp.asarray(reference)
+    M = reference.shape[0] - 1
+    if any(law.horizon < M for law in laws):
+        flat = reference.reshape(M + 1, -1, reference.shape[-1])
+        per_law = [jax.vmap(partial(feedforward, law), in_axes=1, out_axes=1)(flat) for law in laws]
+        return tuple(l.reshape((M,) + reference.shape[1:-1] + (l.shape[-1],)) for l in per_law)
+    AcT = jnp.stack([law.Ac.T for law in laws])  # (L, n, n)
+    Q = jnp.stack([law.Q for law in laws])
+    ff = jnp.stack([law.ff for law in laws])  # (L, m, n)
+    flat = reference.reshape(M + 1, -1, reference.shape[-1])  # (M+1, B, n)
+
+    def apply(Mats, v):  # (L, p, k) applied to (L, B, k) -> (L, B, p), unrolled over k (small)
+        return sum(Mats[:, None, :, j] * v[:, :, j, None] for j in range(Mats.shape[-1]))
+
+    def back(w, r):
+        w = apply(AcT, w) + apply(Q, jnp.broadcast_to(r, (len(laws),) + r.shape))
+        return w, apply(ff, w)
+
+    w0 = jnp.zeros((len(laws),) + flat.shape[1:], reference.dtype)
+    _, l = jax.lax.scan(back, w0, flat[1:], reverse=True)  # (M, L, B, m)
+    return tuple(l[:, i].reshape((M,) + reference.shape[1:-1] + (l.shape[-1],)) for i in range(len(laws)))

@@ -20,11 +20,12 @@ import numpy as np
 
 from ._controllers import EICController, ICController, SaturatedLQR
 from ._interpolation import solve_pair
-from ._lqr import feedforward
+from ._linalg import matvec
+from ._lqr import feedforwards
 from ._safety import apply_filter
 from ._trajectory import Trajectory
 
-__all__ = ["simulate", "control", "Decomposition", "EICDecomposition", "interpolate", "laws_of"]
+__all__ = ["simulate", "simulate_batch", "control", "Decomposition", "EICDecomposition", "interpolate", "laws_of"]
 
 
 class Decomposition(NamedTuple):
@@ -104,7 +105,7 @@ def interpolate(controller, x, r):
 
 def _blend(outer, l_outer, inner, l_inner, x, z, c):
     """``c kappa_a(x_a) + (1-c) kappa_b(x_b)`` with ``z = c x_a``: ``Ka z + c la + Kb (x - z) + (1-c) lb``."""
-    return outer.K @ z + c * l_outer + inner.K @ (x - z) + (1.0 - c) * l_inner
+    return matvec(outer.K, z) + c * l_outer + matvec(inner.K, x - z) + (1.0 - c) * l_inner
 
 
 def laws_of(controller):
@@ -132,7 +133,7 @@ def _raw_input(controller, x, r, ff):
         u_low_mid = _blend(controller.low, l_low, controller.mid, l_mid, x, zv, c1)
         return jnp.where(in_mid, u_mid_high, u_low_mid), jnp.stack([c1, c2]), ~feasible
     (l,) = ff
-    return controller.law.K @ x + l, jnp.zeros((), x.dtype), jnp.zeros((), bool)
+    return matvec(controller.law.K, x) + l, jnp.zeros((), x.dtype), jnp.zeros((), bool)
 
 
 class StepResult(NamedTuple):
@@ -161,13 +162,16 @@ def control(controller, x, r, ff) -> StepResult:
     return StepResult(u=u, c=c, saturated=saturated, infeasible=infeasible, filtered=filtered)
 
 
-def _check_inputs(controller, x0, reference):
+def _check_inputs(controller, x0, reference, batched: bool):
     """Shape and finiteness checks before tracing (skipped for traced arguments)."""
     n = np.shape(controller.A)[0]
-    if np.ndim(reference) != 2 or np.shape(reference)[1] != n or np.shape(reference)[0] < 2:
-        raise ValueError(f"reference must have shape (M+1, {n}) with M >= 1, got {np.shape(reference)}")
-    if np.shape(x0) != (n,):
-        raise ValueError(f"x0 must have shape ({n},), got {np.shape(x0)}")
+    lead = np.shape(x0)[:1] if batched else ()
+    want_r = "(batch, M+1, n)" if batched else "(M+1, n)"
+    shape_r = np.shape(reference)
+    if len(shape_r) != len(lead) + 2 or shape_r[-1] != n or shape_r[-2] < 2 or shape_r[: len(lead)] != lead:
+        raise ValueError(f"reference must have shape {want_r} with n = {n}, M >= 1, got {shape_r}")
+    if np.shape(x0) != lead + (n,):
+        raise ValueError(f"x0 must have shape {lead + (n,)}, got {np.shape(x0)}")
     for name, value in (("reference", reference), ("x0", x0)):
         if not isinstance(value, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(value))):
             raise ValueError(f"{name} contains NaN or inf")
@@ -175,38 +179,31 @@ def _check_inputs(controller, x0, reference):
 
 @jax.jit
 def _closed_loop(controller, x0, reference):
+    """Batched closed loop: ``x0 (B, n)``, ``reference (B, M+1, n)``.
+
+    Time-major inside (``(M+1, B, n)``): one transposition in, one out, and the feedforward
+    scan feeds the closed-loop scan without re-layout (``vmap`` of a per-sample scan spent
+    40% of its time in such transposes, measured).
+    """
     dtype = x0.dtype
     A = jnp.asarray(controller.A, dtype)
     B = jnp.asarray(controller.B, dtype)
-    ffs = tuple(feedforward(law, reference) for law in laws_of(controller))
+    R = jnp.swapaxes(reference, 0, 1)  # (M+1, B, n)
+    ffs = feedforwards(laws_of(controller), R)  # each (M, B, m)
+
+    def step_one(x, r, ff):
+        out = control(controller, x, r, ff)
+        return matvec(A, x) + matvec(B, out.u), out
 
     def step(x, inputs):
         r, ff = inputs
-        out = control(controller, x, r, ff)
-        x_next = A @ x + B @ out.u
+        x_next, out = jax.vmap(step_one)(x, r, ff)
         return x_next, (x_next, out)
 
-    _, (states, out) = jax.lax.scan(step, x0, (reference[:-1], ffs))
-    return jnp.concatenate([x0[None], states]), out
-
-
-def simulate(controller, x0, reference) -> Trajectory:
-    """Closed loop of ``controller`` from ``x0`` along ``reference (M+1, n)``.
-
-    JAX controllers (IC, eIC, saturated LQR, safe or not) run in one ``lax.scan`` and work
-    under ``jit``, ``vmap`` (over ``x0`` and references) and ``grad``. Host controllers
-    (``icjax.MPC``) run their own loop and return the same ``Trajectory``.
-    """
-    if hasattr(controller, "simulate") and not hasattr(controller, "box"):
-        return controller.simulate(x0, reference)
-    _check_inputs(controller, x0, reference)
-    x0 = jnp.asarray(x0)
-    if not jnp.issubdtype(x0.dtype, jnp.floating):
-        x0 = x0.astype(jnp.result_type(float))
-    reference = jnp.asarray(reference, x0.dtype)
-    x, out = _closed_loop(controller, x0, reference)
-    domain = controller.domain
-    outside = ~domain.contains(reference[:-1], tol=1e3 * jnp.finfo(x0.dtype).eps * 10)
+    _, (states, out) = jax.lax.scan(step, x0, (R[:-1], ffs))
+    x = jnp.concatenate([x0[:, None], jnp.swapaxes(states, 0, 1)], axis=1)
+    out = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), out)
+    outside = ~controller.domain.contains(reference[:, :-1], tol=1e3 * jnp.finfo(dtype).eps * 10)
     return Trajectory(
         x=x,
         u=out.u,
@@ -216,3 +213,36 @@ def simulate(controller, x0, reference) -> Trajectory:
         filtered=out.filtered,
         reference_outside=outside,
     )
+
+
+def _as_float(x0, reference):
+    x0 = jnp.asarray(x0)
+    if not jnp.issubdtype(x0.dtype, jnp.floating):
+        x0 = x0.astype(jnp.result_type(float))
+    return x0, jnp.asarray(reference, x0.dtype)
+
+
+def simulate(controller, x0, reference) -> Trajectory:
+    """Closed loop of ``controller`` from ``x0 (n,)`` along ``reference (M+1, n)``.
+
+    JAX controllers (IC, eIC, saturated LQR, safe or not) run in one ``lax.scan`` and work
+    under ``jit``, ``vmap`` (over ``x0`` and references) and ``grad``; for large batches
+    ``simulate_batch`` is faster than ``vmap``. Host controllers (``icjax.MPC``) run their
+    own loop and return the same ``Trajectory``.
+    """
+    if hasattr(controller, "simulate") and not hasattr(controller, "box"):
+        return controller.simulate(x0, reference)
+    _check_inputs(controller, x0, reference, batched=False)
+    x0, reference = _as_float(x0, reference)
+    batch = _closed_loop(controller, x0[None], reference[None])
+    return jax.tree_util.tree_map(lambda a: a[0], batch)
+
+
+def simulate_batch(controller, x0s, references) -> Trajectory:
+    """Closed loops of a batch: ``x0s (B, n)``, ``references (B, M+1, n)``; fields get a
+    leading batch axis. Equal to ``vmap(simulate)``, but laid out time-major inside."""
+    if hasattr(controller, "simulate_batch") and not hasattr(controller, "box"):
+        return controller.simulate_batch(x0s, references)
+    _check_inputs(controller, x0s, references, batched=True)
+    x0s, references = _as_float(x0s, references)
+    return _closed_loop(controller, x0s, references)

@@ -93,7 +93,7 @@ def test_reference_outside_the_domain_is_flagged(controllers):
     "x0,r,match",
     [
         (np.zeros(2), np.full((151, 2), np.nan), "reference contains NaN"),
-        (np.zeros(2), np.zeros((151, 3)), r"reference must have shape \(M\+1, 2\)"),
+        (np.zeros(2), np.zeros((151, 3)), r"reference must have shape \(M\+1, n\) with n = 2"),
         (np.zeros(2), np.zeros(151), "reference must have shape"),
         (np.zeros(3), np.zeros((151, 2)), r"x0 must have shape \(2,\)"),
         (np.array([np.inf, 0.0]), np.zeros((151, 2)), "x0 contains NaN"),
