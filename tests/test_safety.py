@@ -1,0 +1,113 @@
+"""Safe variants: zero constraint violations and zero infeasible steps, unsafe counts beside.
+
+The filter projects each input onto S(x) = {u in U : A x + B u in Omega_v}; the proof is in
+the docstring of ``icjax._safety``. Here it is checked on 10^3 random references and random
+initial states in Omega_v (a third of them at 0.98 x a vertex), for the paper's 2-D plant, a
+3-D plant and a plant with two inputs. The unsafe controllers' counts are printed beside.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import qpsolvers
+
+import icjax
+from systems import random_plant, weights
+
+COUNT = 1000
+
+
+def designs():
+    p = icjax.paper_problem()
+    yield "2d", p, {}, np.array([1.0, 0.0])
+    for name, (n, m, seed) in (("3d", (3, 1, 1)), ("2-inputs", (3, 2, 1))):
+        q = random_plant(n, m, seed)
+        hi, lo = weights(q)
+        yield name, q, dict(high=hi, low=lo), np.ones(n) / np.sqrt(n)
+
+
+def random_starts(rng, omega, count):
+    V = omega.vertices()
+    third = count // 3
+    at_vertex = 0.98 * V[rng.integers(0, len(V), third)]
+    inside = rng.dirichlet(np.ones(len(V)) * 0.5, count - third) @ V * rng.uniform(0.0, 0.98, (count - third, 1))
+    return np.vstack([at_vertex, inside])
+
+
+def violations(problem, tr):
+    x, u = np.asarray(tr.x), np.asarray(tr.u)
+    bad_x = np.any(problem.X.violation(x) > 1e-9, axis=-1)
+    bad_u = np.any(problem.U.violation(u) > 1e-9, axis=-1)
+    return int(np.sum(bad_x | bad_u))
+
+
+@pytest.mark.parametrize("case", list(designs()), ids=lambda c: c[0])
+def test_safe_controllers_never_violate(case, capsys):
+    name, problem, kw, direction = case
+    rng = np.random.default_rng(0)
+    controllers = {
+        "IC": lambda safe: icjax.design_ic(problem, safe=safe, **kw),
+        "LQR": lambda safe: icjax.design_lqr(problem, low=kw.get("low"), safe=safe),
+    }
+    if name == "2d":
+        controllers["eIC"] = lambda safe: icjax.design_eic(problem, safe=safe)
+    omega = controllers["IC"](False).omega_low
+    size = np.max(np.abs(omega.vertices()) @ np.abs(direction))  # extent of Omega_v along direction
+    refs, _ = icjax.references.random_references(
+        rng, COUNT, N=60, domain=omega, direction=direction, amplitude=(0.3 * size, size), level=(-0.5 * size, 0.5 * size)
+    )
+    x0 = random_starts(rng, omega, COUNT)
+    report = []
+    for label, design in controllers.items():
+        for safe in (False, True):
+            tr = icjax.simulate_batch(design(safe), x0, refs)
+            v, inf = violations(problem, tr), int(np.sum(np.any(np.asarray(tr.infeasible), axis=-1)))
+            report.append(f"{name} {label}{' safe' if safe else ''}: {v} runs violate, {inf} runs infeasible")
+            if safe:
+                assert v == 0 and inf == 0, report[-1]
+                assert np.all(np.asarray(omega.violation(np.asarray(tr.x))) <= 1e-9)
+    with capsys.disabled():
+        print("\n" + "\n".join(report))
+
+
+def test_filter_projection_matches_a_qp_solver():
+    """For m = 2 the active-set enumeration equals the Euclidean projection by a QP solver."""
+    problem = random_plant(3, 2, 1)
+    hi, lo = weights(problem)
+    ctrl = icjax.design_ic(problem, high=hi, low=lo, safe=True)
+    f = ctrl.safety
+    rng = np.random.default_rng(1)
+    V = ctrl.omega_low.vertices()
+    checked = moved = 0
+    for _ in range(300):
+        x = rng.dirichlet(np.ones(len(V))) @ V * rng.uniform(0.5, 1.0)
+        u = rng.uniform(-2.0, 2.0, 2)
+        out = icjax.apply_filter(f, jnp.asarray(x), jnp.asarray(u))
+        G, h = np.asarray(f.G), np.asarray(f.h0) - np.asarray(f.H) @ x
+        ref = qpsolvers.solve_qp(np.eye(2), -u, G, h, solver="quadprog")
+        assert ref is not None and not bool(out.empty)
+        np.testing.assert_allclose(np.asarray(out.u), ref, atol=1e-8)
+        checked += 1
+        moved += bool(out.changed)
+    assert checked == 300 and moved > 30
+
+
+def test_filter_interval_matches_a_qp_solver_single_input():
+    ctrl = icjax.design_ic(icjax.paper_problem(), safe=True)
+    f = ctrl.safety
+    rng = np.random.default_rng(2)
+    V = ctrl.omega_low.vertices()
+    for _ in range(200):
+        x = rng.dirichlet(np.ones(len(V))) @ V * rng.uniform(0.5, 1.0)
+        u = rng.uniform(-2.0, 2.0, 1)
+        out = icjax.apply_filter(f, jnp.asarray(x), jnp.asarray(u))
+        G, h = np.asarray(f.G), np.asarray(f.h0) - np.asarray(f.H) @ x
+        ref = qpsolvers.solve_qp(np.eye(1), -u, G, h, solver="quadprog")
+        np.testing.assert_allclose(np.asarray(out.u), ref, atol=1e-8)
+
+
+def test_filter_flags_an_empty_set():
+    ctrl = icjax.design_ic(icjax.paper_problem(), safe=True)
+    out = icjax.apply_filter(ctrl.safety, jnp.array([9.9, 4.9]), jnp.array([0.0]))
+    assert bool(out.empty)
