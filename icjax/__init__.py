@@ -9,6 +9,7 @@ from . import references
 from ._controllers import EICController, ICController, InputBox, SaturatedLQR, design_eic, design_ic, design_lqr
 from ._interpolation import InterpolationPair, interpolation_pair, solve_pair
 from ._invariant import InvariantSet, invariant_facets, max_invariant_set
+from ._lp_loop import simulate_lp, solve_pair_lp
 from ._lqr import TrackingLQR, dlqr, feedforward, tracking_gains, tracking_lqr
 from ._polytope import Polytope
 from ._problem import PAPER_WEIGHTS, TrackingProblem, paper_problem
@@ -46,6 +47,8 @@ __all__ = [
     "control",
     "simulate",
     "simulate_batch",
+    "simulate_lp",
+    "solve_pair_lp",
     "Decomposition",
     "EICDecomposition",
     "Trajectory",

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 import icjax
-from reference_lp import pair_lp
 from systems import random_plant, weights
 
 
@@ -36,12 +35,10 @@ def random_states(ctrl, count, seed):
 
 
 def check_against_highs(ctrl, x, r, outer, inner, outer_off, inner_off, decompose):
-    Fv, gv = np.asarray(outer.F), np.asarray(outer.g)
-    Fo, go = np.asarray(inner.F), np.asarray(inner.g)
     dec = decompose(jnp.asarray(x), jnp.asarray(r))
     n_feasible = n_infeasible = 0
     for i in range(len(x)):
-        ref = pair_lp(Fv, gv, Fo, go, x[i], outer_off(r[i]), inner_off(r[i]))
+        ref = icjax.solve_pair_lp(outer, inner, x[i], outer_off(r[i]), inner_off(r[i]))
         c, z, feasible = float(dec.c[i]), np.asarray(dec.z[i]), bool(dec.feasible[i])
         assert feasible == (ref is not None), f"feasibility disagrees at sample {i}"
         if ref is None:

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 import icjax
-from reference_lp import numpy_closed_loop
 
 P = icjax.paper_problem()
 REFS = {name: f(150) for name, f in icjax.references.PAPER_REFERENCES.items()}
@@ -26,8 +25,9 @@ def cost(tr, r):
 def test_closed_loop_equals_numpy_highs_loop(controllers, kind, ref):
     ctrl, r = controllers[kind], REFS[ref]
     tr = icjax.simulate(ctrl, np.zeros(2), r)
-    x_ref, u_ref = numpy_closed_loop(ctrl, kind, np.zeros(2), r)
-    J, J_ref = cost(tr, r), float(icjax.tracking_cost(x_ref, u_ref, r, P.Q, P.R))
+    lp = icjax.simulate_lp(ctrl, np.zeros(2), r)  # HiGHS per step, window-sum feedforward
+    x_ref = np.asarray(lp.x)
+    J, J_ref = cost(tr, r), cost(lp, r)
     assert abs(J - J_ref) <= 1e-8 * J_ref, (J, J_ref)
     np.testing.assert_allclose(np.asarray(tr.x), x_ref, atol=1e-7)
     # no state or input constraint violated on the paper's references
