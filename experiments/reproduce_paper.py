@@ -1,0 +1,316 @@
+"""Reproduce the paper's experiments: Table I, Table II, Figures 3-5 (and more) in one command.
+
+    python experiments/reproduce_paper.py --out results/paper [--quick]
+
+Writes into ``--out``: ``design.json`` and ``sets.png`` (the invariant sets), ``table1.md/.csv``
+(J and % versus MPC per reference, the paper's values beside), ``table2.md/.csv`` (time of
+repeated simulations of the sine per controller and solver, longest step), ``fig3_sine.png``,
+``fig4_step.png``, ``fig5_triangle.png`` (first state), ``signals_<ref>.png`` (``c_k``,
+``u_k``), ``state_plane_<ref>.png``, and ``results.json`` with everything. Each file is
+written as soon as its numbers exist, so an interrupted run keeps what it finished.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)  # a script, not the library: experiments are float64
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+import icjax  # noqa: E402
+from icjax import plotting  # noqa: E402
+
+PAPER_TABLE1 = {  # Table I of the paper: J of MPC, IC, eIC
+    "sine": {"MPC": 313.0, "IC": 313.0, "eIC": 342.0},
+    "step": {"MPC": 118.0, "IC": 137.0, "eIC": 150.0},
+    "triangle": {"MPC": 291.0, "IC": 313.0, "eIC": 347.0},
+}
+PAPER_TABLE2 = {  # Table II (GUROBI block): total [s] of 100 simulations, longest step [ms]
+    "MPC (GUROBI)": (126.0, 17.0),
+    "IC (GUROBI LP)": (31.0, 5.0),
+    "eIC (GUROBI LP)": (104.0, 15.0),
+}
+MPC_BACKENDS = ["proxsuite", "osqp", "clarabel", "highs", "daqp", "piqp", "quadprog"]
+
+
+def machine() -> dict:
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "python": sys.version.split()[0],
+        "jax": jax.__version__,
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+class Results:
+    """Everything measured so far, rewritten to ``results.json`` after every addition."""
+
+    def __init__(self, out: Path, meta: dict):
+        self.out, self.data = out, {"meta": meta}
+
+    def put(self, key, value):
+        self.data[key] = value
+        (self.out / "results.json").write_text(json.dumps(self.data, indent=2, default=float))
+
+
+def write_table(out: Path, name: str, header: list, rows: list, title: str, notes: str = ""):
+    with open(out / f"{name}.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(rows)
+    fmt = lambda v: f"{v:.4g}" if isinstance(v, float) else str(v)
+    lines = [f"## {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(fmt(v) for v in row) + " |" for row in rows]
+    (out / f"{name}.md").write_text("\n".join(lines) + ("\n\n" + notes if notes else "") + "\n")
+
+
+def design(problem):
+    """The paper's controllers (eq. (46)) and their safe variants."""
+    ctrls = {
+        "IC": icjax.design_ic(problem),
+        "eIC": icjax.design_eic(problem),
+        "LQR (saturated)": icjax.design_lqr(problem),
+        "IC safe": icjax.design_ic(problem, safe=True),
+        "eIC safe": icjax.design_eic(problem, safe=True),
+        "LQR safe": icjax.design_lqr(problem, safe=True),
+    }
+    return ctrls
+
+
+def design_summary(ctrls) -> dict:
+    eic = ctrls["eIC"]
+    sets = {
+        "Omega_o (high gain)": eic.omega_high,
+        "Omega_s (eIC middle)": eic.omega_mid,
+        "Omega_v (low gain)": eic.omega_low,
+    }
+    return {
+        "sets": {k: {"facets": S.n_facets, "iterations": S.iterations} for k, S in sets.items()},
+        "IC pair (Omega_v + Omega_o)": {"facets": ctrls["IC"].pair.n_facets, "cells": ctrls["IC"].pair.n_cells},
+        "eIC pairs": {
+            "v+s facets": eic.pair_low_mid.n_facets,
+            "s+o facets": eic.pair_mid_high.n_facets,
+        },
+    }
+
+
+def count_violations(problem, tr) -> int:
+    x, u = np.asarray(tr.x), np.asarray(tr.u)
+    return int(np.sum(problem.X.violation(x) > 1e-7) + np.sum(problem.U.violation(u) > 1e-7))
+
+
+def table1(problem, ctrls, mpc, refs, out, results):
+    header = ["reference", "controller", "J", "% vs MPC", "paper J", "paper %", "violations", "infeasible", "saturated", "filtered"]
+    rows, trajs = [], {}
+    for ref_name, r in tqdm(refs.items(), desc="Table I", unit="reference"):
+        runs = {}
+        if mpc is not None:
+            runs["MPC"] = mpc.simulate(np.zeros(problem.n), r)
+        for name, c in ctrls.items():
+            runs[name] = icjax.simulate(c, np.zeros(problem.n), r)
+        trajs[ref_name] = runs
+        J = {k: float(icjax.tracking_cost(t.x, t.u, r, problem.Q, problem.R)) for k, t in runs.items()}
+        base = J.get("MPC")
+        for name, t in runs.items():
+            paper = PAPER_TABLE1[ref_name].get(name.split(" ")[0] if name in ("IC", "eIC", "MPC") else "", None)
+            pct = (J[name] / base - 1) * 100 if base else float("nan")
+            paper_pct = (paper / PAPER_TABLE1[ref_name]["MPC"] - 1) * 100 if paper and name != "MPC" else None
+            rows.append(
+                [
+                    ref_name,
+                    name,
+                    round(J[name], 2),
+                    "-" if name == "MPC" else f"{pct:+.1f}%",
+                    "-" if paper is None else paper,
+                    "-" if paper_pct is None else f"{paper_pct:+.0f}%",
+                    count_violations(problem, t),
+                    int(np.sum(np.asarray(t.infeasible))),
+                    int(np.sum(np.asarray(t.saturated))),
+                    int(np.sum(np.asarray(t.filtered))),
+                ]
+            )
+        write_table(
+            out,
+            "table1",
+            header,
+            rows,
+            "Table I: tracking cost J of eq. (1), x0 = 0, M = N = 150",
+            "MPC: ProxSuite, horizon 150, shrinking (the full OCP optimum). Violations: samples with "
+            "x outside X or u outside U (tolerance 1e-7). Infeasible: steps where the interpolation LP "
+            "had no solution and the low-gain fallback was used. Saturated: steps where the law's input "
+            "was clipped onto U. Filtered: steps where the safety filter changed the input.",
+        )
+        results.put("table1", rows)
+    return trajs
+
+
+def figures(problem, ctrls, trajs, refs, out):
+    eic = ctrls["eIC"]
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    plotting.plot_sets(eic, ax, X=problem.X)
+    ax.set_title("Invariant sets of the example (eq. (46))")
+    fig.tight_layout()
+    fig.savefig(out / "sets.png", dpi=150)
+    plt.close(fig)
+    numbers = {"sine": 3, "step": 4, "triangle": 5}
+    shown = ["MPC", "IC", "eIC", "LQR (saturated)", "IC safe"]
+    for ref_name, runs in trajs.items():
+        r = refs[ref_name]
+        sel = {k: runs[k].x for k in shown if k in runs}
+        fig, ax = plt.subplots(figsize=(7, 3.5))
+        plotting.plot_tracking(r, sel, ax, title=f"Fig. {numbers[ref_name]}: first state, {ref_name} reference")
+        fig.tight_layout()
+        fig.savefig(out / f"fig{numbers[ref_name]}_{ref_name}.png", dpi=150)
+        plt.close(fig)
+        fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+        plotting.plot_signals({"IC c": runs["IC"].c, "eIC c": runs["eIC"].c}, a1, ylabel=r"$c_k$")
+        plotting.plot_signals({k: runs[k].u for k in shown if k in runs}, a2, ylabel=r"$u_k$")
+        a1.set_title(f"Interpolation coefficients and inputs, {ref_name} reference")
+        fig.tight_layout()
+        fig.savefig(out / f"signals_{ref_name}.png", dpi=150)
+        plt.close(fig)
+        fig, ax = plt.subplots(figsize=(8, 4.5))
+        plotting.plot_state_plane(eic, sel, ax, X=problem.X, reference=r)
+        ax.set_title(f"State plane, {ref_name} reference")
+        fig.tight_layout()
+        fig.savefig(out / f"state_plane_{ref_name}.png", dpi=150)
+        plt.close(fig)
+
+
+def _time_runs(run, repeats: int):
+    """Total wall time of ``repeats`` runs and the longest step seen (from ``solve_time``)."""
+    longest, t0 = 0.0, time.perf_counter()
+    for _ in range(repeats):
+        tr = run()
+        if tr.solve_time is not None:
+            longest = max(longest, float(np.max(tr.solve_time)))
+    return time.perf_counter() - t0, longest
+
+
+def _closed_form_latency(ctrl, r, samples: int = 150) -> float:
+    """Longest latency of one jitted controller step (dispatch included), over one run."""
+    ff = icjax._lqr.feedforwards(icjax._simulate.laws_of(ctrl), jax.numpy.asarray(r))
+    step = jax.jit(lambda x, rk, f: icjax.control(ctrl, x, rk, f).u)
+    A, B = np.asarray(ctrl.A), np.asarray(ctrl.B)
+    worst = 0.0
+    for rep in range(2):  # the first pass warms up the dispatch caches; time the second
+        x = np.zeros(A.shape[0])
+        for k in range(min(samples, len(r) - 1)):
+            f = tuple(l[k] for l in ff)
+            t0 = time.perf_counter()
+            u = np.asarray(step(x, r[k], f))
+            if rep:
+                worst = max(worst, time.perf_counter() - t0)
+            x = A @ x + B @ u
+    return worst
+
+
+def table2(problem, ctrls, refs, out, results, repeats: int, backends: list):
+    r = refs["sine"]
+    x0 = np.zeros(problem.n)
+    header = ["controller", "solver", f"t [s], {repeats} runs", "t_max [ms]", "% t vs MPC (ProxSuite)", "% t_max"]
+    raw = []
+    jobs = []
+    for b in backends:
+        jobs.append((f"MPC", b, lambda b=b: icjax.MPC(problem, solver=b)))
+    for name in ("IC", "eIC"):
+        jobs.append((name, "closed form (JAX)", name))
+        jobs.append((name, "HiGHS LP per step", name))
+    for name in ("IC safe", "LQR (saturated)"):
+        jobs.append((name, "closed form (JAX)", name))
+    for ctrl_name, solver, spec in tqdm(jobs, desc="Table II", unit="config"):
+        if ctrl_name == "MPC":
+            mpc = spec()
+            mpc.simulate(x0, r)  # build the QP objects once (not timed, as the paper's setup)
+            total, longest = _time_runs(lambda: mpc.simulate(x0, r), repeats)
+        elif solver.startswith("HiGHS"):
+            c = ctrls[spec]
+            total, longest = _time_runs(lambda: icjax.simulate_lp(c, x0, r), repeats)
+        else:
+            c = ctrls[spec]
+            run = jax.jit(lambda x0, r, c=c: icjax.simulate(c, x0, r).x)
+            run(x0, r).block_until_ready()  # compile (not timed)
+            t0 = time.perf_counter()
+            for _ in range(repeats):
+                run(x0, r).block_until_ready()
+            total = time.perf_counter() - t0
+            longest = _closed_form_latency(c, r)
+        raw.append((ctrl_name, solver, total, longest))
+        ref = next((t for t in raw if t[0] == "MPC" and t[1] == "proxsuite"), None)
+        rows = [
+            [
+                c_,
+                s_,
+                round(t_, 4),
+                round(l_ * 1e3, 3),
+                "-" if ref is None or (c_, s_) == ("MPC", "proxsuite") else f"{(t_ / ref[2] - 1) * 100:+.1f}%",
+                "-" if ref is None or (c_, s_) == ("MPC", "proxsuite") else f"{(l_ / ref[3] - 1) * 100:+.1f}%",
+            ]
+            for c_, s_, t_, l_ in raw
+        ]
+        paper = "; ".join(f"{k}: {v[0]:.0f} s, {v[1]:.0f} ms" for k, v in PAPER_TABLE2.items())
+        write_table(
+            out,
+            "table2",
+            header,
+            rows,
+            f"Table II: time of {repeats} closed-loop simulations of the sine reference (M = N = 150)",
+            "Design (LQR, sets, QP matrices) not timed, as in the paper. Closed form: one jitted call "
+            "per simulation (150 steps inside); its t_max is the longest latency of one jitted step "
+            "called from Python (dispatch included). HiGHS / MPC: host loops, t_max the longest step. "
+            f"Paper (MATLAB + YALMIP, i7-4790, GUROBI block): {paper}.",
+        )
+        results.put("table2", rows)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("results/paper"))
+    ap.add_argument("--quick", action="store_true", help="a short run for CI: few repeats, ProxSuite only")
+    ap.add_argument("--repeats", type=int, default=None, help="simulations per Table II entry (default 100, quick 3)")
+    args = ap.parse_args(argv)
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    repeats = args.repeats or (3 if args.quick else 100)
+    backends = ["proxsuite"] if args.quick else MPC_BACKENDS
+    results = Results(out, {"command": " ".join(["python", *sys.argv]), "machine": machine(), "quick": args.quick})
+    t_start = time.perf_counter()
+
+    problem = icjax.paper_problem()
+    t0 = time.perf_counter()
+    ctrls = design(problem)
+    summary = design_summary(ctrls)
+    summary["design_seconds"] = time.perf_counter() - t0
+    (out / "design.json").write_text(json.dumps(summary, indent=2))
+    results.put("design", summary)
+    refs = {name: f(150) for name, f in icjax.references.PAPER_REFERENCES.items()}
+    mpc = icjax.MPC(problem)
+    trajs = table1(problem, ctrls, mpc, refs, out, results)
+    figures(problem, ctrls, trajs, refs, out)
+    table2(problem, ctrls, refs, out, results, repeats, backends)
+    results.put("total_seconds", time.perf_counter() - t_start)
+    print((out / "table1.md").read_text())
+    print((out / "table2.md").read_text())
+    print(f"wrote {out}/ in {time.perf_counter() - t_start:.1f} s")
+
+
+if __name__ == "__main__":
+    main()
