@@ -16,6 +16,7 @@ from ._polytope import Polytope
 from ._problem import PAPER_WEIGHTS, TrackingProblem, paper_problem
 from ._safety import SafetyFilter, apply_filter, safety_filter
 from ._simulate import Decomposition, EICDecomposition, control, interpolate, simulate, simulate_batch
+from ._sweep import sweep
 from ._trajectory import Trajectory, tracking_cost
 
 __all__ = [
@@ -48,6 +49,7 @@ __all__ = [
     "control",
     "simulate",
     "simulate_batch",
+    "sweep",
     "simulate_lp",
     "MPC",
     "solve_pair_lp",

@@ -1,0 +1,45 @@
+"""Batched closed loops sharded over every JAX device.
+
+``sweep`` pads the batch to a multiple of the device count, places it on a 1-D device mesh
+(``jax.sharding``), and runs the same jitted closed loop as ``simulate_batch``: every
+operation of the loop is independent across the batch, so XLA partitions it without any
+communication. The result equals ``simulate_batch`` (and ``vmap(simulate)``).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from ._simulate import simulate_batch
+from ._trajectory import Trajectory
+
+__all__ = ["sweep"]
+
+
+def sweep(controller, x0s, references, devices=None) -> Trajectory:
+    """Closed loops of ``x0s (B, n)`` along ``references (B, M+1, n)`` on all ``devices``.
+
+    ``devices`` defaults to ``jax.devices()``. On CPU, several host devices are made with
+    ``XLA_FLAGS=--xla_force_host_platform_device_count=K`` (set before JAX starts).
+    """
+    devices = list(jax.devices() if devices is None else devices)
+    x0s, references = np.asarray(x0s), np.asarray(references)
+    if x0s.ndim != 2 or references.ndim != 3 or len(x0s) != len(references):
+        raise ValueError(
+            f"x0s must be (B, n) and references (B, M+1, n) with the same B, got {x0s.shape} and {references.shape}"
+        )
+    B = len(x0s)
+    pad = (-B) % len(devices)
+    if pad:  # repeat the last sample: padding runs are real closed loops, dropped afterwards
+        x0s = np.concatenate([x0s, np.repeat(x0s[-1:], pad, axis=0)])
+        references = np.concatenate([references, np.repeat(references[-1:], pad, axis=0)])
+    mesh = Mesh(np.array(devices), ("batch",))
+    batch = NamedSharding(mesh, PartitionSpec("batch"))
+    dtype = jnp.result_type(float)
+    x0s = jax.device_put(jnp.asarray(x0s, dtype), batch)
+    references = jax.device_put(jnp.asarray(references, dtype), batch)
+    out = simulate_batch(controller, x0s, references)
+    return jax.tree_util.tree_map(lambda a: a[:B], out) if pad else out
