@@ -16,14 +16,13 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from ._simulate import simulate_batch
 from ._trajectory import Trajectory
 
-__all__ = ["sweep"]
+__all__ = ["sweep", "shard_batch"]
 
 
-def sweep(controller, x0s, references, devices=None) -> Trajectory:
-    """Closed loops of ``x0s (B, n)`` along ``references (B, M+1, n)`` on all ``devices``.
+def shard_batch(x0s, references, devices=None):
+    """Pad the batch to a multiple of the device count and place it on a 1-D device mesh.
 
-    ``devices`` defaults to ``jax.devices()``. On CPU, several host devices are made with
-    ``XLA_FLAGS=--xla_force_host_platform_device_count=K`` (set before JAX starts).
+    Returns ``(x0s, references, B)`` with ``B`` the original batch size.
     """
     devices = list(jax.devices() if devices is None else devices)
     x0s, references = np.asarray(x0s), np.asarray(references)
@@ -36,10 +35,17 @@ def sweep(controller, x0s, references, devices=None) -> Trajectory:
     if pad:  # repeat the last sample: padding runs are real closed loops, dropped afterwards
         x0s = np.concatenate([x0s, np.repeat(x0s[-1:], pad, axis=0)])
         references = np.concatenate([references, np.repeat(references[-1:], pad, axis=0)])
-    mesh = Mesh(np.array(devices), ("batch",))
-    batch = NamedSharding(mesh, PartitionSpec("batch"))
-    dtype = jnp.result_type(float)
-    x0s = jax.device_put(jnp.asarray(x0s, dtype), batch)
-    references = jax.device_put(jnp.asarray(references, dtype), batch)
+    batch = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+    dtype = jnp.result_type(x0s.dtype if np.issubdtype(x0s.dtype, np.floating) else float)
+    return jax.device_put(jnp.asarray(x0s, dtype), batch), jax.device_put(jnp.asarray(references, dtype), batch), B
+
+
+def sweep(controller, x0s, references, devices=None) -> Trajectory:
+    """Closed loops of ``x0s (B, n)`` along ``references (B, M+1, n)`` on all ``devices``.
+
+    ``devices`` defaults to ``jax.devices()``. On CPU, several host devices are made with
+    ``XLA_FLAGS=--xla_force_host_platform_device_count=K`` (set before JAX starts).
+    """
+    x0s, references, B = shard_batch(x0s, references, devices)
     out = simulate_batch(controller, x0s, references)
-    return jax.tree_util.tree_map(lambda a: a[:B], out) if pad else out
+    return jax.tree_util.tree_map(lambda a: a[:B], out) if len(x0s) != B else out

@@ -1,0 +1,156 @@
+"""Throughput and latency of the JAX controllers on the paper's example (a benchmark, not a test).
+
+    python experiments/bench_ic.py --out results [--quick]
+
+Controller-steps per second of ``simulate_batch`` (IC, eIC, safe IC, saturated LQR) for batch
+sizes 1, 64, 1024, 8192 (sine-family references, 150 steps), in float64 and float32, on one
+JAX device and, in a second process, with the batch sharded by ``sweep`` over as many host
+devices as there are cores; and the per-step latency of one trajectory (a jitted step called
+from Python). Writes ``bench_ic.md`` and ``bench_ic.json`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+if "--devices" in sys.argv:  # must be set before JAX starts (child process only)
+    k = sys.argv[sys.argv.index("--devices") + 1]
+    os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={k}"
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import icjax  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from reproduce_paper import machine  # noqa: E402
+
+BATCHES = (1, 64, 1024, 8192)
+
+
+def cast(tree, dtype):
+    return jax.tree_util.tree_map(
+        lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a, tree
+    )
+
+
+def throughput(ctrl, batch: int, dtype, seconds: float, sharded: bool) -> float:
+    """Median controller-steps/s over repeated calls of the jitted batched closed loop."""
+    rng = np.random.default_rng(0)
+    refs, _ = icjax.references.random_references(rng, batch, N=150, domain=ctrl.omega_low)
+    x0 = np.zeros((batch, 2))
+    c = cast(ctrl, dtype)
+    if sharded:  # what sweep does, with the inputs placed once (transfers not timed)
+        x0j, refj, _ = icjax._sweep.shard_batch(x0.astype(dtype), refs.astype(dtype))
+    else:
+        x0j, refj = jnp.asarray(x0, dtype), jnp.asarray(refs, dtype)
+    run = lambda: icjax.simulate_batch(c, x0j, refj).x
+    run().block_until_ready()  # compile
+    times, t_end = [], time.perf_counter() + seconds
+    while time.perf_counter() < t_end or len(times) < 3:
+        t0 = time.perf_counter()
+        run().block_until_ready()
+        times.append(time.perf_counter() - t0)
+    return batch * 150 / float(np.median(times))
+
+
+def latency(ctrl, dtype) -> dict:
+    """Per-step latency of one trajectory: a jitted step called from Python (dispatch included)."""
+    c = cast(ctrl, dtype)
+    r = jnp.asarray(icjax.references.sine(150), dtype)
+    ff = icjax._lqr.feedforwards(icjax._simulate.laws_of(c), r)
+    step = jax.jit(lambda x, rk, f: icjax.control(c, x, rk, f).u)
+    A, B = np.asarray(ctrl.A, dtype), np.asarray(ctrl.B, dtype)
+    times = []
+    for rep in range(3):
+        x = np.zeros(2, dtype)
+        for k in range(150):
+            f = tuple(l[k] for l in ff)
+            t0 = time.perf_counter()
+            u = np.asarray(step(x, r[k], f))
+            if rep:
+                times.append(time.perf_counter() - t0)
+            x = A @ x + B @ u
+    return {"median_us": float(np.median(times) * 1e6), "max_us": float(np.max(times) * 1e6)}
+
+
+def measure(quick: bool, sharded: bool) -> dict:
+    problem = icjax.paper_problem()
+    ctrls = {
+        "IC": icjax.design_ic(problem),
+        "eIC": icjax.design_eic(problem),
+        "IC safe": icjax.design_ic(problem, safe=True),
+        "LQR (saturated)": icjax.design_lqr(problem),
+    }
+    seconds = 0.3 if quick else 2.0
+    batches = (1, 64) if quick else BATCHES
+    rows = []
+    for name, ctrl in ctrls.items():
+        for dtype in (jnp.float64, jnp.float32):
+            if quick and dtype == jnp.float32 and name != "IC":
+                continue
+            row = {"controller": name, "dtype": dtype.__name__, "devices": len(jax.devices())}
+            for b in batches:
+                row[f"batch {b}"] = throughput(ctrl, b, dtype, seconds, sharded)
+            if not sharded:
+                row.update({f"latency {k}": v for k, v in latency(ctrl, dtype).items()})
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    return {"rows": rows}
+
+
+def to_markdown(rows, meta) -> str:
+    batch_keys = [k for k in rows[0] if k.startswith("batch")]
+    header = ["controller", "dtype", "devices"] + [f"{k} [M steps/s]" for k in batch_keys] + ["step latency median / max [us]"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for r in rows:
+        lat = f"{r['latency median_us']:.0f} / {r['latency max_us']:.0f}" if "latency median_us" in r else "-"
+        cells = [r["controller"], r["dtype"], str(r["devices"])] + [f"{r[k] / 1e6:.2f}" for k in batch_keys] + [lat]
+        lines.append("| " + " | ".join(cells) + " |")
+    head = (
+        f"# bench_ic: JAX controllers on the paper's example\n\n"
+        f"Command: `{meta['command']}`  \nMachine: {meta['machine']['platform']}, {meta['machine']['cpus']} CPUs, "
+        f"JAX {meta['machine']['jax']}  \nDate: {meta['machine']['date']}\n\n"
+        "Controller-steps per second of `simulate_batch` (devices = 1) or `sweep` (batch sharded over "
+        "host devices), 150-step closed loops of random sine/step/triangle references, median of repeated "
+        "calls, compile excluded. Latency: one jitted controller step called from Python.\n\n"
+    )
+    return head + "\n".join(lines) + "\n"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("results"))
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--devices", type=int, default=None, help=argparse.SUPPRESS)  # child process
+    args = ap.parse_args(argv)
+    if args.devices:
+        print("CHILD " + json.dumps(measure(args.quick, sharded=True)))
+        return
+    single = measure(args.quick, sharded=False)["rows"]
+    cores = os.cpu_count() or 1
+    multi = []
+    if cores > 1:
+        cmd = [sys.executable, __file__, "--devices", str(cores)] + (["--quick"] if args.quick else [])
+        res = subprocess.run(cmd, capture_output=True, text=True, check=True)
+        multi = json.loads(res.stdout.split("CHILD ", 1)[1])["rows"]
+    meta = {"command": " ".join(["python", *sys.argv]), "machine": machine()}
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = single + multi
+    (args.out / "bench_ic.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    md = to_markdown(rows, meta)
+    (args.out / "bench_ic.md").write_text(md)
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
