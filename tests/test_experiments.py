@@ -36,3 +36,14 @@ def test_reproduce_paper_quick(tmp_path):
 def design_facets(out):
     sets = json.loads((out / "design.json").read_text())["sets"]
     return sets["Omega_o (high gain)"]["facets"], sets["Omega_v (low gain)"]["facets"]
+
+
+def test_monte_carlo_quick(tmp_path):
+    load("monte_carlo").main(["--out", str(tmp_path), "--quick", "--count", "60", "--mpc", "6"])
+    summary = json.loads((tmp_path / "monte_carlo.json").read_text())["summary"]
+    assert summary["IC"]["runs"] == 60 and summary["MPC"]["runs"] == 6
+    for name in ("IC safe", "eIC safe", "LQR safe"):
+        assert summary[name]["runs with violations"] == 0
+        assert summary[name]["runs with infeasible steps"] == 0
+    for name in ("hist_J.png", "hist_ratio.png", "monte_carlo.md", "runs.npz"):
+        assert (tmp_path / name).stat().st_size > 0
