@@ -36,13 +36,14 @@ from reproduce_paper import machine, write_table  # noqa: E402
 
 
 def random_starts(rng, omega, count, margin=0.98):
+    """Random starts in ``margin * Omega_v``, a third at ``margin *`` a vertex; and that flag."""
     V = omega.vertices()
     third = count // 3
     at_vertex = margin * V[rng.integers(0, len(V), third)]
     w = rng.dirichlet(np.ones(len(V)) * 0.5, count - third)
     inside = (w @ V) * rng.uniform(0.0, margin, (count - third, 1))
-    starts = np.vstack([at_vertex, inside])
-    return starts[rng.permutation(count)]
+    order = rng.permutation(count)
+    return np.vstack([at_vertex, inside])[order], (np.arange(count) < third)[order]
 
 
 def violations(problem, tr):
@@ -80,7 +81,7 @@ def main(argv=None):
     rng = np.random.default_rng(args.seed)
     refs, families = icjax.references.random_references(rng, count, N=150, domain=omega)
     families = np.array(families)
-    x0s = random_starts(rng, omega, count)
+    x0s, boundary = random_starts(rng, omega, count)
 
     runs = {name: {"J": [], "violating": [], "infeasible_steps": []} for name in ctrls}
     for lo in tqdm(range(0, count, chunk), desc="JAX controllers", unit="chunk"):
@@ -102,7 +103,12 @@ def main(argv=None):
     }
     t_mpc = time.perf_counter() - t_mpc
     data = {k: {f: np.concatenate(v[f]) for f in v} for k, v in runs.items()}
-    np.savez(out / "runs.npz", **{f"{k}|{f}": a for k, v in data.items() for f, a in v.items()}, families=families)
+    np.savez(
+        out / "runs.npz",
+        **{f"{k}|{f}": a for k, v in data.items() for f, a in v.items()},
+        families=families,
+        boundary_start=boundary,
+    )
 
     J_mpc = data["MPC"]["J"]
     header = ["controller", "runs", "mean J", "median J", "p90 J", "mean J / J_MPC (first runs)",
@@ -115,6 +121,13 @@ def main(argv=None):
                int(d["infeasible_steps"].sum())]
         rows.append(row)
         summary[name] = dict(zip(header[1:], row[1:]))
+        on_boundary = boundary[: len(d["J"])]
+        summary[name]["boundary starts"] = {
+            "runs": int(on_boundary.sum()),
+            "mean J": float(np.mean(d["J"][on_boundary])),
+            "runs with violations": int(d["violating"][on_boundary].sum()),
+            "runs with infeasible steps": int((d["infeasible_steps"][on_boundary] > 0).sum()),
+        }
         summary[name]["mean J per family"] = {
             fam: float(np.mean(d["J"][families[: len(d["J"])] == fam])) for fam in ("sine", "step", "triangle")
         }
@@ -127,6 +140,15 @@ def main(argv=None):
         "J of eq. (1). The ratio column compares each controller with MPC on the runs MPC also did. "
         "Violations: any state outside X or input outside U (tol 1e-7). Infeasible: the state left "
         "the controller's domain (interpolation LP infeasible, or S(x) empty for safe variants).",
+    )
+    b_header = ["controller", "boundary runs", "mean J", "runs with violations", "runs with infeasible steps"]
+    b_rows = [[k, *summary[k]["boundary starts"].values()] for k in summary]
+    write_table(
+        out,
+        "monte_carlo_boundary",
+        b_header,
+        b_rows,
+        "Monte Carlo, boundary starts only (x0 = 0.98 * a vertex of Omega_v)",
     )
     meta = {"command": " ".join(["python", *sys.argv]), "machine": machine(), "count": count, "mpc_runs": n_mpc,
             "seconds_total": time.perf_counter() - t_start, "seconds_mpc": t_mpc}
