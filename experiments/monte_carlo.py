@@ -124,12 +124,13 @@ def main(argv=None):
         on_boundary = boundary[: len(d["J"])]
         summary[name]["boundary starts"] = {
             "runs": int(on_boundary.sum()),
-            "mean J": float(np.mean(d["J"][on_boundary])),
+            "mean J": float(np.mean(d["J"][on_boundary])) if on_boundary.any() else float("nan"),
             "runs with violations": int(d["violating"][on_boundary].sum()),
             "runs with infeasible steps": int((d["infeasible_steps"][on_boundary] > 0).sum()),
         }
         summary[name]["mean J per family"] = {
-            fam: float(np.mean(d["J"][families[: len(d["J"])] == fam])) for fam in ("sine", "step", "triangle")
+            fam: float(np.mean(d["J"][fams])) if (fams := families[: len(d["J"])] == fam).any() else float("nan")
+            for fam in ("sine", "step", "triangle")
         }
     write_table(
         out,
