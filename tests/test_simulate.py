@@ -122,3 +122,19 @@ def test_float32_closed_loop_runs(controllers):
     assert tr.x.dtype == jnp.float32
     tr64 = icjax.simulate(controllers["ic"], np.zeros(2), REFS["sine"])
     assert cost(tr, REFS["sine"]) == pytest.approx(cost(tr64, REFS["sine"]), rel=1e-3)
+
+
+@pytest.mark.parametrize("kind", ["ic", "eic", "lqr"])
+def test_grad_through_the_closed_loop(controllers, kind):
+    """d J / d (reference amplitude) by jax.grad equals a central difference."""
+    ctrl = controllers[kind]
+    r0 = jnp.asarray(REFS["sine"])
+
+    def J(a):
+        tr = icjax.simulate(ctrl, jnp.array([0.5, -0.2]), a * r0)
+        return icjax.tracking_cost(tr.x, tr.u, a * r0, P.Q, P.R)
+
+    g = float(jax.grad(J)(0.8))
+    h = 1e-6
+    fd = float((J(0.8 + h) - J(0.8 - h)) / (2 * h))
+    assert np.isfinite(g) and abs(g - fd) <= 1e-6 * abs(fd)
