@@ -46,12 +46,13 @@ __all__ = ["MPC", "MPCSolveError", "QPSOLVERS_BACKENDS", "QPSOLVERS_DEFAULT_OPTI
 QPSOLVERS_BACKENDS = ("osqp", "clarabel", "highs", "daqp", "piqp", "quadprog", "proxqp")
 
 #: Per-backend options passed to ``qpsolvers.solve_problem``, tightened so that the closed-loop
-#: cost is within 1e-6 (relative) of the optimum on the paper's example (the requirement is 0.1%).
-#: The QP's Hessian has entries ~1e6 (position error summed over 150 steps of a double
+#: cost is within 1e-9 (relative) of the optimum on the paper's sine run (required: 0.1%).
+#: The QP's Hessian has entries up to ~1e5 (position error summed over 150 steps of a double
 #: integrator), so absolute tolerances are not as tight as they read.
 QPSOLVERS_DEFAULT_OPTIONS = {
-    # ADMM converges slowly to high accuracy; polishing recovers the exact active set.
-    "osqp": dict(eps_abs=1e-7, eps_rel=0.0, polishing=True, max_iter=200_000, raise_error=False),
+    # ADMM: 1e-7 absolute is already ~1e-11 relative on J here; polishing is not needed (and
+    # prints "Polishing not needed" from C whenever no constraint is active).
+    "osqp": dict(eps_abs=1e-7, eps_rel=0.0, polishing=False, max_iter=200_000, raise_error=False),
     "clarabel": dict(tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10),
     "highs": {},  # active-set QP: exact up to its (1e-7) feasibility tolerances
     "daqp": {},  # active-set: exact
@@ -107,23 +108,23 @@ class _Horizon:
     ``l = 0..N-1``) with bounds ``lo0 - [Dx_bar Phi x_k; 0] <= C U <= hi0 - [Dx_bar Phi x_k; 0]``.
     """
 
-    def __init__(self, N, Phi, Gamma, Q, R, Dx, lox, hix, Du, lou, hiu):
-        n, m = Q.shape[0], R.shape[0]
+    def __init__(self, N, Phi, Gamma, QG, DxG, DxPhi, R, Du, lox, hix, lou, hiu):
+        # Phi, Gamma, QG = Qbar Gamma, DxG = Dx_bar Gamma, DxPhi = Dx_bar Phi are leading blocks
+        # (views) of the longest horizon's matrices; only H and C are stored per horizon.
+        m = R.shape[0]
         self.N = N
         self.Phi = Phi
         self.Gamma = Gamma
-        QG = np.einsum("ij,ljk->lik", Q, Gamma.reshape(N, n, N * m)).reshape(N * n, N * m)
         self.Wr = QG.T  # Gamma' Qbar (Qbar symmetric)
         self.Wx = self.Wr @ Phi
         H = Gamma.T @ QG + np.kron(np.eye(N), R)
         self.H = 0.5 * (H + H.T)  # exactly symmetric for the solvers' checks
-        DxG = np.einsum("ij,ljk->lik", Dx, Gamma.reshape(N, n, N * m)).reshape(-1, N * m)
-        self.DxPhi = np.einsum("ij,ljk->lik", Dx, Phi.reshape(N, n, n)).reshape(-1, n)
+        self.DxPhi = DxPhi
         self.C = np.vstack([DxG, np.kron(np.eye(N), Du)])
         self.lo0 = np.concatenate([np.tile(lox, N), np.tile(lou, N)])
         self.hi0 = np.concatenate([np.tile(hix, N), np.tile(hiu, N)])
         self.n_state_rows = DxG.shape[0]
-        self.px, self.pu = Dx.shape[0], Du.shape[0]
+        self.px, self.pu = len(lox), len(lou)
         self.nv = N * m
         self.solver = None  # the ProxSuite QP object, built lazily
         self._G = None  # one-sided form for qpsolvers, built lazily
@@ -136,11 +137,22 @@ class _Horizon:
         shift[: self.n_state_rows] = self.DxPhi @ x
         return self.lo0 - shift, self.hi0 - shift
 
-    def one_sided(self, sparse: bool):
-        """``G U <= h`` rows for qpsolvers: ``C U <= hi`` and ``-C U <= -lo`` where finite."""
+    def one_sided(self, sparse: bool, u_box=None):
+        """qpsolvers form ``G U <= h`` (+ ``lb <= U <= ub``), built once per horizon.
+
+        Rows ``C U <= hi`` and ``-C U <= -lo`` where finite. When ``U`` is a coordinate box
+        (``u_box = (lb, ub)`` per input), the input rows become variable bounds instead: every
+        backend handles bounds natively, and HiGHS's active-set QP failed on a degenerate
+        step of the sine run with the input bounds written as rows.
+        """
         if self._G is None:
-            fin_hi = np.isfinite(self.hi0)
-            fin_lo = np.isfinite(self.lo0)
+            rows = np.ones(len(self.lo0), dtype=bool)
+            self._bounds = None
+            if u_box is not None:
+                rows[self.n_state_rows :] = False
+                self._bounds = (np.tile(u_box[0], self.N), np.tile(u_box[1], self.N))
+            fin_hi = rows & np.isfinite(self.hi0)
+            fin_lo = rows & np.isfinite(self.lo0)
             self._rows = (fin_hi, fin_lo)
             self._G = np.vstack([self.C[fin_hi], -self.C[fin_lo]])
             self._G_csc = None
@@ -150,8 +162,8 @@ class _Horizon:
 
                 self._G_csc = sp.csc_matrix(self._G)
                 self._H_csc = sp.csc_matrix(self.H)
-            return self._H_csc, self._G_csc
-        return self.H, self._G
+            return self._H_csc, self._G_csc, self._bounds
+        return self.H, self._G, self._bounds
 
     def one_sided_rhs(self, lo, hi):
         fin_hi, fin_lo = self._rows
@@ -177,23 +189,38 @@ class MPC:
             (one of `QPSOLVERS_BACKENDS`), called cold each step.
         horizon: ``N``; defaults to ``problem.horizon``.
         shrinking: ``Nk = min(N, M - k)`` (default); else ``Nk = N`` with the reference held at ``r_M``.
-        eps_abs: ProxSuite absolute tolerance (``eps_rel = 0``). The default ``1e-9`` keeps the
-            closed-loop cost equal to the optimum to ~1e-12 relative at no measurable cost over
-            ``1e-8`` with ``PrimalDualLDLT`` (see results/bench_mpc.md).
-        warm_start: ProxSuite initial guess. ``"shift"`` (default): the previous solution shifted by
-            one step, ``(u_1..u_{N-1}, u_{N-1})``, and its inequality multipliers shifted the same
-            way (``InitialGuess.WARM_START``). ``"shift_primal"``: the shifted inputs only.
-            ``"none"``: ProxSuite's cold ``EQUALITY_CONSTRAINED_INITIAL_GUESS``.
-            ``WARM_START_WITH_PREVIOUS_RESULT`` is deliberately not offered: it reuses the previous
-            step's solver state unshifted and was measured ~20x slower and less accurate here.
-        max_iter: ProxSuite iteration limit (a step that hits it is a failure).
+        eps_abs: ProxSuite absolute tolerance, with ``eps_rel = 0``. ``1e-9`` (default) gives the
+            closed-loop optimum to ~1e-15 relative on the paper's runs at the same speed as
+            ``1e-8``; ``1e-10`` is below what double precision reaches on this ill-conditioned
+            QP (``H`` has entries up to ~1e5, condition number ~3e6): it hits ``max_iter``.
+        warm_start: ProxSuite initial guess. ``"shift"`` (default, fastest): the previous solution
+            shifted by one step, ``(u_1..u_{N-1}, u_{N-1})``, and its inequality multipliers shifted
+            the same way, through ``InitialGuess.WARM_START``. With a shrinking horizon the shifted
+            pair is the exact optimum of the next QP (Bellman), so ProxSuite stops at its initial
+            KKT check (0 iterations); with a fixed horizon it is a close guess.
+            ``"shift_primal"``: the shifted inputs only (no faster than no warm start: ProxSuite
+            then starts from ``z = 0``, an empty active set). ``"none"``:
+            ``EQUALITY_CONSTRAINED_INITIAL_GUESS`` every step. The first step always starts cold
+            (there is no previous solution). ``WARM_START_WITH_PREVIOUS_RESULT`` is deliberately
+            not offered: it restarts from the previous solve's unshifted iterate, reported ~20x
+            slower and less accurate on this problem (issue 4); with a shrinking horizon each
+            QP object is moreover used once per run.
+        max_iter: ProxSuite iteration limit; a step that reaches it counts as failed. Feasible
+            QPs of the paper's example need at most ~17 outer iterations from a cold start; 100
+            bounds the time an infeasible QP (not always detected as such) can take to ~0.5 s
+            at ``N = 150`` (ProxSuite's default 10000 took over a minute).
         on_failure: ``"fallback"`` (default): a failed QP sets ``infeasible[k]`` and applies the
             first input of the shifted previous solution (zero at the first step; ``0 in U``),
-            projected onto ``U``. ``"raise"``: raise `MPCSolveError`.
-        solver_options: extra keyword arguments for ``qpsolvers.solve_problem`` (merged over
-            `QPSOLVERS_DEFAULT_OPTIONS`); ignored for ``"proxsuite"``.
-        u_tol: an input returned outside ``U`` by more than this is projected onto ``U`` and the
-            step is flagged ``saturated``.
+            projected onto ``U``; later steps keep shifting that plan until a QP succeeds.
+            ``"raise"``: raise `MPCSolveError`.
+        solver_options: keyword arguments for ``qpsolvers.solve_problem`` merged over
+            `QPSOLVERS_DEFAULT_OPTIONS`; ignored for ``"proxsuite"``.
+        u_tol: a solver input outside ``U`` by more than this is projected onto ``U`` and the step
+            is flagged ``saturated``.
+        dense_backend: ProxSuite dense factorisation, ``"PrimalDualLDLT"`` (default) or
+            ``"PrimalLDLT"``/``"Automatic"``. Chosen explicitly because ``Automatic`` picks
+            PrimalLDLT for this shape (3 constraint rows per variable), which needed 55-5388
+            iterations, varying run to run, where PrimalDualLDLT needs 4-30.
     """
 
     def __init__(
@@ -204,7 +231,7 @@ class MPC:
         shrinking: bool = True,
         eps_abs: float = 1e-9,
         warm_start: str = "shift",
-        max_iter: int = 10_000,
+        max_iter: int = 100,
         on_failure: str = "fallback",
         solver_options: Optional[dict] = None,
         u_tol: float = 1e-7,
@@ -218,8 +245,10 @@ class MPC:
             raise ValueError(f"warm_start must be one of {_WARM_STARTS}, got {warm_start!r}")
         if on_failure not in ("fallback", "raise"):
             raise ValueError(f"on_failure must be 'fallback' or 'raise', got {on_failure!r}")
+        if dense_backend not in ("PrimalDualLDLT", "PrimalLDLT", "Automatic"):
+            raise ValueError(f"dense_backend must be 'PrimalDualLDLT', 'PrimalLDLT' or 'Automatic', got {dense_backend!r}")
         N = problem.horizon if horizon is None else horizon
-        if int(N) != N or N < 1:
+        if isinstance(N, bool) or int(N) != N or N < 1:
             raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
         if not (eps_abs > 0):
             raise ValueError(f"eps_abs must be positive, got {eps_abs!r}")
@@ -238,60 +267,90 @@ class MPC:
 
         self._Dx, self._lox, self._hix = _two_sided(problem.X)
         self._Du, self._lou, self._hiu = _two_sided(problem.U)
-        # U is a coordinate box (after merging): projecting onto U is a clip.
-        self._u_is_box = (
-            self._Du.shape[0] == problem.m
-            and np.allclose(np.abs(self._Du), np.eye(problem.m)[np.argmax(np.abs(self._Du), axis=1)])
-            and sorted(np.argmax(np.abs(self._Du), axis=1)) == list(range(problem.m))
-            and np.all(np.isfinite(self._lou))
-        )
+        # Per-input bounds when U is a coordinate box: projection is a clip, qpsolvers get lb/ub.
+        self._u_box = self._box_bounds()
         self._horizons: dict[int, _Horizon] = {}
-        self._Phi = None  # prediction matrices for the longest horizon; shorter ones are prefixes
-        self._Gamma = None
+        self._Gamma = None  # prediction matrices of the longest horizon; shorter ones are blocks
 
     # ------------------------------------------------------------------ offline data
+    def _box_bounds(self):
+        """``(lb, ub)`` per input if ``U`` is a box (merged rows are ``+-e_i``, one per input), else None."""
+        m = self.problem.m
+        D = self._Du
+        if D.shape[0] != m or not np.all(np.isfinite(self._lou)):
+            return None
+        coord = np.argmax(np.abs(D), axis=1)
+        if sorted(coord) != list(range(m)) or not np.allclose(np.abs(D), np.eye(m)[coord], rtol=0, atol=1e-12):
+            return None
+        sign = np.sign(D[np.arange(m), coord])
+        lb, ub = np.empty(m), np.empty(m)
+        lb[coord] = np.where(sign > 0, self._lou, -self._hiu)
+        ub[coord] = np.where(sign > 0, self._hiu, -self._lou)
+        return lb, ub
+
     def _prediction(self, N: int):
-        """``Phi`` (nN, n) and the block lower-triangular Toeplitz ``Gamma`` (nN, mN).
+        """``Phi`` (nN, n), block lower-triangular Toeplitz ``Gamma`` (nN, mN), ``Qbar Gamma``,
+        ``Dx_bar Gamma``, ``Dx_bar Phi`` for horizon ``N``.
 
         Built once for the longest horizon; a shorter horizon's matrices are its leading blocks.
         """
-        if self._Gamma is None or self._Gamma.shape[1] < N * self.problem.m:
-            A, B = self.problem.A, self.problem.B
-            n, m = B.shape
+        p = self.problem
+        n, m = p.n, p.m
+        if self._Gamma is None or self._Gamma.shape[1] < N * m:
+            A, B = p.A, p.B
             Nmax = max(N, self.horizon)
             powers = [np.eye(n)]
             for _ in range(Nmax):
                 powers.append(A @ powers[-1])
             Phi = np.vstack(powers[1:])
             Gamma = np.zeros((Nmax * n, Nmax * m))
-            for d in range(Nmax):  # block (l, j) = A^(l-j) B for l >= j (rows l = 1..N)
+            for d in range(Nmax):  # block (l, j) = A^(l-j) B, l >= j (block row l is x_{l+1})
                 blk = powers[d] @ B
                 for j in range(Nmax - d):
                     Gamma[(j + d) * n : (j + d + 1) * n, j * m : (j + 1) * m] = blk
+            G3 = Gamma.reshape(Nmax, n, Nmax * m)
             self._Phi, self._Gamma = Phi, Gamma
-        n, m = self.problem.n, self.problem.m
-        return self._Phi[: N * n], self._Gamma[: N * n, : N * m]
+            self._QG = np.einsum("ij,ljk->lik", p.Q, G3).reshape(Nmax * n, Nmax * m)
+            self._DxG = np.einsum("ij,ljk->lik", self._Dx, G3).reshape(-1, Nmax * m)
+            self._DxPhi = np.einsum("ij,ljk->lik", self._Dx, Phi.reshape(Nmax, n, n)).reshape(-1, n)
+        px = self._Dx.shape[0]
+        return (
+            self._Phi[: N * n],
+            self._Gamma[: N * n, : N * m],
+            self._QG[: N * n, : N * m],
+            self._DxG[: N * px, : N * m],
+            self._DxPhi[: N * px],
+        )
 
     def _get_horizon(self, N: int) -> _Horizon:
         h = self._horizons.get(N)
         if h is None:
-            Phi, Gamma = self._prediction(N)
             p = self.problem
-            h = _Horizon(N, Phi, Gamma, p.Q, p.R, self._Dx, self._lox, self._hix, self._Du, self._lou, self._hiu)
+            h = _Horizon(N, *self._prediction(N), p.R, self._Du, self._lox, self._hix, self._lou, self._hiu)
             self._horizons[N] = h
         return h
+
+    def _configure(self, s) -> None:
+        """ProxSuite ``QP.settings``: tolerances and iteration limit (initial guess: per solve)."""
+        s.eps_abs = self.eps_abs
+        s.eps_rel = 0.0  # absolute criterion only: the relative one scales with ||H U|| ~ 1e5 here
+        s.max_iter = self.max_iter
+        # ProxSuite's default 1e-4 infeasibility tolerance declared 17 of 90 feasible full-length
+        # QPs (random x0 in X) primal infeasible; 1e-6 declared none, and still flags the
+        # infeasible ones (or they stop at max_iter).
+        s.eps_primal_inf = 1e-6
+        s.eps_dual_inf = 1e-6
+        s.verbose = False
 
     def _new_proxsuite_qp(self, h: _Horizon):
         import proxsuite
 
         dense = proxsuite.proxqp.dense
-        # PrimalDualLDLT explicitly: ``Automatic`` picks PrimalLDLT here (more constraints than
-        # variables), which needed 66-5388 iterations (run-to-run varying) where PrimalDualLDLT
-        # needs ~10 on the full-length QP.
-        qp = dense.QP(h.nv, 0, h.C.shape[0], False, dense.HessianType.Dense, getattr(dense.DenseBackend, self.dense_backend))
+        backend = getattr(dense.DenseBackend, self.dense_backend)
+        qp = dense.QP(h.nv, 0, h.C.shape[0], False, dense.HessianType.Dense, backend)
         self._configure(qp.settings)
-        # The Ruiz equilibration depends on H and C only (not g, not the bounds), so the
-        # bounds at x = 0 are as good as any for init.
+        # ProxSuite's Ruiz equilibration depends on H and C only (not on g or the bounds), so
+        # init with g = 0 and the bounds at x = 0 serves every later update(g, l, u).
         qp.init(h.H, np.zeros(h.nv), None, None, h.C, h.lo0, h.hi0)
         return qp
 
@@ -300,77 +359,74 @@ class MPC:
         return min(self.horizon, M - k) if self.shrinking else self.horizon
 
     def prepare(self, M: int) -> float:
-        """Build (offline) every QP a run of ``M`` steps needs; returns the seconds it took.
+        """Build offline every QP a run of ``M`` steps needs; returns the seconds it took.
 
-        Optional: `simulate` builds them lazily on first use (and that first step's
-        ``solve_time`` then includes the solver set-up).
+        Optional: `simulate` builds them lazily on first use (that step's ``solve_time`` then
+        includes the ProxSuite ``init``). Memory grows like ``N^2`` per horizon length: about
+        200 MB for ``N = M = 150`` with shrinking (150 ProxSuite workspaces); `clear_cache` frees it.
         """
         t0 = time.perf_counter()
         for N in sorted({self.horizon_at(k, M) for k in range(M)}):
             h = self._get_horizon(N)
-            if self.solver == "proxsuite" and h.solver is None:
-                h.solver = self._new_proxsuite_qp(h)
-            elif self.solver != "proxsuite":
-                h.one_sided(self.solver in _SPARSE_BACKENDS)
+            if self.solver == "proxsuite":
+                if h.solver is None:
+                    h.solver = self._new_proxsuite_qp(h)
+            else:
+                h.one_sided(self.solver in _SPARSE_BACKENDS, self._u_box)
         return time.perf_counter() - t0
 
     def clear_cache(self) -> None:
-        """Drop the per-horizon QP data and solver objects (memory grows ~N^2 per horizon)."""
+        """Drop the per-horizon QP data and ProxSuite objects."""
         self._horizons.clear()
 
     # ------------------------------------------------------------------ per-step pieces
-    def _check_x0(self, x0) -> np.ndarray:
+    def _check_x0(self, x0, name: str = "x0") -> np.ndarray:
         n = self.problem.n
         x0 = np.asarray(x0, dtype=float)
         if x0.shape != (n,):
-            raise ValueError(f"x0 must have shape ({n},), got {x0.shape}")
+            raise ValueError(f"{name} must have shape ({n},), got {x0.shape}")
         if not np.all(np.isfinite(x0)):
-            raise ValueError("x0 contains NaN or inf")
+            raise ValueError(f"{name} contains NaN or inf")
         viol = float(np.max(self.problem.X.F @ x0 - self.problem.X.g))
         if viol > 1e-9:
-            raise ValueError(f"x0 = {x0} is outside the state constraint set X (violation {viol:.3g})")
+            raise ValueError(f"{name} = {x0} is outside the state constraint set X (violation {viol:.3g})")
         return x0
 
-    def _window(self, r: np.ndarray, k: int, N: int) -> np.ndarray:
+    @staticmethod
+    def _window(r: np.ndarray, k: int, N: int) -> np.ndarray:
         """``(r_{k+1}, ..., r_{k+N})`` flattened, samples past ``r_M`` held at ``r_M``."""
         M = r.shape[0] - 1
-        idx = np.minimum(np.arange(k + 1, k + N + 1), M)
-        return r[idx].ravel()
+        return r[np.minimum(np.arange(k + 1, k + N + 1), M)].ravel()
 
-    def _shift(self, prev: Optional[np.ndarray], N: int, block: int) -> np.ndarray:
-        """Drop the first stage of ``prev`` (stages of size ``block``), repeat the last, to N stages."""
-        if prev is None or prev.size == 0:
-            return np.zeros(N * block)
-        stages = prev.reshape(-1, block)[1:]
-        if stages.shape[0] == 0:
-            stages = prev.reshape(-1, block)[-1:]
+    @staticmethod
+    def _shift(prev: np.ndarray, N: int, block: int) -> np.ndarray:
+        """Drop the first stage of ``prev`` (stages of ``block`` entries), repeat the last, N stages."""
+        stages = prev.reshape(-1, block)
+        stages = stages[1:] if stages.shape[0] > 1 else stages
         if stages.shape[0] < N:
             stages = np.vstack([stages, np.repeat(stages[-1:], N - stages.shape[0], axis=0)])
         return stages[:N].ravel()
 
-    def _shift_duals(self, prev_z: Optional[np.ndarray], prev_N: int, h: _Horizon) -> Optional[np.ndarray]:
-        if prev_z is None:
-            return None
-        ns = prev_N * h.px
-        zx = self._shift(prev_z[:ns], h.N, h.px)
-        zu = self._shift(prev_z[ns:], h.N, h.pu)
-        return np.concatenate([zx, zu])
+    def _guesses(self, plan, plan_z, plan_N, h: _Horizon):
+        """Shifted previous inputs (None at the first step) and multipliers (None unless "shift")."""
+        if plan is None:
+            return None, None
+        guess = self._shift(plan, h.N, self.problem.m)
+        if self.warm_start != "shift" or plan_z is None:
+            return guess, None
+        ns = plan_N * h.px  # state rows come first, stage-major; then the input rows
+        z = np.concatenate([self._shift(plan_z[:ns], h.N, h.px), self._shift(plan_z[ns:], h.N, h.pu)])
+        return guess, z
 
-    def project_u(self, v: np.ndarray) -> np.ndarray:
+    def project_u(self, v) -> np.ndarray:
         """Euclidean projection onto ``U`` (a clip when ``U`` is a box, else a small QP)."""
-        if self._u_is_box:
-            coord = np.argmax(np.abs(self._Du), axis=1)
-            sign = self._Du[np.arange(len(coord)), coord]
-            lo = np.where(sign > 0, self._lou, -self._hiu) / np.abs(sign)
-            hi = np.where(sign > 0, self._hiu, -self._lou) / np.abs(sign)
-            out = v.copy()
-            out[coord] = np.clip(v[coord], lo, hi)
-            return out
+        v = np.asarray(v, dtype=float)
+        if self._u_box is not None:
+            return np.clip(v, *self._u_box)
         import proxsuite
 
-        m = v.size
         res = proxsuite.proxqp.dense.solve(
-            np.eye(m), -v, None, None, self._Du, self._lou, self._hiu, eps_abs=1e-12, eps_rel=0.0
+            np.eye(v.size), -v, None, None, self._Du, self._lou, self._hiu, eps_abs=1e-12, eps_rel=0.0
         )
         return np.asarray(res.x)
 
@@ -378,142 +434,151 @@ class MPC:
         Du = self._Du @ u
         return float(max(np.max(Du - self._hiu), np.max(self._lou - Du)))
 
-    # ------------------------------------------------------------------ the QP solve
-    def _solve_proxsuite(self, h: _Horizon, g, lo, hi, guess, zguess):
-        """Returns ``(U, z, ok)``; timed by the caller."""
-        import proxsuite
-
-        qp = h.solver
-        qp.update(g=g, l=lo, u=hi)
-        if self.warm_start == "none":
-            qp.solve()
-        else:
-            qp.solve(guess, None, zguess if self.warm_start == "shift" else None)
-        ok = qp.results.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
-        return qp.results.x.copy(), qp.results.z.copy(), ok
-
-    def _solve_qpsolvers(self, h: _Horizon, g, lo, hi):
-        import qpsolvers
-
-        P, G = h.one_sided(self.solver in _SPARSE_BACKENDS)
-        prob = qpsolvers.Problem(P, g, G, h.one_sided_rhs(lo, hi))
-        with warnings.catch_warnings():
-            # a failed solve is reported through `found` and flagged in `infeasible`
-            warnings.simplefilter("ignore")
-            sol = qpsolvers.solve_problem(prob, solver=self.solver, **self.solver_options)
-        ok = bool(sol.found) and sol.x is not None
-        return (np.asarray(sol.x, dtype=float) if ok else None), None, ok
-
-    def solve_qp(self, x, reference, k: int = 0):
-        """The QP of step ``k`` from state ``x``, solved once (no warm start): ``(U, ok)``.
-
-        ``reference`` is ``(M+1, n)``; ``U`` is ``(Nk, m)``. For tests and inspection.
-        """
-        r = _check_reference(reference, self.problem.n)
-        M = r.shape[0] - 1
-        h = self._get_horizon(self.horizon_at(k, M))
-        x = np.asarray(x, dtype=float)
-        g = h.linear_term(x, self._window(r, k, h.N))
-        lo, hi = h.bounds(x)
-        if self.solver == "proxsuite":
-            if h.solver is None:
-                h.solver = self._new_proxsuite_qp(h)
-            U, _, ok = self._solve_proxsuite(h, g, lo, hi, np.zeros(h.nv), None)
-        else:
-            U, _, ok = self._solve_qpsolvers(h, g, lo, hi)
-        return (None if U is None else U.reshape(h.N, self.problem.m)), ok
-
-    # ------------------------------------------------------------------ closed loop
-    def simulate(self, x0, reference) -> Trajectory:
-        """Closed loop ``x_{k+1} = A x_k + B u_k`` for ``M = len(reference) - 1`` steps.
-
-        Returns a `Trajectory` of NumPy arrays: ``x (M+1, n)``, ``u (M, m)``, ``c`` zeros,
-        ``saturated[k]`` (the solver's input was outside ``U`` by more than ``u_tol`` and was
-        projected), ``infeasible[k]`` (the QP failed; the fallback input was applied),
-        ``filtered`` all False, ``solve_time[k]`` seconds spent in the solver call of step ``k``
-        (``update`` + ``solve`` for ProxSuite, ``solve_problem`` for qpsolvers; the first use of
-        a horizon length also includes its ``init`` unless `prepare` was called).
-        """
-        p = self.problem
-        r = _check_reference(reference, p.n)
-        x0 = self._check_x0(x0)
-        M = r.shape[0] - 1
-        n, m = p.n, p.m
-        xs = np.zeros((M + 1, n))
-        us = np.zeros((M, m))
-        sat = np.zeros(M, dtype=bool)
-        infeas = np.zeros(M, dtype=bool)
-        times = np.zeros(M)
-        xs[0] = x0
-        plan, plan_z, plan_N = None, None, 0
-        for k in range(M):
-            h = self._get_horizon(self.horizon_at(k, M))
-            x = xs[k]
-            g = h.linear_term(x, self._window(r, k, h.N))
-            lo, hi = h.bounds(x)
-            guess = self._shift(plan, h.N, m)
-            if self.solver == "proxsuite":
-                zguess = self._shift_duals(plan_z, plan_N, h) if self.warm_start == "shift" else None
-                if h.solver is None:
-                    t0 = time.perf_counter()
-                    h.solver = self._new_proxsuite_qp(h)
-                    t_init = time.perf_counter() - t0
-                else:
-                    t_init = 0.0
-                t0 = time.perf_counter()
-                U, z, ok = self._solve_proxsuite(h, g, lo, hi, guess, zguess)
-                times[k] = time.perf_counter() - t0 + t_init
-            else:
-                t0 = time.perf_counter()
-                U, z, ok = self._solve_qpsolvers(h, g, lo, hi)
-                times[k] = time.perf_counter() - t0
-            ok = ok and U is not None and bool(np.all(np.isfinite(U)))
-            u, sat[k], infeas[k] = self._apply(k, U, ok, guess)
-            if ok:
-                plan, plan_z, plan_N = U, z, h.N
-            else:  # keep shifting the last good plan; its duals no longer match
-                plan, plan_z, plan_N = guess, None, h.N
-            us[k] = u
-            xs[k + 1] = p.A @ x + p.B @ u
-        return Trajectory(
-            x=xs, u=us, c=np.zeros(M), saturated=sat, infeasible=infeas, filtered=np.zeros(M, dtype=bool),
-            solve_time=times,
-        )
-
     def _apply(self, k, U, ok, guess):
-        """First input of the solution, or the documented fallback; returns ``(u, saturated, failed)``."""
+        """The input to apply: ``(u, saturated, failed)``. Failure: the documented fallback."""
         m = self.problem.m
         if not ok:
             if self.on_failure == "raise":
                 raise MPCSolveError(f"MPC QP failed at step k = {k} (solver {self.solver!r})")
-            return self.project_u(guess[:m]), False, True
+            return self.project_u(np.zeros(m) if guess is None else guess[:m]), False, True
         u = U[:m]
         if self._u_violation(u) > self.u_tol:
             return self.project_u(u), True, False
         return u, False, False
 
+    # ------------------------------------------------------------------ the QP solve
+    def _solve_proxsuite(self, qp, g, lo, hi, guess, zguess):
+        """``update(g, l, u)`` + ``solve`` on a ProxSuite ``QP``; returns ``(U, z, ok)``."""
+        import proxsuite
+
+        IG = proxsuite.proxqp.InitialGuess
+        qp.update(g=g, l=lo, u=hi)
+        if guess is None or self.warm_start == "none":
+            qp.settings.initial_guess = IG.EQUALITY_CONSTRAINED_INITIAL_GUESS
+            qp.solve()
+        else:
+            qp.settings.initial_guess = IG.WARM_START
+            qp.solve(guess, None, zguess)
+        res = qp.results
+        ok = res.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED and bool(np.all(np.isfinite(res.x)))
+        return res.x.copy(), res.z.copy(), ok
+
+    def _solve_qpsolvers(self, h: _Horizon, g, lo, hi):
+        """One cold ``qpsolvers.solve_problem``; returns ``(U, None, ok)``."""
+        import qpsolvers
+
+        P, G, box = h.one_sided(self.solver in _SPARSE_BACKENDS, self._u_box)
+        lb, ub = box if box is not None else (None, None)
+        prob = qpsolvers.Problem(P, g, G, h.one_sided_rhs(lo, hi), lb=lb, ub=ub)
+        with warnings.catch_warnings():
+            # a failed solve is reported through `found` and flagged in `infeasible`
+            warnings.simplefilter("ignore")
+            try:
+                sol = qpsolvers.solve_problem(prob, solver=self.solver, **self.solver_options)
+            except qpsolvers.SolverError:  # some backends raise instead of reporting
+                return None, None, False
+        ok = bool(sol.found) and sol.x is not None and bool(np.all(np.isfinite(sol.x)))
+        return (np.asarray(sol.x, dtype=float) if ok else None), None, ok
+
+    def _solve(self, h: _Horizon, g, lo, hi, guess, zguess):
+        if self.solver == "proxsuite":
+            if h.solver is None:
+                h.solver = self._new_proxsuite_qp(h)
+            return self._solve_proxsuite(h.solver, g, lo, hi, guess, zguess)
+        return self._solve_qpsolvers(h, g, lo, hi)
+
+    def qp_data(self, x, reference, k: int = 0):
+        """The condensed QP of step ``k`` at state ``x``: ``(H, g, C, lo, hi)``.
+
+        Minimise ``1/2 U'HU + g'U`` s.t. ``lo <= C U <= hi`` over ``U = (u_k..u_{k+Nk-1})``;
+        the cost of eq. (14) is ``2 (1/2 U'HU + g'U) + const``. For tests and inspection.
+        """
+        r = _check_reference(reference, self.problem.n)
+        h = self._get_horizon(self.horizon_at(k, r.shape[0] - 1))
+        x = np.asarray(x, dtype=float)
+        lo, hi = h.bounds(x)
+        return h.H, h.linear_term(x, self._window(r, k, h.N)), h.C, lo, hi
+
+    def solve_qp(self, x, reference, k: int = 0):
+        """Solve the QP of step ``k`` at state ``x`` once, cold: ``(U (Nk, m), z, ok)``.
+
+        ``z`` are ProxSuite's multipliers of ``lo <= C U <= hi`` (positive: upper bound active,
+        negative: lower), None for qpsolvers backends. For tests and inspection.
+        """
+        H, g, C, lo, hi = self.qp_data(x, reference, k)
+        h = self._get_horizon(H.shape[0] // self.problem.m)
+        U, z, ok = self._solve(h, g, lo, hi, None, None)
+        return (None if U is None else U.reshape(h.N, self.problem.m)), z, ok
+
+    # ------------------------------------------------------------------ closed loop
+    def _check_inputs(self, x0, reference):
+        r = _check_reference(reference, self.problem.n)
+        return self._check_x0(x0), r
+
+    def simulate(self, x0, reference) -> Trajectory:
+        """Closed loop ``x_{k+1} = A x_k + B u_k``, ``k = 0..M-1``, ``M = len(reference) - 1``.
+
+        Returns a `Trajectory` of NumPy arrays: ``x (M+1, n)``, ``u (M, m)``, ``c`` zeros,
+        ``saturated[k]`` (the solver's input was outside ``U`` by more than ``u_tol`` and was
+        projected), ``infeasible[k]`` (the QP failed: the fallback input was applied),
+        ``filtered`` all False, ``solve_time[k]``: seconds in the solver call of step ``k``
+        (ProxSuite ``update`` + ``solve``, plus ``init`` on a horizon's first use unless
+        `prepare` ran; ``qpsolvers.solve_problem`` for the other backends).
+        """
+        p = self.problem
+        x0, r = self._check_inputs(x0, reference)
+        M = r.shape[0] - 1
+        xs = np.zeros((M + 1, p.n))
+        us = np.zeros((M, p.m))
+        sat = np.zeros(M, dtype=bool)
+        infeas = np.zeros(M, dtype=bool)
+        times = np.zeros(M)
+        xs[0] = x0
+        plan = plan_z = None
+        plan_N = 0
+        for k in range(M):
+            h = self._get_horizon(self.horizon_at(k, M))
+            x = xs[k]
+            g = h.linear_term(x, self._window(r, k, h.N))
+            lo, hi = h.bounds(x)
+            guess, zguess = self._guesses(plan, plan_z, plan_N, h)
+            t0 = time.perf_counter()
+            U, z, ok = self._solve(h, g, lo, hi, guess, zguess)
+            times[k] = time.perf_counter() - t0
+            us[k], sat[k], infeas[k] = self._apply(k, U, ok, guess)
+            # keep shifting the last good plan through failures (its multipliers go stale)
+            plan, plan_z = (U, z) if ok else (guess, None)
+            plan_N = h.N
+            xs[k + 1] = p.A @ x + p.B @ us[k]
+        return Trajectory(
+            x=xs, u=us, c=np.zeros(M), saturated=sat, infeasible=infeas,
+            filtered=np.zeros(M, dtype=bool), solve_time=times,
+        )
+
     # ------------------------------------------------------------------ many closed loops
     def simulate_batch(self, x0s, references, n_threads: Optional[int] = None, method: str = "threads") -> Trajectory:
         """``B`` closed loops advanced in lock-step, the ``B`` QPs of each step solved in parallel.
 
-        ``x0s (B, n)``; ``references (B, M+1, n)`` or one ``(M+1, n)`` shared by all loops.
-        Returns a `Trajectory` whose fields have a leading batch axis ``B``; loop ``b`` equals
+        ``x0s (B, n)``; ``references (B, M+1, n)``, or one ``(M+1, n)`` shared by all loops.
+        Returns a `Trajectory` whose fields have a leading batch axis ``B``; loop ``b`` is
         ``simulate(x0s[b], references[b])`` (same QPs, same shifted warm starts).
 
-        ProxSuite methods (``n_threads`` defaults to ``os.cpu_count()``):
+        ProxSuite methods (``n_threads`` defaults to ``os.cpu_count()``, at most ``B``):
 
         * ``"threads"`` (default): the loops are split over ``n_threads`` Python threads, each
-          owning one ProxSuite ``QP`` object of the step's horizon (thread 0 the cached one, the
-          others built for the step) and running ``update`` + warm-started ``solve`` for its loops;
-          ProxSuite's ``solve`` runs without the GIL, so the threads solve concurrently.
-        * ``"batchqp"``: per step one ``proxsuite.proxqp.dense.BatchQP`` of ``B`` QPs built with
-          ``init_qp_in_place`` + ``init`` (the shifted guesses written into ``results.x``/``z``,
-          which ``WARM_START`` starts from) and ``solve_in_parallel(batch, n_threads)`` (OpenMP).
-          Not the default: ``init_qp_in_place`` takes no dense-backend argument, so ProxSuite's
-          ``Automatic`` choice applies (PrimalLDLT for these sizes, see `MPC`), the batch is
-          rebuilt every step (``BatchQP.insert`` copies but does not count the QP in 0.8.0, and a
-          cache of ``B`` QPs per horizon length would cost ``B`` times the single-loop memory),
-          and the ``B`` serial ``init`` calls dominate (results/bench_mpc.md).
+          owning one ProxSuite ``QP`` of the step's horizon (thread 0 the cached one, the others
+          built for the call) that runs ``update`` + warm-started ``solve`` for its loops in turn;
+          ProxSuite's ``solve`` runs without the GIL, so the threads solve concurrently. The
+          linear terms, bounds and shifted guesses of all loops are formed at once (NumPy).
+        * ``"batchqp"``: per step a ``proxsuite.proxqp.dense.BatchQP`` of ``B`` QPs
+          (``init_qp_in_place`` + ``init``; the shifted guesses written into ``results.x``/``z``,
+          which ``WARM_START`` starts from), solved by ``solve_in_parallel(batch, n_threads)``
+          (OpenMP). Kept for comparison, not recommended: ``init_qp_in_place`` takes no
+          dense-backend argument, so ProxSuite's ``Automatic`` applies (PrimalLDLT on the paper's
+          example, which stalls there, see `MPC`; PrimalDualLDLT below ~3 constraint rows per
+          variable, e.g. two inputs); the ``B`` serial ``init`` calls are redone every step
+          (``BatchQP.insert`` copies a QP but does not count it in 0.8.0, and a cache of ``B``
+          QPs per horizon would cost ``B`` times the single-loop memory).
 
         Other solvers: the loops run one after the other (`simulate`).
         ``solve_time[b, k]`` is the wall time of step ``k``'s whole parallel solve divided by ``B``.
@@ -532,14 +597,11 @@ class MPC:
             )
         refs = np.stack([_check_reference(r, p.n) for r in refs])
         for b in range(Bn):
-            self._check_x0(x0s[b])
+            self._check_x0(x0s[b], f"x0s[{b}]")
         if self.solver != "proxsuite":
             return _stack([self.simulate(x0s[b], refs[b]) for b in range(Bn)])
         if method not in ("threads", "batchqp"):
             raise ValueError(f"method must be 'threads' or 'batchqp', got {method!r}")
-        import proxsuite
-
-        solved = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
         n_threads = max(1, min(int(n_threads or os.cpu_count() or 1), Bn))
         chunks = [c for c in np.array_split(np.arange(Bn), n_threads) if c.size]
         M = refs.shape[1] - 1
@@ -550,44 +612,64 @@ class MPC:
         infeas = np.zeros((Bn, M), dtype=bool)
         times = np.zeros((Bn, M))
         xs[:, 0] = x0s
-        plans = [None] * Bn
-        plan_zs = [None] * Bn
+        # The per-loop state of `simulate`, as arrays: the last good plan (shifted through
+        # failures), its multipliers, and whether each exists yet.
+        plans = plan_zs = None
+        has_plan = np.zeros(Bn, dtype=bool)
+        has_z = np.zeros(Bn, dtype=bool)
         plan_N = 0
+        worker_qps: dict[int, list] = {}
         pool = ThreadPoolExecutor(len(chunks)) if method == "threads" and len(chunks) > 1 else None
         try:
             for k in range(M):
                 h = self._get_horizon(self.horizon_at(k, M))
+                X = xs[:, k]
+                # linear terms and bounds of all loops at once (the serial part of a step)
+                G = X @ h.Wx.T - refs[:, np.minimum(np.arange(k + 1, k + h.N + 1), M)].reshape(Bn, -1) @ h.Wr.T
+                offset = X @ h.DxPhi.T
+                LO = np.tile(h.lo0, (Bn, 1))
+                HI = np.tile(h.hi0, (Bn, 1))
+                LO[:, : h.n_state_rows] -= offset
+                HI[:, : h.n_state_rows] -= offset
+                if plans is not None:
+                    GU = _shift_stages(plans, h.N, m)
+                    if self.warm_start == "shift":
+                        ns = plan_N * h.px
+                        ZG = np.hstack([_shift_stages(plan_zs[:, :ns], h.N, h.px), _shift_stages(plan_zs[:, ns:], h.N, h.pu)])
                 data = []
                 for b in range(Bn):
-                    x = xs[b, k]
-                    g = h.linear_term(x, self._window(refs[b], k, h.N))
-                    lo, hi = h.bounds(x)
-                    guess = self._shift(plans[b], h.N, m)
-                    zguess = self._shift_duals(plan_zs[b], plan_N, h) if self.warm_start == "shift" else None
-                    data.append((g, lo, hi, guess, zguess))
+                    guess = GU[b] if has_plan[b] else None
+                    zguess = ZG[b] if (guess is not None and has_z[b] and self.warm_start == "shift") else None
+                    data.append((G[b], LO[b], HI[b], guess, zguess))
                 t0 = time.perf_counter()
                 if method == "batchqp":
                     results = self._solve_batchqp(h, data, n_threads)
                 else:
                     if h.solver is None:
                         h.solver = self._new_proxsuite_qp(h)
-                    jobs = [(h.solver if i == 0 else None, [data[b] for b in c]) for i, c in enumerate(chunks)]
-                    if pool is None:
-                        parts = [self._solve_chunk(h, *job) for job in jobs]
-                    else:
-                        parts = list(pool.map(lambda job: self._solve_chunk(h, *job), jobs))
+                    if h.N not in worker_qps:  # one horizon at a time: bounded memory
+                        worker_qps.clear()
+                        worker_qps[h.N] = [h.solver] + [None] * (len(chunks) - 1)
+                    qps = worker_qps[h.N]
+                    jobs = [(i, [data[b] for b in c]) for i, c in enumerate(chunks)]
+                    run = lambda job: self._solve_chunk(h, qps, *job)  # noqa: E731
+                    parts = list(pool.map(run, jobs)) if pool is not None else [run(j) for j in jobs]
                     results = [res for part in parts for res in part]
-                dt = (time.perf_counter() - t0) / Bn
+                times[:, k] = (time.perf_counter() - t0) / Bn
+                new_plans = np.empty((Bn, h.nv))
+                new_zs = np.zeros((Bn, h.C.shape[0]))
                 for b in range(Bn):
                     Ub, zb, ok = results[b]
-                    ok = ok and bool(np.all(np.isfinite(Ub)))
                     guess = data[b][3]
-                    u, sat[b, k], infeas[b, k] = self._apply(k, Ub, ok, guess)
-                    plans[b], plan_zs[b] = (Ub, zb) if ok else (guess, None)
-                    us[b, k] = u
-                    xs[b, k + 1] = p.A @ xs[b, k] + p.B @ u
-                    times[b, k] = dt
-                plan_N = h.N
+                    us[b, k], sat[b, k], infeas[b, k] = self._apply(k, Ub, ok, guess)
+                    if ok:
+                        new_plans[b], new_zs[b] = Ub, zb
+                    elif guess is not None:
+                        new_plans[b] = guess
+                    has_z[b] = ok
+                    has_plan[b] = ok or guess is not None
+                plans, plan_zs, plan_N = new_plans, new_zs, h.N
+                xs[:, k + 1] = X @ p.A.T + us[:, k] @ p.B.T
         finally:
             if pool is not None:
                 pool.shutdown()
@@ -596,50 +678,38 @@ class MPC:
             filtered=np.zeros((Bn, M), dtype=bool), solve_time=times,
         )
 
-    def _solve_chunk(self, h: _Horizon, qp, chunk):
-        """One worker: its own QP object (passed or built here), the loops solved in turn."""
-        if qp is None:
-            qp = self._new_proxsuite_qp(h)
-        holder = _Horizon.__new__(_Horizon)  # a view of h with this worker's solver
-        holder.__dict__.update(h.__dict__)
-        holder.solver = qp
-        return [self._solve_proxsuite(holder, g, lo, hi, guess, zguess) for g, lo, hi, guess, zguess in chunk]
+    def _solve_chunk(self, h: _Horizon, qps: list, i: int, chunk):
+        """Worker ``i``: its QP ``qps[i]`` (built here if missing) solves its loops in turn."""
+        if qps[i] is None:
+            qps[i] = self._new_proxsuite_qp(h)
+        return [self._solve_proxsuite(qps[i], *d) for d in chunk]
 
     def _solve_batchqp(self, h: _Horizon, data, n_threads):
         import proxsuite
 
         dense = proxsuite.proxqp.dense
+        IG = proxsuite.proxqp.InitialGuess
         solved = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
         batch = dense.BatchQP(len(data))
         for g, lo, hi, guess, zguess in data:
             qp = batch.init_qp_in_place(h.nv, 0, h.C.shape[0])
             self._configure(qp.settings)
             qp.init(h.H, g, None, None, h.C, lo, hi)
-            if self.warm_start != "none":
-                # solve_in_parallel calls solve() without arguments; with WARM_START it starts
-                # from results.x / results.z, so the shifted guesses are written there.
+            if guess is None or self.warm_start == "none":
+                qp.settings.initial_guess = IG.EQUALITY_CONSTRAINED_INITIAL_GUESS
+            else:
+                # solve_in_parallel calls solve() without arguments; WARM_START starts from
+                # results.x / results.z, so the shifted guesses are written there
+                qp.settings.initial_guess = IG.WARM_START
                 qp.results.x[:] = guess
-                qp.results.z[:] = zguess if (self.warm_start == "shift" and zguess is not None) else 0.0
+                qp.results.z[:] = 0.0 if zguess is None else zguess
         dense.solve_in_parallel(batch, n_threads)
         out = []
         for b in range(len(data)):
             res = batch.get(b).results
-            out.append((res.x.copy(), res.z.copy(), res.info.status == solved))
+            ok = res.info.status == solved and bool(np.all(np.isfinite(res.x)))
+            out.append((res.x.copy(), res.z.copy(), ok))
         return out
-
-    def _configure(self, s):
-        """ProxSuite settings (on a ``QP.settings``): tolerances, iteration limit, initial guess."""
-        import proxsuite
-
-        s.eps_abs = self.eps_abs
-        s.eps_rel = 0.0  # absolute criterion only: the relative one scales with ||H x|| ~ 1e6 here
-        s.max_iter = self.max_iter
-        s.verbose = False
-        s.initial_guess = (
-            proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
-            if self.warm_start == "none"
-            else proxsuite.proxqp.InitialGuess.WARM_START
-        )
 
     def __repr__(self) -> str:
         return (
@@ -648,13 +718,16 @@ class MPC:
         )
 
 
+def _shift_stages(prev: np.ndarray, N: int, block: int) -> np.ndarray:
+    """Row-wise `MPC._shift`: ``(B, Np * block)`` -> ``(B, N * block)``."""
+    Bn = prev.shape[0]
+    stages = prev.reshape(Bn, -1, block)
+    stages = stages[:, 1:] if stages.shape[1] > 1 else stages
+    if stages.shape[1] < N:
+        stages = np.concatenate([stages, np.repeat(stages[:, -1:], N - stages.shape[1], axis=1)], axis=1)
+    return stages[:, :N].reshape(Bn, -1)
+
+
 def _stack(trajs) -> Trajectory:
-    return Trajectory(
-        x=np.stack([t.x for t in trajs]),
-        u=np.stack([t.u for t in trajs]),
-        c=np.stack([t.c for t in trajs]),
-        saturated=np.stack([t.saturated for t in trajs]),
-        infeasible=np.stack([t.infeasible for t in trajs]),
-        filtered=np.stack([t.filtered for t in trajs]),
-        solve_time=np.stack([t.solve_time for t in trajs]),
-    )
+    fields = ("x", "u", "c", "saturated", "infeasible", "filtered", "solve_time")
+    return Trajectory(**{f: np.stack([getattr(t, f) for t in trajs]) for f in fields})

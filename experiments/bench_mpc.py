@@ -1,0 +1,278 @@
+"""Benchmark of the trajectory-tracking MPC (eq. (14)): per-step solve time and J per QP backend.
+
+Sine reference of eq. (47), ``M = N = 150``, shrinking horizon, ``x0 = 0``: the closed loop is the
+optimum of eq. (1), so every backend should reach the same J. Measured in one run:
+
+* per backend (ProxSuite through its own API, and the qpsolvers backends called cold each
+  step): median / max per-step solve time and J (relative to the optimum);
+* ProxSuite configurations (warm start, tolerance, dense backend) and the speed-up of the best
+  over a cold ``qpsolvers`` ProxQP call per step;
+* throughput (closed loops / s) of ``MPC.simulate_batch`` versus a sequential loop of ``simulate``.
+
+    python experiments/bench_mpc.py --out results            # full (a few minutes)
+    python experiments/bench_mpc.py --out results --quick    # smoke run
+
+Writes ``bench_mpc.md`` and ``bench_mpc.json`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import icjax
+from icjax import references
+from icjax._mpc import MPC, QPSOLVERS_BACKENDS
+
+
+def cost(problem, traj, r) -> float:
+    """Eq. (1) in float64 NumPy."""
+    e = traj.x - r
+    return float(np.einsum("ki,ij,kj->", e, problem.Q, e) + np.einsum("ki,ij,kj->", traj.u, problem.R, traj.u))
+
+
+def optimum(problem, r) -> float:
+    """The optimum of eq. (1): the whole run as ONE QP over the 150 inputs (quadprog, exact)."""
+    M = r.shape[0] - 1
+    x0 = np.zeros(problem.n)
+    U, _, ok = MPC(problem, solver="quadprog", horizon=M).solve_qp(x0, r, 0)
+    assert ok
+    xs = [x0]
+    for u in U:
+        xs.append(problem.A @ xs[-1] + problem.B @ u)
+    e = np.array(xs) - r
+    return float(np.einsum("ki,ij,kj->", e, problem.Q, e) + np.einsum("ki,ij,kj->", U, problem.R, U))
+
+
+def run_config(problem, r, repeats, **kw):
+    """Prepare offline, then ``repeats`` closed loops; per-step times pooled over the repeats."""
+    mpc = MPC(problem, horizon=r.shape[0] - 1, **kw)
+    setup = mpc.prepare(r.shape[0] - 1)
+    times, walls = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        traj = mpc.simulate(np.zeros(problem.n), r)
+        walls.append(time.perf_counter() - t0)
+        times.append(traj.solve_time)
+    # Per step, the fastest of the repeats: the machine is shared, and the minimum is the
+    # least disturbed estimate of a step's cost; the pooled statistics are kept as well.
+    t = np.min(times, axis=0)
+    pooled = np.concatenate(times)
+    return {
+        "J": cost(problem, traj, r),
+        "median_ms": float(np.median(t) * 1e3),
+        "max_ms": float(t.max() * 1e3),
+        "mean_ms": float(t.mean() * 1e3),
+        "pooled_median_ms": float(np.median(pooled) * 1e3),
+        "pooled_max_ms": float(pooled.max() * 1e3),
+        "repeats": repeats,
+        "run_s": float(np.median(walls)),
+        "setup_s": float(setup),
+        "failed_steps": int(traj.infeasible.sum()),
+        "saturated_steps": int(traj.saturated.sum()),
+    }
+
+
+def first_run(problem, r, **kw):
+    """A fresh controller without `prepare`: the steps include ProxSuite's ``init`` (lazy)."""
+    mpc = MPC(problem, horizon=r.shape[0] - 1, **kw)
+    t0 = time.perf_counter()
+    traj = mpc.simulate(np.zeros(problem.n), r)
+    return {"run_s": time.perf_counter() - t0, "median_ms": float(np.median(traj.solve_time) * 1e3),
+            "max_ms": float(traj.solve_time.max() * 1e3), "J": cost(problem, traj, r)}
+
+
+def batch_bench(problem, B, repeats, n_threads_list, batchqp_B):
+    """Closed loops per second: sequential `simulate` vs `simulate_batch` (same cached QPs)."""
+    rng = np.random.default_rng(0)
+    x0s = rng.uniform([-3.0, -1.0], [3.0, 1.0], size=(B, 2))
+    refs = np.stack([references.sine(150, amplitude=a) for a in rng.uniform(4.0, 9.0, B)])
+    mpc = MPC(problem, horizon=150)
+    mpc.prepare(150)
+    out = {"B": B, "rows": []}
+
+    def timed(fn):
+        best, res = np.inf, None
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            res = fn()
+            best = min(best, time.perf_counter() - t0)
+        return best, res
+
+    t_seq, seq = timed(lambda: [mpc.simulate(x0s[b], refs[b]) for b in range(B)])
+    out["rows"].append({"method": "sequential simulate", "threads": 1, "B": B, "s": t_seq, "loops_per_s": B / t_seq,
+                        "speedup": 1.0, "max_dx": 0.0, "failed_steps": int(sum(t.infeasible.sum() for t in seq))})
+    for nt in n_threads_list:
+        t_b, tb = timed(lambda: mpc.simulate_batch(x0s, refs, n_threads=nt))
+        dx = max(float(np.abs(tb.x[b] - seq[b].x).max()) for b in range(B))
+        out["rows"].append({"method": "simulate_batch (threads)", "threads": nt, "B": B, "s": t_b,
+                            "loops_per_s": B / t_b, "speedup": t_seq / t_b, "max_dx": dx,
+                            "failed_steps": int(tb.infeasible.sum())})
+    if batchqp_B:
+        nb = min(batchqp_B, B)
+        t_s = sum(t.solve_time.sum() for t in seq[:nb])  # same loops, sequential solver time
+        t0 = time.perf_counter()
+        tb = mpc.simulate_batch(x0s[:nb], refs[:nb], n_threads=max(n_threads_list), method="batchqp")
+        t_b = time.perf_counter() - t0
+        t_seq_nb = t_seq * nb / B
+        dx = max(float(np.abs(tb.x[b] - seq[b].x).max()) for b in range(nb))
+        out["rows"].append({"method": "simulate_batch (BatchQP + solve_in_parallel)", "threads": max(n_threads_list),
+                            "B": nb, "s": t_b, "loops_per_s": nb / t_b, "speedup": t_seq_nb / t_b, "max_dx": dx,
+                            "failed_steps": int(tb.infeasible.sum()), "seq_solver_s": float(t_s)})
+    return out
+
+
+def fmt_table(header, rows):
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="results", help="folder for bench_mpc.md / bench_mpc.json")
+    ap.add_argument("--quick", action="store_true", help="one repeat, small batch (smoke run)")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    problem = icjax.paper_problem()
+    r = references.sine(150)
+    J_opt = optimum(problem, r)
+    rep_fast = 1 if args.quick else 5  # ProxSuite configurations and the fast backends
+    rep_slow = 1 if args.quick else 2  # backends taking seconds per closed loop
+    load_before = os.getloadavg()
+
+    # ---------------------------------------------------------------- ProxSuite configurations
+    configs = {
+        "shift (default)": dict(),
+        "shift_primal": dict(warm_start="shift_primal"),
+        "none (cold, equality-constrained guess)": dict(warm_start="none"),
+        "shift, eps_abs=1e-8": dict(eps_abs=1e-8),
+        "shift, PrimalLDLT": dict(dense_backend="PrimalLDLT"),
+    }
+    prox = {}
+    for name, kw in configs.items():
+        prox[name] = run_config(problem, r, rep_fast, **kw)
+        print(f"proxsuite {name}: {prox[name]['median_ms']:.3f} ms median", file=sys.stderr)
+    first = first_run(problem, r)
+
+    # ---------------------------------------------------------------- every backend
+    backends = {"proxsuite": prox["shift (default)"]}
+    for b in QPSOLVERS_BACKENDS:
+        slow = b in ("osqp", "clarabel", "highs", "piqp")
+        backends[b] = run_config(problem, r, rep_slow if slow else rep_fast, solver=b)
+        print(f"{b}: {backends[b]['median_ms']:.3f} ms median", file=sys.stderr)
+
+    # best ProxSuite configuration: fastest median among those with J unchanged (1e-9 relative)
+    ok = {k: v for k, v in prox.items() if abs(v["J"] - J_opt) <= 1e-9 * J_opt and v["failed_steps"] == 0}
+    best = min(ok, key=lambda k: ok[k]["median_ms"])
+    cold = backends["proxqp"]
+    speedup = {"best_config": best, "median": cold["median_ms"] / prox[best]["median_ms"],
+               "total": cold["mean_ms"] / prox[best]["mean_ms"]}
+
+    # ---------------------------------------------------------------- batch throughput
+    ncpu = os.cpu_count() or 1
+    threads = sorted({1, ncpu})
+    batch = batch_bench(problem, B=4 if args.quick else 32, repeats=1 if args.quick else 2,
+                        n_threads_list=threads, batchqp_B=4)
+    load_after = os.getloadavg()
+
+    # ---------------------------------------------------------------- report
+    cmd = "python " + " ".join([sys.argv[0]] + (argv if argv is not None else sys.argv[1:]))
+    meta = {
+        "command": cmd,
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "python": platform.python_version(),
+        "cpu_count": ncpu,
+        "loadavg_before": load_before,
+        "loadavg_after": load_after,
+        "versions": _versions(),
+        "setting": "sine reference eq. (47), M = N = 150, shrinking horizon, x0 = 0, float64",
+        "J_optimum": J_opt,
+        "quick": bool(args.quick),
+    }
+    rows_b = [
+        [b, f"{v['median_ms']:.3f}", f"{v['max_ms']:.2f}", f"{v['mean_ms']:.3f}", f"{v['J']:.6f}",
+         f"{(v['J'] - J_opt) / J_opt:+.1e}", v["failed_steps"]]
+        for b, v in backends.items()
+    ]
+    rows_p = [
+        [k, f"{v['median_ms']:.3f}", f"{v['max_ms']:.2f}", f"{v['mean_ms']:.3f}", f"{(v['J'] - J_opt) / J_opt:+.1e}",
+         v["failed_steps"], f"{v['setup_s']:.2f}"]
+        for k, v in prox.items()
+    ]
+    rows_batch = [
+        [row["method"], row["threads"], row["B"], f"{row['s']:.2f}", f"{row['loops_per_s']:.1f}",
+         f"{row['speedup']:.2f}x", f"{row['max_dx']:.1e}", row["failed_steps"]]
+        for row in batch["rows"]
+    ]
+    md = [
+        "# MPC benchmark (eq. (14), condensed dense QP)",
+        "",
+        f"`{cmd}` on {meta['platform']}, {ncpu} CPUs ({meta['processor']}), {meta['date']}; "
+        f"load average {load_before[0]:.2f} before, {load_after[0]:.2f} after (other jobs shared the machine).",
+        f"Setting: {meta['setting']}. Optimum of eq. (1) (one QP over all 150 inputs, quadprog): "
+        f"J* = {J_opt:.6f}.",
+        "Per-step time = the solver call only (`time.perf_counter`): ProxSuite `update` + `solve`, "
+        "qpsolvers `solve_problem` (cold: set-up + solve). QPs built offline by `MPC.prepare`. "
+        f"Each step's time is the fastest of {rep_fast} closed loops ({rep_slow} for OSQP, Clarabel, HiGHS, "
+        "PIQP); median / max / mean are over the 150 steps (pooled statistics in the JSON).",
+        "",
+        "## Per backend",
+        "",
+        fmt_table(["solver", "median [ms]", "max [ms]", "mean [ms]", "J", "J / J* - 1", "failed steps"], rows_b),
+        "",
+        "## ProxSuite configurations",
+        "",
+        fmt_table(["configuration", "median [ms]", "max [ms]", "mean [ms]", "J / J* - 1", "failed steps", "prepare [s]"],
+                  rows_p),
+        "",
+        f"First run of a fresh controller without `prepare` (each of the 150 horizon lengths is "
+        f"`init`-ed on first use, inside the step): median {first['median_ms']:.3f} ms, max {first['max_ms']:.2f} ms, "
+        f"{first['run_s']:.2f} s in all.",
+        "",
+        f"**Speed-up of the best ProxSuite configuration (`{best}`) over a cold qpsolvers ProxQP call per step:** "
+        f"{speedup['median']:.1f}x on the median step, {speedup['total']:.1f}x on the mean.",
+        "",
+        "## Batch throughput",
+        "",
+        fmt_table(["method", "threads", "B", "time [s]", "closed loops / s", "speed-up", "max |x - x_seq|", "failed steps"],
+                  rows_batch),
+        "",
+        "BatchQP row: ProxSuite 0.8.0's `init_qp_in_place` has no dense-backend argument and `Automatic` "
+        "picks PrimalLDLT for this shape, which stalls (failed steps, flagged); it also rebuilds "
+        "the B QPs every step. Its speed-up is against the same loops run sequentially.",
+    ]
+    text = "\n".join(md) + "\n"
+    print(text)
+    (out / "bench_mpc.md").write_text(text)
+    (out / "bench_mpc.json").write_text(json.dumps(
+        {"meta": meta, "backends": backends, "proxsuite_configs": prox, "first_run": first,
+         "speedup_vs_cold_qpsolvers_proxqp": speedup, "batch": batch}, indent=2) + "\n")
+
+
+def _versions():
+    import importlib.metadata as md
+
+    out = {}
+    for pkg in ("proxsuite", "qpsolvers", "osqp", "clarabel", "highspy", "daqp", "piqp", "quadprog", "numpy"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+if __name__ == "__main__":
+    main()
