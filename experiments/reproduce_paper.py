@@ -234,7 +234,7 @@ def table2(problem, ctrls, refs, out, results, repeats: int, backends: list):
     for name in ("IC", "eIC"):
         jobs.append((name, "closed form (JAX)", name))
         jobs.append((name, "HiGHS LP per step", name))
-    for name in ("IC safe", "LQR (saturated)"):
+    for name in ("IC safe", "eIC safe", "LQR (saturated)", "LQR safe"):
         jobs.append((name, "closed form (JAX)", name))
     for ctrl_name, solver, spec in tqdm(jobs, desc="Table II", unit="config"):
         if ctrl_name == "MPC":
