@@ -52,33 +52,41 @@ def optimum(problem, r) -> float:
     return float(np.einsum("ki,ij,kj->", e, problem.Q, e) + np.einsum("ki,ij,kj->", U, problem.R, U))
 
 
-def run_config(problem, r, repeats, **kw):
-    """Prepare offline, then ``repeats`` closed loops; per-step times pooled over the repeats."""
-    mpc = MPC(problem, horizon=r.shape[0] - 1, **kw)
-    setup = mpc.prepare(r.shape[0] - 1)
-    times, walls = [], []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        traj = mpc.simulate(np.zeros(problem.n), r)
-        walls.append(time.perf_counter() - t0)
-        times.append(traj.solve_time)
-    # Per step, the fastest of the repeats: the machine is shared, and the minimum is the
-    # least disturbed estimate of a step's cost; the pooled statistics are kept as well.
-    t = np.min(times, axis=0)
-    pooled = np.concatenate(times)
-    return {
-        "J": cost(problem, traj, r),
-        "median_ms": float(np.median(t) * 1e3),
-        "max_ms": float(t.max() * 1e3),
-        "mean_ms": float(t.mean() * 1e3),
-        "pooled_median_ms": float(np.median(pooled) * 1e3),
-        "pooled_max_ms": float(pooled.max() * 1e3),
-        "repeats": repeats,
-        "run_s": float(np.median(walls)),
-        "setup_s": float(setup),
-        "failed_steps": int(traj.infeasible.sum()),
-        "saturated_steps": int(traj.saturated.sum()),
-    }
+def run_configs(problem, r, configs):
+    """``configs``: name -> (MPC keyword arguments, repeats). QPs are prepared offline; the
+    closed loops then run round-robin over the configurations (so that drifting load on a
+    shared machine hits all of them alike), and each step's time is the fastest of its repeats
+    (the least disturbed estimate; pooled statistics are kept as well)."""
+    M = r.shape[0] - 1
+    mpcs, setup, times, trajs = {}, {}, {}, {}
+    for name, (kw, _) in configs.items():
+        mpcs[name] = MPC(problem, horizon=M, **kw)
+        setup[name] = mpcs[name].prepare(M)
+        times[name] = []
+    for rep in range(max(reps for _, reps in configs.values())):
+        for name, (_, reps) in configs.items():
+            if rep < reps:
+                trajs[name] = mpcs[name].simulate(np.zeros(problem.n), r)
+                times[name].append(trajs[name].solve_time)
+    out = {}
+    for name in configs:
+        t = np.min(times[name], axis=0)
+        pooled = np.concatenate(times[name])
+        traj = trajs[name]
+        out[name] = {
+            "J": cost(problem, traj, r),
+            "median_ms": float(np.median(t) * 1e3),
+            "max_ms": float(t.max() * 1e3),
+            "mean_ms": float(t.mean() * 1e3),
+            "pooled_median_ms": float(np.median(pooled) * 1e3),
+            "pooled_max_ms": float(pooled.max() * 1e3),
+            "repeats": len(times[name]),
+            "setup_s": float(setup[name]),
+            "failed_steps": int(traj.infeasible.sum()),
+            "saturated_steps": int(traj.saturated.sum()),
+        }
+        print(f"{name}: {out[name]['median_ms']:.3f} ms median", file=sys.stderr)
+    return out
 
 
 def first_run(problem, r, **kw):
@@ -99,34 +107,44 @@ def batch_bench(problem, B, repeats, n_threads_list, batchqp_B):
     mpc.prepare(150)
     out = {"B": B, "rows": []}
 
-    def timed(fn):
-        best, res = np.inf, None
-        for _ in range(repeats):
+    def seq_run():
+        return [mpc.simulate(x0s[b], refs[b]) for b in range(B)]
+
+    runs = {"seq": seq_run}
+    for nt in n_threads_list:
+        runs[nt] = lambda nt=nt: mpc.simulate_batch(x0s, refs, n_threads=nt)
+    best = {key: (np.inf, None) for key in runs}
+    for _ in range(repeats):  # round-robin, best of the repeats
+        for key, fn in runs.items():
             t0 = time.perf_counter()
             res = fn()
-            best = min(best, time.perf_counter() - t0)
-        return best, res
-
-    t_seq, seq = timed(lambda: [mpc.simulate(x0s[b], refs[b]) for b in range(B)])
+            dt = time.perf_counter() - t0
+            if dt < best[key][0]:
+                best[key] = (dt, res)
+    t_seq, seq = best["seq"]
+    solve_seq = float(sum(t.solve_time.sum() for t in seq))
     out["rows"].append({"method": "sequential simulate", "threads": 1, "B": B, "s": t_seq, "loops_per_s": B / t_seq,
-                        "speedup": 1.0, "max_dx": 0.0, "failed_steps": int(sum(t.infeasible.sum() for t in seq))})
+                        "speedup": 1.0, "solve_phase_s": solve_seq, "solve_speedup": 1.0, "max_dx": 0.0,
+                        "failed_steps": int(sum(t.infeasible.sum() for t in seq))})
     for nt in n_threads_list:
-        t_b, tb = timed(lambda: mpc.simulate_batch(x0s, refs, n_threads=nt))
+        t_b, tb = best[nt]
         dx = max(float(np.abs(tb.x[b] - seq[b].x).max()) for b in range(B))
+        solve_b = float(tb.solve_time.sum())  # wall time of the parallel solve phases
         out["rows"].append({"method": "simulate_batch (threads)", "threads": nt, "B": B, "s": t_b,
-                            "loops_per_s": B / t_b, "speedup": t_seq / t_b, "max_dx": dx,
-                            "failed_steps": int(tb.infeasible.sum())})
+                            "loops_per_s": B / t_b, "speedup": t_seq / t_b, "solve_phase_s": solve_b,
+                            "solve_speedup": solve_seq / solve_b, "max_dx": dx, "failed_steps": int(tb.infeasible.sum())})
     if batchqp_B:
         nb = min(batchqp_B, B)
-        t_s = sum(t.solve_time.sum() for t in seq[:nb])  # same loops, sequential solver time
+        t_s = float(sum(t.solve_time.sum() for t in seq[:nb]))  # same loops, sequential solver time
         t0 = time.perf_counter()
         tb = mpc.simulate_batch(x0s[:nb], refs[:nb], n_threads=max(n_threads_list), method="batchqp")
         t_b = time.perf_counter() - t0
         t_seq_nb = t_seq * nb / B
         dx = max(float(np.abs(tb.x[b] - seq[b].x).max()) for b in range(nb))
         out["rows"].append({"method": "simulate_batch (BatchQP + solve_in_parallel)", "threads": max(n_threads_list),
-                            "B": nb, "s": t_b, "loops_per_s": nb / t_b, "speedup": t_seq_nb / t_b, "max_dx": dx,
-                            "failed_steps": int(tb.infeasible.sum()), "seq_solver_s": float(t_s)})
+                            "B": nb, "s": t_b, "loops_per_s": nb / t_b, "speedup": t_seq_nb / t_b,
+                            "solve_phase_s": float(tb.solve_time.sum()), "solve_speedup": t_s / float(tb.solve_time.sum()),
+                            "max_dx": dx, "failed_steps": int(tb.infeasible.sum())})
     return out
 
 
@@ -159,22 +177,21 @@ def main(argv=None):
         "shift, eps_abs=1e-8": dict(eps_abs=1e-8),
         "shift, PrimalLDLT": dict(dense_backend="PrimalLDLT"),
     }
-    prox = {}
-    for name, kw in configs.items():
-        prox[name] = run_config(problem, r, rep_fast, **kw)
-        print(f"proxsuite {name}: {prox[name]['median_ms']:.3f} ms median", file=sys.stderr)
+    prox = run_configs(problem, r, {name: (kw, rep_fast) for name, kw in configs.items()})
     first = first_run(problem, r)
 
     # ---------------------------------------------------------------- every backend
+    slow = ("osqp", "clarabel", "highs", "piqp")  # seconds per closed loop
     backends = {"proxsuite": prox["shift (default)"]}
-    for b in QPSOLVERS_BACKENDS:
-        slow = b in ("osqp", "clarabel", "highs", "piqp")
-        backends[b] = run_config(problem, r, rep_slow if slow else rep_fast, solver=b)
-        print(f"{b}: {backends[b]['median_ms']:.3f} ms median", file=sys.stderr)
+    backends.update(run_configs(problem, r, {b: (dict(solver=b), rep_slow if b in slow else rep_fast)
+                                             for b in QPSOLVERS_BACKENDS}))
 
-    # best ProxSuite configuration: fastest median among those with J unchanged (1e-9 relative)
+    # Best ProxSuite configuration: the fastest median among those with J unchanged (1e-9
+    # relative) and no failed step; within 5% of the default counts as a tie, won by the default.
     ok = {k: v for k, v in prox.items() if abs(v["J"] - J_opt) <= 1e-9 * J_opt and v["failed_steps"] == 0}
     best = min(ok, key=lambda k: ok[k]["median_ms"])
+    if "shift (default)" in ok and ok["shift (default)"]["median_ms"] <= 1.05 * ok[best]["median_ms"]:
+        best = "shift (default)"
     cold = backends["proxqp"]
     speedup = {"best_config": best, "median": cold["median_ms"] / prox[best]["median_ms"],
                "total": cold["mean_ms"] / prox[best]["mean_ms"]}
@@ -182,7 +199,7 @@ def main(argv=None):
     # ---------------------------------------------------------------- batch throughput
     ncpu = os.cpu_count() or 1
     threads = sorted({1, ncpu})
-    batch = batch_bench(problem, B=4 if args.quick else 32, repeats=1 if args.quick else 2,
+    batch = batch_bench(problem, B=4 if args.quick else 32, repeats=1 if args.quick else 3,
                         n_threads_list=threads, batchqp_B=4)
     load_after = os.getloadavg()
 
@@ -214,7 +231,8 @@ def main(argv=None):
     ]
     rows_batch = [
         [row["method"], row["threads"], row["B"], f"{row['s']:.2f}", f"{row['loops_per_s']:.1f}",
-         f"{row['speedup']:.2f}x", f"{row['max_dx']:.1e}", row["failed_steps"]]
+         f"{row['speedup']:.2f}x", f"{row['solve_phase_s']:.2f}", f"{row['solve_speedup']:.2f}x",
+         f"{row['max_dx']:.1e}", row["failed_steps"]]
         for row in batch["rows"]
     ]
     md = [
@@ -247,12 +265,30 @@ def main(argv=None):
         "",
         "## Batch throughput",
         "",
-        fmt_table(["method", "threads", "B", "time [s]", "closed loops / s", "speed-up", "max |x - x_seq|", "failed steps"],
-                  rows_batch),
+        fmt_table(["method", "threads", "B", "time [s]", "closed loops / s", "speed-up", "solve phase [s]",
+                   "solve speed-up", "max |x - x_seq|", "failed steps"], rows_batch),
+        "",
+        "Time: best of the repeats, run round-robin. Solve phase: the summed wall time of the solver "
+        "calls (for simulate_batch, of each step's parallel solve of all B QPs); the rest is the "
+        "host loop (NumPy set-up of the QP vectors, shifting, applying the inputs).",
         "",
         "BatchQP row: ProxSuite 0.8.0's `init_qp_in_place` has no dense-backend argument and `Automatic` "
         "picks PrimalLDLT for this shape, which stalls (failed steps, flagged); it also rebuilds "
         "the B QPs every step. Its speed-up is against the same loops run sequentially.",
+        "",
+        "## Notes",
+        "",
+        "* With a shrinking horizon the shifted primal-dual warm start is the exact optimum of the next "
+        "QP (Bellman), so after step 0 ProxSuite only verifies it (0 iterations): a step costs its "
+        "`update` + factorisation set-up, ~0.36 ms at N = 150 down to ~0.02 ms at N = 10. The max is "
+        "step 0 (N = 150, cold start). `eps_abs` 1e-8 and 1e-9 differ only in step 0, so their rows "
+        "differ by timing noise; the default 1e-9 is kept.",
+        "* `shift_primal` is slower than no warm start: without multipliers ProxSuite starts from an "
+        "empty active set, so the good primal guess is not used well.",
+        "* `simulate_batch` with one thread beats the sequential loop because each step reuses one "
+        "QP object for all B loops (it stays in cache), where the sequential loop sweeps all 150 "
+        "per-horizon QP objects (~200 MB) once per loop. More threads can only help on idle cores: "
+        "here the machine has few cores and other jobs kept it loaded (load average above).",
     ]
     text = "\n".join(md) + "\n"
     print(text)

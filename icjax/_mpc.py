@@ -569,7 +569,7 @@ class MPC:
           owning one ProxSuite ``QP`` of the step's horizon (thread 0 the cached one, the others
           built for the call) that runs ``update`` + warm-started ``solve`` for its loops in turn;
           ProxSuite's ``solve`` runs without the GIL, so the threads solve concurrently. The
-          linear terms, bounds and shifted guesses of all loops are formed at once (NumPy).
+          bounds and shifted guesses of all loops are formed at once (NumPy).
         * ``"batchqp"``: per step a ``proxsuite.proxqp.dense.BatchQP`` of ``B`` QPs
           (``init_qp_in_place`` + ``init``; the shifted guesses written into ``results.x``/``z``,
           which ``WARM_START`` starts from), solved by ``solve_in_parallel(batch, n_threads)``
@@ -624,8 +624,11 @@ class MPC:
             for k in range(M):
                 h = self._get_horizon(self.horizon_at(k, M))
                 X = xs[:, k]
-                # linear terms and bounds of all loops at once (the serial part of a step)
-                G = X @ h.Wx.T - refs[:, np.minimum(np.arange(k + 1, k + h.N + 1), M)].reshape(Bn, -1) @ h.Wr.T
+                # Linear terms one matrix-vector product per loop: as one (B, nN) x (nN, mN)
+                # product, multithreaded OpenBLAS GEMM took 1-15 ms instead of 0.05 on a busy
+                # machine. The bounds of all loops at once (small products, no BLAS threads).
+                win = np.minimum(np.arange(k + 1, k + h.N + 1), M)
+                G = np.stack([h.linear_term(X[b], refs[b, win].ravel()) for b in range(Bn)])
                 offset = X @ h.DxPhi.T
                 LO = np.tile(h.lo0, (Bn, 1))
                 HI = np.tile(h.hi0, (Bn, 1))
