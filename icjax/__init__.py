@@ -10,7 +10,7 @@ from ._controllers import EICController, ICController, InputBox, SaturatedLQR, d
 from ._interpolation import InterpolationPair, interpolation_pair, solve_pair
 from ._invariant import InvariantSet, invariant_facets, max_invariant_set
 from ._lp_loop import simulate_lp, solve_pair_lp
-from ._mpc import MPC
+from ._mpc import MPC, MPCSolveError
 from ._lqr import TrackingLQR, dlqr, feedforward, tracking_gains, tracking_lqr
 from ._polytope import Polytope
 from ._problem import PAPER_WEIGHTS, TrackingProblem, paper_problem
@@ -52,6 +52,7 @@ __all__ = [
     "sweep",
     "simulate_lp",
     "MPC",
+    "MPCSolveError",
     "solve_pair_lp",
     "Decomposition",
     "EICDecomposition",
