@@ -195,14 +195,18 @@ def figures(problem, ctrls, trajs, refs, out):
         plt.close(fig)
 
 
-def _time_runs(run, repeats: int):
-    """Total wall time of ``repeats`` runs and the longest step seen (from ``solve_time``)."""
-    longest, t0 = 0.0, time.perf_counter()
-    for _ in range(repeats):
+def _time_runs(run, repeats: int, budget_s: float):
+    """Time up to ``repeats`` runs, stopping early once ``budget_s`` is spent (slow backends).
+
+    Returns ``(runs timed, total seconds, longest step seen in solve_time)``.
+    """
+    longest, done, t0 = 0.0, 0, time.perf_counter()
+    while done < repeats and (done == 0 or time.perf_counter() - t0 < budget_s):
         tr = run()
+        done += 1
         if tr.solve_time is not None:
             longest = max(longest, float(np.max(tr.solve_time)))
-    return time.perf_counter() - t0, longest
+    return done, time.perf_counter() - t0, longest
 
 
 def _closed_form_latency(ctrl, r, samples: int = 150) -> float:
@@ -223,27 +227,33 @@ def _closed_form_latency(ctrl, r, samples: int = 150) -> float:
     return worst
 
 
-def table2(problem, ctrls, refs, out, results, repeats: int, backends: list):
+def table2(problem, ctrls, refs, out, results, repeats: int, backends: list, budget_s: float):
     r = refs["sine"]
     x0 = np.zeros(problem.n)
-    header = ["controller", "solver", f"t [s], {repeats} runs", "t_max [ms]", "% t vs MPC (ProxSuite)", "% t_max"]
-    raw = []
-    jobs = []
-    for b in backends:
-        jobs.append((f"MPC", b, lambda b=b: icjax.MPC(problem, solver=b)))
+    header = [
+        "controller",
+        "solver",
+        "runs timed",
+        f"t for {repeats} runs [s]",
+        "t_max [ms]",
+        "% t vs MPC (ProxSuite)",
+        "% t_max",
+    ]
+    jobs = [("MPC", b, b) for b in backends]
     for name in ("IC", "eIC"):
         jobs.append((name, "closed form (JAX)", name))
         jobs.append((name, "HiGHS LP per step", name))
     for name in ("IC safe", "eIC safe", "LQR (saturated)", "LQR safe"):
         jobs.append((name, "closed form (JAX)", name))
+    raw = []
     for ctrl_name, solver, spec in tqdm(jobs, desc="Table II", unit="config"):
         if ctrl_name == "MPC":
-            mpc = spec()
-            mpc.simulate(x0, r)  # build the QP objects once (not timed, as the paper's setup)
-            total, longest = _time_runs(lambda: mpc.simulate(x0, r), repeats)
+            mpc = icjax.MPC(problem, solver=spec)
+            mpc.prepare(len(r) - 1)  # build the QPs of every horizon length (design, not timed)
+            done, total, longest = _time_runs(lambda: mpc.simulate(x0, r), repeats, budget_s)
         elif solver.startswith("HiGHS"):
             c = ctrls[spec]
-            total, longest = _time_runs(lambda: icjax.simulate_lp(c, x0, r), repeats)
+            done, total, longest = _time_runs(lambda: icjax.simulate_lp(c, x0, r), repeats, budget_s)
         else:
             c = ctrls[spec]
             run = jax.jit(lambda x0, r, c=c: icjax.simulate(c, x0, r).x)
@@ -251,20 +261,18 @@ def table2(problem, ctrls, refs, out, results, repeats: int, backends: list):
             t0 = time.perf_counter()
             for _ in range(repeats):
                 run(x0, r).block_until_ready()
-            total = time.perf_counter() - t0
+            done, total = repeats, time.perf_counter() - t0
             longest = _closed_form_latency(c, r)
-        raw.append((ctrl_name, solver, total, longest))
-        ref = next((t for t in raw if t[0] == "MPC" and t[1] == "proxsuite"), None)
+        raw.append((ctrl_name, solver, done, total * repeats / done, longest))
+        ref = next((t for t in raw if t[:2] == ("MPC", "proxsuite")), None)
+
+        def pct(value, base):
+            return f"{(value / base - 1) * 100:+.1f}%"
+
         rows = [
-            [
-                c_,
-                s_,
-                round(t_, 4),
-                round(l_ * 1e3, 3),
-                "-" if ref is None or (c_, s_) == ("MPC", "proxsuite") else f"{(t_ / ref[2] - 1) * 100:+.1f}%",
-                "-" if ref is None or (c_, s_) == ("MPC", "proxsuite") else f"{(l_ / ref[3] - 1) * 100:+.1f}%",
-            ]
-            for c_, s_, t_, l_ in raw
+            [c_, s_, d_, round(t_, 4), round(l_ * 1e3, 3)]
+            + (["-", "-"] if ref is None or (c_, s_) == ref[:2] else [pct(t_, ref[3]), pct(l_, ref[4])])
+            for c_, s_, d_, t_, l_ in raw
         ]
         paper = "; ".join(f"{k}: {v[0]:.0f} s, {v[1]:.0f} ms" for k, v in PAPER_TABLE2.items())
         write_table(
@@ -276,7 +284,8 @@ def table2(problem, ctrls, refs, out, results, repeats: int, backends: list):
             "Design (LQR, sets, QP matrices) not timed, as in the paper. Closed form: one jitted call "
             "per simulation (150 steps inside); its t_max is the longest latency of one jitted step "
             "called from Python (dispatch included). HiGHS / MPC: host loops, t_max the longest step. "
-            f"Paper (MATLAB + YALMIP, i7-4790, GUROBI block): {paper}.",
+            f"Entries slower than {budget_s:.0f} s in all were timed on fewer runs ('runs timed') and "
+            f"scaled to {repeats}. Paper (MATLAB + YALMIP, i7-4790, GUROBI block): {paper}.",
         )
         results.put("table2", rows)
 
@@ -286,6 +295,7 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=Path("results/paper"))
     ap.add_argument("--quick", action="store_true", help="a short run for CI: few repeats, ProxSuite only")
     ap.add_argument("--repeats", type=int, default=None, help="simulations per Table II entry (default 100, quick 3)")
+    ap.add_argument("--budget", type=float, default=None, help="seconds per Table II entry before it stops early (default 20)")
     args = ap.parse_args(argv)
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -305,7 +315,7 @@ def main(argv=None):
     mpc = icjax.MPC(problem)
     trajs = table1(problem, ctrls, mpc, refs, out, results)
     figures(problem, ctrls, trajs, refs, out)
-    table2(problem, ctrls, refs, out, results, repeats, backends)
+    table2(problem, ctrls, refs, out, results, repeats, backends, args.budget or (5.0 if args.quick else 20.0))
     results.put("total_seconds", time.perf_counter() - t_start)
     print((out / "table1.md").read_text())
     print((out / "table2.md").read_text())
