@@ -61,6 +61,21 @@ class InterpolationPair:
         cell_map: ``(J, C, n, n+2)`` ``V diag(1_P) pinv``: ``z - c p`` from the right-hand side.
         cell_valid: ``(J, C)`` False for padding.
         tol_scale: scalar ``1 + max|h_P| + max|h_O|``, the size that tolerances scale with.
+
+    Combinatorial structure (static; ``icjax.redesign`` rebuilds every array above from the
+    two H-representations with it, as a differentiable function of the sets). Vertices are
+    numbered ``0..len(outer_vertex_rows)-1`` for ``P``, then on for ``O`` ("stacked").
+
+        outer_vertex_rows: per vertex of ``P``, the ``n`` rows of ``P``'s H-representation
+            whose intersection it is (``F[rows] v = g[rows]``).
+        inner_vertex_rows: the same for ``O``.
+        facet_outer_vertices: per facet ``j``, the (stacked) indices of the vertices of
+            ``F_P(a_j)``; ``h_outer[j] = a_j' v`` at the first one.
+        facet_inner_vertices: the same for ``F_O(a_j)``.
+        facet_edges: per facet, ``n - 1`` pairs ``(s, t)`` of stacked indices (within one
+            face) whose differences ``v_t - v_s`` span the facet's hyperplane.
+        cell_columns: per facet, per valid cell, the ``n + 1`` stacked vertex indices of the
+            columns of ``cell_points``.
     """
 
     normals: np.ndarray
@@ -72,6 +87,12 @@ class InterpolationPair:
     cell_map: np.ndarray
     cell_valid: np.ndarray
     tol_scale: np.ndarray
+    outer_vertex_rows: tuple = dataclasses.field(default=(), metadata=dict(static=True))
+    inner_vertex_rows: tuple = dataclasses.field(default=(), metadata=dict(static=True))
+    facet_outer_vertices: tuple = dataclasses.field(default=(), metadata=dict(static=True))
+    facet_inner_vertices: tuple = dataclasses.field(default=(), metadata=dict(static=True))
+    facet_edges: tuple = dataclasses.field(default=(), metadata=dict(static=True))
+    cell_columns: tuple = dataclasses.field(default=(), metadata=dict(static=True))
 
     @property
     def n_facets(self) -> int:
@@ -105,7 +126,8 @@ def _cells(face_p: np.ndarray, face_o: np.ndarray, normal: np.ndarray):
     coordinates of the facet hyperplane, ``n-1`` of them) is ``n``-dimensional; its slice at
     height ``c`` is ``c face_p + (1-c) face_o``, so the simplices of any triangulation of it
     that touch both heights are cells whose slices cover the facet: ``n+1`` affinely
-    independent columns, one block from each face.
+    independent columns, one block from each face. Each cell is ``(points, mask, pinv,
+    indices)`` with ``indices`` into ``[face_p; face_o]``.
     """
     n = normal.size
     basis = np.linalg.svd(normal[None, :])[2][1:]  # (n-1, n), orthonormal basis of normal-perp
@@ -127,10 +149,64 @@ def _cells(face_p: np.ndarray, face_o: np.ndarray, normal: np.ndarray):
         sv = np.linalg.svd(system, compute_uv=False)
         if sv[-1] <= 1e-10 * sv[0]:
             continue  # a flat simplex of the triangulation covers nothing
-        cells.append((points[s].T, mask, np.linalg.pinv(system)))
+        cells.append((points[s].T, mask, np.linalg.pinv(system), tuple(int(i) for i in s)))
     if len(cells) > max_cells:
         raise ValueError(f"interpolation: a facet needs {len(cells)} > {max_cells} cells")
     return cells
+
+
+def _vertex_rows(P: Polytope, V: np.ndarray, tol: float):
+    """Per vertex, ``n`` linearly independent rows of ``P`` active at it (the most active first).
+
+    A simple vertex has exactly ``n`` active rows; at a degenerate one (more than ``n``) any
+    independent ``n`` of them define it, chosen greedily by increasing residual. None if some
+    vertex has no such rows (numerically degenerate): the structure is then not recorded.
+    """
+    F, g = np.asarray(P.F, dtype=float), np.asarray(P.g, dtype=float)
+    norms = np.linalg.norm(F, axis=1)
+    F, g = F / norms[:, None], g / norms  # residuals and ranks in unit rows
+    n = F.shape[1]
+    scale = max(1.0, float(np.abs(V).max()))
+    out = []
+    for v in V:
+        resid = np.abs(F @ v - g)
+        chosen = []
+        for i in np.argsort(resid, kind="stable"):
+            if resid[i] > 1e3 * tol * scale:
+                break
+            trial = F[chosen + [int(i)]]
+            if np.linalg.matrix_rank(trial, tol=1e-9) == len(chosen) + 1:
+                chosen.append(int(i))
+            if len(chosen) == n:
+                break
+        if len(chosen) < n:
+            return None
+        out.append(tuple(chosen))
+    return tuple(out)
+
+
+def _spanning_edges(face_p: np.ndarray, face_o: np.ndarray, n: int, tol: float) -> tuple:
+    """``n - 1`` pairs of (stacked-face) indices whose differences span the facet, well conditioned.
+
+    Candidates are differences within one face (from its first vertex); each accepted one
+    must keep the chosen set's smallest singular value above ``tol`` of the largest.
+    """
+    cand = [(0, i) for i in range(1, len(face_p))]
+    cand += [(len(face_p), len(face_p) + i) for i in range(1, len(face_o))]
+    points = np.vstack([face_p, face_o])
+    diffs = [points[t] - points[s] for s, t in cand]
+    # Longest differences first: they give the best-conditioned normal.
+    order = np.argsort([-np.linalg.norm(d) for d in diffs], kind="stable")
+    chosen, rows = [], []
+    for k in order:
+        trial = np.vstack(rows + [diffs[k]])
+        sv = np.linalg.svd(trial, compute_uv=False)
+        if sv[-1] > tol * sv[0]:
+            chosen.append(cand[k])
+            rows.append(diffs[k])
+        if len(chosen) == n - 1:
+            break
+    return tuple(chosen)
 
 
 def interpolation_pair(outer: Polytope, inner: Polytope, tol: float = 1e-9) -> InterpolationPair:
@@ -147,10 +223,13 @@ def interpolation_pair(outer: Polytope, inner: Polytope, tol: float = 1e-9) -> I
     hp_all, ho_all = normals @ Vp.T, normals @ Vo.T
     h_outer, h_inner = hp_all.max(axis=1), ho_all.max(axis=1)
     scale = max(1.0, np.abs(Vp).max(), np.abs(Vo).max())
-    per_facet = []
+    per_facet, faces, edges = [], [], []
     for j in range(len(normals)):
-        face_p = Vp[hp_all[j] >= h_outer[j] - tol * scale]
-        face_o = Vo[ho_all[j] >= h_inner[j] - tol * scale]
+        idx_p = np.flatnonzero(hp_all[j] >= h_outer[j] - tol * scale)
+        idx_o = np.flatnonzero(ho_all[j] >= h_inner[j] - tol * scale)
+        face_p, face_o = Vp[idx_p], Vo[idx_o]
+        stacked = np.concatenate([idx_p, len(Vp) + idx_o])  # face index -> stacked vertex index
+        faces.append((stacked, len(idx_p)))
         span = np.vstack([face_p[1:] - face_p[0], face_o[1:] - face_o[0]])
         if np.linalg.matrix_rank(span, tol=1e-7 * scale) != n - 1:
             raise ValueError(
@@ -161,6 +240,7 @@ def interpolation_pair(outer: Polytope, inner: Polytope, tol: float = 1e-9) -> I
         if not cells:
             raise ValueError(f"interpolation_pair: facet {j} of the Minkowski sum has no cell (degenerate)")
         per_facet.append(cells)
+        edges.append(tuple((int(stacked[a]), int(stacked[b])) for a, b in _spanning_edges(face_p, face_o, n, 1e-7)))
     C = max(len(c) for c in per_facet)
     J = len(normals)
     points = np.zeros((J, C, n, n + 1))
@@ -168,11 +248,25 @@ def interpolation_pair(outer: Polytope, inner: Polytope, tol: float = 1e-9) -> I
     pinv = np.zeros((J, C, n + 1, n + 2))
     valid = np.zeros((J, C), dtype=bool)
     for j, cells in enumerate(per_facet):
-        for i, (pts, mask, pv) in enumerate(cells):
+        for i, (pts, mask, pv, _) in enumerate(cells):
             points[j, i], is_outer[j, i], pinv[j, i], valid[j, i] = pts, mask, pv, True
     cell_map = np.einsum("jcnk,jck,jckl->jcnl", points, is_outer, pinv)
     tol_scale = np.asarray(1.0 + np.abs(h_outer).max() + np.abs(h_inner).max())
-    return InterpolationPair(normals, h_outer, h_inner, points, is_outer, pinv, cell_map, valid, tol_scale)
+    # The combinatorial structure, for icjax.redesign (left empty where it is not well defined).
+    rows_p, rows_o = _vertex_rows(outer, Vp, tol), _vertex_rows(inner, Vo, tol)
+    structure = {}
+    if rows_p is not None and rows_o is not None and all(len(e) == n - 1 for e in edges):
+        structure = dict(
+            outer_vertex_rows=rows_p,
+            inner_vertex_rows=rows_o,
+            facet_outer_vertices=tuple(tuple(int(i) for i in st[:k]) for st, k in faces),
+            facet_inner_vertices=tuple(tuple(int(i) for i in st[k:]) for st, k in faces),
+            facet_edges=tuple(edges),
+            cell_columns=tuple(
+                tuple(tuple(int(st[i]) for i in cell[3]) for cell in cells) for cells, (st, _) in zip(per_facet, faces)
+            ),
+        )
+    return InterpolationPair(normals, h_outer, h_inner, points, is_outer, pinv, cell_map, valid, tol_scale, **structure)
 
 
 class PairSolution(NamedTuple):

@@ -15,6 +15,7 @@ that ``invariant_facets`` can re-evaluate the facets as a differentiable functio
 from __future__ import annotations
 
 import dataclasses
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -31,12 +32,16 @@ class InvariantSet(Polytope):
     """A maximal positively invariant set, with the structure of its facets.
 
     Row ``j`` is ``F0[base_rows[j]] Ac^powers[j] / norm`` with ``F0 = [Fx; Fu K]``.
-    ``iterations`` is the ``t`` at which Algorithm 1 stopped.
+    ``iterations`` is the ``t`` at which Algorithm 1 stopped. ``X`` and ``U`` are the
+    constraint sets it was built from (kept so that ``invariant_facets`` / ``icjax.redesign``
+    can re-evaluate the rows for another gain without the problem at hand; None if unknown).
     """
 
     base_rows: tuple = dataclasses.field(default=(), metadata=dict(static=True))
     powers: tuple = dataclasses.field(default=(), metadata=dict(static=True))
     iterations: int = dataclasses.field(default=0, metadata=dict(static=True))
+    X: Optional[Polytope] = None
+    U: Optional[Polytope] = None
 
     def __repr__(self) -> str:
         return f"InvariantSet(n={self.F.shape[1]}, facets={self.F.shape[0]}, iterations={self.iterations})"
@@ -103,6 +108,8 @@ def max_invariant_set(A, B, K, X: Polytope, U: Polytope, max_iter: int = 500, to
         base_rows=tuple(int(i) for i, _ in kept),
         powers=tuple(int(p) for _, p in kept),
         iterations=t,
+        X=Polytope(np.asarray(X.F, dtype=float), np.asarray(X.g, dtype=float)),
+        U=Polytope(np.asarray(U.F, dtype=float), np.asarray(U.g, dtype=float)),
     )
 
 
