@@ -14,6 +14,7 @@ from ._mpc import MPC, MPCSolveError
 from ._lqr import TrackingLQR, dlqr, feedforward, tracking_gains, tracking_lqr
 from ._polytope import Polytope
 from ._problem import PAPER_WEIGHTS, TrackingProblem, paper_problem
+from ._redesign import redesign, structure_changed, structure_of
 from ._safety import SafetyFilter, apply_filter, safety_filter
 from ._simulate import Decomposition, EICDecomposition, control, interpolate, simulate, simulate_batch
 from ._sweep import sweep
@@ -42,6 +43,9 @@ __all__ = [
     "EICController",
     "SaturatedLQR",
     "InputBox",
+    "redesign",
+    "structure_of",
+    "structure_changed",
     "safety_filter",
     "apply_filter",
     "SafetyFilter",
