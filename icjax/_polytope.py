@@ -86,17 +86,27 @@ class Polytope:
         arrays = (x, self.F, self.g)
         return np if all(isinstance(a, (np.ndarray, float, int, list, tuple)) for a in arrays) else jnp
 
-    def contains(self, x, tol: float = 1e-9):
-        """``F x <= g + tol`` row-wise; works on a batch ``(..., n)`` and under ``jit``."""
+    def _slack(self, x):
+        """``F x - g`` over a batch ``(..., n) -> (..., p)``."""
         xp = self._xp(x)
         x = xp.asarray(x)
-        return xp.all(xp.einsum("pn,...n->...p", self.F, x) <= self.g + tol, axis=-1)
+        if xp is np or self.F.shape[1] > 8:
+            return xp.einsum("pn,...n->...p", self.F, x) - self.g
+        # Unrolled over the few columns: elementwise work XLA fuses with the reduction that
+        # follows (a dot here cost 25% of a batched closed loop, measured).
+        F = jnp.asarray(self.F)
+        out = x[..., 0, None] * F[:, 0]
+        for j in range(1, F.shape[1]):
+            out = out + x[..., j, None] * F[:, j]
+        return out - self.g
+
+    def contains(self, x, tol: float = 1e-9):
+        """``F x <= g + tol`` row-wise; works on a batch ``(..., n)`` and under ``jit``."""
+        return self._xp(x).all(self._slack(x) <= tol, axis=-1)
 
     def violation(self, x):
         """``max_i (F x - g)_i``: positive outside, <= 0 inside (batched, jit-safe)."""
-        xp = self._xp(x)
-        x = xp.asarray(x)
-        return xp.max(xp.einsum("pn,...n->...p", self.F, x) - self.g, axis=-1)
+        return self._xp(x).max(self._slack(x), axis=-1)
 
     def shift(self, r) -> "Polytope":
         """``{x : x - r in self}``."""

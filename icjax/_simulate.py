@@ -177,8 +177,30 @@ def _check_inputs(controller, x0, reference, batched: bool):
             raise ValueError(f"{name} contains NaN or inf")
 
 
+_CHUNK = 256  # closed loops advanced together: their per-step working set stays in cache
+
+
 @jax.jit
 def _closed_loop(controller, x0, reference):
+    """Batched closed loop in chunks of ``_CHUNK`` runs, one chunk after the other.
+
+    A chunk's per-step arrays (``(256, J)`` for the coefficient solve) stay in the CPU
+    caches; one batch of 8192 did not, and ran 3x slower (measured, paper example).
+    """
+    B = x0.shape[0]
+    if B <= _CHUNK:
+        return _closed_loop_chunk(controller, x0, reference)
+    n_chunks = -(-B // _CHUNK)
+    pad = n_chunks * _CHUNK - B
+    if pad:  # repeat the last run; the copies are dropped below
+        x0 = jnp.concatenate([x0, jnp.repeat(x0[-1:], pad, axis=0)])
+        reference = jnp.concatenate([reference, jnp.repeat(reference[-1:], pad, axis=0)])
+    chunks = (x0.reshape((n_chunks, _CHUNK) + x0.shape[1:]), reference.reshape((n_chunks, _CHUNK) + reference.shape[1:]))
+    out = jax.lax.map(lambda a: _closed_loop_chunk(controller, *a), chunks)
+    return jax.tree_util.tree_map(lambda a: a.reshape((n_chunks * _CHUNK,) + a.shape[2:])[:B], out)
+
+
+def _closed_loop_chunk(controller, x0, reference):
     """Batched closed loop: ``x0 (B, n)``, ``reference (B, M+1, n)``.
 
     Time-major inside (``(M+1, B, n)``): one transposition in, one out, and the feedforward
