@@ -32,7 +32,7 @@ from tqdm import tqdm  # noqa: E402
 import icjax  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from reproduce_paper import machine, write_table  # noqa: E402
+from reproduce_paper import design, machine, write_table  # noqa: E402
 
 
 def random_starts(rng, omega, count, margin=0.98):
@@ -44,6 +44,20 @@ def random_starts(rng, omega, count, margin=0.98):
     inside = (w @ V) * rng.uniform(0.0, margin, (count - third, 1))
     order = rng.permutation(count)
     return np.vstack([at_vertex, inside])[order], (np.arange(count) < third)[order]
+
+
+def histogram(samples: dict, path: Path, xlabel: str, ylabel: str, title: str, **hist):
+    """Step histograms of ``{label: values}`` on one axes, saved as a PNG."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for label, values in samples.items():
+        ax.hist(values, histtype="step", lw=1.3, label=label, **hist)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize="small")
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
 
 
 def violations(problem, tr):
@@ -69,14 +83,7 @@ def main(argv=None):
     t_start = time.perf_counter()
 
     problem = icjax.paper_problem()
-    ctrls = {
-        "IC": icjax.design_ic(problem),
-        "eIC": icjax.design_eic(problem),
-        "LQR (saturated)": icjax.design_lqr(problem),
-        "IC safe": icjax.design_ic(problem, safe=True),
-        "eIC safe": icjax.design_eic(problem, safe=True),
-        "LQR safe": icjax.design_lqr(problem, safe=True),
-    }
+    ctrls = design(problem)
     omega = ctrls["IC"].omega_low
     rng = np.random.default_rng(args.seed)
     refs, families = icjax.references.random_references(rng, count, N=150, domain=omega)
@@ -155,27 +162,16 @@ def main(argv=None):
             "seconds_total": time.perf_counter() - t_start, "seconds_mpc": t_mpc}
     (out / "monte_carlo.json").write_text(json.dumps({"meta": meta, "summary": summary}, indent=2))
 
-    fig, ax = plt.subplots(figsize=(7, 4))
     bins = np.linspace(0, np.percentile(np.concatenate([d["J"] for d in data.values()]), 99), 60)
-    for name in ("IC", "eIC", "LQR (saturated)", "IC safe", "MPC"):
-        ax.hist(data[name]["J"], bins=bins, histtype="step", density=True, lw=1.3, label=name)
-    ax.set_xlabel("J (eq. (1))")
-    ax.set_ylabel("density")
-    ax.set_title(f"Tracking cost over {count} random references and starts")
-    ax.legend(fontsize="small")
-    fig.tight_layout()
-    fig.savefig(out / "hist_J.png", dpi=150)
-    plt.close(fig)
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for name in ("IC", "eIC", "LQR (saturated)", "IC safe", "eIC safe"):
-        ax.hist(data[name]["J"][:n_mpc] / J_mpc, bins=40, histtype="step", lw=1.3, label=name)
-    ax.set_xlabel("J / J_MPC")
-    ax.set_ylabel("runs")
-    ax.set_title(f"Cost relative to MPC on {n_mpc} runs")
-    ax.legend(fontsize="small")
-    fig.tight_layout()
-    fig.savefig(out / "hist_ratio.png", dpi=150)
-    plt.close(fig)
+    histogram(
+        {k: data[k]["J"] for k in ("IC", "eIC", "LQR (saturated)", "IC safe", "MPC")},
+        out / "hist_J.png", "J (eq. (1))", "density",
+        f"Tracking cost over {count} random references and starts", bins=bins, density=True,
+    )
+    histogram(
+        {k: data[k]["J"][:n_mpc] / J_mpc for k in ("IC", "eIC", "LQR (saturated)", "IC safe", "eIC safe")},
+        out / "hist_ratio.png", "J / J_MPC", "runs", f"Cost relative to MPC on {n_mpc} runs", bins=40,
+    )
     print((out / "monte_carlo.md").read_text())
     print(f"wrote {out}/ in {time.perf_counter() - t_start:.1f} s")
 
