@@ -211,7 +211,6 @@ def test_gradient_steps_with_redesign_lower_training_loss():
 
 
 def _tuner():
-    pytest.importorskip("optax")  # the experiment's optimiser (extra "tune")
     path = Path(__file__).parents[1] / "experiments" / "tune_weights.py"
     spec = importlib.util.spec_from_file_location("tune_weights", path)
     module = importlib.util.module_from_spec(spec)
