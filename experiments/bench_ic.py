@@ -67,7 +67,7 @@ def latency(ctrl, dtype) -> dict:
     """Per-step latency of one trajectory: a jitted step called from Python (dispatch included)."""
     c = cast(ctrl, dtype)
     r = jnp.asarray(icjax.references.sine(150), dtype)
-    ff = icjax._lqr.feedforwards(icjax._simulate.laws_of(c), r)
+    ff = icjax.feedforwards(icjax.laws_of(c), r)
     step = jax.jit(lambda x, rk, f: icjax.control(c, x, rk, f).u)
     A, B = np.asarray(ctrl.A, dtype), np.asarray(ctrl.B, dtype)
     times = []

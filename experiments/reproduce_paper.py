@@ -211,7 +211,7 @@ def _time_runs(run, repeats: int, budget_s: float):
 
 def _closed_form_latency(ctrl, r, samples: int = 150) -> float:
     """Longest latency of one jitted controller step (dispatch included), over one run."""
-    ff = icjax._lqr.feedforwards(icjax._simulate.laws_of(ctrl), jax.numpy.asarray(r))
+    ff = icjax.feedforwards(icjax.laws_of(ctrl), jax.numpy.asarray(r))
     step = jax.jit(lambda x, rk, f: icjax.control(ctrl, x, rk, f).u)
     A, B = np.asarray(ctrl.A), np.asarray(ctrl.B)
     worst = 0.0

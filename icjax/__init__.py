@@ -11,12 +11,12 @@ from ._interpolation import InterpolationPair, interpolation_pair, solve_pair
 from ._invariant import InvariantSet, invariant_facets, max_invariant_set
 from ._lp_loop import simulate_lp, solve_pair_lp
 from ._mpc import MPC, MPCSolveError
-from ._lqr import TrackingLQR, dlqr, feedforward, tracking_gains, tracking_lqr
+from ._lqr import TrackingLQR, dlqr, feedforward, feedforwards, tracking_gains, tracking_lqr
 from ._polytope import Polytope
 from ._problem import PAPER_WEIGHTS, TrackingProblem, paper_problem
 from ._redesign import redesign, structure_changed, structure_of
 from ._safety import SafetyFilter, apply_filter, safety_filter
-from ._simulate import Decomposition, EICDecomposition, control, interpolate, simulate, simulate_batch
+from ._simulate import Decomposition, EICDecomposition, control, interpolate, laws_of, simulate, simulate_batch
 from ._sweep import sweep
 from ._trajectory import Trajectory, tracking_cost
 
@@ -29,6 +29,8 @@ __all__ = [
     "tracking_gains",
     "tracking_lqr",
     "feedforward",
+    "feedforwards",
+    "laws_of",
     "TrackingLQR",
     "max_invariant_set",
     "invariant_facets",
