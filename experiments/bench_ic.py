@@ -50,7 +50,7 @@ def throughput(ctrl, batch: int, dtype, seconds: float, sharded: bool) -> float:
     x0 = np.zeros((batch, 2))
     c = cast(ctrl, dtype)
     if sharded:  # what sweep does, with the inputs placed once (transfers not timed)
-        x0j, refj, _ = icjax._sweep.shard_batch(x0.astype(dtype), refs.astype(dtype))
+        x0j, refj, _ = icjax.shard_batch(x0.astype(dtype), refs.astype(dtype))
     else:
         x0j, refj = jnp.asarray(x0, dtype), jnp.asarray(refs, dtype)
     run = lambda: icjax.simulate_batch(c, x0j, refj).x

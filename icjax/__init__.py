@@ -17,7 +17,7 @@ from ._problem import PAPER_WEIGHTS, TrackingProblem, paper_problem
 from ._redesign import redesign, structure_changed, structure_of
 from ._safety import SafetyFilter, apply_filter, safety_filter
 from ._simulate import Decomposition, EICDecomposition, control, interpolate, laws_of, simulate, simulate_batch
-from ._sweep import sweep
+from ._sweep import shard_batch, sweep
 from ._trajectory import Trajectory, tracking_cost
 
 __all__ = [
@@ -56,6 +56,7 @@ __all__ = [
     "simulate",
     "simulate_batch",
     "sweep",
+    "shard_batch",
     "simulate_lp",
     "MPC",
     "MPCSolveError",
