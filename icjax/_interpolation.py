@@ -40,6 +40,7 @@ from scipy.spatial import ConvexHull, Delaunay, QhullError
 
 from ._linalg import matvec
 from ._polytope import Polytope
+from ._validate import tolerance
 
 __all__ = ["InterpolationPair", "interpolation_pair", "PairSolution", "solve_pair", "max_cells"]
 
@@ -299,7 +300,7 @@ def solve_pair(pair: InterpolationPair, x, outer_offset, inner_offset) -> PairSo
     den = h_outer - h_inner + shift
     # One tolerance per pair: offsets (references) live inside the sets, so the set size is the
     # scale (a per-sample tolerance was measured to cost 20% of the closed loop).
-    tol = 1e3 * jnp.finfo(dtype).eps * jnp.asarray(pair.tol_scale, dtype)
+    tol = tolerance(dtype, jnp.asarray(pair.tol_scale, dtype))
     pos = den > tol
     j_star, c_raw = _first_argmax(jnp.where(pos, num / jnp.where(pos, den, 1.0), -jnp.inf))
     c = jnp.clip(c_raw, 0.0, 1.0)

@@ -28,8 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
-from ._problem import check_stabilizable
-from ._validate import as_matrix, check_pd, check_psd
+from ._validate import as_matrix, check_pd, check_psd, check_stabilizable
 
 __all__ = ["dlqr", "tracking_gains", "TrackingLQR", "tracking_lqr", "design_tracking_lqr", "gains_of", "feedforward", "feedforwards", "check_lqr_design"]
 
@@ -192,14 +191,13 @@ def gains_of(law: TrackingLQR):
     return jnp.concatenate([jnp.zeros((1,) + blocks.shape[1:], blocks.dtype), blocks])
 
 
-def _feedforward_recursive(law: TrackingLQR, reference):
-    # w_k = -b_k: w_{M+1} = 0, w_k = Ac' w_{k+1} + Q r_k;  l_k = S^{-1} B' w_{k+1}.
-    def back(w, r):
-        w = law.Ac.T @ w + law.Q @ r
-        return w, law.ff @ w
-
-    _, l = jax.lax.scan(back, jnp.zeros_like(reference[0]), reference[1:], reverse=True)
-    return l
+def _window_sum(law: TrackingLQR, reference):
+    """Eq. (12) with the window truncated at ``N`` and at ``r_M``: ``(M, m)`` for ``(M+1, n)``."""
+    M, N = reference.shape[0] - 1, law.horizon
+    Lbar = gains_of(law)[1:]  # (N, m, n), Lbar_i for i = 1..N
+    padded = jnp.concatenate([reference, jnp.zeros((N, reference.shape[1]), reference.dtype)])
+    idx = jnp.arange(M)[:, None] + jnp.arange(1, N + 1)[None, :]  # r_{k+i}, zero past r_M
+    return jnp.einsum("imn,kin->km", Lbar, padded[idx])
 
 
 def feedforward(law: TrackingLQR, reference):
@@ -209,15 +207,7 @@ def feedforward(law: TrackingLQR, reference):
     closed loop: by the backward recursion (10) in ``O(M n^2)`` when the window covers the
     rest of the reference (``N >= M``), else by the explicit window sum (12).
     """
-    reference = jnp.asarray(reference)
-    M = reference.shape[0] - 1
-    if law.horizon >= M:
-        return _feedforward_recursive(law, reference)
-    N = law.horizon
-    Lbar = gains_of(law)[1:]  # (N, m, n), Lbar_i for i = 1..N
-    padded = jnp.concatenate([reference, jnp.zeros((N, reference.shape[1]), reference.dtype)])
-    idx = jnp.arange(M)[:, None] + jnp.arange(1, N + 1)[None, :]  # r_{k+i}, zero past r_M
-    return jnp.einsum("imn,kin->km", Lbar, padded[idx])
+    return feedforwards((law,), reference)[0]
 
 
 def feedforwards(laws, reference) -> tuple:
@@ -232,7 +222,7 @@ def feedforwards(laws, reference) -> tuple:
     M = reference.shape[0] - 1
     if any(law.horizon < M for law in laws):
         flat = reference.reshape(M + 1, -1, reference.shape[-1])
-        per_law = [jax.vmap(partial(feedforward, law), in_axes=1, out_axes=1)(flat) for law in laws]
+        per_law = [jax.vmap(partial(_window_sum, law), in_axes=1, out_axes=1)(flat) for law in laws]
         return tuple(l.reshape((M,) + reference.shape[1:-1] + (l.shape[-1],)) for l in per_law)
     AcT = jnp.stack([law.Ac.T for law in laws])  # (L, n, n)
     Q = jnp.stack([law.Q for law in laws])
@@ -242,6 +232,7 @@ def feedforwards(laws, reference) -> tuple:
     def apply(Mats, v):  # (L, p, k) applied to (L, B, k) -> (L, B, p), unrolled over k (small)
         return sum(Mats[:, None, :, j] * v[:, :, j, None] for j in range(Mats.shape[-1]))
 
+    # w_k = -b_k: w_{M+1} = 0, w_k = Ac' w_{k+1} + Q r_k;  l_k = S^{-1} B' w_{k+1}.
     def back(w, r):
         w = apply(AcT, w) + apply(Q, jnp.broadcast_to(r, (len(laws),) + r.shape))
         return w, apply(ff, w)

@@ -6,22 +6,10 @@ import dataclasses
 
 import numpy as np
 
+from ._lqr import check_lqr_design
 from ._polytope import Polytope
-from ._validate import as_matrix, check_pd, check_psd
 
-__all__ = ["TrackingProblem", "paper_problem", "PAPER_WEIGHTS", "check_stabilizable"]
-
-
-def check_stabilizable(A: np.ndarray, B: np.ndarray, name: str = "(A, B)") -> None:
-    """PBH test: ``rank [A - lambda I, B] = n`` for every eigenvalue with ``|lambda| >= 1``."""
-    n = A.shape[0]
-    for lam in np.linalg.eigvals(A):
-        if abs(lam) >= 1.0 - 1e-12:
-            M = np.hstack([A - lam * np.eye(n), B])
-            if np.linalg.matrix_rank(M, tol=1e-9 * max(1.0, np.abs(M).max())) < n:
-                raise ValueError(
-                    f"{name} is not stabilisable: the mode at eigenvalue {lam:.6g} cannot be moved by B"
-                )
+__all__ = ["TrackingProblem", "paper_problem", "PAPER_WEIGHTS"]
 
 
 def _as_polytope(P, name: str, n: int) -> Polytope:
@@ -52,22 +40,10 @@ class TrackingProblem:
     horizon: int = 150
 
     def __post_init__(self):
-        A = as_matrix(self.A, "A")
+        # shapes, Q PSD, R PD, (A, B) stabilisable and a stabilising DARE solution
+        A, B, Q, R = check_lqr_design(self.A, self.B, self.Q, self.R)
         n = A.shape[0]
-        if A.shape != (n, n):
-            raise ValueError(f"A must be square, got shape {A.shape}")
-        B = np.asarray(self.B, dtype=float)
-        if B.ndim == 1:
-            B = B.reshape(n, 1)
-        B = as_matrix(B, "B")
-        if B.shape[0] != n:
-            raise ValueError(f"B must have {n} rows to match A {A.shape}, got shape {B.shape}")
         m = B.shape[1]
-        Q = as_matrix(self.Q, "Q", (n, n))
-        R = as_matrix(self.R, "R", (m, m))
-        check_psd(Q, "Q")
-        check_pd(R, "R")
-        check_stabilizable(A, B)
         X = _as_polytope(self.X, "X", n)
         U = _as_polytope(self.U, "U", m)
         if not X.contains(np.zeros(n)) or not U.contains(np.zeros(m)):

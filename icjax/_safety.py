@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._polytope import Polytope
+from ._validate import tolerance
 
 __all__ = ["SafetyFilter", "safety_filter", "FilterResult", "apply_filter", "MAX_FILTER_INPUTS"]
 
@@ -99,16 +100,12 @@ class FilterResult(NamedTuple):
     empty: jax.Array  # bool: S(x) was empty (x outside Omega): nothing could be guaranteed
 
 
-def _tol(dtype, scale):
-    return 1e3 * jnp.finfo(dtype).eps * scale
-
-
 def apply_filter(f: SafetyFilter, x, u) -> FilterResult:
     """Euclidean projection of ``u`` onto ``S(x)`` (pure JAX, fixed cost)."""
     dtype = u.dtype
     G = jnp.asarray(f.G, dtype)
     h = jnp.asarray(f.h0, dtype) - jnp.asarray(f.H, dtype) @ x
-    tol = _tol(dtype, 1.0 + jnp.max(jnp.abs(h)))
+    tol = tolerance(dtype, 1.0 + jnp.max(jnp.abs(h)))
     if u.shape[0] == 1:
         gcol = G[:, 0]
         pos, neg = gcol > tol, gcol < -tol

@@ -24,6 +24,7 @@ from ._linalg import matvec
 from ._lqr import feedforwards
 from ._safety import apply_filter
 from ._trajectory import Trajectory
+from ._validate import tolerance
 
 __all__ = ["simulate", "simulate_batch", "control", "Decomposition", "EICDecomposition", "interpolate", "laws_of"]
 
@@ -153,7 +154,7 @@ def control(controller, x, r, ff) -> StepResult:
     lower = jnp.asarray(controller.box.lower, x.dtype)
     upper = jnp.asarray(controller.box.upper, x.dtype)
     u = jnp.clip(u_raw, lower, upper)
-    tol = 1e3 * jnp.finfo(x.dtype).eps * (1.0 + jnp.max(jnp.abs(upper - lower)))
+    tol = tolerance(x.dtype, 1.0 + jnp.max(jnp.abs(upper - lower)))
     saturated = jnp.any(jnp.abs(u - u_raw) > tol)
     filtered = jnp.zeros((), bool)
     if controller.safety is not None:
@@ -225,7 +226,7 @@ def _closed_loop_chunk(controller, x0, reference):
     _, (states, out) = jax.lax.scan(step, x0, (R[:-1], ffs))
     x = jnp.concatenate([x0[:, None], jnp.swapaxes(states, 0, 1)], axis=1)
     out = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), out)
-    outside = ~controller.domain.contains(reference[:, :-1], tol=1e3 * jnp.finfo(dtype).eps * 10)
+    outside = ~controller.domain.contains(reference[:, :-1], tol=tolerance(dtype, 10.0))
     return Trajectory(
         x=x,
         u=out.u,

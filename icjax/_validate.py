@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["as_matrix", "check_psd", "check_pd", "check_finite"]
+__all__ = ["as_matrix", "check_psd", "check_pd", "check_finite", "check_stabilizable", "tolerance"]
 
 
 def as_matrix(value, name: str, shape=None) -> np.ndarray:
@@ -46,3 +47,21 @@ def check_pd(M: np.ndarray, name: str) -> None:
     lam = np.linalg.eigvalsh(M)
     if lam.min() <= 1e-12 * max(1.0, abs(lam).max()):
         raise ValueError(f"{name} must be positive definite (smallest eigenvalue {lam.min():.3g})")
+
+
+def check_stabilizable(A: np.ndarray, B: np.ndarray, name: str = "(A, B)") -> None:
+    """PBH test: ``rank [A - lambda I, B] = n`` for every eigenvalue with ``|lambda| >= 1``."""
+    n = A.shape[0]
+    for lam in np.linalg.eigvals(A):
+        if abs(lam) >= 1.0 - 1e-12:
+            M = np.hstack([A - lam * np.eye(n), B])
+            if np.linalg.matrix_rank(M, tol=1e-9 * max(1.0, np.abs(M).max())) < n:
+                raise ValueError(
+                    f"{name} is not stabilisable: the mode at eigenvalue {lam:.6g} cannot be moved by B"
+                )
+
+
+def tolerance(dtype, scale):
+    """The comparison slack of the online code: ``1e3 eps`` of ``dtype`` times a size ``scale``
+    (about 2e-13 relative in float64, 1e-4 in float32)."""
+    return 1e3 * jnp.finfo(dtype).eps * scale

@@ -34,7 +34,7 @@ def random_states(ctrl, count, seed):
     return x, r
 
 
-def check_against_highs(ctrl, x, r, outer, inner, outer_off, inner_off, decompose):
+def check_against_highs(x, r, outer, inner, outer_off, inner_off, decompose):
     dec = decompose(jnp.asarray(x), jnp.asarray(r))
     n_feasible = n_infeasible = 0
     for i in range(len(x)):
@@ -59,7 +59,7 @@ def test_paper_example_exact_on_10k_samples(paper_ic):
     x, r = random_states(paper_ic, 10_000, 0)
     f = jax.jit(jax.vmap(lambda x, r: icjax.solve_pair(paper_ic.pair, x, jnp.zeros(2), r)))
     feas, infeas = check_against_highs(
-        paper_ic, x, r, paper_ic.omega_low, paper_ic.omega_high, lambda r: 0 * r, lambda r: r, f
+        x, r, paper_ic.omega_low, paper_ic.omega_high, lambda r: 0 * r, lambda r: r, f
     )
     assert feas > 1000 and infeas > 1000  # both cases really exercised
 
@@ -69,7 +69,7 @@ def test_other_dimensions_exact(other_ic):
     x, r = random_states(other_ic, 2000, 1)
     f = jax.jit(jax.vmap(lambda x, r: icjax.solve_pair(other_ic.pair, x, jnp.zeros(n), r)))
     feas, infeas = check_against_highs(
-        other_ic, x, r, other_ic.omega_low, other_ic.omega_high, lambda r: 0 * r, lambda r: r, f
+        x, r, other_ic.omega_low, other_ic.omega_high, lambda r: 0 * r, lambda r: r, f
     )
     assert feas > 300 and infeas > 300
 
@@ -78,9 +78,9 @@ def test_eic_pairs_exact():
     eic = icjax.design_eic(icjax.paper_problem())
     x, r = random_states(eic, 2000, 2)
     f_vs = jax.jit(jax.vmap(lambda x, r: icjax.solve_pair(eic.pair_low_mid, x, jnp.zeros(2), r)))
-    check_against_highs(eic, x, r, eic.omega_low, eic.omega_mid, lambda r: 0 * r, lambda r: r, f_vs)
+    check_against_highs(x, r, eic.omega_low, eic.omega_mid, lambda r: 0 * r, lambda r: r, f_vs)
     f_so = jax.jit(jax.vmap(lambda x, r: icjax.solve_pair(eic.pair_mid_high, x, r, r)))
-    check_against_highs(eic, x, r, eic.omega_mid, eic.omega_high, lambda r: r, lambda r: r, f_so)
+    check_against_highs(x, r, eic.omega_mid, eic.omega_high, lambda r: r, lambda r: r, f_so)
 
 
 def test_interpolate_decomposition(paper_ic):
