@@ -28,32 +28,27 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
 import icjax  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from reproduce_paper import machine  # noqa: E402
+from reproduce_paper import machine, step_latency  # noqa: E402
 
 BATCHES = (1, 64, 1024, 8192)
 
 
-def cast(tree, dtype):
-    return jax.tree_util.tree_map(
-        lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a, tree
-    )
-
-
 def throughput(ctrl, batch: int, dtype, seconds: float, sharded: bool) -> float:
-    """Median controller-steps/s over repeated calls of the jitted batched closed loop."""
+    """Median controller-steps/s over repeated calls of the jitted batched closed loop (the
+    dtype of the inputs decides the dtype of the loop)."""
     rng = np.random.default_rng(0)
     refs, _ = icjax.references.random_references(rng, batch, N=150, domain=ctrl.omega_low)
-    x0 = np.zeros((batch, 2))
-    c = cast(ctrl, dtype)
-    if sharded:  # what sweep does, with the inputs placed once (transfers not timed)
-        x0j, refj, _ = icjax.shard_batch(x0.astype(dtype), refs.astype(dtype))
-    else:
-        x0j, refj = jnp.asarray(x0, dtype), jnp.asarray(refs, dtype)
-    run = lambda: icjax.simulate_batch(c, x0j, refj).x
+    x0j, refj = jnp.zeros((batch, 2), dtype), jnp.asarray(refs, dtype)
+    devices = jax.devices()
+    if sharded and batch % len(devices) == 0:  # what icjax.sweep does, inputs placed once (not timed)
+        sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+        x0j, refj = jax.device_put(x0j, sharding), jax.device_put(refj, sharding)
+    run = lambda: icjax.simulate_batch(ctrl, x0j, refj).x
     run().block_until_ready()  # compile
     times, t_end = [], time.perf_counter() + seconds
     while time.perf_counter() < t_end or len(times) < 3:
@@ -64,22 +59,8 @@ def throughput(ctrl, batch: int, dtype, seconds: float, sharded: bool) -> float:
 
 
 def latency(ctrl, dtype) -> dict:
-    """Per-step latency of one trajectory: a jitted step called from Python (dispatch included)."""
-    c = cast(ctrl, dtype)
-    r = jnp.asarray(icjax.references.sine(150), dtype)
-    ff = icjax.feedforwards(icjax.laws_of(c), r)
-    step = jax.jit(lambda x, rk, f: icjax.control(c, x, rk, f).u)
-    A, B = np.asarray(ctrl.A, dtype), np.asarray(ctrl.B, dtype)
-    times = []
-    for rep in range(3):
-        x = np.zeros(2, dtype)
-        for k in range(150):
-            f = tuple(l[k] for l in ff)
-            t0 = time.perf_counter()
-            u = np.asarray(step(x, r[k], f))
-            if rep:
-                times.append(time.perf_counter() - t0)
-            x = A @ x + B @ u
+    """Per-step latency of one trajectory: a jitted ``icjax.step`` called from Python."""
+    times = np.concatenate([step_latency(ctrl, icjax.references.sine(150), dtype) for _ in range(2)])
     return {"median_us": float(np.median(times) * 1e6), "max_us": float(np.max(times) * 1e6)}
 
 

@@ -29,8 +29,9 @@ from pathlib import Path
 import numpy as np
 
 import icjax
-from icjax import references
-from icjax._mpc import MPC, QPSOLVERS_BACKENDS
+from icjax import MPC, references
+
+QPSOLVERS_BACKENDS = MPC.SOLVERS[1:]
 
 
 def cost(problem, traj, r) -> float:
@@ -82,7 +83,7 @@ def run_configs(problem, r, configs):
             "pooled_max_ms": float(pooled.max() * 1e3),
             "repeats": len(times[name]),
             "setup_s": float(setup[name]),
-            "failed_steps": int(traj.infeasible.sum()),
+            "failed_steps": int(traj.qp_failed.sum()),
             "saturated_steps": int(traj.saturated.sum()),
         }
         print(f"{name}: {out[name]['median_ms']:.3f} ms median", file=sys.stderr)
@@ -98,7 +99,7 @@ def first_run(problem, r, **kw):
             "max_ms": float(traj.solve_time.max() * 1e3), "J": cost(problem, traj, r)}
 
 
-def batch_bench(problem, B, repeats, n_threads_list, batchqp_B):
+def batch_bench(problem, B, repeats, n_threads_list):
     """Closed loops per second: sequential `simulate` vs `simulate_batch` (same cached QPs)."""
     rng = np.random.default_rng(0)
     x0s = rng.uniform([-3.0, -1.0], [3.0, 1.0], size=(B, 2))
@@ -125,26 +126,14 @@ def batch_bench(problem, B, repeats, n_threads_list, batchqp_B):
     solve_seq = float(sum(t.solve_time.sum() for t in seq))
     out["rows"].append({"method": "sequential simulate", "threads": 1, "B": B, "s": t_seq, "loops_per_s": B / t_seq,
                         "speedup": 1.0, "solve_phase_s": solve_seq, "solve_speedup": 1.0, "max_dx": 0.0,
-                        "failed_steps": int(sum(t.infeasible.sum() for t in seq))})
+                        "failed_steps": int(sum(t.qp_failed.sum() for t in seq))})
     for nt in n_threads_list:
         t_b, tb = best[nt]
         dx = max(float(np.abs(tb.x[b] - seq[b].x).max()) for b in range(B))
         solve_b = float(tb.solve_time.sum())  # wall time of the parallel solve phases
         out["rows"].append({"method": "simulate_batch (threads)", "threads": nt, "B": B, "s": t_b,
                             "loops_per_s": B / t_b, "speedup": t_seq / t_b, "solve_phase_s": solve_b,
-                            "solve_speedup": solve_seq / solve_b, "max_dx": dx, "failed_steps": int(tb.infeasible.sum())})
-    if batchqp_B:
-        nb = min(batchqp_B, B)
-        t_s = float(sum(t.solve_time.sum() for t in seq[:nb]))  # same loops, sequential solver time
-        t0 = time.perf_counter()
-        tb = mpc.simulate_batch(x0s[:nb], refs[:nb], n_threads=max(n_threads_list), method="batchqp")
-        t_b = time.perf_counter() - t0
-        t_seq_nb = t_seq * nb / B
-        dx = max(float(np.abs(tb.x[b] - seq[b].x).max()) for b in range(nb))
-        out["rows"].append({"method": "simulate_batch (BatchQP + solve_in_parallel)", "threads": max(n_threads_list),
-                            "B": nb, "s": t_b, "loops_per_s": nb / t_b, "speedup": t_seq_nb / t_b,
-                            "solve_phase_s": float(tb.solve_time.sum()), "solve_speedup": t_s / float(tb.solve_time.sum()),
-                            "max_dx": dx, "failed_steps": int(tb.infeasible.sum())})
+                            "solve_speedup": solve_seq / solve_b, "max_dx": dx, "failed_steps": int(tb.qp_failed.sum())})
     return out
 
 
@@ -200,7 +189,7 @@ def main(argv=None):
     ncpu = os.cpu_count() or 1
     threads = sorted({1, ncpu})
     batch = batch_bench(problem, B=4 if args.quick else 32, repeats=1 if args.quick else 3,
-                        n_threads_list=threads, batchqp_B=4)
+                        n_threads_list=threads)
     load_after = os.getloadavg()
 
     # ---------------------------------------------------------------- report
@@ -272,10 +261,6 @@ def main(argv=None):
         "calls (for simulate_batch, of each step's parallel solve of all B QPs); the rest is the "
         "host loop (NumPy set-up of the QP vectors, shifting, applying the inputs).",
         "",
-        "BatchQP row: ProxSuite 0.8.0's `init_qp_in_place` has no dense-backend argument and `Automatic` "
-        "picks PrimalLDLT for this shape, which stalls (failed steps, flagged); it also rebuilds "
-        "the B QPs every step. Its speed-up is against the same loops run sequentially.",
-        "",
         "## Notes",
         "",
         "* With a shrinking horizon the shifted primal-dual warm start is the exact optimum of the next "
@@ -285,10 +270,10 @@ def main(argv=None):
         "differ by timing noise; the default 1e-9 is kept.",
         "* `shift_primal` is slower than no warm start: without multipliers ProxSuite starts from an "
         "empty active set, so the good primal guess is not used well.",
-        "* `simulate_batch` with one thread beats the sequential loop because each step reuses one "
-        "QP object for all B loops (it stays in cache), where the sequential loop sweeps all 150 "
-        "per-horizon QP objects (~200 MB) once per loop. More threads can only help on idle cores: "
-        "here the machine has few cores and other jobs kept it loaded (load average above).",
+        "* `simulate` is `simulate_batch` of one loop. A batch with one thread beats a sequential loop of "
+        "`simulate` because each step reuses one QP object for all B loops (it stays in cache), where "
+        "the sequential loop sweeps all 150 per-horizon QP objects (~200 MB) once per loop. More threads "
+        "can only help on idle cores: here the machine has few cores and other jobs kept it loaded.",
     ]
     text = "\n".join(md) + "\n"
     print(text)

@@ -60,13 +60,6 @@ def histogram(samples: dict, path: Path, xlabel: str, ylabel: str, title: str, *
     plt.close(fig)
 
 
-def violations(problem, tr):
-    """Per run: did any state leave X or any input leave U (tolerance 1e-7)?"""
-    x_bad = np.any(problem.X.violation(np.asarray(tr.x)) > 1e-7, axis=-1)
-    u_bad = np.any(problem.U.violation(np.asarray(tr.u)) > 1e-7, axis=-1)
-    return x_bad | u_bad
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("results/monte_carlo"))
@@ -91,23 +84,22 @@ def main(argv=None):
     x0s, boundary = random_starts(rng, omega, count)
 
     runs = {name: {"J": [], "violating": [], "infeasible_steps": []} for name in ctrls}
+
+    def add(run, s):
+        run["J"].append(np.asarray(s.cost))
+        run["violating"].append(s.violating(1e-7))
+        run["infeasible_steps"].append(np.asarray(s.infeasible + s.empty + s.qp_failed))
+
     for lo in tqdm(range(0, count, chunk), desc="JAX controllers", unit="chunk"):
         sl = slice(lo, lo + chunk)
         for name, c in ctrls.items():
-            tr = icjax.sweep(c, x0s[sl], refs[sl])
-            runs[name]["J"].append(np.asarray(icjax.tracking_cost(tr.x, tr.u, refs[sl], problem.Q, problem.R)))
-            runs[name]["violating"].append(violations(problem, tr))
-            runs[name]["infeasible_steps"].append(np.asarray(tr.infeasible).sum(axis=-1))
+            add(runs[name], icjax.summarize(icjax.sweep(c, x0s[sl], refs[sl]), refs[sl], problem))
         np.savez(out / "runs.npz", **{f"{k}|{f}": np.concatenate(v[f]) for k, v in runs.items() for f in v})
 
     t_mpc = time.perf_counter()
     mpc = icjax.MPC(problem)
-    tr = mpc.simulate_batch(x0s[:n_mpc], refs[:n_mpc])
-    runs["MPC"] = {
-        "J": [np.asarray(icjax.tracking_cost(tr.x, tr.u, refs[:n_mpc], problem.Q, problem.R))],
-        "violating": [violations(problem, tr)],
-        "infeasible_steps": [np.asarray(tr.infeasible).sum(axis=-1)],
-    }
+    runs["MPC"] = {"J": [], "violating": [], "infeasible_steps": []}
+    add(runs["MPC"], icjax.summarize(mpc.simulate_batch(x0s[:n_mpc], refs[:n_mpc]), refs[:n_mpc], problem))
     t_mpc = time.perf_counter() - t_mpc
     data = {k: {f: np.concatenate(v[f]) for f in v} for k, v in runs.items()}
     np.savez(

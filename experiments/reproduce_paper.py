@@ -97,28 +97,20 @@ def design(problem):
 
 def design_summary(ctrls) -> dict:
     eic = ctrls["eIC"]
+    names = {"low": "Omega_v (low gain)", "mid": "Omega_s (eIC middle)", "high": "Omega_o (high gain)"}
     sets = {
-        "Omega_o (high gain)": eic.omega_high,
-        "Omega_s (eIC middle)": eic.omega_mid,
-        "Omega_v (low gain)": eic.omega_low,
+        names[name]: {"facets": S.n_facets, "iterations": int(st.iterations)}
+        for name, S, st in zip(eic.SET_NAMES, eic.sets, eic.structure.sets)
     }
     return {
-        "sets": {k: {"facets": S.n_facets, "iterations": S.iterations} for k, S in sets.items()},
+        "sets": dict(sorted(sets.items(), key=lambda kv: kv[1]["facets"])),
         "IC pair (Omega_v + Omega_o)": {"facets": ctrls["IC"].pair.n_facets, "cells": ctrls["IC"].pair.n_cells},
-        "eIC pairs": {
-            "v+s facets": eic.pair_low_mid.n_facets,
-            "s+o facets": eic.pair_mid_high.n_facets,
-        },
+        "eIC pairs": {"v+s facets": eic.pair_low_mid.n_facets, "s+o facets": eic.pair_mid_high.n_facets},
     }
-
-
-def count_violations(problem, tr) -> int:
-    x, u = np.asarray(tr.x), np.asarray(tr.u)
-    return int(np.sum(problem.X.violation(x) > 1e-7) + np.sum(problem.U.violation(u) > 1e-7))
 
 
 def table1(problem, ctrls, mpc, refs, out, results):
-    header = ["reference", "controller", "J", "% vs MPC", "paper J", "paper %", "violations", "infeasible", "saturated", "filtered"]
+    header = ["reference", "controller", "J", "% vs MPC", "paper J", "paper %", "max violation", "infeasible", "saturated", "filtered"]
     rows, trajs = [], {}
     for ref_name, r in tqdm(refs.items(), desc="Table I", unit="reference"):
         runs = {}
@@ -127,9 +119,10 @@ def table1(problem, ctrls, mpc, refs, out, results):
         for name, c in ctrls.items():
             runs[name] = icjax.simulate(c, np.zeros(problem.n), r)
         trajs[ref_name] = runs
-        J = {k: float(icjax.tracking_cost(t.x, t.u, r, problem.Q, problem.R)) for k, t in runs.items()}
+        summaries = {k: icjax.summarize(t, r, problem) for k, t in runs.items()}
+        J = {k: float(s.cost) for k, s in summaries.items()}
         base = J.get("MPC")
-        for name, t in runs.items():
+        for name, s in summaries.items():
             paper = PAPER_TABLE1[ref_name].get(name.split(" ")[0] if name in ("IC", "eIC", "MPC") else "", None)
             pct = (J[name] / base - 1) * 100 if base else float("nan")
             paper_pct = (paper / PAPER_TABLE1[ref_name]["MPC"] - 1) * 100 if paper and name != "MPC" else None
@@ -141,10 +134,10 @@ def table1(problem, ctrls, mpc, refs, out, results):
                     "-" if name == "MPC" else f"{pct:+.1f}%",
                     "-" if paper is None else paper,
                     "-" if paper_pct is None else f"{paper_pct:+.0f}%",
-                    count_violations(problem, t),
-                    int(np.sum(np.asarray(t.infeasible))),
-                    int(np.sum(np.asarray(t.saturated))),
-                    int(np.sum(np.asarray(t.filtered))),
+                    float(max(s.violation_x, s.violation_u)),
+                    int(s.infeasible + s.empty + s.qp_failed),
+                    int(s.saturated),
+                    int(s.filtered),
                 ]
             )
         write_table(
@@ -153,10 +146,11 @@ def table1(problem, ctrls, mpc, refs, out, results):
             header,
             rows,
             "Table I: tracking cost J of eq. (1), x0 = 0, M = N = 150",
-            "MPC: ProxSuite, horizon 150, shrinking (the full OCP optimum). Violations: samples with "
-            "x outside X or u outside U (tolerance 1e-7). Infeasible: steps where the interpolation LP "
-            "had no solution and the low-gain fallback was used. Saturated: steps where the law's input "
-            "was clipped onto U. Filtered: steps where the safety filter changed the input.",
+            "MPC: ProxSuite, horizon 150, shrinking (the full OCP optimum). Max violation: the largest "
+            "violation of X or U over the run (0: none). Infeasible: steps where the interpolation LP "
+            "had no solution and the low-gain fallback was used (or S(x) was empty, or a QP failed). "
+            "Saturated: steps where the law's input was clipped onto U. Filtered: steps where the "
+            "safety filter changed the input.",
         )
         results.put("table1", rows)
     return trajs
@@ -209,22 +203,22 @@ def _time_runs(run, repeats: int, budget_s: float):
     return done, time.perf_counter() - t0, longest
 
 
-def _closed_form_latency(ctrl, r, samples: int = 150) -> float:
-    """Longest latency of one jitted controller step (dispatch included), over one run."""
-    ff = icjax.feedforwards(icjax.laws_of(ctrl), jax.numpy.asarray(r))
-    step = jax.jit(lambda x, rk, f: icjax.control(ctrl, x, rk, f).u)
-    A, B = np.asarray(ctrl.A), np.asarray(ctrl.B)
-    worst = 0.0
-    for rep in range(2):  # the first pass warms up the dispatch caches; time the second
-        x = np.zeros(A.shape[0])
-        for k in range(min(samples, len(r) - 1)):
-            f = tuple(l[k] for l in ff)
+def step_latency(ctrl, r, dtype=np.float64) -> np.ndarray:
+    """Latencies of one jitted ``icjax.step`` called from Python along ``r`` (dispatch included),
+    as on hardware; the first pass warms up the dispatch caches, the second is timed."""
+    step = jax.jit(icjax.step)
+    A, B = np.asarray(ctrl.A, dtype), np.asarray(ctrl.B, dtype)
+    times = []
+    for rep in range(2):
+        state, x = icjax.init(ctrl, r.astype(dtype)), np.zeros(A.shape[0], dtype)
+        for _ in range(len(r) - 1):
             t0 = time.perf_counter()
-            u = np.asarray(step(x, r[k], f))
+            u, state, _ = step(ctrl, state, x)
+            u = np.asarray(u)
             if rep:
-                worst = max(worst, time.perf_counter() - t0)
+                times.append(time.perf_counter() - t0)
             x = A @ x + B @ u
-    return worst
+    return np.asarray(times)
 
 
 def table2(problem, ctrls, refs, out, results, repeats: int, backends: list, budget_s: float):
@@ -253,7 +247,8 @@ def table2(problem, ctrls, refs, out, results, repeats: int, backends: list, bud
             done, total, longest = _time_runs(lambda: mpc.simulate(x0, r), repeats, budget_s)
         elif solver.startswith("HiGHS"):
             c = ctrls[spec]
-            done, total, longest = _time_runs(lambda: icjax.simulate_lp(c, x0, r), repeats, budget_s)
+            lp = icjax.LPController(c)
+            done, total, longest = _time_runs(lambda: icjax.simulate(lp, x0, r), repeats, budget_s)
         else:
             c = ctrls[spec]
             run = jax.jit(lambda x0, r, c=c: icjax.simulate(c, x0, r).x)
@@ -262,7 +257,7 @@ def table2(problem, ctrls, refs, out, results, repeats: int, backends: list, bud
             for _ in range(repeats):
                 run(x0, r).block_until_ready()
             done, total = repeats, time.perf_counter() - t0
-            longest = _closed_form_latency(c, r)
+            longest = float(step_latency(c, r).max())
         raw.append((ctrl_name, solver, done, total * repeats / done, longest))
         ref = next((t for t in raw if t[:2] == ("MPC", "proxsuite")), None)
 

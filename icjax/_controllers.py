@@ -1,34 +1,75 @@
-"""Controller pytrees and their offline design: IC (two sets), eIC (three sets), saturated LQR.
+"""The controller protocol and the three JAX controller kinds: IC, eIC, saturated LQR.
 
-Every controller is an immutable pytree of arrays (static sizes as static fields) whose
-online law ``controller_step`` is pure JAX. The design functions are offline NumPy/SciPy:
-DARE, invariant sets (Algorithm 1), Minkowski facets and cells of the coefficient solve.
+Every consumer (``simulate``/``step``, ``redesign``/``stack``, the HiGHS reference loop, code
+generation) reads a controller through this protocol, never through ``isinstance`` chains:
+
+* `HostController`: runs its own closed loop on the host (``icjax.MPC``, ``icjax.LPController``)
+  and returns a `Trajectory`.
+* `JaxController`: an immutable pytree with a pure-JAX online law. A kind declares
+  ``LAW_NAMES`` (the tracking laws of its online law, whose feedforwards ``simulate`` computes
+  once per reference), ``SET_NAMES`` (the weights whose invariant sets it uses, outer to
+  inner; the first is its domain ``Omega_v``), and `law_input` (the input before saturation).
+  Design (discover, then assemble) is generic over these declarations (``_design``).
+
+The interpolating kinds are one law over a chain of nested sets ``S_0 > S_1 > ... > S_L``
+(``S_0 = Omega_v`` unshifted, the others shifted by ``r``), with pair ``i`` interpolating
+between ``S_i`` and ``S_{i+1}``: the innermost pair whose LP is feasible decides,
+
+    u = c kappa_i(x_i) + (1 - c) kappa_{i+1}(x_{i+1}),   x = c x_i + (1 - c) x_{i+1},
+
+and if none is (``x`` outside ``conv(S_0 U (S_1 + r))``) the low-gain law ``kappa_0(x)`` with
+``c = 1`` is the documented fallback. IC (Section IV, LP (24)-(27)) is the chain
+``Omega_v > Omega_o``; eIC (LPs (32)-(35), (38)-(41)) is ``Omega_v > Omega_s > Omega_o``, where
+``x - r in Omega_s`` selects the s-o pair. In the s-o branch the law is the consistent convex
+combination ``c2 kappa_s(x_s) + (1 - c2) kappa_o(x_o)`` with ``x_s`` in absolute coordinates: the
+paper's (42)-(43) applied literally differ from it by ``(K_s - K_o) c2 r`` (their ``z^s`` lives
+in shifted coordinates).
 """
 
 from __future__ import annotations
 
+import abc
 import dataclasses
-from typing import Optional
+from typing import ClassVar, NamedTuple, Optional
 
 import jax
-import numpy as np
+import jax.numpy as jnp
 
-from ._interpolation import InterpolationPair, interpolation_pair
-from ._invariant import InvariantSet, max_invariant_set
-from ._lqr import TrackingLQR, design_tracking_lqr
+from ._interpolation import InterpolationPair, solve_pair
+from ._linalg import matvec
+from ._lqr import TrackingLQR
 from ._polytope import Polytope
-from ._problem import PAPER_WEIGHTS, TrackingProblem, paper_problem
-from ._safety import SafetyFilter, safety_filter
+from ._safety import SafetyFilter
+from ._structure import Structure
 
 __all__ = [
+    "Controller",
+    "HostController",
+    "JaxController",
     "InputBox",
     "ICController",
     "EICController",
     "SaturatedLQR",
-    "design_ic",
-    "design_eic",
-    "design_lqr",
+    "LawOutput",
+    "Decomposition",
+    "decompose",
 ]
+
+
+class Controller(abc.ABC):
+    """Anything ``icjax.simulate`` can close the loop with."""
+
+
+class HostController(Controller):
+    """A controller that runs its own loop on the host and returns a `Trajectory`."""
+
+    @abc.abstractmethod
+    def simulate(self, x0, reference):
+        """Closed loop from ``x0 (n,)`` along ``reference (M+1, n)``."""
+
+    @abc.abstractmethod
+    def simulate_batch(self, x0s, references):
+        """Closed loops of a batch ``x0s (B, n)``, ``references (B, M+1, n)``."""
 
 
 @jax.tree_util.register_dataclass
@@ -36,207 +77,209 @@ __all__ = [
 class InputBox:
     """``U`` as a box ``lower <= u <= upper``: the plant saturates by clipping onto it."""
 
-    lower: np.ndarray
-    upper: np.ndarray
+    lower: jax.Array
+    upper: jax.Array
 
 
-def input_box(U: Polytope) -> InputBox:
-    """Bounds of ``U`` if it is an axis-aligned box (every row ``+-e_i``); else ``ValueError``."""
-    F, g = np.asarray(U.F), np.asarray(U.g)
-    m = F.shape[1]
-    lower, upper = np.full(m, -np.inf), np.full(m, np.inf)
-    for row, b in zip(F, g):
-        nz = np.flatnonzero(np.abs(row) > 1e-14)
-        if len(nz) != 1:
-            raise ValueError(
-                "U must be a box (rows +-e_i) so that saturation is a clip; "
-                "projection onto a general input polytope is not implemented"
-            )
-        i, a = nz[0], row[nz[0]]
-        if a > 0:
-            upper[i] = min(upper[i], b / a)
-        else:
-            lower[i] = max(lower[i], b / a)
-    return InputBox(lower, upper)
+class LawOutput(NamedTuple):
+    """A kind's input before saturation: ``u``, its coefficient(s) ``c``, LP infeasibility."""
+
+    u: jax.Array
+    c: jax.Array
+    infeasible: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class JaxController(Controller):
+    """The fields every JAX controller has (see the module docstring for the protocol).
+
+    Attributes:
+        A, B: the plant ``x+ = A x + B u``.
+        X, U: the constraint polytopes; ``box`` is ``U`` as bounds (the plant clips onto it).
+        weights: ``{name: (Q, R)}`` of every law the design uses (``LAW_NAMES`` and ``SET_NAMES``).
+        structure: the combinatorial `Structure` found offline (int arrays).
+        laws: the `TrackingLQR` laws of ``LAW_NAMES``.
+        sets: the invariant sets of ``SET_NAMES`` (outer to inner), unit rows, maybe padded.
+        pairs: the `InterpolationPair` between consecutive sets (interpolating kinds).
+        safety: the `SafetyFilter` onto ``S(x)`` (safe variants), else None.
+    """
+
+    A: jax.Array
+    B: jax.Array
+    X: Polytope
+    U: Polytope
+    box: InputBox
+    weights: dict
+    structure: Structure
+    laws: tuple
+    sets: tuple
+    pairs: tuple
+    safety: Optional[SafetyFilter] = None
+
+    LAW_NAMES: ClassVar[tuple] = ()
+    SET_NAMES: ClassVar[tuple] = ()
+
+    @abc.abstractmethod
+    def law_input(self, x, r, ff) -> LawOutput:
+        """The input of the kind's law at state ``x``, reference sample ``r = r_k`` and this
+        step's feedforward terms ``ff`` (one ``(m,)`` per law of ``laws``), before saturation."""
+
+    @property
+    def domain(self) -> Polytope:
+        """``Omega_v``: the states the controller is designed for (and the safe set)."""
+        return self.sets[0]
+
+    @property
+    def horizon(self) -> int:
+        return self.laws[0].horizon
+
+    @property
+    def safe(self) -> bool:
+        return self.safety is not None
+
+    def _set(self, name: str) -> Polytope:
+        return self.sets[self.SET_NAMES.index(name)]
+
+    def _law(self, name: str) -> TrackingLQR:
+        return self.laws[self.LAW_NAMES.index(name)]
+
+    @property
+    def omega_low(self) -> Polytope:
+        return self._set("low")
+
+
+def _blend(outer: TrackingLQR, l_outer, inner: TrackingLQR, l_inner, x, z, c):
+    """``c kappa_a(x_a) + (1-c) kappa_b(x_b)`` with ``z = c x_a``: ``Ka z + c la + Kb (x - z) + (1-c) lb``."""
+    return matvec(outer.K, z) + c * l_outer + matvec(inner.K, x - z) + (1.0 - c) * l_inner
+
+
+def _offsets(i: int, x, r):
+    """Pair ``i``: the outer set is unshifted for ``i = 0`` (``Omega_v``), else shifted by ``r``."""
+    return (jnp.zeros_like(x) if i == 0 else r), r
+
+
+def _chain(ctrl: "_Interpolating", x, r):
+    """Solve every pair; return the index of the deciding pair (innermost feasible, else 0),
+    its ``(c, z)`` with the fallback ``(1, x)`` folded into pair 0, and whether any is feasible."""
+    sols = [solve_pair(p, x, *_offsets(i, x, r)) for i, p in enumerate(ctrl.pairs)]
+    ok0 = sols[0].feasible
+    c, z = jnp.where(ok0, sols[0].c, 1.0), jnp.where(ok0, sols[0].z, x)
+    chosen, cs, zs = jnp.zeros((), jnp.int32), [c], [z]
+    for i, s in enumerate(sols[1:], start=1):
+        chosen = jnp.where(s.feasible, i, chosen)
+        cs.append(s.c)
+        zs.append(s.z)
+    feasible = jnp.any(jnp.stack([s.feasible for s in sols]))
+    return chosen, cs, zs, feasible
+
+
+class _Interpolating(JaxController):
+    """IC and eIC: the chain law of the module docstring over ``SET_NAMES`` (= ``LAW_NAMES``)."""
+
+    def law_input(self, x, r, ff) -> LawOutput:
+        chosen, cs, zs, feasible = _chain(self, x, r)
+        u = None
+        for i, (c, z) in enumerate(zip(cs, zs)):
+            ui = _blend(self.laws[i], ff[i], self.laws[i + 1], ff[i + 1], x, z, c)
+            u = ui if u is None else jnp.where(chosen == i, ui, u)
+        c = jnp.stack([jnp.where(chosen == i, ci, 0.0) for i, ci in enumerate(cs)])
+        return LawOutput(u=u, c=c[0] if len(cs) == 1 else c, infeasible=~feasible)
+
+    @property
+    def omega_high(self) -> Polytope:
+        return self._set("high")
+
+    @property
+    def high(self) -> TrackingLQR:
+        return self._law("high")
+
+    @property
+    def low(self) -> TrackingLQR:
+        return self._law("low")
 
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class ICController:
-    """Interpolating control with two sets (paper Section IV, LP (24)-(27)).
+class ICController(_Interpolating):
+    """Interpolating control with two sets (Section IV): ``Omega_v`` (low gain) and ``Omega_o``
+    (high gain, shifted by the reference); ``pair`` solves LP (24)-(27) in closed form."""
 
-    ``omega_high`` (the paper's Omega^o) is used shifted by the current reference,
-    ``omega_low`` (Omega^v) is not. ``pair`` holds the closed-form coefficient solve for
-    ``x in c Omega_low + (1-c)(Omega_high + r)``. ``safety`` is None for the published law,
-    or the input filter that keeps ``x`` in ``omega_low`` (see ``_safety``).
-    """
-
-    A: np.ndarray
-    B: np.ndarray
-    box: InputBox
-    high: TrackingLQR
-    low: TrackingLQR
-    omega_high: InvariantSet
-    omega_low: InvariantSet
-    pair: InterpolationPair
-    safety: Optional[SafetyFilter] = None
+    LAW_NAMES: ClassVar[tuple] = ("low", "high")
+    SET_NAMES: ClassVar[tuple] = ("low", "high")
 
     @property
-    def domain(self) -> InvariantSet:
-        return self.omega_low
+    def pair(self) -> InterpolationPair:
+        return self.pairs[0]
 
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class EICController:
-    """eIC with three sets ``Omega_low > Omega_mid > Omega_high`` (LPs (32)-(35), (38)-(41)).
+class EICController(_Interpolating):
+    """eIC with three sets ``Omega_v > Omega_s > Omega_o`` (eq. (31) corrected): ``pair_low_mid``
+    solves LP (32)-(35), ``pair_mid_high`` LP (38)-(41); ``c = (c1, c2)``."""
 
-    ``pair_low_mid`` interpolates ``x in c1 Omega_low + (1-c1)(Omega_mid + r)``;
-    ``pair_mid_high`` interpolates ``x in c2 (Omega_mid + r) + (1-c2)(Omega_high + r)``.
-    """
-
-    A: np.ndarray
-    B: np.ndarray
-    box: InputBox
-    high: TrackingLQR
-    mid: TrackingLQR
-    low: TrackingLQR
-    omega_high: InvariantSet
-    omega_mid: InvariantSet
-    omega_low: InvariantSet
-    pair_low_mid: InterpolationPair
-    pair_mid_high: InterpolationPair
-    safety: Optional[SafetyFilter] = None
+    LAW_NAMES: ClassVar[tuple] = ("low", "mid", "high")
+    SET_NAMES: ClassVar[tuple] = ("low", "mid", "high")
 
     @property
-    def domain(self) -> InvariantSet:
-        return self.omega_low
+    def omega_mid(self) -> Polytope:
+        return self._set("mid")
+
+    @property
+    def mid(self) -> TrackingLQR:
+        return self._law("mid")
+
+    @property
+    def pair_low_mid(self) -> InterpolationPair:
+        return self.pairs[0]
+
+    @property
+    def pair_mid_high(self) -> InterpolationPair:
+        return self.pairs[1]
 
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class SaturatedLQR:
-    """The tracking LQR ``u = clip(K x + l_k)`` alone: the baseline without interpolation.
+class SaturatedLQR(JaxController):
+    """The tracking LQR ``u = clip(K x + l_k)`` (eq. (8)) alone: the baseline without interpolation.
 
-    ``omega_low`` is the low-gain set used by the safe variant's filter and to flag
-    references outside the admissible region (the LQR law itself does not use it).
+    ``omega_low`` (the invariant set of the low-gain weights) is the safe variant's set and the
+    admissible region for references; the law itself does not use it.
     """
 
-    A: np.ndarray
-    B: np.ndarray
-    box: InputBox
-    law: TrackingLQR
-    omega_low: InvariantSet
-    safety: Optional[SafetyFilter] = None
+    LAW_NAMES: ClassVar[tuple] = ("law",)
+    SET_NAMES: ClassVar[tuple] = ("low",)
+
+    def law_input(self, x, r, ff) -> LawOutput:
+        return LawOutput(u=matvec(self.laws[0].K, x) + ff[0], c=jnp.zeros((), x.dtype), infeasible=jnp.zeros((), bool))
 
     @property
-    def domain(self) -> InvariantSet:
-        return self.omega_low
+    def law(self) -> TrackingLQR:
+        return self.laws[0]
 
 
-def _check_inside(inner: Polytope, outer: Polytope, inner_name: str, outer_name: str) -> None:
-    worst = float(np.max(outer.violation(inner.vertices())))
-    if worst > 1e-8:
-        raise ValueError(
-            f"{inner_name} is not contained in {outer_name} (a vertex is outside by {worst:.3g}); "
-            f"choose weights so that the sets are nested"
-        )
+class Decomposition(NamedTuple):
+    """``x = c outer + (1 - c) inner`` on the deciding pair ``pair`` (IC: always 0; eIC: 1 when
+    ``x - r in Omega_s``), with ``outer`` in its set (shifted by ``r`` unless ``pair = 0``) and
+    ``inner - r`` in the next set. Where ``c = 0``, ``outer`` is its set's offset; where
+    ``c = 1``, ``inner = r``. If not ``feasible``: ``c = 1``, ``outer = x`` (the fallback)."""
+
+    pair: jax.Array
+    c: jax.Array
+    outer: jax.Array
+    inner: jax.Array
+    feasible: jax.Array
 
 
-def _weights(weights, name: str):
-    if weights is None or len(weights) != 2:
-        raise ValueError(f"{name} must be a pair (Q, R)")
-    return weights
+def decompose(ctrl: _Interpolating, x, r) -> Decomposition:
+    """The optimal decomposition of ``x`` for reference sample ``r`` (pure JAX)."""
+    chosen, cs, zs, feasible = _chain(ctrl, x, r)
+    c = jnp.stack(cs)[chosen]
+    z = jnp.stack(zs)[chosen]
+    tiny = jnp.finfo(x.dtype).tiny ** 0.5
+    has_outer, has_inner = c > tiny, c < 1.0 - tiny
+    outer_default = jnp.where(chosen == 0, jnp.zeros_like(x), r)
+    outer = jnp.where(has_outer, z / jnp.where(has_outer, c, 1.0), outer_default)
+    inner = jnp.where(has_inner, (x - z) / jnp.where(has_inner, 1.0 - c, 1.0), r)
+    return Decomposition(pair=chosen, c=c, outer=outer, inner=inner, feasible=feasible)
 
-
-def _law_and_set(problem: TrackingProblem, weights, name: str):
-    Q, R = _weights(weights, name)
-    try:
-        law = design_tracking_lqr(problem.A, problem.B, Q, R, problem.horizon)
-    except ValueError as err:
-        raise ValueError(f"{name}: {err}") from None
-    return law, max_invariant_set(problem.A, problem.B, law.K, problem.X, problem.U)
-
-
-def _safety(problem, omega_low, safe: bool):
-    return safety_filter(problem.A, problem.B, omega_low, problem.U) if safe else None
-
-
-def design_ic(problem: TrackingProblem, high=None, low=None, safe: bool = False) -> ICController:
-    """Design IC for ``problem``: high-gain ``(Q, R)`` and low-gain ``(Qv, Rv)`` weights.
-
-    Defaults: ``high = (Q, R)`` of the problem; ``low`` the paper's eq. (46) for the paper's
-    plant (44), and required for any other plant. ``safe=True`` adds the input filter onto
-    ``S(x) = {u in U : A x + B u in Omega_low}``.
-    """
-    high = high if high is not None else (problem.Q, problem.R)
-    low = low if low is not None else _default_low(problem)
-    box = input_box(problem.U)
-    lo_law, omega_low = _law_and_set(problem, low, "low")
-    hi_law, omega_high = _law_and_set(problem, high, "high")
-    _check_inside(omega_high, omega_low, "Omega_high", "Omega_low")
-    return ICController(
-        A=problem.A,
-        B=problem.B,
-        box=box,
-        high=hi_law,
-        low=lo_law,
-        omega_high=omega_high,
-        omega_low=omega_low,
-        pair=interpolation_pair(omega_low, omega_high),
-        safety=_safety(problem, omega_low, safe),
-    )
-
-
-def design_eic(problem: TrackingProblem, high=None, mid=None, low=None, safe: bool = False) -> EICController:
-    """Design eIC: three laws and ``Omega_high < Omega_mid < Omega_low`` (eq. (31) corrected)."""
-    high = high if high is not None else (problem.Q, problem.R)
-    mid = mid if mid is not None else (problem.Q, 10.0 * problem.R)
-    low = low if low is not None else _default_low(problem)
-    box = input_box(problem.U)
-    lo_law, omega_low = _law_and_set(problem, low, "low")
-    mid_law, omega_mid = _law_and_set(problem, mid, "mid")
-    hi_law, omega_high = _law_and_set(problem, high, "high")
-    _check_inside(omega_high, omega_mid, "Omega_high", "Omega_mid")
-    _check_inside(omega_mid, omega_low, "Omega_mid", "Omega_low")
-    return EICController(
-        A=problem.A,
-        B=problem.B,
-        box=box,
-        high=hi_law,
-        mid=mid_law,
-        low=lo_law,
-        omega_high=omega_high,
-        omega_mid=omega_mid,
-        omega_low=omega_low,
-        pair_low_mid=interpolation_pair(omega_low, omega_mid),
-        pair_mid_high=interpolation_pair(omega_mid, omega_high),
-        safety=_safety(problem, omega_low, safe),
-    )
-
-
-def design_lqr(problem: TrackingProblem, weights=None, low=None, safe: bool = False) -> SaturatedLQR:
-    """The saturated tracking LQR of ``weights`` (default the problem's ``(Q, R)``).
-
-    ``low`` gives the low-gain weights whose invariant set is the safe region of the safe
-    variant (default: as ``design_ic``).
-    """
-    weights = weights if weights is not None else (problem.Q, problem.R)
-    low = low if low is not None else _default_low(problem)
-    box = input_box(problem.U)
-    Q, R = _weights(weights, "weights")
-    law = design_tracking_lqr(problem.A, problem.B, Q, R, problem.horizon)
-    _, omega_low = _law_and_set(problem, low, "low")
-    return SaturatedLQR(
-        A=problem.A, B=problem.B, box=box, law=law, omega_low=omega_low, safety=_safety(problem, omega_low, safe)
-    )
-
-
-def _default_low(problem: TrackingProblem):
-    """The paper's low-gain weights (46) for its example plant; other problems must say."""
-    paper = paper_problem()
-    if problem.A.shape == paper.A.shape and problem.B.shape == paper.B.shape and np.allclose(
-        problem.A, paper.A
-    ) and np.allclose(problem.B, paper.B):
-        return PAPER_WEIGHTS["low"]
-    raise ValueError("low: give the low-gain weights (Qv, Rv) for problems other than the paper's 2-D example")

@@ -7,8 +7,7 @@ For polytopes ``P`` and ``O`` with offsets ``p`` and ``o`` the LP
 (IC: ``P = Omega_v``, ``p = 0``, ``O = Omega_o``, ``o = r``; with ``z = zv`` it is LP (24)-(27))
 is solved without an iterative solver. The normal fan of ``cP + (1-c)O`` does not change
 with ``c in (0, 1)`` or with translation, so with the facet normals ``a_j`` of ``P + O``
-(Minkowski sum, found offline by Qhull over pairwise vertex sums) and support functions
-``h_P``, ``h_O``:
+(Minkowski sum) and support functions ``h_P``, ``h_O``:
 
     x in c(P+p) + (1-c)(O+o)  <=>  num_j <= c den_j  for all j,
     num_j = a_j'x - h_O(a_j) - a_j'o,   den_j = h_P(a_j) + a_j'p - h_O(a_j) - a_j'o,
@@ -22,10 +21,21 @@ The decomposition follows from the active facet ``j*``: ``x`` lies on the face
     z = V_P lam + c p,   x - z = V_O mu + (1-c) o,   1'lam = c,   1'mu = 1 - c
 
 over a *cell*: ``n + 1`` affinely independent vertices taken from the two faces (a basic
-solution of this small feasibility system always exists, Caratheodory). Each facet's cells
-and the pseudo-inverses of their ``(n+2) x (n+1)`` systems are precomputed; online, all cells
+solution of this small feasibility system always exists, Caratheodory). Online, all cells
 of ``j*`` are evaluated and the one with the largest smallest weight is kept. Everything is
 fixed-size arithmetic: branch-free under ``vmap``, differentiable almost everywhere.
+
+*Discovery* (`discover_pair`, NumPy/SciPy) finds the combinatorial structure: the facets of
+``P + O`` (Qhull over pairwise vertex sums), per facet ``n - 1`` in-face vertex differences
+that span it and one vertex of each face, and the cells (a triangulation of the Cayley
+polytope of the two faces). Vertices are numbered ``0..V_P-1`` for ``P`` then on for ``O``
+("stacked"). *Assembly* (`assemble_pair`, pure JAX) computes every array from the vertices:
+
+    a_j = s_j cof(D_j) / |cof(D_j)|,   D_j = [v_t - v_s]_{(s,t) in edges_j}   (generalised cross
+          product of the recorded differences; the orientation s_j = +-1 is recorded too)
+    h_P(a_j) = a_j' v at the recorded vertex of F_P(a_j) (likewise h_O)
+    cell weights = pinv([V; 1_P'; 1_O']),   cell_map = V diag(1_P) pinv,
+    tol_scale = 1 + max|h_P| + max|h_O|.
 """
 
 from __future__ import annotations
@@ -39,71 +49,81 @@ import numpy as np
 from scipy.spatial import ConvexHull, Delaunay, QhullError
 
 from ._linalg import matvec
-from ._polytope import Polytope
 from ._validate import tolerance
 
-__all__ = ["InterpolationPair", "interpolation_pair", "PairSolution", "solve_pair", "max_cells"]
+__all__ = ["InterpolationPair", "PairStructure", "PairSolution", "discover_pair", "assemble_pair", "solve_pair"]
 
-max_cells = 4096  # per facet, before giving up on a (very degenerate) face pair
+MAX_CELLS = 4096  # per facet, before giving up on a (very degenerate) face pair
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class PairStructure:
+    """Facets and cells of an interpolation pair as (padded) int arrays over stacked vertices.
+
+    Attributes:
+        facet_edges: ``(J, n-1, 2)`` in-face vertex pairs ``(s, t)`` spanning facet ``j``.
+        facet_outer: ``(J,)`` a vertex of the outer face ``F_P(a_j)``.
+        facet_inner: ``(J,)`` a vertex of the inner face ``F_O(a_j)``.
+        facet_sign: ``(J,)`` ``+-1``, the outward orientation of the cofactor normal.
+        facet_valid: ``(J,)`` False for padding facets.
+        cell_columns: ``(J, C, n+1)`` the vertices of each cell.
+        cell_valid: ``(J, C)`` False for padding cells.
+    """
+
+    facet_edges: np.ndarray
+    facet_outer: np.ndarray
+    facet_inner: np.ndarray
+    facet_sign: np.ndarray
+    facet_valid: np.ndarray
+    cell_columns: np.ndarray
+    cell_valid: np.ndarray
 
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class InterpolationPair:
-    """Offline data for interpolating between ``P`` (outer, ``c = 1``) and ``O`` (inner, ``c = 0``).
+    """Online data for interpolating between ``P`` (outer, ``c = 1``) and ``O`` (inner, ``c = 0``).
 
     Attributes:
-        normals: ``(J, n)`` unit facet normals ``a_j`` of ``P + O``.
+        normals: ``(J, n)`` unit facet normals ``a_j`` of ``P + O`` (zero for padding).
         h_outer: ``(J,)`` ``h_P(a_j)``.
         h_inner: ``(J,)`` ``h_O(a_j)``.
-        cell_points: ``(J, C, n, n+1)`` the cell's vertices (columns), from ``P`` or ``O``.
-        cell_is_outer: ``(J, C, n+1)`` 1.0 where the column is a vertex of ``P``.
         cell_pinv: ``(J, C, n+1, n+2)`` pseudo-inverse of ``[V; 1_P'; 1_O']``: the cell weights.
         cell_map: ``(J, C, n, n+2)`` ``V diag(1_P) pinv``: ``z - c p`` from the right-hand side.
         cell_valid: ``(J, C)`` False for padding.
-        tol_scale: scalar ``1 + max|h_P| + max|h_O|``, the size that tolerances scale with.
-
-    Combinatorial structure (static; ``icjax.redesign`` rebuilds every array above from the
-    two H-representations with it, as a differentiable function of the sets). Vertices are
-    numbered ``0..len(outer_vertex_rows)-1`` for ``P``, then on for ``O`` ("stacked").
-
-        outer_vertex_rows: per vertex of ``P``, the ``n`` rows of ``P``'s H-representation
-            whose intersection it is (``F[rows] v = g[rows]``).
-        inner_vertex_rows: the same for ``O``.
-        facet_outer_vertices: per facet ``j``, the (stacked) indices of the vertices of
-            ``F_P(a_j)``; ``h_outer[j] = a_j' v`` at the first one.
-        facet_inner_vertices: the same for ``F_O(a_j)``.
-        facet_edges: per facet, ``n - 1`` pairs ``(s, t)`` of stacked indices (within one
-            face) whose differences ``v_t - v_s`` span the facet's hyperplane.
-        cell_columns: per facet, per valid cell, the ``n + 1`` stacked vertex indices of the
-            columns of ``cell_points``.
+        tol_scale: ``()`` ``1 + max|h_P| + max|h_O|``, the size that tolerances scale with.
     """
 
-    normals: np.ndarray
-    h_outer: np.ndarray
-    h_inner: np.ndarray
-    cell_points: np.ndarray
-    cell_is_outer: np.ndarray
-    cell_pinv: np.ndarray
-    cell_map: np.ndarray
-    cell_valid: np.ndarray
-    tol_scale: np.ndarray
-    outer_vertex_rows: tuple = dataclasses.field(default=(), metadata=dict(static=True))
-    inner_vertex_rows: tuple = dataclasses.field(default=(), metadata=dict(static=True))
-    facet_outer_vertices: tuple = dataclasses.field(default=(), metadata=dict(static=True))
-    facet_inner_vertices: tuple = dataclasses.field(default=(), metadata=dict(static=True))
-    facet_edges: tuple = dataclasses.field(default=(), metadata=dict(static=True))
-    cell_columns: tuple = dataclasses.field(default=(), metadata=dict(static=True))
+    normals: jax.Array
+    h_outer: jax.Array
+    h_inner: jax.Array
+    cell_pinv: jax.Array
+    cell_map: jax.Array
+    cell_valid: jax.Array
+    tol_scale: jax.Array
 
     @property
     def n_facets(self) -> int:
-        return self.normals.shape[0]
+        """Real facets of ``P + O`` (padding not counted; offline)."""
+        return int(np.sum(np.any(np.asarray(self.normals) != 0, axis=-1)))
 
     @property
     def n_cells(self) -> int:
-        return self.cell_valid.shape[1]
+        return self.cell_valid.shape[-1]
 
 
+def cofactor_normal(D, xp=jnp):
+    """A normal of the hyperplane spanned by the rows of ``D (..., n-1, n)``: the generalised
+    cross product ``a_i = (-1)^i det(D without column i)`` (smooth, no SVD)."""
+    n = D.shape[-1]
+    if n == 2:
+        return xp.stack([D[..., 0, 1], -D[..., 0, 0]], axis=-1)
+    cols = [np.delete(np.arange(n), i) for i in range(n)]
+    return xp.stack([(-1.0) ** i * xp.linalg.det(D[..., :, cols[i]]) for i in range(n)], axis=-1)
+
+
+# ---------------------------------------------------------------------------- discovery
 def _minkowski_normals(Vp: np.ndarray, Vo: np.ndarray) -> np.ndarray:
     """Unit facet normals of ``conv(Vp) + conv(Vo)`` (Qhull on all pairwise sums, merged)."""
     sums = np.unique((Vp[:, None, :] + Vo[None, :, :]).reshape(-1, Vp.shape[1]), axis=0)
@@ -111,7 +131,7 @@ def _minkowski_normals(Vp: np.ndarray, Vo: np.ndarray) -> np.ndarray:
         hull = ConvexHull(sums)
     except QhullError:
         # Many coplanar sums (parallel faces) can defeat Qhull's default merging; allow wide
-        # merges and let interpolation_pair verify every facet it gets.
+        # merges (every facet is verified below).
         hull = ConvexHull(sums, qhull_options="Qt Q12")
     normals = hull.equations[:, :-1]
     normals = normals / np.linalg.norm(normals, axis=1, keepdims=True)
@@ -120,156 +140,140 @@ def _minkowski_normals(Vp: np.ndarray, Vo: np.ndarray) -> np.ndarray:
     return normals[np.sort(idx)]
 
 
-def _cells(face_p: np.ndarray, face_o: np.ndarray, normal: np.ndarray):
+def _cells(points: np.ndarray, outer: np.ndarray, normal: np.ndarray) -> list:
     """Mixed cells covering ``c face_p + (1-c) face_o`` for every ``c in [0, 1]`` (Cayley trick).
 
-    The Cayley polytope ``conv({(y, 1) : y in face_p} U {(y, 0) : y in face_o})`` (``y`` in
-    coordinates of the facet hyperplane, ``n-1`` of them) is ``n``-dimensional; its slice at
-    height ``c`` is ``c face_p + (1-c) face_o``, so the simplices of any triangulation of it
-    that touch both heights are cells whose slices cover the facet: ``n+1`` affinely
-    independent columns, one block from each face. Each cell is ``(points, mask, pinv,
-    indices)`` with ``indices`` into ``[face_p; face_o]``.
+    ``points`` are the face vertices, ``outer`` marks those of ``face_p``. The Cayley polytope
+    ``conv({(y, 1) : y in face_p} U {(y, 0) : y in face_o})`` (``y`` in coordinates of the facet
+    hyperplane) is ``n``-dimensional; its slice at height ``c`` is ``c face_p + (1-c) face_o``,
+    so the simplices of a triangulation that touch both heights are cells whose slices cover
+    the facet. Returns the cells as index arrays into ``points``.
     """
     n = normal.size
     basis = np.linalg.svd(normal[None, :])[2][1:]  # (n-1, n), orthonormal basis of normal-perp
-    coords = np.vstack([face_p, face_o]) @ basis.T
+    coords = points @ basis.T
     spread = max(1.0, float(np.ptp(coords))) if coords.size else 1.0
-    height = np.r_[np.ones(len(face_p)), np.zeros(len(face_o))]
-    cayley = np.hstack([coords, spread * height[:, None]])
-    if len(cayley) == n + 1:
-        simplices = [np.arange(n + 1)]
-    else:
-        simplices = Delaunay(cayley, qhull_options="Qbb Qc Qz Q12 Qt").simplices
-    points = np.vstack([face_p, face_o])
+    cayley = np.hstack([coords, spread * outer[:, None]])
+    simplices = [np.arange(n + 1)] if len(cayley) == n + 1 else Delaunay(cayley, qhull_options="Qbb Qc Qz Q12 Qt").simplices
     cells = []
     for s in simplices:
-        mask = height[s]
+        mask = outer[s]
         if mask.all() or not mask.any():
             continue
         system = np.vstack([points[s].T, mask, 1.0 - mask])  # (n+2, n+1)
         sv = np.linalg.svd(system, compute_uv=False)
-        if sv[-1] <= 1e-10 * sv[0]:
-            continue  # a flat simplex of the triangulation covers nothing
-        cells.append((points[s].T, mask, np.linalg.pinv(system), tuple(int(i) for i in s)))
-    if len(cells) > max_cells:
-        raise ValueError(f"interpolation: a facet needs {len(cells)} > {max_cells} cells")
+        if sv[-1] > 1e-10 * sv[0]:  # a flat simplex of the triangulation covers nothing
+            cells.append(np.asarray(s))
+    if len(cells) > MAX_CELLS:
+        raise ValueError(f"interpolation: a facet needs {len(cells)} > {MAX_CELLS} cells")
     return cells
 
 
-def _vertex_rows(P: Polytope, V: np.ndarray, tol: float):
-    """Per vertex, ``n`` linearly independent rows of ``P`` active at it (the most active first).
+def _spanning_edges(points: np.ndarray, n_outer: int, n: int, tol: float = 1e-7) -> list:
+    """``n - 1`` index pairs (within one face) whose differences span the facet, well conditioned.
 
-    A simple vertex has exactly ``n`` active rows; at a degenerate one (more than ``n``) any
-    independent ``n`` of them define it, chosen greedily by increasing residual. None if some
-    vertex has no such rows (numerically degenerate): the structure is then not recorded.
+    Candidates are differences from each face's first vertex; each accepted one must keep the
+    chosen set's smallest singular value above ``tol`` of the largest (longest first).
     """
-    F, g = np.asarray(P.F, dtype=float), np.asarray(P.g, dtype=float)
-    norms = np.linalg.norm(F, axis=1)
-    F, g = F / norms[:, None], g / norms  # residuals and ranks in unit rows
-    n = F.shape[1]
-    scale = max(1.0, float(np.abs(V).max()))
-    out = []
-    for v in V:
-        resid = np.abs(F @ v - g)
-        chosen = []
-        for i in np.argsort(resid, kind="stable"):
-            if resid[i] > 1e3 * tol * scale:
-                break
-            trial = F[chosen + [int(i)]]
-            if np.linalg.matrix_rank(trial, tol=1e-9) == len(chosen) + 1:
-                chosen.append(int(i))
-            if len(chosen) == n:
-                break
-        if len(chosen) < n:
-            return None
-        out.append(tuple(chosen))
-    return tuple(out)
-
-
-def _spanning_edges(face_p: np.ndarray, face_o: np.ndarray, n: int, tol: float) -> tuple:
-    """``n - 1`` pairs of (stacked-face) indices whose differences span the facet, well conditioned.
-
-    Candidates are differences within one face (from its first vertex); each accepted one
-    must keep the chosen set's smallest singular value above ``tol`` of the largest.
-    """
-    cand = [(0, i) for i in range(1, len(face_p))]
-    cand += [(len(face_p), len(face_p) + i) for i in range(1, len(face_o))]
-    points = np.vstack([face_p, face_o])
+    cand = [(0, i) for i in range(1, n_outer)] + [(n_outer, i) for i in range(n_outer + 1, len(points))]
     diffs = [points[t] - points[s] for s, t in cand]
-    # Longest differences first: they give the best-conditioned normal.
-    order = np.argsort([-np.linalg.norm(d) for d in diffs], kind="stable")
     chosen, rows = [], []
-    for k in order:
-        trial = np.vstack(rows + [diffs[k]])
-        sv = np.linalg.svd(trial, compute_uv=False)
+    for k in np.argsort([-np.linalg.norm(d) for d in diffs], kind="stable"):
+        sv = np.linalg.svd(np.vstack(rows + [diffs[k]]), compute_uv=False)
         if sv[-1] > tol * sv[0]:
             chosen.append(cand[k])
             rows.append(diffs[k])
         if len(chosen) == n - 1:
             break
-    return tuple(chosen)
+    return chosen
 
 
-def interpolation_pair(outer: Polytope, inner: Polytope, tol: float = 1e-9) -> InterpolationPair:
-    """Precompute the closed-form solve for ``x in c outer + (1-c) inner`` (offsets given online).
+def discover_pair(Vp: np.ndarray, Vo: np.ndarray, tol: float = 1e-9) -> PairStructure:
+    """The structure of the closed-form solve for ``x in c conv(Vp) + (1-c) conv(Vo)``.
 
-    ``outer`` and ``inner`` must be bounded, full-dimensional polytopes in the same ``R^n``,
-    ``n >= 2``.
+    ``Vp``, ``Vo``: vertices of two bounded, full-dimensional polytopes in ``R^n``, ``n >= 2``,
+    in the order of their `SetStructure` (the stacked numbering). Every facet is verified:
+    its recorded edges must reproduce Qhull's normal.
     """
-    Vp, Vo = outer.vertices(), inner.vertices()
     n = Vp.shape[1]
     if n < 2 or Vo.shape[1] != n:
-        raise ValueError("interpolation_pair: both polytopes must live in the same R^n with n >= 2")
+        raise ValueError("interpolation: both polytopes must live in the same R^n with n >= 2")
+    V = np.vstack([Vp, Vo])
     normals = _minkowski_normals(Vp, Vo)
     hp_all, ho_all = normals @ Vp.T, normals @ Vo.T
-    h_outer, h_inner = hp_all.max(axis=1), ho_all.max(axis=1)
-    scale = max(1.0, np.abs(Vp).max(), np.abs(Vo).max())
-    per_facet, faces, edges = [], [], []
-    for j in range(len(normals)):
-        idx_p = np.flatnonzero(hp_all[j] >= h_outer[j] - tol * scale)
-        idx_o = np.flatnonzero(ho_all[j] >= h_inner[j] - tol * scale)
-        face_p, face_o = Vp[idx_p], Vo[idx_o]
-        stacked = np.concatenate([idx_p, len(Vp) + idx_o])  # face index -> stacked vertex index
-        faces.append((stacked, len(idx_p)))
-        span = np.vstack([face_p[1:] - face_p[0], face_o[1:] - face_o[0]])
+    scale = max(1.0, np.abs(V).max())
+    edges, outer_v, inner_v, signs, cells = [], [], [], [], []
+    for j, a in enumerate(normals):
+        idx_p = np.flatnonzero(hp_all[j] >= hp_all[j].max() - tol * scale)
+        idx_o = len(Vp) + np.flatnonzero(ho_all[j] >= ho_all[j].max() - tol * scale)
+        face = np.concatenate([idx_p, idx_o])  # stacked vertex indices of the face pair
+        span = np.vstack([V[idx_p[1:]] - V[idx_p[0]], V[idx_o[1:]] - V[idx_o[0]]])
         if np.linalg.matrix_rank(span, tol=1e-7 * scale) != n - 1:
             raise ValueError(
-                f"interpolation_pair: Qhull returned a facet of P + O that is not (n-1)-dimensional "
-                f"(normal {normals[j]}); the sets are numerically too degenerate"
+                f"interpolation: Qhull returned a facet of P + O that is not (n-1)-dimensional "
+                f"(normal {a}); the sets are numerically too degenerate"
             )
-        cells = _cells(face_p, face_o, normals[j])
-        if not cells:
-            raise ValueError(f"interpolation_pair: facet {j} of the Minkowski sum has no cell (degenerate)")
-        per_facet.append(cells)
-        edges.append(tuple((int(stacked[a]), int(stacked[b])) for a, b in _spanning_edges(face_p, face_o, n, 1e-7)))
-    C = max(len(c) for c in per_facet)
-    J = len(normals)
-    points = np.zeros((J, C, n, n + 1))
-    is_outer = np.zeros((J, C, n + 1))
-    pinv = np.zeros((J, C, n + 1, n + 2))
+        e = [(face[s], face[t]) for s, t in _spanning_edges(V[face], len(idx_p), n)]
+        cof = cofactor_normal(np.array([V[t] - V[s] for s, t in e]), np) if len(e) == n - 1 else np.zeros(n)
+        sign = 1 if cof @ a >= 0 else -1
+        if np.abs(sign * cof / max(np.linalg.norm(cof), 1e-300) - a).max() > 1e-6:
+            raise ValueError(f"interpolation: no well-conditioned edges span facet {j} of P + O (degenerate sets)")
+        c = [face[s] for s in _cells(V[face], (face < len(Vp)).astype(float), a)]
+        if not c:
+            raise ValueError(f"interpolation: facet {j} of the Minkowski sum has no cell (degenerate)")
+        edges.append(e)
+        outer_v.append(idx_p[0])
+        inner_v.append(idx_o[0])
+        signs.append(sign)
+        cells.append(c)
+    J, C = len(normals), max(len(c) for c in cells)
+    cols = np.zeros((J, C, n + 1), dtype=np.int32)
     valid = np.zeros((J, C), dtype=bool)
-    for j, cells in enumerate(per_facet):
-        for i, (pts, mask, pv, _) in enumerate(cells):
-            points[j, i], is_outer[j, i], pinv[j, i], valid[j, i] = pts, mask, pv, True
-    cell_map = np.einsum("jcnk,jck,jckl->jcnl", points, is_outer, pinv)
-    tol_scale = np.asarray(1.0 + np.abs(h_outer).max() + np.abs(h_inner).max())
-    # The combinatorial structure, for icjax.redesign (left empty where it is not well defined).
-    rows_p, rows_o = _vertex_rows(outer, Vp, tol), _vertex_rows(inner, Vo, tol)
-    structure = {}
-    if rows_p is not None and rows_o is not None and all(len(e) == n - 1 for e in edges):
-        structure = dict(
-            outer_vertex_rows=rows_p,
-            inner_vertex_rows=rows_o,
-            facet_outer_vertices=tuple(tuple(int(i) for i in st[:k]) for st, k in faces),
-            facet_inner_vertices=tuple(tuple(int(i) for i in st[k:]) for st, k in faces),
-            facet_edges=tuple(edges),
-            cell_columns=tuple(
-                tuple(tuple(int(st[i]) for i in cell[3]) for cell in cells) for cells, (st, _) in zip(per_facet, faces)
-            ),
-        )
-    return InterpolationPair(normals, h_outer, h_inner, points, is_outer, pinv, cell_map, valid, tol_scale, **structure)
+    for j, c in enumerate(cells):
+        cols[j, : len(c)], valid[j, : len(c)] = c, True
+    return PairStructure(
+        facet_edges=np.asarray(edges, dtype=np.int32).reshape(J, n - 1, 2),
+        facet_outer=np.asarray(outer_v, dtype=np.int32),
+        facet_inner=np.asarray(inner_v, dtype=np.int32),
+        facet_sign=np.asarray(signs, dtype=np.int8),
+        facet_valid=np.ones(J, dtype=bool),
+        cell_columns=cols,
+        cell_valid=valid,
+    )
 
 
+# ---------------------------------------------------------------------------- assembly (JAX)
+def assemble_pair(ps: PairStructure, V_outer, V_inner) -> InterpolationPair:
+    """Every array of the pair from the vertices of the two sets (pure JAX; see module docstring)."""
+    V = jnp.concatenate([V_outer, V_inner])
+    n = V.shape[1]
+    fvalid = ps.facet_valid
+    D = V[ps.facet_edges[..., 1]] - V[ps.facet_edges[..., 0]]  # (J, n-1, n)
+    D = jnp.where(fvalid[:, None, None], D, jnp.eye(n - 1, n, dtype=V.dtype))  # padding: no 0/0
+    cof = cofactor_normal(D) * ps.facet_sign[:, None]
+    normals = jnp.where(fvalid[:, None], cof / jnp.linalg.norm(cof, axis=1, keepdims=True), 0.0)
+    h_outer = jnp.where(fvalid, jnp.sum(normals * V[ps.facet_outer], axis=1), 0.0)
+    h_inner = jnp.where(fvalid, jnp.sum(normals * V[ps.facet_inner], axis=1), 0.0)
+
+    cvalid = ps.cell_valid  # (J, C)
+    is_outer = ((ps.cell_columns < V_outer.shape[0]) & cvalid[..., None]).astype(V.dtype)  # (J, C, n+1)
+    points = jnp.where(cvalid[..., None, None], jnp.swapaxes(V[ps.cell_columns], -1, -2), 0.0)  # (J, C, n, n+1)
+    system = jnp.concatenate([points, is_outer[..., None, :], 1.0 - is_outer[..., None, :]], axis=-2)
+    # Padding cells get a harmless full-rank system (then zeroed), so no NaN reaches grad.
+    system = jnp.where(cvalid[..., None, None], system, jnp.eye(n + 2, n + 1, dtype=V.dtype))
+    pinv = jnp.where(cvalid[..., None, None], jnp.linalg.pinv(system), 0.0)
+    return InterpolationPair(
+        normals=normals,
+        h_outer=h_outer,
+        h_inner=h_inner,
+        cell_pinv=pinv,
+        cell_map=jnp.einsum("jcnk,jck,jckl->jcnl", points, is_outer, pinv),
+        cell_valid=cvalid,
+        tol_scale=1.0 + jnp.max(jnp.abs(h_outer)) + jnp.max(jnp.abs(h_inner)),
+    )
+
+
+# ---------------------------------------------------------------------------- the online solve
 class PairSolution(NamedTuple):
     """Optimum of the pair LP: ``x = z + (x - z)``, ``z = c x_outer``, ``x - z = (1-c) x_inner``."""
 
@@ -289,18 +293,16 @@ def _first_argmax(values):
 def solve_pair(pair: InterpolationPair, x, outer_offset, inner_offset) -> PairSolution:
     """Closed-form optimum of ``min c`` s.t. ``x in c(P + outer_offset) + (1-c)(O + inner_offset)``.
 
-    Pure JAX, fixed cost ``O(J n + C n^2)``. If infeasible, ``feasible`` is False and ``c, z``
-    are still finite (the clipped coefficient and its decomposition attempt).
+    Pure JAX, fixed cost ``O(J n + C n^2)``; the pair's arrays must have the dtype of ``x``.
+    If infeasible, ``feasible`` is False and ``c, z`` are still finite (the clipped
+    coefficient and its decomposition attempt).
     """
-    dtype = x.dtype
-    a = jnp.asarray(pair.normals, dtype)
-    shift = matvec(a, outer_offset - inner_offset)
-    h_outer, h_inner = jnp.asarray(pair.h_outer, dtype), jnp.asarray(pair.h_inner, dtype)
-    num = matvec(a, x - inner_offset) - h_inner
-    den = h_outer - h_inner + shift
+    a = pair.normals
+    num = matvec(a, x - inner_offset) - pair.h_inner
+    den = pair.h_outer - pair.h_inner + matvec(a, outer_offset - inner_offset)
     # One tolerance per pair: offsets (references) live inside the sets, so the set size is the
     # scale (a per-sample tolerance was measured to cost 20% of the closed loop).
-    tol = tolerance(dtype, jnp.asarray(pair.tol_scale, dtype))
+    tol = tolerance(x.dtype, pair.tol_scale)
     pos = den > tol
     j_star, c_raw = _first_argmax(jnp.where(pos, num / jnp.where(pos, den, 1.0), -jnp.inf))
     c = jnp.clip(c_raw, 0.0, 1.0)
@@ -315,10 +317,10 @@ def solve_pair(pair: InterpolationPair, x, outer_offset, inner_offset) -> PairSo
     if pair.n_cells == 1:
         best = 0  # generic facets (always in 2-D): one cell, no selection
     else:
-        weights = jnp.sum(jnp.asarray(pair.cell_pinv, dtype)[j_star] * rhs, axis=-1)  # (C, n+1)
-        score = jnp.where(jnp.asarray(pair.cell_valid)[j_star], jnp.min(weights, axis=1), -jnp.inf)
+        weights = jnp.sum(pair.cell_pinv[j_star] * rhs, axis=-1)  # (C, n+1)
+        score = jnp.where(pair.cell_valid[j_star], jnp.min(weights, axis=1), -jnp.inf)
         best, _ = _first_argmax(score)
-    z_face = jnp.sum(jnp.asarray(pair.cell_map, dtype)[j_star, best] * rhs, axis=-1) + c * outer_offset
+    z_face = jnp.sum(pair.cell_map[j_star, best] * rhs, axis=-1) + c * outer_offset
     # c = 0: nothing on the outer side (x - inner_offset in O, the high-gain region).
     z = jnp.where(c > 0.0, z_face, jnp.zeros_like(x))
     return PairSolution(c=c, z=z, feasible=feasible)

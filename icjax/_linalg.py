@@ -1,10 +1,11 @@
-"""Small dense products written so that XLA fuses them under ``vmap``."""
+"""Small array helpers of the online code: fused products and one dtype cast."""
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
-__all__ = ["matvec"]
+__all__ = ["matvec", "cast"]
 
 _UNROLL = 8
 
@@ -23,3 +24,17 @@ def matvec(M, v):
     for i in range(1, k):
         out = out + M[..., i] * v[i]
     return out
+
+
+def cast(tree, dtype):
+    """Every floating leaf of ``tree`` as ``dtype`` (ints and bools untouched).
+
+    The online functions compute in the dtype of the state they are given: a controller
+    designed in float64 runs in float32 when ``x`` is float32, under x64 or not.
+    """
+
+    def leaf(a):
+        a = jnp.asarray(a)
+        return a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
+
+    return jax.tree_util.tree_map(leaf, tree)

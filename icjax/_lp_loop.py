@@ -1,8 +1,11 @@
-"""IC and eIC with the interpolation LP solved by HiGHS at every step (a host loop).
+"""IC and eIC with their interpolation LPs solved by HiGHS at every step (a host loop).
 
-The reference implementation the closed form is checked against, and the "LP per step"
-rows of Table II. Same conventions as ``simulate``: shortcut when ``x - r in Omega_o``,
-saturation onto ``U``, low-gain fallback when the LP is infeasible. The feedforward is the
+The paper's own online scheme, the reference the closed form is checked against, and the
+"LP per step" rows of Table II. It reads the controller's chain through the protocol (sets
+outer to inner, one law per set) and follows the paper step by step: find the innermost set
+with ``x - r`` inside; the innermost one means the high-gain law (no LP); otherwise solve the LP
+of that set and the next (always feasible); outside all shifted sets solve the outermost LP
+(24)-(27), falling back to the low-gain law when it is infeasible. The feedforward is the
 explicit window sum (12), independent of the backward recursion used online.
 """
 
@@ -10,13 +13,14 @@ from __future__ import annotations
 
 import time
 
+import jax
 import numpy as np
 from scipy.optimize import linprog
 
-from ._controllers import EICController, ICController
-from ._trajectory import Trajectory
+from ._controllers import HostController, JaxController
+from ._trajectory import Status, Trajectory
 
-__all__ = ["solve_pair_lp", "simulate_lp"]
+__all__ = ["LPController", "solve_pair_lp"]
 
 _OPTIONS = {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10}
 
@@ -26,7 +30,8 @@ def solve_pair_lp(outer, inner, x, outer_offset, inner_offset):
 
         min c  s.t.  F_P (z - c p) <= c g_P,  F_O (x - z - (1-c) o) <= (1-c) g_O,  0 <= c <= 1.
 
-    Returns ``(c, z)`` or None if infeasible. (IC: ``P = Omega_v, p = 0, O = Omega_o, o = r``.)
+    Returns ``(c, z)``, or None if the LP is infeasible. (IC: ``P = Omega_v, p = 0,
+    O = Omega_o, o = r``.)
     """
     F_out, g_out = np.asarray(outer.F), np.asarray(outer.g)
     F_in, g_in = np.asarray(inner.F), np.asarray(inner.g)
@@ -57,75 +62,64 @@ def _window_feedforward(law, r):
     out = np.zeros((M, SB.shape[0]))
     power = np.eye(Ac.shape[0])
     for i in range(1, min(N, M) + 1):
-        Li = SB @ power @ Q
-        out[: M - i + 1] += r[i : M + 1] @ Li.T
+        out[: M - i + 1] += r[i : M + 1] @ (SB @ power @ Q).T
         power = power @ Ac.T
     return out
 
 
-def _inside(S, y):
+def _inside(S, y) -> bool:
     return bool(np.all(np.asarray(S.F) @ y <= np.asarray(S.g) + 1e-12))
 
 
-def _blend(outer, l_outer, inner, l_inner, x, z, c):
-    return np.asarray(outer.K) @ z + c * l_outer + np.asarray(inner.K) @ (x - z) + (1 - c) * l_inner
+class LPController(HostController):
+    """An IC or eIC controller (not safe) whose LPs are solved by HiGHS every step.
 
+    ``simulate`` returns a `Trajectory` of NumPy arrays; ``solve_time[k]`` is the time of
+    step ``k``'s law (LPs included).
+    """
 
-def _ic_step(ctrl, x, r, k, ff):
-    lo, lv = ff
-    if _inside(ctrl.omega_high, x - r):
-        return np.asarray(ctrl.high.K) @ x + lo[k], 0.0, False
-    sol = solve_pair_lp(ctrl.omega_low, ctrl.omega_high, x, np.zeros_like(x), r)
-    c, zv = sol if sol is not None else (1.0, x)
-    return _blend(ctrl.low, lv[k], ctrl.high, lo[k], x, zv, c), c, sol is None
+    def __init__(self, controller: JaxController):
+        if not isinstance(controller, JaxController) or not controller.pairs:
+            raise TypeError(f"LPController: expected an IC or eIC controller, got {type(controller).__name__}")
+        if controller.safe:
+            raise ValueError("LPController: the safe variants are simulated by icjax.simulate only")
+        self.controller = jax.device_get(controller)
 
+    def _law(self, x, r, ff, k):
+        """``(u, c per pair, infeasible)`` of the chain law with LPs, at step ``k``."""
+        ctrl = self.controller
+        sets, laws, L = ctrl.sets, ctrl.laws, len(ctrl.pairs)
+        c = np.zeros(L)
+        level = max((j for j in range(1, L + 1) if _inside(sets[j], x - r)), default=0)
+        if level == L:  # the innermost (high-gain) region: no LP
+            return np.asarray(laws[L].K) @ x + ff[L][k], c, False
+        sol = solve_pair_lp(sets[level], sets[level + 1], x, r if level else np.zeros_like(x), r)
+        ci, z = sol if sol is not None else (1.0, x)  # the outermost LP only can be infeasible
+        c[level] = ci
+        outer, inner = laws[level], laws[level + 1]
+        u = np.asarray(outer.K) @ z + ci * ff[level][k] + np.asarray(inner.K) @ (x - z) + (1 - ci) * ff[level + 1][k]
+        return u, c, sol is None
 
-def _eic_step(ctrl, x, r, k, ff):
-    lo, ls, lv = ff
-    if _inside(ctrl.omega_high, x - r):
-        return np.asarray(ctrl.high.K) @ x + lo[k], (0.0, 0.0), False
-    if _inside(ctrl.omega_mid, x - r):
-        c2, zs = solve_pair_lp(ctrl.omega_mid, ctrl.omega_high, x, r, r)
-        return _blend(ctrl.mid, ls[k], ctrl.high, lo[k], x, zs, c2), (0.0, c2), False
-    sol = solve_pair_lp(ctrl.omega_low, ctrl.omega_mid, x, np.zeros_like(x), r)
-    c1, zv = sol if sol is not None else (1.0, x)
-    return _blend(ctrl.low, lv[k], ctrl.mid, ls[k], x, zv, c1), (c1, 0.0), sol is None
+    def simulate(self, x0, reference) -> Trajectory:
+        ctrl = self.controller
+        r = np.asarray(reference, dtype=float)
+        A, B = np.asarray(ctrl.A), np.asarray(ctrl.B)
+        ff = [_window_feedforward(law, r) for law in ctrl.laws]
+        M = len(r) - 1
+        x = np.asarray(x0, dtype=float)
+        xs, us, cs, status, times = [x], [], [], np.zeros(M, np.int8), np.zeros(M)
+        for k in range(M):
+            t0 = time.perf_counter()
+            u_raw, c, infeasible = self._law(x, r[k], ff, k)
+            u = np.clip(u_raw, ctrl.box.lower, ctrl.box.upper)
+            times[k] = time.perf_counter() - t0
+            status[k] = (Status.SATURATED if np.any(np.abs(u - u_raw) > 1e-12) else 0) | (Status.INFEASIBLE if infeasible else 0)
+            x = A @ x + B @ u
+            xs.append(x)
+            us.append(u)
+            cs.append(c[0] if len(c) == 1 else c)
+        return Trajectory(x=np.array(xs), u=np.array(us), c=np.array(cs), status=status, solve_time=times)
 
-
-def simulate_lp(controller, x0, reference) -> Trajectory:
-    """Closed loop of IC/eIC with HiGHS per step; ``solve_time`` is the time of each step's law."""
-    if isinstance(controller, ICController):
-        step, laws = _ic_step, (controller.high, controller.low)
-    elif isinstance(controller, EICController):
-        step, laws = _eic_step, (controller.high, controller.mid, controller.low)
-    else:
-        raise TypeError(f"simulate_lp: expected an IC or eIC controller, got {type(controller).__name__}")
-    if controller.safety is not None:
-        raise ValueError("simulate_lp: the safe variants are simulated by simulate() only")
-    r = np.asarray(reference, dtype=float)
-    A, B = np.asarray(controller.A), np.asarray(controller.B)
-    lower, upper = np.asarray(controller.box.lower), np.asarray(controller.box.upper)
-    ff = tuple(_window_feedforward(law, r) for law in laws)
-    M = len(r) - 1
-    x = np.asarray(x0, dtype=float)
-    xs, us, cs, sat, inf, times = [x], [], [], [], [], []
-    for k in range(M):
-        t0 = time.perf_counter()
-        u_raw, c, infeasible = step(controller, x, r[k], k, ff)
-        u = np.clip(u_raw, lower, upper)
-        times.append(time.perf_counter() - t0)
-        x = A @ x + B @ u
-        xs.append(x)
-        us.append(u)
-        cs.append(c)
-        sat.append(bool(np.any(np.abs(u - u_raw) > 1e-12)))
-        inf.append(infeasible)
-    return Trajectory(
-        x=np.array(xs),
-        u=np.array(us),
-        c=np.array(cs),
-        saturated=np.array(sat),
-        infeasible=np.array(inf),
-        filtered=np.zeros(M, dtype=bool),
-        solve_time=np.array(times),
-    )
+    def simulate_batch(self, x0s, references) -> Trajectory:
+        runs = [self.simulate(x0, r) for x0, r in zip(x0s, references)]
+        return jax.tree_util.tree_map(lambda *a: np.stack(a), *runs)

@@ -28,9 +28,10 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
+from ._linalg import cast
 from ._validate import as_matrix, check_pd, check_psd, check_stabilizable
 
-__all__ = ["dlqr", "tracking_gains", "TrackingLQR", "tracking_lqr", "design_tracking_lqr", "gains_of", "feedforward", "feedforwards", "check_lqr_design"]
+__all__ = ["dlqr", "tracking_gains", "TrackingLQR", "tracking_lqr", "design_gain", "gains_of", "feedforward", "feedforwards", "check_lqr_design"]
 
 _SDA_ITERATIONS = 48  # quadratic convergence: error ~ rho(Ac)^(2^k); 48 covers rho = 1 - 1e-12
 
@@ -169,11 +170,12 @@ def tracking_lqr(A, B, Q, R, horizon: int) -> TrackingLQR:
     return _law(A, B.reshape(A.shape[0], -1), Q, R, P, horizon, jnp)
 
 
-def design_tracking_lqr(A, B, Q, R, horizon: int) -> TrackingLQR:
-    """Offline twin of ``tracking_lqr``: float64 NumPy, DARE by ``scipy.linalg`` (validated)."""
+def design_gain(A, B, Q, R) -> np.ndarray:
+    """The LQR gain ``K`` in float64 NumPy (DARE by ``scipy.linalg``), validated: what offline
+    discovery (Algorithm 1) builds the invariant sets with."""
     A, B, Q, R = check_lqr_design(A, B, Q, R)
     P = scipy.linalg.solve_discrete_are(A, B, Q, R)
-    return _law(A, B, Q, R, 0.5 * (P + P.T), horizon, np)
+    return _law(A, B, Q, R, 0.5 * (P + P.T), 1, np).K
 
 
 def tracking_gains(A, B, Q, R, horizon: int):
@@ -219,6 +221,7 @@ def feedforwards(laws, reference) -> tuple:
     stacked in a single ``lax.scan`` (the loop, not the arithmetic, is the cost).
     """
     reference = jnp.asarray(reference)
+    laws = [cast(law, reference.dtype) for law in laws]
     M = reference.shape[0] - 1
     if any(law.horizon < M for law in laws):
         flat = reference.reshape(M + 1, -1, reference.shape[-1])

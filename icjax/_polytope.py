@@ -43,11 +43,12 @@ class Polytope:
         F, g = self.F, self.g
         if not (hasattr(F, "shape") and hasattr(g, "shape")):
             return  # pytree machinery may rebuild us with placeholder leaves
-        if F.ndim != 2:
+        # Leading axes are allowed: a stack of designs (``icjax.stack``) holds ``(B, p, n)``.
+        if F.ndim < 2:
             raise ValueError(f"Polytope: F must be a 2-D array (p, n), got shape {np.shape(F)}")
-        if g.ndim != 1 or g.shape[0] != F.shape[0]:
+        if g.shape != F.shape[:-1]:
             raise ValueError(
-                f"Polytope: g must have shape ({F.shape[0]},) to match F {F.shape}, got {np.shape(g)}"
+                f"Polytope: g must have shape {F.shape[:-1]} to match F {F.shape}, got {np.shape(g)}"
             )
 
     # ------------------------------------------------------------------ construction
@@ -79,7 +80,8 @@ class Polytope:
 
     @property
     def n_facets(self) -> int:
-        return self.F.shape[0]
+        """Number of real facets (padding rows ``0'x <= 1`` of stacked designs not counted)."""
+        return int(np.sum(np.any(np.asarray(self.F) != 0, axis=1)))
 
     def _xp(self, x):
         """NumPy for NumPy inputs (offline checks, no dispatch cost), JAX otherwise."""
@@ -118,7 +120,10 @@ class Polytope:
 
     # ------------------------------------------------------------------ offline geometry
     def _np(self):
-        return np.asarray(self.F, dtype=float), np.asarray(self.g, dtype=float)
+        """``(F, g)`` as float64 NumPy without padding rows ``0'x <= g``, ``g >= 0`` (always true)."""
+        F, g = np.asarray(self.F, dtype=float), np.asarray(self.g, dtype=float)
+        real = np.any(F != 0, axis=1) | (g < 0)
+        return F[real], g[real]
 
     def chebyshev_center(self) -> tuple[np.ndarray, float]:
         """Centre and radius of the largest ball inside: max ``t`` s.t. ``F x + ||F_i|| t <= g``.

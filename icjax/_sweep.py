@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from ._simulate import simulate_batch
+from ._online import simulate_batch
 from ._trajectory import Trajectory
 
 __all__ = ["sweep", "shard_batch"]

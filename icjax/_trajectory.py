@@ -1,14 +1,39 @@
-"""The result of a closed-loop run, shared by every controller (IC, eIC, LQR, MPC), and eq. (1)."""
+"""The result of a closed loop, shared by every controller (IC, eIC, LQR, MPC): states, inputs,
+coefficients and one status word per step; and the tracking cost, eq. (1)."""
 
 from __future__ import annotations
 
 import dataclasses
+import enum
 from typing import Optional
 
 import jax
 import jax.numpy as jnp
 
-__all__ = ["Trajectory", "tracking_cost"]
+__all__ = ["Status", "Trajectory", "tracking_cost"]
+
+
+class Status(enum.IntFlag):
+    """What happened at one step, as bits (a step can be saturated and filtered at once).
+
+    The same bits are returned by ``icjax.step``, stored per step in ``Trajectory.status``
+    (``int8``) and returned by the generated C code.
+    """
+
+    OK = 0
+    SATURATED = 1  #: the law's input was outside ``U`` and was clipped onto it
+    INFEASIBLE = 2  #: the interpolation LP had no solution (``x`` outside the domain): low-gain fallback
+    FILTERED = 4  #: the safety filter moved the input onto ``S(x)``
+    EMPTY = 8  #: ``S(x)`` was empty (``x`` outside ``Omega_v``): nothing could be guaranteed
+    QP_FAILED = 16  #: MPC: the QP failed; the shifted previous plan was applied
+
+
+STATUS_DTYPE = jnp.int8
+
+
+def has(status, flag: Status):
+    """Boolean view ``status & flag != 0`` (NumPy or JAX, any shape)."""
+    return (status & int(flag)) != 0
 
 
 @jax.tree_util.register_dataclass
@@ -18,13 +43,10 @@ class Trajectory:
 
     Attributes:
         x: ``(M+1, n)`` states ``x_0 .. x_M``.
-        u: ``(M, m)`` inputs actually applied (after saturation / safety filter).
+        u: ``(M, m)`` inputs actually applied (after saturation and the safety filter).
         c: ``(M,)`` interpolation coefficient (IC), ``(M, 2)`` = ``(c1, c2)`` for eIC,
             zeros for controllers that do not interpolate.
-        saturated: ``(M,)`` bool, the controller's input was outside ``U`` and was projected.
-        infeasible: ``(M,)`` bool, the interpolation LP was infeasible (state outside the
-            controller's domain); the step used the documented fallback. For MPC: the QP failed.
-        filtered: ``(M,)`` bool, the safety filter changed the input (safe variants only).
+        status: ``(M,)`` ``int8`` bits of `Status` per step; the boolean views below read it.
         solve_time: ``(M,)`` seconds per step (host-side controllers such as MPC), else None.
         reference_outside: ``(M,)`` bool, ``r_k`` is outside the controller's domain
             ``Omega_v`` (the paper requires ``r in Omega_v``; the law still runs, but the
@@ -34,11 +56,34 @@ class Trajectory:
     x: jax.Array
     u: jax.Array
     c: jax.Array
-    saturated: jax.Array
-    infeasible: jax.Array
-    filtered: jax.Array
+    status: jax.Array
     solve_time: Optional[jax.Array] = None
     reference_outside: Optional[jax.Array] = None
+
+    @property
+    def saturated(self):
+        """Steps whose input was clipped onto ``U``."""
+        return has(self.status, Status.SATURATED)
+
+    @property
+    def infeasible(self):
+        """Steps where the interpolation LP was infeasible and the low-gain fallback was used."""
+        return has(self.status, Status.INFEASIBLE)
+
+    @property
+    def filtered(self):
+        """Steps where the safety filter changed the input."""
+        return has(self.status, Status.FILTERED)
+
+    @property
+    def empty(self):
+        """Steps where ``S(x)`` was empty (the safe variant could not act)."""
+        return has(self.status, Status.EMPTY)
+
+    @property
+    def qp_failed(self):
+        """MPC steps whose QP failed (the fallback input was applied)."""
+        return has(self.status, Status.QP_FAILED)
 
 
 def tracking_cost(x, u, r, Q, R):
@@ -48,6 +93,6 @@ def tracking_cost(x, u, r, Q, R):
     """
     e = jnp.asarray(x) - jnp.asarray(r)
     u = jnp.asarray(u)
-    state = jnp.einsum("...kn,nm,...km->...", e, jnp.asarray(Q), e)
-    inputs = jnp.einsum("...kn,nm,...km->...", u, jnp.asarray(R), u)
+    state = jnp.einsum("...kn,nm,...km->...", e, jnp.asarray(Q, e.dtype), e)
+    inputs = jnp.einsum("...kn,nm,...km->...", u, jnp.asarray(R, u.dtype), u)
     return state + inputs

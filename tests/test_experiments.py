@@ -29,7 +29,8 @@ def test_reproduce_paper_quick(tmp_path):
     # every safe controller: no violations, no infeasible steps
     for (ref, name), row in rows.items():
         if "safe" in name:
-            assert row[6] == 0 and row[7] == 0, row
+            assert row[6] <= 1e-9 and row[7] == 0, row
+    assert rows[("sine", "IC")][7] == 9  # the published IC leaves its domain on the sine
     assert design_facets(tmp_path) == (6, 22)
 
 

@@ -6,6 +6,9 @@ import numpy as np
 import pytest
 
 import icjax
+from icjax._interpolation import solve_pair as _solve_pair
+from icjax._linalg import cast
+from icjax._lp_loop import solve_pair_lp
 from systems import random_plant, weights
 
 
@@ -20,6 +23,11 @@ def other_ic(request):
     p = random_plant(n, m, seed)
     hi, lo = weights(p)
     return icjax.design_ic(p, high=hi, low=lo)
+
+
+def solve_pair(pair, x, outer_offset, inner_offset):
+    """The online solve on the pair's arrays cast to the dtype of ``x`` (as simulate does)."""
+    return _solve_pair(cast(pair, x.dtype), x, outer_offset, inner_offset)
 
 
 def random_states(ctrl, count, seed):
@@ -38,7 +46,7 @@ def check_against_highs(x, r, outer, inner, outer_off, inner_off, decompose):
     dec = decompose(jnp.asarray(x), jnp.asarray(r))
     n_feasible = n_infeasible = 0
     for i in range(len(x)):
-        ref = icjax.solve_pair_lp(outer, inner, x[i], outer_off(r[i]), inner_off(r[i]))
+        ref = solve_pair_lp(outer, inner, x[i], outer_off(r[i]), inner_off(r[i]))
         c, z, feasible = float(dec.c[i]), np.asarray(dec.z[i]), bool(dec.feasible[i])
         assert feasible == (ref is not None), f"feasibility disagrees at sample {i}"
         if ref is None:
@@ -57,7 +65,7 @@ def check_against_highs(x, r, outer, inner, outer_off, inner_off, decompose):
 
 def test_paper_example_exact_on_10k_samples(paper_ic):
     x, r = random_states(paper_ic, 10_000, 0)
-    f = jax.jit(jax.vmap(lambda x, r: icjax.solve_pair(paper_ic.pair, x, jnp.zeros(2), r)))
+    f = jax.jit(jax.vmap(lambda x, r: solve_pair(paper_ic.pair, x, jnp.zeros(2), r)))
     feas, infeas = check_against_highs(
         x, r, paper_ic.omega_low, paper_ic.omega_high, lambda r: 0 * r, lambda r: r, f
     )
@@ -67,7 +75,7 @@ def test_paper_example_exact_on_10k_samples(paper_ic):
 def test_other_dimensions_exact(other_ic):
     n = other_ic.A.shape[0]
     x, r = random_states(other_ic, 2000, 1)
-    f = jax.jit(jax.vmap(lambda x, r: icjax.solve_pair(other_ic.pair, x, jnp.zeros(n), r)))
+    f = jax.jit(jax.vmap(lambda x, r: solve_pair(other_ic.pair, x, jnp.zeros(n), r)))
     feas, infeas = check_against_highs(
         x, r, other_ic.omega_low, other_ic.omega_high, lambda r: 0 * r, lambda r: r, f
     )
@@ -77,9 +85,9 @@ def test_other_dimensions_exact(other_ic):
 def test_eic_pairs_exact():
     eic = icjax.design_eic(icjax.paper_problem())
     x, r = random_states(eic, 2000, 2)
-    f_vs = jax.jit(jax.vmap(lambda x, r: icjax.solve_pair(eic.pair_low_mid, x, jnp.zeros(2), r)))
+    f_vs = jax.jit(jax.vmap(lambda x, r: solve_pair(eic.pair_low_mid, x, jnp.zeros(2), r)))
     check_against_highs(x, r, eic.omega_low, eic.omega_mid, lambda r: 0 * r, lambda r: r, f_vs)
-    f_so = jax.jit(jax.vmap(lambda x, r: icjax.solve_pair(eic.pair_mid_high, x, r, r)))
+    f_so = jax.jit(jax.vmap(lambda x, r: solve_pair(eic.pair_mid_high, x, r, r)))
     check_against_highs(x, r, eic.omega_mid, eic.omega_high, lambda r: r, lambda r: r, f_so)
 
 
@@ -88,13 +96,30 @@ def test_interpolate_decomposition(paper_ic):
     dec = jax.vmap(lambda x, r: icjax.interpolate(paper_ic, x, r))(jnp.asarray(x), jnp.asarray(r))
     c = np.asarray(dec.c)[:, None]
     feasible = np.asarray(dec.feasible)
-    recon = c * np.asarray(dec.xv) + (1 - c) * np.asarray(dec.xo)
+    assert feasible.any() and not feasible.all() and np.all(np.asarray(dec.pair) == 0)
+    recon = c * np.asarray(dec.outer) + (1 - c) * np.asarray(dec.inner)
     np.testing.assert_allclose(recon[feasible], x[feasible], atol=1e-9)
-    assert np.all(paper_ic.omega_low.violation(np.asarray(dec.xv)[feasible]) <= 1e-9)
-    assert np.all(paper_ic.omega_high.violation(np.asarray(dec.xo)[feasible] - r[feasible]) <= 1e-9)
+    assert np.all(paper_ic.omega_low.violation(np.asarray(dec.outer)[feasible]) <= 1e-9)
+    assert np.all(paper_ic.omega_high.violation(np.asarray(dec.inner)[feasible] - r[feasible]) <= 1e-9)
     # infeasible: the low-gain fallback, finite values
     assert np.all(np.asarray(dec.c)[~feasible] == 1.0)
-    np.testing.assert_allclose(np.asarray(dec.xv)[~feasible], x[~feasible])
+    np.testing.assert_allclose(np.asarray(dec.outer)[~feasible], x[~feasible])
+
+
+def test_eic_decomposition_picks_the_deciding_pair():
+    """eIC: x - r in Omega_s decides the s-o pair (both parts shifted), else the v-s pair."""
+    eic = icjax.design_eic(icjax.paper_problem())
+    x, r = random_states(eic, 500, 4)
+    dec = jax.vmap(lambda x, r: icjax.interpolate(eic, x, r))(jnp.asarray(x), jnp.asarray(r))
+    in_mid = np.asarray(eic.omega_mid.contains(x - r))
+    np.testing.assert_array_equal(np.asarray(dec.pair) == 1, in_mid)
+    assert in_mid.any() and (~in_mid).any()
+    ok = np.asarray(dec.feasible)
+    c = np.asarray(dec.c)[:, None]
+    np.testing.assert_allclose((c * np.asarray(dec.outer) + (1 - c) * np.asarray(dec.inner))[ok], x[ok], atol=1e-9)
+    mid = in_mid & ok
+    assert np.all(eic.omega_mid.violation(np.asarray(dec.outer)[mid] - r[mid]) <= 1e-9)
+    assert np.all(eic.omega_high.violation(np.asarray(dec.inner)[mid] - r[mid]) <= 1e-9)
 
 
 def test_high_gain_region_gives_zero(paper_ic):

@@ -7,7 +7,8 @@ import pytest
 from scipy.optimize import linprog
 
 import icjax
-from icjax._lqr import design_tracking_lqr
+from icjax._lqr import design_gain
+from icjax._sets import assemble_set, set_structure
 from systems import random_plant, weights
 
 
@@ -28,8 +29,8 @@ CASES = list(_cases())
 @pytest.fixture(scope="module", params=CASES, ids=[c[0] for c in CASES])
 def designed(request):
     _, p, (Q, R) = request.param
-    law = design_tracking_lqr(p.A, p.B, Q, R, p.horizon)
-    return p, law.K, icjax.max_invariant_set(p.A, p.B, law.K, p.X, p.U)
+    K = design_gain(p.A, p.B, Q, R)
+    return p, K, icjax.max_invariant_set(p.A, p.B, K, p.X, p.U)
 
 
 def test_constraints_hold_at_vertices(designed):
@@ -73,18 +74,20 @@ def test_maximality(designed):
         assert left, f"facet {j}: a point outside stayed admissible, the set is not maximal"
 
 
-def test_structure_reevaluates_the_facets(designed):
+def test_structure_reassembles_the_facets(designed):
+    """Assembly from the recorded (base row, power) structure, powers by repeated squaring."""
     p, K, S = designed
-    F, g = icjax.invariant_facets(S, p.A, p.B, jnp.asarray(K), p.X, p.U)
-    np.testing.assert_allclose(np.asarray(F), S.F, atol=1e-12)
-    np.testing.assert_allclose(np.asarray(g), S.g, atol=1e-12)
+    st, _ = set_structure(S, vertices=False)
+    P = assemble_set(st, p.A, p.B, jnp.asarray(K), p.X, p.U)
+    np.testing.assert_allclose(np.asarray(P.F), S.F, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(P.g), S.g, atol=1e-12)
 
 
 def test_paper_facet_counts():
     p = icjax.paper_problem()
     counts = {}
     for name, (Q, R) in icjax.PAPER_WEIGHTS.items():
-        K = design_tracking_lqr(p.A, p.B, Q, R, 150).K
+        K = design_gain(p.A, p.B, Q, R)
         counts[name] = icjax.max_invariant_set(p.A, p.B, K, p.X, p.U).n_facets
     # DESIGN facts, checked independently of this implementation: Omega_v 22, Omega_o 6.
     assert counts["high"] == 6 and counts["low"] == 22
@@ -92,10 +95,11 @@ def test_paper_facet_counts():
 
 def test_facets_are_differentiable_in_K():
     p = icjax.paper_problem()
-    K = design_tracking_lqr(p.A, p.B, p.Q, p.R, 150).K
+    K = design_gain(p.A, p.B, p.Q, p.R)
     S = icjax.max_invariant_set(p.A, p.B, K, p.X, p.U)
+    st, _ = set_structure(S, vertices=False)
     w = np.random.default_rng(0).standard_normal(S.F.shape)
-    f = lambda K_: jnp.sum(w * icjax.invariant_facets(S, p.A, p.B, K_, p.X, p.U)[0])
+    f = lambda K_: jnp.sum(w * assemble_set(st, p.A, p.B, K_, p.X, p.U).F)
     g = jax.grad(f)(jnp.asarray(K))
     h = 1e-6
     for j in range(2):
@@ -113,6 +117,6 @@ def test_unstable_gain_is_rejected():
 
 def test_non_convergence_is_reported():
     p = icjax.paper_problem()
-    K = design_tracking_lqr(p.A, p.B, *icjax.PAPER_WEIGHTS["low"], 150).K
+    K = design_gain(p.A, p.B, *icjax.PAPER_WEIGHTS["low"])
     with pytest.raises(ValueError, match="did not converge within max_iter=2"):
         icjax.max_invariant_set(p.A, p.B, K, p.X, p.U, max_iter=2)

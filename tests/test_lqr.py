@@ -7,7 +7,7 @@ import pytest
 import scipy.linalg
 
 import icjax
-from icjax._lqr import design_tracking_lqr, gains_of
+from icjax._lqr import gains_of, tracking_gains
 
 
 def random_system(n, m, seed):
@@ -104,7 +104,7 @@ def test_dlqr_gradient_wrt_dynamics():
 def test_tracking_gains_direct():
     """Lbar_i = (R + B'PB)^{-1} B' ((A+BK)')^{i-1} Q, computed here with explicit powers."""
     A, B, Q, R = random_system(3, 2, 3)
-    L = np.asarray(icjax.tracking_gains(A, B, Q, R, 6))
+    L = np.asarray(tracking_gains(A, B, Q, R, 6))
     P = scipy.linalg.solve_discrete_are(A, B, Q, R)
     S = R + B.T @ P @ B
     K = -np.linalg.solve(S, B.T @ P @ A)
@@ -120,13 +120,13 @@ def test_feedforward_recursion_equals_window_sum():
     A, B, Q, R = random_system(3, 1, 4)
     rng = np.random.default_rng(0)
     r = rng.standard_normal((21, 3))
-    law = design_tracking_lqr(A, B, Q, R, horizon=20)
+    law = icjax.tracking_lqr(A, B, Q, R, horizon=20)
     l_rec = np.asarray(icjax.feedforward(law, r))  # N >= M: backward recursion
     Lbar = np.asarray(gains_of(law))
     l_sum = np.array([sum(Lbar[i] @ r[k + i] for i in range(1, 21 - k)) for k in range(20)])
     np.testing.assert_allclose(l_rec, l_sum, rtol=1e-10, atol=1e-12)
     # A short window (N < M) truncates the sum at N and at the end of the reference.
-    short = design_tracking_lqr(A, B, Q, R, horizon=5)
+    short = icjax.tracking_lqr(A, B, Q, R, horizon=5)
     l_short = np.asarray(icjax.feedforward(short, r))
     ref = np.array([sum(Lbar[i] @ r[k + i] for i in range(1, min(5, 20 - k) + 1)) for k in range(20)])
     np.testing.assert_allclose(l_short, ref, rtol=1e-10, atol=1e-12)
@@ -155,22 +155,25 @@ def test_tracking_law_solves_the_unconstrained_problem():
     g = Gam.T @ W @ (Phi @ x0 - target)
     u_opt = np.linalg.solve(H, -g).reshape(T, m)
     # closed loop of the tracking law
-    law = design_tracking_lqr(A, B, Q, R, horizon=M)
+    law = icjax.tracking_lqr(A, B, Q, R, horizon=M)
     l = np.asarray(icjax.feedforward(law, r))
     x = x0
     for k in range(M):
-        u = law.K @ x + l[k]
+        u = np.asarray(law.K) @ x + l[k]
         np.testing.assert_allclose(u, u_opt[k], rtol=1e-9, atol=1e-10)
         x = A @ x + B @ u
-    np.testing.assert_allclose(law.K @ x, u_opt[M], rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(law.K) @ x, u_opt[M], rtol=1e-9, atol=1e-10)
 
 
-def test_tracking_lqr_jax_equals_design():
+def test_tracking_lqr_against_scipy():
+    """The law's K, P, Ac and S^{-1}B' from the JAX DARE against scipy.linalg."""
     p = icjax.paper_problem()
-    a = design_tracking_lqr(p.A, p.B, p.Q, p.R, 150)
-    b = icjax.tracking_lqr(p.A, p.B, p.Q, p.R, 150)
-    for f in ("K", "P", "Ac", "ff"):
-        np.testing.assert_allclose(np.asarray(getattr(b, f)), getattr(a, f), rtol=1e-10, atol=1e-13)
+    law = icjax.tracking_lqr(p.A, p.B, p.Q, p.R, 150)
+    P = scipy.linalg.solve_discrete_are(p.A, p.B, p.Q, p.R)
+    S = p.R + p.B.T @ P @ p.B
+    K = -np.linalg.solve(S, p.B.T @ P @ p.A)
+    for got, want in ((law.K, K), (law.P, P), (law.Ac, p.A + p.B @ K), (law.ff, np.linalg.solve(S, p.B.T))):
+        np.testing.assert_allclose(np.asarray(got), want, rtol=1e-10, atol=1e-13)
 
 
 @pytest.mark.parametrize(

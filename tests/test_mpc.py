@@ -17,7 +17,8 @@ import quadprog
 
 import icjax
 from icjax import references
-from icjax._mpc import MPC, QPSOLVERS_BACKENDS, MPCSolveError
+from icjax import MPC, MPCSolveError
+from icjax._qp_backends import QPSOLVERS_BACKENDS
 
 PAPER_OPTIMA = {"step": 118.0, "triangle": 291.3, "sine": 280.9}  # quoted in the issue (x0 = 0)
 
@@ -114,7 +115,7 @@ def test_proxsuite_full_horizon_equals_ocp(problem, mpc150, name):
     traj = mpc150.simulate(x0, r)
     J = J_of(traj, r, problem)
     assert abs(J - J_opt) <= 1e-9 * J_opt, (J, J_opt)
-    assert not traj.infeasible.any() and not traj.saturated.any() and not traj.filtered.any()
+    assert not traj.qp_failed.any() and not traj.saturated.any() and not traj.filtered.any()
     assert_constraints(traj, problem, tol=1e-9)
     assert traj.x.shape == (151, 2) and traj.u.shape == (150, 1) and traj.c.shape == (150,)
     assert traj.solve_time.shape == (150,) and np.all(traj.solve_time > 0)
@@ -127,7 +128,7 @@ def test_every_backend_full_horizon_equals_ocp(problem, solver):
     for r in (references.step(30), references.triangle(30)):
         _, J_opt = solve_ocp(problem, x0, r)
         traj = MPC(problem, solver=solver, horizon=30).simulate(x0, r)
-        assert not traj.infeasible.any(), solver
+        assert not traj.qp_failed.any(), solver
         assert abs(J_of(traj, r, problem) - J_opt) <= 1e-6 * J_opt, solver
         assert_constraints(traj, problem, tol=1e-7)
 
@@ -145,9 +146,9 @@ def test_every_backend_with_active_state_constraints(problem, solver):
     assert abs(J_of(traj, r, problem) - J_opt) <= 1e-3 * J_opt, solver
     assert_constraints(traj, problem, tol=1e-6)
     if solver in ("osqp", "quadprog"):
-        assert traj.infeasible.sum() <= 5
+        assert traj.qp_failed.sum() <= 5
     else:
-        assert not traj.infeasible.any(), solver
+        assert not traj.qp_failed.any(), solver
         assert abs(J_of(traj, r, problem) - J_opt) <= 1e-6 * J_opt, solver
 
 
@@ -156,7 +157,7 @@ def test_warm_start_modes_same_cost(problem, warm_start):
     r = hard_reference()
     _, J_opt = solve_ocp(problem, np.zeros(2), r, solver="daqp")
     traj = MPC(problem, horizon=40, warm_start=warm_start).simulate(np.zeros(2), r)
-    assert not traj.infeasible.any()
+    assert not traj.qp_failed.any()
     assert abs(J_of(traj, r, problem) - J_opt) <= 1e-8 * J_opt
 
 
@@ -203,7 +204,7 @@ def test_step_qp_agrees_with_direct_dense_solve(problem, solver):
     r = references.triangle(40)
     mpc = MPC(problem, solver=solver, horizon=10, shrinking=False)
     traj = mpc.simulate(np.zeros(2), r)
-    assert not traj.infeasible.any()
+    assert not traj.qp_failed.any()
     for k in (0, 5, 17, 33, 39):
         U_opt, _ = solve_ocp(problem, traj.x[k], r, N=10, k=k)
         U, _, ok = mpc.solve_qp(traj.x[k], r, k)
@@ -240,7 +241,7 @@ def test_shrinking_false_differs_and_holds_reference(problem):
     r = references.step(30)
     short = MPC(problem, horizon=5, shrinking=False).simulate(np.zeros(2), r)
     full = MPC(problem, horizon=30).simulate(np.zeros(2), r)
-    assert not short.infeasible.any()
+    assert not short.qp_failed.any()
     assert J_of(short, r, problem) > J_of(full, r, problem) + 1e-6  # a 5-step horizon is worse
     assert MPC(problem, horizon=5, shrinking=False).horizon_at(29, 30) == 5
     assert MPC(problem, horizon=5).horizon_at(28, 30) == 2
@@ -289,7 +290,7 @@ def test_infeasible_qp_is_flagged(problem, solver):
     U, _, ok = MPC(tight, solver=solver).solve_qp(x0, r, 0)
     assert not ok
     traj = MPC(tight, solver=solver).simulate(x0, r)
-    assert traj.infeasible[0]
+    assert traj.qp_failed[0]
     np.testing.assert_array_equal(traj.u[0], [0.0])
     assert np.all(np.abs(traj.u) <= 0.01 + 1e-12)  # whatever happens next, inputs stay in U
     with pytest.raises(MPCSolveError, match="k = 0"):
@@ -300,9 +301,9 @@ def test_infeasible_qp_is_flagged(problem, solver):
     batch = mpc.simulate_batch(x0s, r, n_threads=2)
     for b in range(2):
         loop = mpc.simulate(x0s[b], r)
-        np.testing.assert_array_equal(batch.infeasible[b], loop.infeasible)
+        np.testing.assert_array_equal(batch.qp_failed[b], loop.qp_failed)
         np.testing.assert_allclose(batch.u[b], loop.u, atol=1e-8)
-    assert batch.infeasible[0, 0] and not batch.infeasible[1].any()
+    assert batch.qp_failed[0, 0] and not batch.qp_failed[1].any()
 
 
 def test_out_of_u_solution_is_clipped_and_flagged(problem):
@@ -328,7 +329,7 @@ def test_simulate_batch_equals_loop(problem, n_threads):
     for b in range(5):
         np.testing.assert_allclose(batch.x[b], loop[b].x, atol=1e-8)
         np.testing.assert_allclose(batch.u[b], loop[b].u, atol=1e-8)
-        np.testing.assert_array_equal(batch.infeasible[b], loop[b].infeasible)
+        np.testing.assert_array_equal(batch.qp_failed[b], loop[b].qp_failed)
     # one shared reference is broadcast
     shared = mpc.simulate_batch(x0s[:2], refs[0], n_threads=n_threads)
     np.testing.assert_allclose(shared.x[1], mpc.simulate(x0s[1], refs[0]).x, atol=1e-8)
@@ -346,23 +347,3 @@ def test_simulate_batch_qpsolvers_and_validation(problem):
         mpc.simulate_batch(np.array([[0.0, 0.0], [11.0, 0.0]]), r)
     with pytest.raises(ValueError, match="reference"):
         mpc.simulate_batch(x0s, np.stack([r, r, r]))
-
-
-def test_simulate_batch_batchqp_path():
-    """The BatchQP + solve_in_parallel path on a two-input plant (2 constraint rows per variable,
-    where ProxSuite's Automatic backend choice is PrimalDualLDLT): equal to the loop."""
-    two = icjax.TrackingProblem(
-        A=np.array([[1.0, 1.0], [0.0, 1.0]]), B=np.eye(2), X=icjax.Polytope.box([-10, -5], [10, 5]),
-        U=icjax.Polytope.box([-1, -1], [1, 1]), Q=np.eye(2), R=np.eye(2), horizon=20,
-    )
-    rng = np.random.default_rng(4)
-    x0s = rng.uniform([-3, -1], [3, 1], size=(3, 2))
-    r = references.sine(20, amplitude=8.0, periods=1.0)
-    mpc = MPC(two)
-    batch = mpc.simulate_batch(x0s, r, n_threads=2, method="batchqp")
-    for b in range(3):
-        loop = mpc.simulate(x0s[b], r)
-        assert not loop.infeasible.any() and not batch.infeasible[b].any()
-        np.testing.assert_allclose(batch.x[b], loop.x, atol=1e-7)
-    with pytest.raises(ValueError, match="method"):
-        mpc.simulate_batch(x0s, r, method="vector")

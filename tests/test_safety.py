@@ -13,6 +13,7 @@ import pytest
 import qpsolvers
 
 import icjax
+from icjax._safety import apply_filter
 from systems import random_plant, weights
 
 COUNT = 1000
@@ -62,13 +63,39 @@ def test_safe_controllers_never_violate(case, capsys):
     for label, design in controllers.items():
         for safe in (False, True):
             tr = icjax.simulate_batch(design(safe), x0, refs)
-            v, inf = violations(problem, tr), int(np.sum(np.any(np.asarray(tr.infeasible), axis=-1)))
+            v = violations(problem, tr)
+            inf = int(np.sum(np.any(np.asarray(tr.infeasible | tr.empty), axis=-1)))
             report.append(f"{name} {label}{' safe' if safe else ''}: {v} runs violate, {inf} runs infeasible")
             if safe:
                 assert v == 0 and inf == 0, report[-1]
                 assert np.all(np.asarray(omega.violation(np.asarray(tr.x))) <= 1e-9)
+                assert np.asarray(tr.filtered).sum() > 0  # the filter really acted on these runs
+            else:
+                assert v > 0, f"the test is vacuous: the published {label} never violates here ({report[-1]})"
     with capsys.disabled():
         print("\n" + "\n".join(report))
+
+
+def test_safe_controllers_hold_the_constraints_in_float32():
+    """Boundary starts in float32 (x64 is on in the tests: the dtype of x0 decides): the safe
+    variants stay in X up to float32 rounding, the published ones leave it."""
+    problem = icjax.paper_problem()
+    rng = np.random.default_rng(5)
+    omega = icjax.design_ic(problem).omega_low
+    V = omega.vertices()
+    x0 = (0.98 * V[rng.integers(0, len(V), 1000)]).astype(np.float32)
+    refs, _ = icjax.references.random_references(rng, 1000, N=60, domain=omega)
+    refs = refs.astype(np.float32)
+    for design in (icjax.design_ic, icjax.design_eic, icjax.design_lqr):
+        for safe in (False, True):
+            tr = icjax.simulate_batch(design(problem, safe=safe), x0, refs)
+            assert tr.x.dtype == np.float32 and tr.u.dtype == np.float32
+            worst = float(np.max(problem.X.violation(np.asarray(tr.x, float))))
+            outside = float(np.max(omega.violation(np.asarray(tr.x, float))))
+            if safe:
+                assert worst <= 1e-4 and outside <= 1e-4, (design.__name__, worst, outside)
+            else:
+                assert worst > 1e-2, design.__name__
 
 
 def test_filter_projection_matches_a_qp_solver():
@@ -83,7 +110,7 @@ def test_filter_projection_matches_a_qp_solver():
     for _ in range(300):
         x = rng.dirichlet(np.ones(len(V))) @ V * rng.uniform(0.5, 1.0)
         u = rng.uniform(-2.0, 2.0, 2)
-        out = icjax.apply_filter(f, jnp.asarray(x), jnp.asarray(u))
+        out = apply_filter(f, jnp.asarray(x), jnp.asarray(u))
         G, h = np.asarray(f.G), np.asarray(f.h0) - np.asarray(f.H) @ x
         ref = qpsolvers.solve_qp(np.eye(2), -u, G, h, solver="quadprog")
         assert ref is not None and not bool(out.empty)
@@ -101,7 +128,7 @@ def test_filter_interval_matches_a_qp_solver_single_input():
     for _ in range(200):
         x = rng.dirichlet(np.ones(len(V))) @ V * rng.uniform(0.5, 1.0)
         u = rng.uniform(-2.0, 2.0, 1)
-        out = icjax.apply_filter(f, jnp.asarray(x), jnp.asarray(u))
+        out = apply_filter(f, jnp.asarray(x), jnp.asarray(u))
         G, h = np.asarray(f.G), np.asarray(f.h0) - np.asarray(f.H) @ x
         ref = qpsolvers.solve_qp(np.eye(1), -u, G, h, solver="quadprog")
         np.testing.assert_allclose(np.asarray(out.u), ref, atol=1e-8)
@@ -109,5 +136,5 @@ def test_filter_interval_matches_a_qp_solver_single_input():
 
 def test_filter_flags_an_empty_set():
     ctrl = icjax.design_ic(icjax.paper_problem(), safe=True)
-    out = icjax.apply_filter(ctrl.safety, jnp.array([9.9, 4.9]), jnp.array([0.0]))
+    out = apply_filter(ctrl.safety, jnp.array([9.9, 4.9]), jnp.array([0.0]))
     assert bool(out.empty)

@@ -25,7 +25,7 @@ def cost(tr, r):
 def test_closed_loop_equals_numpy_highs_loop(controllers, kind, ref):
     ctrl, r = controllers[kind], REFS[ref]
     tr = icjax.simulate(ctrl, np.zeros(2), r)
-    lp = icjax.simulate_lp(ctrl, np.zeros(2), r)  # HiGHS per step, window-sum feedforward
+    lp = icjax.simulate(icjax.LPController(ctrl), np.zeros(2), r)  # HiGHS per step, window-sum feedforward
     x_ref = np.asarray(lp.x)
     J, J_ref = cost(tr, r), cost(lp, r)
     assert abs(J - J_ref) <= 1e-8 * J_ref, (J, J_ref)
@@ -33,6 +33,7 @@ def test_closed_loop_equals_numpy_highs_loop(controllers, kind, ref):
     # no state or input constraint violated on the paper's references
     assert np.all(P.X.violation(np.asarray(tr.x)) <= 1e-9)
     assert np.all(P.U.violation(np.asarray(tr.u)) <= 1e-12)
+    np.testing.assert_array_equal(np.asarray(tr.status), lp.status)
 
 
 def test_saturated_lqr_is_the_clipped_tracking_law(controllers):
@@ -41,7 +42,7 @@ def test_saturated_lqr_is_the_clipped_tracking_law(controllers):
     l = np.asarray(icjax.feedforward(ctrl.law, r))
     x = np.zeros(2)
     for k in range(150):
-        u = np.clip(ctrl.law.K @ x + l[k], -1, 1)
+        u = np.clip(np.asarray(ctrl.law.K) @ x + l[k], -1, 1)
         np.testing.assert_allclose(np.asarray(tr.u[k]), u, atol=1e-10)
         x = P.A @ x + P.B @ u
     assert bool(np.any(tr.saturated))
@@ -113,15 +114,52 @@ def test_tracking_cost_is_eq1():
     assert float(icjax.tracking_cost(x, u, r, Q, R)) == pytest.approx(direct, rel=1e-12)
 
 
-def test_float32_closed_loop_runs(controllers):
-    ctrl32 = jax.tree_util.tree_map(
-        lambda a: jnp.asarray(a, jnp.float32) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a,
-        controllers["ic"],
-    )
-    tr = icjax.simulate(ctrl32, np.zeros(2, np.float32), REFS["sine"].astype(np.float32))
-    assert tr.x.dtype == jnp.float32
-    tr64 = icjax.simulate(controllers["ic"], np.zeros(2), REFS["sine"])
-    assert cost(tr, REFS["sine"]) == pytest.approx(cost(tr64, REFS["sine"]), rel=1e-3)
+@pytest.mark.parametrize("safe", [False, True], ids=["published", "safe"])
+@pytest.mark.parametrize("design", [icjax.design_ic, icjax.design_eic, icjax.design_lqr], ids=["ic", "eic", "lqr"])
+def test_every_kind_computes_in_the_dtype_of_the_state(design, safe):
+    """float32 inputs give a float32 closed loop (x64 is on here: the state decides, the
+    float64 controller is cast once), float64 inputs a float64 one; J agrees to 1e-3."""
+    ctrl = design(P, safe=safe)
+    r = REFS["sine"]
+    tr32 = icjax.simulate(ctrl, np.zeros(2, np.float32), r.astype(np.float32))
+    tr64 = icjax.simulate(ctrl, np.zeros(2), r)
+    assert tr32.x.dtype == tr32.u.dtype == tr32.c.dtype == jnp.float32
+    assert tr64.x.dtype == jnp.float64
+    assert cost(tr32, r) == pytest.approx(cost(tr64, r), rel=1e-3)
+    batch = icjax.simulate_batch(ctrl, np.zeros((2, 2), np.float32), np.stack([r, r]).astype(np.float32))
+    assert batch.x.dtype == jnp.float32
+    state = icjax.init(ctrl, r.astype(np.float32))
+    u, state, info = jax.jit(icjax.step)(ctrl, state, jnp.zeros(2, jnp.float32))
+    assert u.dtype == jnp.float32 and int(state.k) == 1
+
+
+def test_step_api_in_a_python_loop_equals_simulate(controllers):
+    """init/step driven from Python (as on hardware) gives simulate's inputs and status, and
+    holds r_M with zero feedforward past the end of the reference."""
+    for kind in ("ic", "eic"):
+        ctrl, r = controllers[kind], REFS["sine"]
+        tr = icjax.simulate(ctrl, np.zeros(2), r)
+        state = icjax.init(ctrl, r)
+        step = jax.jit(icjax.step)
+        x = np.zeros(2)
+        for k in range(150):
+            u, state, info = step(ctrl, state, x)
+            np.testing.assert_allclose(np.asarray(u), np.asarray(tr.u[k]), atol=1e-12)
+            assert int(info.status) == int(tr.status[k])
+            x = P.A @ x + P.B @ np.asarray(u)
+        u_end, _, _ = step(ctrl, state, x)  # k = 150 = M: reference held, no feedforward
+        again, _, _ = step(ctrl, state._replace(k=state.k + 5), x)
+        np.testing.assert_array_equal(np.asarray(u_end), np.asarray(again))
+
+
+def test_status_bits_and_boolean_views(controllers):
+    tr = icjax.simulate(controllers["ic"], np.zeros(2), REFS["sine"])
+    status = np.asarray(tr.status)
+    assert status.dtype == np.int8
+    np.testing.assert_array_equal(np.asarray(tr.saturated), (status & icjax.Status.SATURATED) != 0)
+    np.testing.assert_array_equal(np.asarray(tr.infeasible), (status & icjax.Status.INFEASIBLE) != 0)
+    assert int(np.sum(tr.infeasible)) == 9 and bool(np.any(tr.saturated))  # README: 9 infeasible steps on the sine
+    assert not np.any(tr.filtered) and not np.any(tr.empty) and not np.any(tr.qp_failed)
 
 
 @pytest.mark.parametrize("kind", ["ic", "eic", "lqr"])

@@ -1,0 +1,205 @@
+"""The online law of every JAX controller: a step API, and the closed loop as that step in a scan.
+
+Per step ``k`` (DESIGN conventions):
+1. the kind's law gives ``u`` (`JaxController.law_input`: IC/eIC the convex combination of
+   tracking laws at the optimal decomposition, LQR ``K x + l_k``);
+2. the plant saturates: ``u`` is clipped onto the box ``U`` (`Status.SATURATED`);
+3. safe variants project the input onto ``S(x)`` (`Status.FILTERED`, `Status.EMPTY`);
+4. ``x_{k+1} = A x_k + B u_k``.
+The feedforward sequences ``l_k`` of every law depend on the reference only and are computed
+once (``init``; the backward recursion, ``O(M n^2)``), so a step costs the coefficient solve.
+Everything computes in the dtype of the state it is given (the controller is cast once).
+
+    state = icjax.init(ctrl, reference)          # for your own loop (hardware, simulators)
+    u, state, info = icjax.step(ctrl, state, x)  # pure, jittable
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._controllers import Decomposition, HostController, JaxController, decompose
+from ._linalg import cast, matvec
+from ._lqr import feedforwards
+from ._safety import apply_filter
+from ._trajectory import STATUS_DTYPE, Status, Trajectory
+from ._validate import tolerance
+
+__all__ = ["ControllerState", "StepInfo", "init", "step", "simulate", "simulate_batch", "interpolate"]
+
+
+class StepInfo(NamedTuple):
+    """What one step did: ``c`` the interpolation coefficient(s), ``status`` the `Status` bits."""
+
+    c: jax.Array
+    status: jax.Array
+
+
+class ControllerState(NamedTuple):
+    """State of `step`: the step index, the reference and the precomputed feedforwards.
+
+    ``feedforward[i]`` is ``(M+1, m)`` for law ``i``: ``l_0 .. l_{M-1}`` and a zero row, which
+    `step` uses (with ``r_M``) once the reference has ended.
+    """
+
+    k: jax.Array
+    reference: jax.Array
+    feedforward: tuple
+
+
+def _control(ctrl: JaxController, x, r, ff):
+    """One step of the law on a controller already cast to ``x.dtype``: ``(u, StepInfo)``."""
+    law = ctrl.law_input(x, r, ff)
+    lower, upper = ctrl.box.lower, ctrl.box.upper
+    u = jnp.clip(law.u, lower, upper)
+    tol = tolerance(x.dtype, 1.0 + jnp.max(jnp.abs(upper - lower)))
+    status = jnp.where(jnp.any(jnp.abs(u - law.u) > tol), int(Status.SATURATED), 0)
+    status = status | jnp.where(law.infeasible, int(Status.INFEASIBLE), 0)
+    if ctrl.safety is not None:
+        res = apply_filter(ctrl.safety, x, u)
+        u = res.u
+        status = status | jnp.where(res.changed, int(Status.FILTERED), 0) | jnp.where(res.empty, int(Status.EMPTY), 0)
+    return u, StepInfo(c=law.c, status=status.astype(STATUS_DTYPE))
+
+
+def _float(x):
+    x = jnp.asarray(x)
+    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
+
+
+def init(controller: JaxController, reference, dtype=None) -> ControllerState:
+    """The state of `step` at ``k = 0`` for ``reference (M+1, n)`` (in ``dtype``, default the
+    reference's floating dtype): the feedforwards of every law, computed once."""
+    reference = _float(reference) if dtype is None else jnp.asarray(reference, dtype)
+    ctrl = cast(controller, reference.dtype)
+    ff = feedforwards(ctrl.laws, reference)
+    zero = jnp.zeros((1, ctrl.B.shape[1]), reference.dtype)
+    return ControllerState(
+        k=jnp.zeros((), jnp.int32), reference=reference, feedforward=tuple(jnp.concatenate([l, zero]) for l in ff)
+    )
+
+
+def step(controller: JaxController, state: ControllerState, x):
+    """``u, state, info``: the input at state ``x`` for step ``state.k`` (pure, ``jit``-able).
+
+    Past the end of the reference, ``r_M`` is held and the feedforward is zero.
+    """
+    x = _float(x)
+    ctrl = cast(controller, x.dtype)
+    k = jnp.minimum(state.k, state.reference.shape[0] - 1)
+    ff = tuple(l[k].astype(x.dtype) for l in state.feedforward)
+    u, info = _control(ctrl, x, state.reference[k].astype(x.dtype), ff)
+    return u, state._replace(k=state.k + 1), info
+
+
+def interpolate(controller: JaxController, x, r) -> Decomposition:
+    """The optimal decomposition of ``x`` for reference sample ``r`` (LP (24)-(27); eIC: the
+    deciding pair's LP (32)-(35) or (38)-(41)). Pure JAX: ``jit``/``vmap``/``grad``."""
+    if not controller.pairs:
+        raise TypeError(f"interpolate: a {type(controller).__name__} does not interpolate")
+    x = _float(x)
+    return decompose(cast(controller, x.dtype), x, jnp.asarray(r, x.dtype))
+
+
+# ---------------------------------------------------------------------------- the closed loop
+def _check_inputs(controller, x0, reference, batched: bool):
+    """Shape and finiteness checks before tracing (skipped for traced arguments)."""
+    n = np.shape(controller.A)[-1]
+    lead = np.shape(x0)[:1] if batched else ()
+    want_r = "(batch, M+1, n)" if batched else "(M+1, n)"
+    shape_r = np.shape(reference)
+    if len(shape_r) != len(lead) + 2 or shape_r[-1] != n or shape_r[-2] < 2 or shape_r[: len(lead)] != lead:
+        raise ValueError(f"reference must have shape {want_r} with n = {n}, M >= 1, got {shape_r}")
+    if np.shape(x0) != lead + (n,):
+        raise ValueError(f"x0 must have shape {lead + (n,)}, got {np.shape(x0)}")
+    for name, value in (("reference", reference), ("x0", x0)):
+        if not isinstance(value, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(value))):
+            raise ValueError(f"{name} contains NaN or inf")
+
+
+_CHUNK = 256  # closed loops advanced together: their per-step working set stays in cache
+
+
+@jax.jit
+def _closed_loop(controller, x0, reference):
+    """Batched closed loop in chunks of ``_CHUNK`` runs, one chunk after the other.
+
+    A chunk's per-step arrays (``(256, J)`` for the coefficient solve) stay in the CPU
+    caches; one batch of 8192 did not, and ran 3x slower (measured, paper example).
+    """
+    controller = cast(controller, x0.dtype)
+    B = x0.shape[0]
+    if B <= _CHUNK:
+        return _closed_loop_chunk(controller, x0, reference)
+    n_chunks = -(-B // _CHUNK)
+    pad = n_chunks * _CHUNK - B
+    if pad:  # repeat the last run; the copies are dropped below
+        x0 = jnp.concatenate([x0, jnp.repeat(x0[-1:], pad, axis=0)])
+        reference = jnp.concatenate([reference, jnp.repeat(reference[-1:], pad, axis=0)])
+    chunks = (x0.reshape((n_chunks, _CHUNK) + x0.shape[1:]), reference.reshape((n_chunks, _CHUNK) + reference.shape[1:]))
+    out = jax.lax.map(lambda a: _closed_loop_chunk(controller, *a), chunks)
+    return jax.tree_util.tree_map(lambda a: a.reshape((n_chunks * _CHUNK,) + a.shape[2:])[:B], out)
+
+
+def _closed_loop_chunk(controller, x0, reference):
+    """``_control`` in a ``lax.scan`` over time, batched: ``x0 (B, n)``, ``reference (B, M+1, n)``.
+
+    Time-major inside (``(M+1, B, n)``): one transposition in, one out, and the feedforward
+    scan feeds the closed-loop scan without re-layout (``vmap`` of a per-sample scan spent
+    40% of its time in such transposes, measured). The scan's inputs ``r_k``, ``l_k`` are what
+    `step` reads from its state at index ``k``.
+    """
+    A, B = controller.A, controller.B
+    R = jnp.swapaxes(reference, 0, 1)  # (M+1, B, n)
+    ffs = feedforwards(controller.laws, R)  # each (M, B, m)
+
+    def step_one(x, r, ff):
+        u, info = _control(controller, x, r, ff)
+        return matvec(A, x) + matvec(B, u), (u, info)
+
+    def advance(x, inputs):
+        r, ff = inputs
+        x_next, out = jax.vmap(step_one)(x, r, ff)
+        return x_next, (x_next, out)
+
+    _, (states, (u, info)) = jax.lax.scan(advance, x0, (R[:-1], ffs))
+    x = jnp.concatenate([x0[:, None], jnp.swapaxes(states, 0, 1)], axis=1)
+    u, c, status = (jnp.swapaxes(a, 0, 1) for a in (u, info.c, info.status))
+    outside = ~controller.domain.contains(reference[:, :-1], tol=tolerance(x0.dtype, 10.0))
+    return Trajectory(x=x, u=u, c=c, status=status, reference_outside=outside)
+
+
+def _as_float(x0, reference):
+    x0 = _float(x0)
+    return x0, jnp.asarray(reference, x0.dtype)
+
+
+def simulate(controller, x0, reference) -> Trajectory:
+    """Closed loop of ``controller`` from ``x0 (n,)`` along ``reference (M+1, n)``.
+
+    JAX controllers (IC, eIC, saturated LQR, safe or not) run `step`'s law in one
+    ``lax.scan`` and work under ``jit``, ``vmap`` (over controllers, ``x0`` and references)
+    and ``grad``, in the dtype of ``x0``; for large batches ``simulate_batch`` is faster than
+    ``vmap``. Host controllers (``icjax.MPC``, ``icjax.LPController``) run their own loop and
+    return the same `Trajectory`.
+    """
+    if isinstance(controller, HostController):
+        return controller.simulate(x0, reference)
+    _check_inputs(controller, x0, reference, batched=False)
+    x0, reference = _as_float(x0, reference)
+    batch = _closed_loop(controller, x0[None], reference[None])
+    return jax.tree_util.tree_map(lambda a: a[0], batch)
+
+
+def simulate_batch(controller, x0s, references) -> Trajectory:
+    """Closed loops of a batch: ``x0s (B, n)``, ``references (B, M+1, n)``; fields get a
+    leading batch axis. Equal to ``vmap(simulate)``, but laid out time-major inside."""
+    if isinstance(controller, HostController):
+        return controller.simulate_batch(x0s, references)
+    _check_inputs(controller, x0s, references, batched=True)
+    x0s, references = _as_float(x0s, references)
+    return _closed_loop(controller, x0s, references)

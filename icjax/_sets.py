@@ -1,0 +1,214 @@
+"""Maximal positively invariant sets: discovery (Algorithm 1) and assembly (pure JAX).
+
+Algorithm 1 of the paper (Gilbert and Tan, 1991): with ``Ac = A + BK`` and the base rows
+``F0 = [Fx; Fu K]``, ``g0 = [gx; gu]``,
+
+    O_t = {x : F0 Ac^s x <= g0, s = 0..t},   O_inf = O_t at the first t with O_{t+1} = O_t,
+
+checked by one LP (HiGHS) per candidate row ``F0[i] Ac^{t+1}``: a row that does not cut the
+current set is implied by it and is never added, so the H-representation stays small.
+
+*Discovery* (NumPy/SciPy, `max_invariant_set`) records the result's *structure*: which base
+row ``i_j`` and power ``t_j`` each facet came from, and for each vertex the ``n`` rows whose
+intersection it is. *Assembly* (`assemble_set`, pure JAX, ``jit``/``grad``/``vmap``) rebuilds
+the arrays from that structure for any gain:
+
+    F_j = F0(K)[i_j] Ac^{t_j} / |.|,   g_j = g0[i_j] / |.|,   v = F[rows_v]^{-1} g[rows_v].
+
+Padding (for stacking designs of different sizes) is inert: rows ``0'x <= 1``, vertices at
+the origin, both marked invalid.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._polytope import Polytope, _linprog
+
+__all__ = ["InvariantSet", "SetStructure", "max_invariant_set", "assemble_set", "POWER_BITS"]
+
+#: Powers ``Ac^t`` are assembled by repeated squaring over this many bits (``t < 2^10``), a
+#: fixed cost that does not depend on the structure, so that designs stack and share a trace.
+POWER_BITS = 10
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class InvariantSet(Polytope):
+    """A maximal positively invariant set from `max_invariant_set`, with its row structure.
+
+    Row ``j`` is ``F0[base[j]] Ac^power[j] / norm`` with ``F0 = [Fx; Fu K]``; ``iterations`` is
+    the ``t`` at which Algorithm 1 stopped.
+    """
+
+    base: np.ndarray = None
+    power: np.ndarray = None
+    iterations: int = dataclasses.field(default=0, metadata=dict(static=True))
+
+    def __repr__(self) -> str:
+        return f"InvariantSet(n={self.dim}, facets={self.n_facets}, iterations={self.iterations})"
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SetStructure:
+    """The combinatorial structure of one invariant set (int arrays, padded with ``valid``).
+
+    Attributes:
+        base: ``(p,)`` base row of each facet in ``[Fx; Fu K]``.
+        power: ``(p,)`` the power ``t`` of ``Ac`` of each facet.
+        valid: ``(p,)`` False for padding rows.
+        vertex_rows: ``(V, n)`` per vertex, ``n`` linearly independent rows active at it
+            (``(0, n)`` when the set's vertices are not needed).
+        vertex_valid: ``(V,)`` False for padding vertices.
+        iterations: ``()`` the iterations of Algorithm 1 (reported, not used online).
+    """
+
+    base: np.ndarray
+    power: np.ndarray
+    valid: np.ndarray
+    vertex_rows: np.ndarray
+    vertex_valid: np.ndarray
+    iterations: np.ndarray
+
+
+def _base_rows(K, X: Polytope, U: Polytope, xp=np):
+    F0 = xp.concatenate([xp.asarray(X.F), xp.asarray(U.F) @ K], axis=0)
+    g0 = xp.concatenate([xp.asarray(X.g), xp.asarray(U.g)])
+    return F0, g0
+
+
+# ---------------------------------------------------------------------------- discovery
+def max_invariant_set(A, B, K, X: Polytope, U: Polytope, max_iter: int = 500, tol: float = 1e-9) -> InvariantSet:
+    """Algorithm 1: the maximal positively invariant set of ``A + BK`` in ``X`` with ``Kx in U``.
+
+    Returns an `InvariantSet` (a `Polytope`) in minimal H-representation with unit rows.
+    Raises ``ValueError`` if ``A + BK`` is not Schur stable, or if the set has not converged
+    within ``max_iter`` steps (then it is not finitely determined, or converges too slowly).
+    """
+    if max_iter >= 2**POWER_BITS:
+        raise ValueError(f"max_iter must be below {2**POWER_BITS} (powers are assembled over {POWER_BITS} bits)")
+    A, B, K = (np.asarray(a, dtype=float) for a in (A, B, K))
+    B = B.reshape(A.shape[0], -1)
+    K = K.reshape(B.shape[1], A.shape[0])
+    Ac = A + B @ K
+    rho = max(abs(np.linalg.eigvals(Ac)))
+    if rho >= 1.0:
+        raise ValueError(f"K: A + B K is not Schur stable (spectral radius {rho:.6g}); no bounded invariant set")
+    F0, g0 = _base_rows(K, X, U)
+    norms0 = np.linalg.norm(F0, axis=1)
+    if np.any(norms0 == 0):
+        raise ValueError("X/U: a constraint row (or a row of Fu K) is zero")
+
+    rows = [(i, 0) for i in range(len(g0))]
+    F_cur, g_cur = F0 / norms0[:, None], g0 / norms0
+    power = np.eye(A.shape[0])
+    for t in range(1, max_iter + 1):
+        power = power @ Ac
+        cand = F0 @ power
+        added = False
+        for i in range(len(g0)):
+            norm = np.linalg.norm(cand[i])
+            if norm <= 1e-14 * norms0[i]:
+                if g0[i] < 0:
+                    raise ValueError("X/U: the invariant set is empty")
+                continue  # Ac^t has killed this direction: the row reads 0 <= g
+            a, b = cand[i] / norm, g0[i] / norm
+            res = _linprog(-a, F_cur, g_cur)
+            if res.status != 0:
+                raise ValueError(f"X/U: invariant-set LP failed at t={t} ({res.message})")
+            if -res.fun > b + tol * max(1.0, abs(b)):
+                F_cur, g_cur = np.vstack([F_cur, a]), np.append(g_cur, b)
+                rows.append((i, t))
+                added = True
+        if not added:
+            break
+    else:
+        raise ValueError(
+            f"max_invariant_set did not converge within max_iter={max_iter} steps "
+            f"(spectral radius of A+BK = {rho:.6g}); raise max_iter or check the design"
+        )
+    keep = ~Polytope(F_cur, g_cur).redundant_rows(tol)
+    kept = np.asarray(rows, dtype=np.int32)[keep]
+    return InvariantSet(F=F_cur[keep], g=g_cur[keep], base=kept[:, 0], power=kept[:, 1], iterations=t)
+
+
+def vertex_rows(P: Polytope, V: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    """Per vertex, ``n`` linearly independent rows of ``P`` active at it (the most active first).
+
+    A simple vertex has exactly ``n`` active rows; at a degenerate one any independent ``n``
+    of them define it, chosen greedily by increasing residual. Raises ``ValueError`` if a
+    vertex has no such rows (numerically degenerate sets).
+    """
+    F, g = np.asarray(P.F, dtype=float), np.asarray(P.g, dtype=float)
+    norms = np.linalg.norm(F, axis=1)
+    F, g = F / norms[:, None], g / norms
+    n = F.shape[1]
+    scale = max(1.0, float(np.abs(V).max()))
+    out = []
+    for v in V:
+        resid = np.abs(F @ v - g)
+        chosen = []
+        for i in np.argsort(resid, kind="stable"):
+            if resid[i] > 1e3 * tol * scale:
+                break
+            if np.linalg.matrix_rank(F[chosen + [int(i)]], tol=1e-9) == len(chosen) + 1:
+                chosen.append(int(i))
+            if len(chosen) == n:
+                break
+        if len(chosen) < n:
+            raise ValueError(f"vertex {v} of a set is numerically degenerate: fewer than {n} independent active rows")
+        out.append(chosen)
+    return np.asarray(out, dtype=np.int32).reshape(len(V), n)
+
+
+def set_structure(S: InvariantSet, vertices: bool) -> tuple[SetStructure, np.ndarray]:
+    """The structure of ``S`` (with the rows of its vertices if ``vertices``) and the vertices."""
+    n = S.dim
+    V = S.vertices() if vertices else np.zeros((0, n))
+    rows = vertex_rows(S, V) if vertices else np.zeros((0, n), dtype=np.int32)
+    st = SetStructure(
+        base=np.asarray(S.base, np.int32),
+        power=np.asarray(S.power, np.int32),
+        valid=np.ones(len(S.g), dtype=bool),
+        vertex_rows=rows,
+        vertex_valid=np.ones(len(rows), dtype=bool),
+        iterations=np.asarray(S.iterations, np.int32),
+    )
+    return st, V
+
+
+# ---------------------------------------------------------------------------- assembly (JAX)
+def _matrix_power_rows(rows, Ac, power):
+    """``rows[j] @ Ac^power[j]`` for every ``j`` by repeated squaring over `POWER_BITS` bits."""
+    square = Ac
+    for bit in range(POWER_BITS):
+        take = ((power >> bit) & 1).astype(bool)[:, None]
+        rows = jnp.where(take, rows @ square, rows)
+        square = square @ square
+    return rows
+
+
+def assemble_set(st: SetStructure, A, B, K, X: Polytope, U: Polytope) -> Polytope:
+    """``(F, g)`` of the set with structure ``st`` for the gain ``K`` (unit rows; padding ``0'x <= 1``)."""
+    A, B, K = jnp.asarray(A), jnp.asarray(B), jnp.asarray(K)
+    F0, g0 = _base_rows(K, X, U, xp=jnp)
+    rows = _matrix_power_rows(F0[st.base], A + B @ K, st.power)
+    norms = jnp.where(st.valid, jnp.linalg.norm(rows, axis=1), 1.0)
+    F = jnp.where(st.valid[:, None], rows / norms[:, None], 0.0)
+    g = jnp.where(st.valid, g0[st.base] / norms, 1.0)
+    return Polytope(F, g)
+
+
+def assemble_vertices(st: SetStructure, P: Polytope):
+    """Vertex ``i`` solves ``F[rows_i] v = g[rows_i]`` (padding: the origin)."""
+    F, g = P.F, P.g
+    n = F.shape[1]
+    valid = st.vertex_valid
+    M = jnp.where(valid[:, None, None], F[st.vertex_rows], jnp.eye(n, dtype=F.dtype))
+    b = jnp.where(valid[:, None], g[st.vertex_rows], 0.0)
+    return jnp.linalg.solve(M, b[..., None])[..., 0]

@@ -1,0 +1,152 @@
+"""The combinatorial structure of a controller: what discovery finds and assembly reads.
+
+A `Structure` holds, as plain int/bool arrays, the rows and vertices of each invariant set
+(`SetStructure`), the facets and cells of each interpolation pair (`PairStructure`) and the
+candidate active sets of the safety filter (`FilterStructure`). It is ordinary pytree data
+(no static fields), so controllers with different structures but equal array sizes share
+one trace, and structures padded to common sizes stack along a leading axis.
+
+Pair ``i`` interpolates between sets ``i`` (outer) and ``i + 1`` (inner); its vertex indices
+are *stacked*: ``0 .. V_i - 1`` for set ``i``, then set ``i + 1``'s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional
+
+import jax
+import numpy as np
+
+from ._interpolation import PairStructure
+from ._safety import FilterStructure
+from ._sets import SetStructure
+
+__all__ = ["Structure", "structure_changed"]
+
+
+def _pad(a, shape, fill):
+    """``a`` padded with ``fill`` at the end of its leading axes up to ``shape``."""
+    a = np.asarray(a)
+    if any(s < t for s, t in zip(shape, a.shape)):
+        raise ValueError(f"cannot pad an array of shape {a.shape} down to {shape}")
+    out = np.full(tuple(shape) + a.shape[len(shape) :], fill, dtype=a.dtype)
+    out[tuple(slice(0, t) for t in a.shape[: len(shape)])] = a
+    return out
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Structure:
+    """Sets (outer to inner), the pairs between neighbours, and the filter (None if unsafe)."""
+
+    sets: tuple
+    pairs: tuple
+    filter: Optional[FilterStructure] = None
+
+    # ------------------------------------------------------------------ sizes and padding
+    def sizes(self) -> dict:
+        """The array sizes of this structure (what `pad` can grow)."""
+        out = {}
+        for i, s in enumerate(self.sets):
+            out[f"set{i}.rows"] = int(np.shape(s.base)[0])
+            out[f"set{i}.vertices"] = int(np.shape(s.vertex_rows)[0])
+        for i, p in enumerate(self.pairs):
+            out[f"pair{i}.facets"] = int(np.shape(p.facet_edges)[0])
+            out[f"pair{i}.cells"] = int(np.shape(p.cell_columns)[1])
+        if self.filter is not None:
+            out["filter.candidates"] = int(np.shape(self.filter.cand_rows)[0])
+        return out
+
+    def pad(self, sizes: dict) -> "Structure":
+        """The same structure with its arrays padded (inert entries, ``valid`` False) to ``sizes``."""
+        sizes = {**self.sizes(), **sizes}
+        sets = []
+        for i, s in enumerate(self.sets):
+            p, v = sizes[f"set{i}.rows"], sizes[f"set{i}.vertices"]
+            sets.append(
+                SetStructure(
+                    base=_pad(s.base, (p,), 0),
+                    power=_pad(s.power, (p,), 0),
+                    valid=_pad(s.valid, (p,), False),
+                    vertex_rows=_pad(s.vertex_rows, (v,), 0),
+                    vertex_valid=_pad(s.vertex_valid, (v,), False),
+                    iterations=np.asarray(s.iterations),
+                )
+            )
+        pairs = []
+        for i, ps in enumerate(self.pairs):
+            J, C = sizes[f"pair{i}.facets"], sizes[f"pair{i}.cells"]
+            old, new = np.shape(self.sets[i].vertex_rows)[0], sizes[f"set{i}.vertices"]
+
+            def restack(idx):  # indices of the inner set's vertices move up with the outer padding
+                idx = np.asarray(idx)
+                return np.where(idx >= old, idx + (new - old), idx).astype(np.int32)
+
+            pairs.append(
+                PairStructure(
+                    facet_edges=_pad(restack(ps.facet_edges), (J,), 0),
+                    facet_outer=_pad(ps.facet_outer, (J,), 0),
+                    facet_inner=_pad(restack(ps.facet_inner), (J,), 0),
+                    facet_sign=_pad(ps.facet_sign, (J,), 1),
+                    facet_valid=_pad(ps.facet_valid, (J,), False),
+                    cell_columns=_pad(restack(ps.cell_columns), (J, C), 0),
+                    cell_valid=_pad(ps.cell_valid, (J, C), False),
+                )
+            )
+        f = self.filter
+        if f is not None:
+            T = sizes["filter.candidates"]
+            f = FilterStructure(cand_rows=_pad(f.cand_rows, (T,), 0), cand_mask=_pad(f.cand_mask, (T,), False))
+        return Structure(sets=tuple(sets), pairs=tuple(pairs), filter=f)
+
+    # ------------------------------------------------------------------ canonical key
+    def key(self, n_input_rows: int):
+        """A hashable key of the structure that ignores the order of rows, vertices, facets and
+        cells (which the law does not depend on) and padding. Rows are named by ``(base row,
+        power)``, vertices by the names of their rows, facets by the names of their vertices
+        and cells; ``n_input_rows`` rows of ``U`` lead the filter's rows."""
+        row_names, vertex_names, sets = [], [], []
+        for s in self.sets:
+            valid = np.asarray(s.valid)
+            rows = [(int(b), int(t)) for b, t in zip(np.asarray(s.base), np.asarray(s.power))]
+            verts = [frozenset(rows[r] for r in vr) for vr, ok in zip(np.asarray(s.vertex_rows), np.asarray(s.vertex_valid)) if ok]
+            row_names.append(rows)
+            vertex_names.append(verts)
+            sets.append(frozenset(r for r, ok in zip(rows, valid) if ok))
+        pairs = []
+        for i, ps in enumerate(self.pairs):
+            names = vertex_names[i] + vertex_names[i + 1]  # unpadded vertex names, stacked
+            n_outer = np.shape(self.sets[i].vertex_rows)[0]
+            real = np.flatnonzero(np.asarray(self.sets[i].vertex_valid)).tolist()
+            real += (n_outer + np.flatnonzero(np.asarray(self.sets[i + 1].vertex_valid))).tolist()
+            name = dict(zip(real, names))
+            facets = []
+            for j in np.flatnonzero(np.asarray(ps.facet_valid)):
+                verts = {*np.asarray(ps.facet_edges[j]).ravel().tolist(), int(ps.facet_outer[j]), int(ps.facet_inner[j])}
+                cells = frozenset(
+                    frozenset(name[int(v)] for v in cols)
+                    for cols, ok in zip(np.asarray(ps.cell_columns[j]), np.asarray(ps.cell_valid[j]))
+                    if ok
+                )
+                facets.append((frozenset(name[v] for v in verts), cells))
+            pairs.append(frozenset(facets))
+        filt = None
+        if self.filter is not None:
+            labels = [("U", i) for i in range(n_input_rows)] + row_names[0]
+            filt = frozenset(
+                frozenset(labels[r] for r, ok in zip(rows, mask) if ok)
+                for rows, mask in zip(np.asarray(self.filter.cand_rows), np.asarray(self.filter.cand_mask))
+                if mask.any()
+            )
+        return (tuple(sets), tuple(pairs), filt)
+
+
+def structure_changed(old, new) -> bool:
+    """True if controller ``new`` (typically a fresh design at new weights) has a different
+    combinatorial structure than ``old`` (order and padding aside): ``redesign(old, ...)`` at
+    ``new``'s weights would then not reproduce ``new``. Cheap (no LP, no Qhull)."""
+    if type(old) is not type(new):
+        return True
+    rows = np.shape(old.U.F)[0]
+    return old.structure.key(rows) != new.structure.key(rows)
