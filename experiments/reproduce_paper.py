@@ -134,7 +134,7 @@ def table1(problem, ctrls, mpc, refs, out, results):
                     "-" if name == "MPC" else f"{pct:+.1f}%",
                     "-" if paper is None else paper,
                     "-" if paper_pct is None else f"{paper_pct:+.0f}%",
-                    float(max(s.violation_x, s.violation_u)),
+                    float(max(s.violation_x, s.violation_u)) if max(s.violation_x, s.violation_u) > 1e-12 else 0,
                     int(s.infeasible + s.empty + s.qp_failed),
                     int(s.saturated),
                     int(s.filtered),
@@ -147,7 +147,7 @@ def table1(problem, ctrls, mpc, refs, out, results):
             rows,
             "Table I: tracking cost J of eq. (1), x0 = 0, M = N = 150",
             "MPC: ProxSuite, horizon 150, shrinking (the full OCP optimum). Max violation: the largest "
-            "violation of X or U over the run (0: none). Infeasible: steps where the interpolation LP "
+            "violation of X or U over the run (0: none above 1e-12). Infeasible: steps where the interpolation LP "
             "had no solution and the low-gain fallback was used (or S(x) was empty, or a QP failed). "
             "Saturated: steps where the law's input was clipped onto U. Filtered: steps where the "
             "safety filter changed the input.",
@@ -205,15 +205,16 @@ def _time_runs(run, repeats: int, budget_s: float):
 
 def step_latency(ctrl, r, dtype=np.float64) -> np.ndarray:
     """Latencies of one jitted ``icjax.step`` called from Python along ``r`` (dispatch included),
-    as on hardware; the first pass warms up the dispatch caches, the second is timed."""
-    step = jax.jit(icjax.step)
+    as on hardware; the first pass warms up the dispatch caches, the second is timed. The
+    controller is closed over (compiled in as constants), as a deployed loop would do."""
+    step = jax.jit(lambda state, x: icjax.step(ctrl, state, x))
     A, B = np.asarray(ctrl.A, dtype), np.asarray(ctrl.B, dtype)
     times = []
     for rep in range(2):
         state, x = icjax.init(ctrl, r.astype(dtype)), np.zeros(A.shape[0], dtype)
         for _ in range(len(r) - 1):
             t0 = time.perf_counter()
-            u, state, _ = step(ctrl, state, x)
+            u, state, _ = step(state, x)
             u = np.asarray(u)
             if rep:
                 times.append(time.perf_counter() - t0)

@@ -93,15 +93,24 @@ class LawOutput(NamedTuple):
 class JaxController(Controller):
     """The fields every JAX controller has (see the module docstring for the protocol).
 
-    Attributes:
-        A, B: the plant ``x+ = A x + B u``.
-        X, U: the constraint polytopes; ``box`` is ``U`` as bounds (the plant clips onto it).
-        weights: ``{name: (Q, R)}`` of every law the design uses (``LAW_NAMES`` and ``SET_NAMES``).
-        structure: the combinatorial `Structure` found offline (int arrays).
-        laws: the `TrackingLQR` laws of ``LAW_NAMES``.
-        sets: the invariant sets of ``SET_NAMES`` (outer to inner), unit rows, maybe padded.
-        pairs: the `InterpolationPair` between consecutive sets (interpolating kinds).
-        safety: the `SafetyFilter` onto ``S(x)`` (safe variants), else None.
+    Attributes
+    ----------
+    A, B
+        the plant ``x+ = A x + B u``.
+    X, U
+        the constraint polytopes; ``box`` is ``U`` as bounds (the plant clips onto it).
+    weights
+        ``{name: (Q, R)}`` of every law the design uses (``LAW_NAMES`` and ``SET_NAMES``).
+    structure
+        the combinatorial `Structure` found offline (int arrays).
+    laws
+        the `TrackingLQR` laws of ``LAW_NAMES``.
+    sets
+        the invariant sets of ``SET_NAMES`` (outer to inner), unit rows, maybe padded.
+    pairs
+        the `InterpolationPair` between consecutive sets (interpolating kinds).
+    safety
+        the `SafetyFilter` onto ``S(x)`` (safe variants), else None.
     """
 
     A: jax.Array

@@ -179,12 +179,34 @@ def _default_low(problem: TrackingProblem):
 
 
 def design_ic(problem: TrackingProblem, high=None, low=None, safe: bool = False, sizes=None) -> ICController:
-    """Design IC for ``problem``: high-gain ``(Q, R)`` and low-gain ``(Qv, Rv)`` weights.
+    """Design IC (Section IV): interpolation between a low- and a high-gain tracking LQR.
 
-    Defaults: ``high = (Q, R)`` of the problem; ``low`` the paper's eq. (46) for the paper's
-    plant (44), and required for any other plant. ``safe=True`` adds the input filter onto
-    ``S(x) = {u in U : A x + B u in Omega_low}``. ``sizes`` pads the structure to at least
-    these array sizes (``Structure.sizes()`` keys), so that designs share compiled code.
+    Parameters
+    ----------
+    problem : TrackingProblem
+        Plant, constraints, cost weights and horizon ``N``.
+    high : tuple (Q, R), optional
+        High-gain weights (the paper's ``Omega^o`` law). Default: the problem's ``(Q, R)``.
+    low : tuple (Qv, Rv), optional
+        Low-gain weights (``Omega^v``, the domain). Default: eq. (46) for the paper's plant
+        (44); required for any other plant.
+    safe : bool
+        Add the input filter onto ``S(x) = {u in U : A x + B u in Omega_v}``, which keeps the
+        state in ``Omega_v`` (proof in the README).
+    sizes : dict, optional
+        Pad the structure to at least these array sizes (`Structure.sizes` keys), so that
+        designs with different structures share compiled code.
+
+    Returns
+    -------
+    ICController
+        NumPy float64 arrays, assembled by the same code as `redesign`.
+
+    Raises
+    ------
+    ValueError
+        Bad weights (shapes, ``R`` not PD, no stabilising DARE solution), ``U`` not a box,
+        ``Omega_o`` not inside ``Omega_v``, or sets too degenerate for the closed form.
     """
     high = high if high is not None else (problem.Q, problem.R)
     low = low if low is not None else _default_low(problem)
@@ -192,9 +214,22 @@ def design_ic(problem: TrackingProblem, high=None, low=None, safe: bool = False,
 
 
 def design_eic(problem: TrackingProblem, high=None, mid=None, low=None, safe: bool = False, sizes=None) -> EICController:
-    """Design eIC: three laws and ``Omega_high < Omega_mid < Omega_low`` (eq. (31) corrected).
+    """Design eIC (Section IV-B): three laws and nested sets ``Omega_o < Omega_s < Omega_v``.
 
-    Defaults: ``high = (Q, R)``, ``mid = (Q, 10 R)`` (eq. (46)), ``low`` as `design_ic`."""
+    Parameters
+    ----------
+    problem : TrackingProblem
+    high, mid, low : tuple (Q, R), optional
+        Weights of the three laws. Defaults: ``(Q, R)``, ``(Q, 10 R)`` (eq. (46)) and ``low``
+        as in `design_ic`.
+    safe, sizes
+        As in `design_ic`.
+
+    Returns
+    -------
+    EICController
+        ``c = (c1, c2)`` per step: LP (32)-(35) and LP (38)-(41).
+    """
     high = high if high is not None else (problem.Q, problem.R)
     mid = mid if mid is not None else (problem.Q, 10.0 * problem.R)
     low = low if low is not None else _default_low(problem)
@@ -202,10 +237,22 @@ def design_eic(problem: TrackingProblem, high=None, mid=None, low=None, safe: bo
 
 
 def design_lqr(problem: TrackingProblem, law=None, low=None, safe: bool = False, sizes=None) -> SaturatedLQR:
-    """The saturated tracking LQR of weights ``law`` (default the problem's ``(Q, R)``).
+    """Design the saturated tracking LQR ``u = clip(K x + l_k)`` (eq. (8)), the baseline.
 
-    ``low`` gives the low-gain weights whose invariant set is the safe region of the safe
-    variant and the admissible region of references (default: as `design_ic`).
+    Parameters
+    ----------
+    problem : TrackingProblem
+    law : tuple (Q, R), optional
+        Weights of the law. Default: the problem's ``(Q, R)``.
+    low : tuple (Qv, Rv), optional
+        Weights whose invariant set ``Omega_v`` is the safe variant's set and the admissible
+        region of references. Default: as in `design_ic`.
+    safe, sizes
+        As in `design_ic`.
+
+    Returns
+    -------
+    SaturatedLQR
     """
     law = law if law is not None else (problem.Q, problem.R)
     low = low if low is not None else _default_low(problem)
@@ -214,13 +261,24 @@ def design_lqr(problem: TrackingProblem, law=None, low=None, safe: bool = False,
 
 # ---------------------------------------------------------------------------- redesign, stack
 def redesign(controller: JaxController, **weights) -> JaxController:
-    """``controller`` re-assembled for new weights, its combinatorial structure kept (pure JAX).
+    """Re-assemble ``controller`` for new weights with its combinatorial structure kept.
 
-    Keyword arguments are the controller's weight names (IC: ``high``, ``low``; eIC: also
-    ``mid``; saturated LQR: ``law``, ``low``), each a pair ``(Q, R)``; a name left out (or
-    None) keeps its weights, as constants. Weights, controller and structure may be traced
-    (``jit``/``grad``/``vmap``); two redesigns of one controller share one trace. Exact while
-    ``structure_changed`` says False for a fresh design at the new weights.
+    Pure JAX: weights, controller and structure may be traced (``jit``, ``grad``, ``vmap``),
+    and two redesigns of one controller share one trace. At the controller's own weights the
+    result is the controller (the same assembly code). It equals a fresh design while
+    `structure_changed` says False for that design.
+
+    Parameters
+    ----------
+    controller : JaxController
+    **weights : tuple (Q, R)
+        By the controller's weight names (IC: ``high``, ``low``; eIC: also ``mid``; saturated
+        LQR: ``law``, ``low``). A name left out or None keeps its weights, as constants.
+
+    Returns
+    -------
+    JaxController
+        Of the same kind, arrays in the dtype of the weights.
     """
     if not isinstance(controller, JaxController):
         raise TypeError(f"redesign: expected a JAX controller (IC, eIC, saturated LQR), got {type(controller).__name__}")
@@ -234,9 +292,22 @@ def redesign(controller: JaxController, **weights) -> JaxController:
 
 
 def stack(controllers) -> JaxController:
-    """Controllers of one kind and one plant size, padded to common sizes and stacked along a
-    new leading axis: ``jax.vmap(icjax.simulate, in_axes=(0, None, None))(stacked, x0, r)`` runs
-    them all in one compiled call, equal to the separate runs."""
+    """Stack controllers of one kind along a new leading axis, padded to common sizes.
+
+    ``jax.vmap(icjax.simulate, in_axes=(0, None, None))(stacked, x0, r)`` (or ``in_axes=(0, 0,
+    0)``) then runs all of them in one compiled call, equal to the separate runs: a sweep over
+    weights. Padding is inert (rows ``0'x <= 1``, zero facets, invalid cells).
+
+    Parameters
+    ----------
+    controllers : sequence of JaxController
+        One kind, one plant size, one horizon, all safe or none.
+
+    Returns
+    -------
+    JaxController
+        Every leaf with a leading axis of ``len(controllers)``; use it under ``vmap``.
+    """
     controllers = list(controllers)
     if not controllers:
         raise ValueError("stack: no controllers given")

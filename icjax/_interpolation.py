@@ -61,14 +61,22 @@ MAX_CELLS = 4096  # per facet, before giving up on a (very degenerate) face pair
 class PairStructure:
     """Facets and cells of an interpolation pair as (padded) int arrays over stacked vertices.
 
-    Attributes:
-        facet_edges: ``(J, n-1, 2)`` in-face vertex pairs ``(s, t)`` spanning facet ``j``.
-        facet_outer: ``(J,)`` a vertex of the outer face ``F_P(a_j)``.
-        facet_inner: ``(J,)`` a vertex of the inner face ``F_O(a_j)``.
-        facet_sign: ``(J,)`` ``+-1``, the outward orientation of the cofactor normal.
-        facet_valid: ``(J,)`` False for padding facets.
-        cell_columns: ``(J, C, n+1)`` the vertices of each cell.
-        cell_valid: ``(J, C)`` False for padding cells.
+    Attributes
+    ----------
+    facet_edges
+        ``(J, n-1, 2)`` in-face vertex pairs ``(s, t)`` spanning facet ``j``.
+    facet_outer
+        ``(J,)`` a vertex of the outer face ``F_P(a_j)``.
+    facet_inner
+        ``(J,)`` a vertex of the inner face ``F_O(a_j)``.
+    facet_sign
+        ``(J,)`` ``+-1``, the outward orientation of the cofactor normal.
+    facet_valid
+        ``(J,)`` False for padding facets.
+    cell_columns
+        ``(J, C, n+1)`` the vertices of each cell.
+    cell_valid
+        ``(J, C)`` False for padding cells.
     """
 
     facet_edges: np.ndarray
@@ -85,14 +93,22 @@ class PairStructure:
 class InterpolationPair:
     """Online data for interpolating between ``P`` (outer, ``c = 1``) and ``O`` (inner, ``c = 0``).
 
-    Attributes:
-        normals: ``(J, n)`` unit facet normals ``a_j`` of ``P + O`` (zero for padding).
-        h_outer: ``(J,)`` ``h_P(a_j)``.
-        h_inner: ``(J,)`` ``h_O(a_j)``.
-        cell_pinv: ``(J, C, n+1, n+2)`` pseudo-inverse of ``[V; 1_P'; 1_O']``: the cell weights.
-        cell_map: ``(J, C, n, n+2)`` ``V diag(1_P) pinv``: ``z - c p`` from the right-hand side.
-        cell_valid: ``(J, C)`` False for padding.
-        tol_scale: ``()`` ``1 + max|h_P| + max|h_O|``, the size that tolerances scale with.
+    Attributes
+    ----------
+    normals
+        ``(J, n)`` unit facet normals ``a_j`` of ``P + O`` (zero for padding).
+    h_outer
+        ``(J,)`` ``h_P(a_j)``.
+    h_inner
+        ``(J,)`` ``h_O(a_j)``.
+    cell_pinv
+        ``(J, C, n+1, n+2)`` pseudo-inverse of ``[V; 1_P'; 1_O']``: the cell weights.
+    cell_map
+        ``(J, C, n, n+2)`` ``V diag(1_P) pinv``: ``z - c p`` from the right-hand side.
+    cell_valid
+        ``(J, C)`` False for padding.
+    tol_scale
+        ``()`` ``1 + max|h_P| + max|h_O|``, the size that tolerances scale with.
     """
 
     normals: jax.Array

@@ -118,13 +118,29 @@ def _dare_jvp(primals, tangents):
 
 
 def dlqr(A, B, Q, R):
-    """Infinite-horizon discrete LQR: ``(K, P)`` with ``u = K x`` (the paper's sign, eq. (6)-(7)).
+    """Infinite-horizon discrete LQR, eqs. (5)-(7), in JAX.
 
-    ``P`` solves the DARE (5). Works under ``jit``/``vmap``; ``jax.grad`` flows to
-    ``A, B, Q, R`` by implicit differentiation. With concrete (untraced) inputs the
-    arguments are validated first (shapes, ``Q`` PSD, ``R`` PD, ``(A, B)`` stabilisable,
-    a stabilising solution exists) and a ``ValueError`` names the culprit. Traced inputs
-    are not checked: a non-stabilisable system then gives non-finite values.
+    Works under ``jit``/``vmap``; ``jax.grad`` flows to ``A, B, Q, R`` by implicit
+    differentiation of the DARE. Concrete (untraced) inputs are validated first; traced inputs
+    are not (a non-stabilisable system then gives non-finite values).
+
+    Parameters
+    ----------
+    A, B, Q, R : array
+        Plant and weights.
+
+    Returns
+    -------
+    K : array (m, n)
+        The gain, ``u = K x`` (the paper's sign).
+    P : array (n, n)
+        The stabilising solution of the DARE (5).
+
+    Raises
+    ------
+    ValueError
+        Naming the argument: shapes, ``Q`` not PSD, ``R`` not PD, ``(A, B)`` not
+        stabilisable, or no stabilising solution.
     """
     if not _is_traced(A, B, Q, R):
         A, B, Q, R = check_lqr_design(A, B, Q, R)
@@ -139,13 +155,20 @@ def dlqr(A, B, Q, R):
 class TrackingLQR:
     """One tracking LQR law ``kappa(x, k) = K x + l_k`` (eq. (8)).
 
-    Attributes:
-        K: ``(m, n)`` state feedback.
-        P: ``(n, n)`` DARE solution.
-        Ac: ``(n, n)`` closed-loop matrix ``A + B K``.
-        ff: ``(m, n)`` ``S^{-1} B'`` with ``S = R + B'PB``.
-        Q: ``(n, n)`` the state weight that defines the feedforward.
-        horizon: feedforward window ``N`` (static).
+    Attributes
+    ----------
+    K
+        ``(m, n)`` state feedback.
+    P
+        ``(n, n)`` DARE solution.
+    Ac
+        ``(n, n)`` closed-loop matrix ``A + B K``.
+    ff
+        ``(m, n)`` ``S^{-1} B'`` with ``S = R + B'PB``.
+    Q
+        ``(n, n)`` the state weight that defines the feedforward.
+    horizon
+        feedforward window ``N`` (static).
     """
 
     K: jax.Array
@@ -203,11 +226,21 @@ def _window_sum(law: TrackingLQR, reference):
 
 
 def feedforward(law: TrackingLQR, reference):
-    """The whole feedforward sequence ``l_0 .. l_{M-1}``, shape ``(M, m)``, of ``reference (M+1, n)``.
+    """The feedforward sequence ``l_0 .. l_{M-1}`` of eqs. (9)-(13) (corrected, module docstring).
 
     ``l_k`` depends on the reference only, so it is computed once per reference, outside the
     closed loop: by the backward recursion (10) in ``O(M n^2)`` when the window covers the
     rest of the reference (``N >= M``), else by the explicit window sum (12).
+
+    Parameters
+    ----------
+    law : TrackingLQR
+    reference : array (M+1, n)
+
+    Returns
+    -------
+    array (M, m)
+        In the dtype of the reference.
     """
     return feedforwards((law,), reference)[0]
 

@@ -48,40 +48,52 @@ def shift(prev: np.ndarray, N: int, block: int) -> np.ndarray:
 class MPC(HostController):
     """Trajectory-tracking MPC of eq. (14), condensed dense QP, solved every step.
 
-    Args:
-        problem: the `TrackingProblem` (plant, ``X``, ``U``, ``Q``, ``R``, ``horizon``).
-        solver: ``"proxsuite"`` (ProxSuite dense API, default) or a `qpsolvers` backend name
-            (``MPC.SOLVERS``), called cold each step.
-        horizon: ``N``; defaults to ``problem.horizon``.
-        shrinking: ``N_k = min(N, M - k)`` (default); else ``N_k = N`` with the reference held at ``r_M``.
-        eps_abs: ProxSuite absolute tolerance, with ``eps_rel = 0``. ``1e-9`` (default) gives the
-            closed-loop optimum to ~1e-15 relative on the paper's runs at the same speed as
-            ``1e-8``; ``1e-10`` is below what double precision reaches on this ill-conditioned
-            QP (``H`` has entries up to ~1e5, condition number ~3e6): it hits ``max_iter``.
-        warm_start: ProxSuite initial guess. ``"shift"`` (default, fastest): the previous solution
-            shifted by one step, ``(u_1..u_{N-1}, u_{N-1})``, and its inequality multipliers shifted
-            the same way. With a shrinking horizon the shifted pair is the exact optimum of the
-            next nominal QP (Bellman), so ProxSuite stops at its initial KKT check; with a fixed
-            horizon it is a close guess. ``"shift_primal"``: the shifted inputs only (ProxSuite
-            then starts from an empty active set). ``"none"``: a cold start every step. The first
-            step always starts cold. ``WARM_START_WITH_PREVIOUS_RESULT`` is deliberately not
-            offered: it restarts from the unshifted previous iterate, ~20x slower here.
-        max_iter: ProxSuite iteration limit; a step that reaches it counts as failed. Feasible
-            QPs of the paper's example need at most ~17 outer iterations from a cold start; 100
-            bounds the time an infeasible QP (not always detected as such) can take to ~0.5 s
-            at ``N = 150`` (ProxSuite's default 10000 took over a minute).
-        on_failure: ``"fallback"`` (default): a failed QP sets `Status.QP_FAILED` and applies the
-            first input of the shifted previous solution (zero at the first step; ``0 in U``),
-            projected onto ``U``; later steps keep shifting that plan until a QP succeeds.
-            ``"raise"``: raise `MPCSolveError`.
-        solver_options: keyword arguments for ``qpsolvers.solve_problem`` merged over
-            ``QPSOLVERS_DEFAULT_OPTIONS``; ignored for ``"proxsuite"``.
-        u_tol: a solver input outside ``U`` by more than this is projected onto ``U`` and the step
-            is flagged `Status.SATURATED`.
-        dense_backend: ProxSuite dense factorisation, ``"PrimalDualLDLT"`` (default) or
-            ``"PrimalLDLT"``/``"Automatic"``. Chosen explicitly because ``Automatic`` picks
-            PrimalLDLT for this shape (3 constraint rows per variable), which needed 55-5388
-            iterations, varying run to run, where PrimalDualLDLT needs 4-30.
+    Parameters
+    ----------
+    problem
+        the `TrackingProblem` (plant, ``X``, ``U``, ``Q``, ``R``, ``horizon``).
+    solver
+        ``"proxsuite"`` (ProxSuite dense API, default) or a `qpsolvers` backend name
+        (``MPC.SOLVERS``), called cold each step.
+    horizon
+        ``N``; defaults to ``problem.horizon``.
+    shrinking
+        ``N_k = min(N, M - k)`` (default); else ``N_k = N`` with the reference held at ``r_M``.
+    eps_abs
+        ProxSuite absolute tolerance, with ``eps_rel = 0``. ``1e-9`` (default) gives the
+        closed-loop optimum to ~1e-15 relative on the paper's runs at the same speed as
+        ``1e-8``; ``1e-10`` is below what double precision reaches on this ill-conditioned
+        QP (``H`` has entries up to ~1e5, condition number ~3e6): it hits ``max_iter``.
+    warm_start
+        ProxSuite initial guess. ``"shift"`` (default, fastest): the previous solution
+        shifted by one step, ``(u_1..u_{N-1}, u_{N-1})``, and its inequality multipliers shifted
+        the same way. With a shrinking horizon the shifted pair is the exact optimum of the
+        next nominal QP (Bellman), so ProxSuite stops at its initial KKT check; with a fixed
+        horizon it is a close guess. ``"shift_primal"``: the shifted inputs only (ProxSuite
+        then starts from an empty active set). ``"none"``: a cold start every step. The first
+        step always starts cold. ``WARM_START_WITH_PREVIOUS_RESULT`` is deliberately not
+        offered: it restarts from the unshifted previous iterate, ~20x slower here.
+    max_iter
+        ProxSuite iteration limit; a step that reaches it counts as failed. Feasible
+        QPs of the paper's example need at most ~17 outer iterations from a cold start; 100
+        bounds the time an infeasible QP (not always detected as such) can take to ~0.5 s
+        at ``N = 150`` (ProxSuite's default 10000 took over a minute).
+    on_failure
+        ``"fallback"`` (default): a failed QP sets `Status.QP_FAILED` and applies the
+        first input of the shifted previous solution (zero at the first step; ``0 in U``),
+        projected onto ``U``; later steps keep shifting that plan until a QP succeeds.
+        ``"raise"``: raise `MPCSolveError`.
+    solver_options
+        keyword arguments for ``qpsolvers.solve_problem`` merged over
+        ``QPSOLVERS_DEFAULT_OPTIONS``; ignored for ``"proxsuite"``.
+    u_tol
+        a solver input outside ``U`` by more than this is projected onto ``U`` and the step
+        is flagged `Status.SATURATED`.
+    dense_backend
+        ProxSuite dense factorisation, ``"PrimalDualLDLT"`` (default) or
+        ``"PrimalLDLT"``/``"Automatic"``. Chosen explicitly because ``Automatic`` picks
+        PrimalLDLT for this shape (3 constraint rows per variable), which needed 55-5388
+        iterations, varying run to run, where PrimalDualLDLT needs 4-30.
     """
 
     #: the accepted ``solver=`` names: ProxSuite's own API, then the `qpsolvers` backends

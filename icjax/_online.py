@@ -72,8 +72,23 @@ def _float(x):
 
 
 def init(controller: JaxController, reference, dtype=None) -> ControllerState:
-    """The state of `step` at ``k = 0`` for ``reference (M+1, n)`` (in ``dtype``, default the
-    reference's floating dtype): the feedforwards of every law, computed once."""
+    """Start a closed loop of your own: the state of `step` at ``k = 0``.
+
+    The feedforward sequences (9)-(13) of every law depend on the reference only: they are
+    computed here, once (backward recursion, ``O(M n^2)``).
+
+    Parameters
+    ----------
+    controller : JaxController
+    reference : array (M+1, n)
+        ``r_0 .. r_M``.
+    dtype : dtype, optional
+        The dtype of the loop. Default: the reference's (floating) dtype.
+
+    Returns
+    -------
+    ControllerState
+    """
     reference = _float(reference) if dtype is None else jnp.asarray(reference, dtype)
     ctrl = cast(controller, reference.dtype)
     ff = feedforwards(ctrl.laws, reference)
@@ -84,9 +99,29 @@ def init(controller: JaxController, reference, dtype=None) -> ControllerState:
 
 
 def step(controller: JaxController, state: ControllerState, x):
-    """``u, state, info``: the input at state ``x`` for step ``state.k`` (pure, ``jit``-able).
+    """One step of the online law at the measured state ``x`` (pure, ``jit``-able).
 
-    Past the end of the reference, ``r_M`` is held and the feedforward is zero.
+    The kind's law (IC: LP (24)-(27) in closed form and the convex combination of the two
+    tracking laws (8); eIC: the deciding pair's LP; LQR: ``K x + l_k``), saturation onto ``U``,
+    and for safe variants the projection onto ``S(x)``. Past the end of the reference ``r_M``
+    is held and the feedforward is zero.
+
+    Parameters
+    ----------
+    controller : JaxController
+    state : ControllerState
+        From `init` or the previous `step`.
+    x : array (n,)
+        The measured state; the step computes in its dtype.
+
+    Returns
+    -------
+    u : array (m,)
+        The input to apply.
+    state : ControllerState
+        The state for the next step (``k + 1``).
+    info : StepInfo
+        ``c`` and the `Status` bits of this step.
     """
     x = _float(x)
     ctrl = cast(controller, x.dtype)
@@ -97,8 +132,20 @@ def step(controller: JaxController, state: ControllerState, x):
 
 
 def interpolate(controller: JaxController, x, r) -> Decomposition:
-    """The optimal decomposition of ``x`` for reference sample ``r`` (LP (24)-(27); eIC: the
-    deciding pair's LP (32)-(35) or (38)-(41)). Pure JAX: ``jit``/``vmap``/``grad``."""
+    """The optimal decomposition ``x = c outer + (1 - c) inner`` at reference sample ``r``.
+
+    IC: LP (24)-(27); eIC: the deciding pair's LP (32)-(35) or (38)-(41), solved in closed
+    form. Pure JAX (``jit``, ``vmap``, ``grad``).
+
+    Parameters
+    ----------
+    controller : ICController or EICController
+    x, r : array (n,)
+
+    Returns
+    -------
+    Decomposition
+    """
     if not controller.pairs:
         raise TypeError(f"interpolate: a {type(controller).__name__} does not interpolate")
     x = _float(x)
@@ -179,13 +226,27 @@ def _as_float(x0, reference):
 
 
 def simulate(controller, x0, reference) -> Trajectory:
-    """Closed loop of ``controller`` from ``x0 (n,)`` along ``reference (M+1, n)``.
+    """Closed loop ``x_{k+1} = A x_k + B u_k``, ``k = 0 .. M-1``, of any controller.
 
     JAX controllers (IC, eIC, saturated LQR, safe or not) run `step`'s law in one
-    ``lax.scan`` and work under ``jit``, ``vmap`` (over controllers, ``x0`` and references)
-    and ``grad``, in the dtype of ``x0``; for large batches ``simulate_batch`` is faster than
-    ``vmap``. Host controllers (``icjax.MPC``, ``icjax.LPController``) run their own loop and
-    return the same `Trajectory`.
+    ``lax.scan`` and work under ``jit``, ``vmap`` (over stacked controllers, ``x0`` and
+    references) and ``grad``, in the dtype of ``x0``. Host controllers (`MPC`,
+    `LPController`) run their own loop and return the same `Trajectory`.
+
+    Parameters
+    ----------
+    controller : Controller
+    x0 : array (n,)
+    reference : array (M+1, n)
+
+    Returns
+    -------
+    Trajectory
+
+    Raises
+    ------
+    ValueError
+        Wrong shapes, or NaN/inf in ``x0`` or the reference (checked unless traced).
     """
     if isinstance(controller, HostController):
         return controller.simulate(x0, reference)
@@ -196,8 +257,19 @@ def simulate(controller, x0, reference) -> Trajectory:
 
 
 def simulate_batch(controller, x0s, references) -> Trajectory:
-    """Closed loops of a batch: ``x0s (B, n)``, ``references (B, M+1, n)``; fields get a
-    leading batch axis. Equal to ``vmap(simulate)``, but laid out time-major inside."""
+    """Closed loops of a batch; equal to ``vmap(simulate)``, laid out time-major inside (faster).
+
+    Parameters
+    ----------
+    controller : Controller
+    x0s : array (B, n)
+    references : array (B, M+1, n)
+
+    Returns
+    -------
+    Trajectory
+        Every field with a leading batch axis.
+    """
     if isinstance(controller, HostController):
         return controller.simulate_batch(x0s, references)
     _check_inputs(controller, x0s, references, batched=True)

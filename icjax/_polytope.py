@@ -31,9 +31,12 @@ def _linprog(c, A_ub, b_ub, bounds=(None, None)):
 class Polytope:
     """The polytope ``{x in R^n : F x <= g}`` (H-representation, as in MPT3).
 
-    Attributes:
-        F: ``(p, n)`` facet normals (rows).
-        g: ``(p,)`` offsets.
+    Attributes
+    ----------
+    F
+        ``(p, n)`` facet normals (rows).
+    g
+        ``(p,)`` offsets.
     """
 
     F: jax.Array | np.ndarray
@@ -41,7 +44,7 @@ class Polytope:
 
     def __post_init__(self):
         F, g = self.F, self.g
-        if not (hasattr(F, "shape") and hasattr(g, "shape")):
+        if not (hasattr(F, "ndim") and hasattr(g, "ndim")):
             return  # pytree machinery may rebuild us with placeholder leaves
         # Leading axes are allowed: a stack of designs (``icjax.stack``) holds ``(B, p, n)``.
         if F.ndim < 2:

@@ -44,9 +44,12 @@ MAX_FILTER_INPUTS = 3
 class FilterStructure:
     """Candidate active sets of the projection (``m >= 2``; empty for ``m = 1``).
 
-    Attributes:
-        cand_rows: ``(T, m)`` row indices into ``G`` of each candidate (padded with 0).
-        cand_mask: ``(T, m)`` True on real rows; a padding candidate has none.
+    Attributes
+    ----------
+    cand_rows
+        ``(T, m)`` row indices into ``G`` of each candidate (padded with 0).
+    cand_mask
+        ``(T, m)`` True on real rows; a padding candidate has none.
     """
 
     cand_rows: np.ndarray
@@ -58,14 +61,22 @@ class FilterStructure:
 class SafetyFilter:
     """``S(x) = {u : G u <= h0 - H x}`` and the candidate projections.
 
-    Attributes:
-        G: ``(p, m)`` rows ``[Fu; F B]``.
-        H: ``(p, n)`` ``[0; F A]``.
-        h0: ``(p,)`` ``[gu; g]``.
-        cand_rows: ``(T, m)`` row indices of each candidate active set.
-        cand_mask: ``(T, m)`` 1.0 on real rows.
-        cand_pinv: ``(T, m, m)`` ``G_T^+`` (columns per padded row, zero for padding).
-        cand_proj: ``(T, m, m)`` projector ``G_T^+ G_T`` onto the row space.
+    Attributes
+    ----------
+    G
+        ``(p, m)`` rows ``[Fu; F B]``.
+    H
+        ``(p, n)`` ``[0; F A]``.
+    h0
+        ``(p,)`` ``[gu; g]``.
+    cand_rows
+        ``(T, m)`` row indices of each candidate active set.
+    cand_mask
+        ``(T, m)`` 1.0 on real rows.
+    cand_pinv
+        ``(T, m, m)`` ``G_T^+`` (columns per padded row, zero for padding).
+    cand_proj
+        ``(T, m, m)`` projector ``G_T^+ G_T`` onto the row space.
     """
 
     G: jax.Array

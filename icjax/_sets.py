@@ -58,14 +58,21 @@ class InvariantSet(Polytope):
 class SetStructure:
     """The combinatorial structure of one invariant set (int arrays, padded with ``valid``).
 
-    Attributes:
-        base: ``(p,)`` base row of each facet in ``[Fx; Fu K]``.
-        power: ``(p,)`` the power ``t`` of ``Ac`` of each facet.
-        valid: ``(p,)`` False for padding rows.
-        vertex_rows: ``(V, n)`` per vertex, ``n`` linearly independent rows active at it
-            (``(0, n)`` when the set's vertices are not needed).
-        vertex_valid: ``(V,)`` False for padding vertices.
-        iterations: ``()`` the iterations of Algorithm 1 (reported, not used online).
+    Attributes
+    ----------
+    base
+        ``(p,)`` base row of each facet in ``[Fx; Fu K]``.
+    power
+        ``(p,)`` the power ``t`` of ``Ac`` of each facet.
+    valid
+        ``(p,)`` False for padding rows.
+    vertex_rows
+        ``(V, n)`` per vertex, ``n`` linearly independent rows active at it
+        (``(0, n)`` when the set's vertices are not needed).
+    vertex_valid
+        ``(V,)`` False for padding vertices.
+    iterations
+        ``()`` the iterations of Algorithm 1 (reported, not used online).
     """
 
     base: np.ndarray
@@ -86,9 +93,27 @@ def _base_rows(K, X: Polytope, U: Polytope, xp=np):
 def max_invariant_set(A, B, K, X: Polytope, U: Polytope, max_iter: int = 500, tol: float = 1e-9) -> InvariantSet:
     """Algorithm 1: the maximal positively invariant set of ``A + BK`` in ``X`` with ``Kx in U``.
 
-    Returns an `InvariantSet` (a `Polytope`) in minimal H-representation with unit rows.
-    Raises ``ValueError`` if ``A + BK`` is not Schur stable, or if the set has not converged
-    within ``max_iter`` steps (then it is not finitely determined, or converges too slowly).
+    Parameters
+    ----------
+    A, B, K : array
+        The plant and the gain (``u = K x``).
+    X, U : Polytope
+        State and input constraints.
+    max_iter : int
+        Bound on the iterations ``t`` (below ``2**POWER_BITS``).
+    tol : float
+        A candidate row is added when it cuts the current set by more than ``tol``.
+
+    Returns
+    -------
+    InvariantSet
+        Minimal H-representation with unit rows, and its structure (base rows, powers).
+
+    Raises
+    ------
+    ValueError
+        ``A + BK`` not Schur stable, an empty set, or no convergence within ``max_iter``
+        (not finitely determined, or too slow).
     """
     if max_iter >= 2**POWER_BITS:
         raise ValueError(f"max_iter must be below {2**POWER_BITS} (powers are assembled over {POWER_BITS} bits)")

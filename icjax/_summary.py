@@ -21,13 +21,18 @@ __all__ = ["RunSummary", "summarize"]
 class RunSummary(NamedTuple):
     """Summary of one closed loop (batched runs: every field gets the batch axes).
 
-    Attributes:
-        cost: J of eq. (1).
-        violation_x: largest violation ``max_k max_i (F_x x_k - g_x)_i`` of ``X``, 0 if none.
-        violation_u: the same for ``U`` over the applied inputs.
-        saturated, infeasible, filtered, empty, qp_failed: the number of steps with that
-            `Status` bit.
-        final_error: ``||x_M - r_M||``.
+    Attributes
+    ----------
+    cost : array
+        J of eq. (1).
+    violation_x : array
+        Largest violation ``max_k max_i (F_x x_k - g_x)_i`` of ``X``; 0 if none.
+    violation_u : array
+        The same for ``U`` over the applied inputs.
+    saturated, infeasible, filtered, empty, qp_failed : int array
+        The number of steps with that `Status` bit.
+    final_error : array
+        ``||x_M - r_M||``.
     """
 
     cost: jax.Array
@@ -51,7 +56,21 @@ def _largest_violation(P, z):
 
 
 def summarize(trajectory: Trajectory, reference, problem) -> RunSummary:
-    """`RunSummary` of ``trajectory`` along ``reference`` for ``problem`` (its ``Q, R, X, U``)."""
+    """Summarise closed loops: cost (1), constraint violations, status counts, final error.
+
+    Parameters
+    ----------
+    trajectory : Trajectory
+        One run or a batch (leading axes).
+    reference : array (..., M+1, n)
+    problem : TrackingProblem
+        Its ``Q, R`` define J, its ``X, U`` the violations.
+
+    Returns
+    -------
+    RunSummary
+        Every field with the batch axes of ``trajectory``.
+    """
     x, u, r = jnp.asarray(trajectory.x), jnp.asarray(trajectory.u), jnp.asarray(reference)
     status = jnp.asarray(trajectory.status)
 

@@ -41,10 +41,21 @@ def shard_batch(x0s, references, devices=None):
 
 
 def sweep(controller, x0s, references, devices=None) -> Trajectory:
-    """Closed loops of ``x0s (B, n)`` along ``references (B, M+1, n)`` on all ``devices``.
+    """`simulate_batch` with the batch sharded over several JAX devices.
 
-    ``devices`` defaults to ``jax.devices()``. On CPU, several host devices are made with
-    ``XLA_FLAGS=--xla_force_host_platform_device_count=K`` (set before JAX starts).
+    Parameters
+    ----------
+    controller : JaxController
+    x0s : array (B, n)
+    references : array (B, M+1, n)
+    devices : list of jax.Device, optional
+        Default ``jax.devices()``. On CPU, several host devices are made with
+        ``XLA_FLAGS=--xla_force_host_platform_device_count=K`` (set before JAX starts).
+
+    Returns
+    -------
+    Trajectory
+        Equal to ``simulate_batch(controller, x0s, references)``.
     """
     x0s, references, B = shard_batch(x0s, references, devices)
     out = simulate_batch(controller, x0s, references)

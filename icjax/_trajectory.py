@@ -41,16 +41,23 @@ def has(status, flag: Status):
 class Trajectory:
     """Closed loop over ``M`` steps (batched runs add leading axes to every field).
 
-    Attributes:
-        x: ``(M+1, n)`` states ``x_0 .. x_M``.
-        u: ``(M, m)`` inputs actually applied (after saturation and the safety filter).
-        c: ``(M,)`` interpolation coefficient (IC), ``(M, 2)`` = ``(c1, c2)`` for eIC,
-            zeros for controllers that do not interpolate.
-        status: ``(M,)`` ``int8`` bits of `Status` per step; the boolean views below read it.
-        solve_time: ``(M,)`` seconds per step (host-side controllers such as MPC), else None.
-        reference_outside: ``(M,)`` bool, ``r_k`` is outside the controller's domain
-            ``Omega_v`` (the paper requires ``r in Omega_v``; the law still runs, but the
-            published IC may then violate X: use a safe variant). None where not applicable.
+    Attributes
+    ----------
+    x : array (M+1, n)
+        States ``x_0 .. x_M``.
+    u : array (M, m)
+        Inputs actually applied (after saturation and the safety filter).
+    c : array (M,) or (M, 2)
+        Interpolation coefficient (IC), ``(c1, c2)`` for eIC, zeros for controllers that do
+        not interpolate.
+    status : int8 array (M,)
+        `Status` bits per step; ``saturated``, ``infeasible``, ``filtered``, ``empty`` and
+        ``qp_failed`` are boolean views of them.
+    solve_time : array (M,) or None
+        Seconds per step (host controllers such as `MPC`).
+    reference_outside : bool array (M,) or None
+        ``r_k`` is outside the controller's domain ``Omega_v`` (the paper requires
+        ``r in Omega_v``; the law still runs, but the published IC may then violate X).
     """
 
     x: jax.Array
@@ -87,9 +94,22 @@ class Trajectory:
 
 
 def tracking_cost(x, u, r, Q, R):
-    """Eq. (1): ``sum_{k<M} (x_k-r_k)'Q(x_k-r_k) + u_k'R u_k + (x_M-r_M)'Q(x_M-r_M)``.
+    """The tracking cost, eq. (1).
 
-    ``x (..., M+1, n)``, ``u (..., M, m)``, ``r (..., M+1, n)``; batched over leading axes.
+    ``J = sum_{k<M} (x_k-r_k)'Q(x_k-r_k) + u_k'R u_k + (x_M-r_M)'Q(x_M-r_M)``.
+
+    Parameters
+    ----------
+    x : array (..., M+1, n)
+    u : array (..., M, m)
+    r : array (..., M+1, n)
+    Q, R : array
+        The cost weights of the problem.
+
+    Returns
+    -------
+    array (...)
+        Batched over leading axes.
     """
     e = jnp.asarray(x) - jnp.asarray(r)
     u = jnp.asarray(u)

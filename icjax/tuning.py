@@ -108,12 +108,18 @@ def tune(
 ) -> TuneResult:
     """Adam on the normalised training loss, designing afresh between steps (module docstring).
 
-    Args:
-        problem: the `TrackingProblem` (its ``Q, R`` define the cost (1), its ``X`` the penalty).
-        controller: the initial design (any JAX kind, safe or not), made at ``weights_of(theta)``.
-        weights_of: ``theta -> {name: (Q, R)}`` for some of the controller's weight names.
-        theta: the initial parameters (a dict of arrays).
-        x0s, references: the training runs ``(B, n)``, ``(B, M+1, n)``.
+    Parameters
+    ----------
+    problem
+        the `TrackingProblem` (its ``Q, R`` define the cost (1), its ``X`` the penalty).
+    controller
+        the initial design (any JAX kind, safe or not), made at ``weights_of(theta)``.
+    weights_of
+        ``theta -> {name: (Q, R)}`` for some of the controller's weight names.
+    theta
+        the initial parameters (a dict of arrays).
+    x0s, references
+        the training runs ``(B, n)``, ``(B, M+1, n)``.
     """
     kind, safe = type(controller), controller.safe
     theta = {k: jnp.asarray(v) for k, v in theta.items()}
