@@ -295,12 +295,20 @@ class MPC(HostController):
         plan_N = 0
         has_plan = np.zeros(Bn, dtype=bool)
         has_dual = np.zeros(Bn, dtype=bool)
+        order = np.concatenate(chunks)
+        # the reference windows (r_{k+1} .. r_{k+N}), samples past r_M held at r_M
+        padded = np.concatenate([refs, np.repeat(refs[:, -1:], self.horizon, axis=1)], axis=1)
+
+        def solve(i, idx, qp, G, LO, HI, guess, zguess):
+            ws = self._workspace(qp, i)
+            return [backend.solve(ws, qp, G[b], LO[b], HI[b], guess[b], zguess[b]) for b in idx]
+
         pool = ThreadPoolExecutor(len(chunks)) if len(chunks) > 1 else None
         try:
             for k in range(M):
                 qp = self._qp(self.horizon_at(k, M))
                 X = xs[:, k]
-                G = qp.linear_terms(X, refs[:, np.minimum(np.arange(k + 1, k + qp.N + 1), M)].reshape(Bn, -1))
+                G = qp.linear_terms(X, padded[:, k + 1 : k + 1 + qp.N].reshape(Bn, -1))
                 LO, HI = qp.bounds(X)
                 guess = zguess = [None] * Bn
                 if plans is not None:
@@ -311,16 +319,15 @@ class MPC(HostController):
                         ZG = np.hstack([shift(duals[:, :ns], qp.N, qp.px), shift(duals[:, ns:], qp.N, qp.pu)])
                         zguess = [ZG[b] if has_dual[b] else None for b in range(Bn)]
                 use = guess if self.warm_start != "none" else [None] * Bn
-
-                def solve(i, idx, qp=qp, G=G, LO=LO, HI=HI, use=use, zguess=zguess):
-                    ws = self._workspace(qp, i)
-                    return [backend.solve(ws, qp, G[b], LO[b], HI[b], use[b], zguess[b]) for b in idx]
-
                 t0 = time.perf_counter()
-                parts = list(pool.map(solve, range(len(chunks)), chunks)) if pool else [solve(0, chunks[0])]
+                if pool is None:
+                    results = solve(0, order, qp, G, LO, HI, use, zguess)
+                else:
+                    jobs = pool.map(solve, range(len(chunks)), chunks, *([x] * len(chunks) for x in (qp, G, LO, HI, use, zguess)))
+                    results = [sol for part in jobs for sol in part]
                 times[:, k] = (time.perf_counter() - t0) / Bn
                 new_plans, new_duals = np.zeros((Bn, qp.nv)), np.zeros((Bn, qp.C.shape[0]))
-                for b, sol in zip(np.concatenate(chunks), (s for part in parts for s in part)):
+                for b, sol in zip(order, results):
                     us[b, k], status[b, k] = self._apply(k, sol.primal, sol.ok, guess[b])
                     if sol.ok:
                         new_plans[b] = sol.primal

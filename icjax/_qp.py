@@ -117,10 +117,15 @@ class CondensedQP:
     def linear_terms(self, X, rbar):
         """``g`` of every loop: ``X (B, n)``, ``rbar (B, N n)``; one product per loop (a single
         (B, nN) x (nN, mN) GEMM took 1-15 ms instead of 0.05 on a busy machine, multithreaded)."""
-        return np.stack([self.Wx @ x - self.Wr @ rb for x, rb in zip(X, rbar)])
+        out = np.empty((len(X), self.nv))
+        for b in range(len(X)):
+            out[b] = self.Wx @ X[b] - self.Wr @ rbar[b]
+        return out
 
     def bounds(self, X):
         """``lo, hi (B, rows)`` of every loop at states ``X (B, n)``."""
-        shift = np.zeros((len(X), len(self.lo0)))
-        shift[:, : self.n_state_rows] = X @ self.DxPhi.T
-        return self.lo0 - shift, self.hi0 - shift
+        lo, hi = np.tile(self.lo0, (len(X), 1)), np.tile(self.hi0, (len(X), 1))
+        shift = X @ self.DxPhi.T
+        lo[:, : self.n_state_rows] -= shift
+        hi[:, : self.n_state_rows] -= shift
+        return lo, hi

@@ -95,6 +95,7 @@ def _eight_weights():
         yield (W["low"][0] * np.diag(rng.uniform(0.5, 2.0, 2)), W["low"][1] * rng.uniform(0.5, 2.0))
 
 
+@pytest.mark.slow
 def test_stack_of_eight_designs_under_vmap_equals_separate_runs():
     ctrls = [icjax.design_ic(PROBLEM, low=low, safe=True) for low in _eight_weights()]
     assert len({tuple(c.structure.sizes().values()) for c in ctrls}) > 1  # really different structures
@@ -135,6 +136,7 @@ def test_two_redesigned_controllers_share_one_trace():
     assert len(traces) == 1
 
 
+@pytest.mark.slow
 def test_padding_is_inert():
     """A design padded beyond need (rows, vertices, facets, cells, filter candidates) runs the
     same closed loop where the filter acts (two inputs), and redesigns to itself."""
@@ -186,6 +188,7 @@ def _fd_check(ctrl, names, refs, h=1e-6, rtol=1e-4):
     assert worst < rtol, worst
 
 
+@pytest.mark.slow
 def test_gradient_ic_all_paper_references():
     """IC, high and low weights (6 log-diagonals), sine / step / triangle."""
     _fd_check(icjax.design_ic(PROBLEM), ("high", "low"), list(REFS.values()))
@@ -200,6 +203,7 @@ def test_gradient_safe_ic_and_eic():
     _fd_check(icjax.design_eic(PROBLEM), ("high", "mid", "low"), [REFS["step"]])
 
 
+@pytest.mark.slow
 # ---------------------------------------------------------------------------- tuning
 def test_tuner_lowers_the_training_loss():
     """``icjax.tuning.tune`` (Adam, penalties, fresh designs between steps) on a tiny set."""

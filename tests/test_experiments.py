@@ -16,6 +16,7 @@ def load(name):
     return module
 
 
+@pytest.mark.slow
 def test_reproduce_paper_quick(tmp_path):
     load("reproduce_paper").main(["--out", str(tmp_path), "--quick"])
     for name in ["table1.md", "table1.csv", "table2.md", "table2.csv", "design.json", "results.json", "sets.png"]:
@@ -39,6 +40,7 @@ def design_facets(out):
     return sets["Omega_o (high gain)"]["facets"], sets["Omega_v (low gain)"]["facets"]
 
 
+@pytest.mark.slow
 def test_monte_carlo_quick(tmp_path):
     load("monte_carlo").main(["--out", str(tmp_path), "--quick", "--count", "60", "--mpc", "6"])
     summary = json.loads((tmp_path / "monte_carlo.json").read_text())["summary"]

@@ -63,6 +63,7 @@ def check_against_highs(x, r, outer, inner, outer_off, inner_off, decompose):
     return n_feasible, n_infeasible
 
 
+@pytest.mark.slow
 def test_paper_example_exact_on_10k_samples(paper_ic):
     x, r = random_states(paper_ic, 10_000, 0)
     f = jax.jit(jax.vmap(lambda x, r: solve_pair(paper_ic.pair, x, jnp.zeros(2), r)))
@@ -72,6 +73,7 @@ def test_paper_example_exact_on_10k_samples(paper_ic):
     assert feas > 1000 and infeas > 1000  # both cases really exercised
 
 
+@pytest.mark.slow
 def test_other_dimensions_exact(other_ic):
     n = other_ic.A.shape[0]
     x, r = random_states(other_ic, 2000, 1)
@@ -82,6 +84,7 @@ def test_other_dimensions_exact(other_ic):
     assert feas > 300 and infeas > 300
 
 
+@pytest.mark.slow
 def test_eic_pairs_exact():
     eic = icjax.design_eic(icjax.paper_problem())
     x, r = random_states(eic, 2000, 2)

@@ -61,6 +61,7 @@ def test_dlqr_under_jit_and_vmap():
         np.testing.assert_allclose(P_batch[i], P_ref, rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n,m,seed", [(2, 1, 0), (4, 2, 2)])
 def test_dlqr_gradients_match_central_differences(n, m, seed):
     A, B, Q, R = random_system(n, m, seed)
@@ -88,6 +89,7 @@ def test_dlqr_gradients_match_central_differences(n, m, seed):
             assert abs(grads[arg][i] - fd) <= 1e-6 * max(1.0, abs(fd)), (arg, i, grads[arg][i], fd)
 
 
+@pytest.mark.slow
 def test_dlqr_gradient_wrt_dynamics():
     A, B, Q, R = random_system(3, 1, 11)
     w = np.random.default_rng(1).standard_normal((3, 3))

@@ -43,6 +43,7 @@ def violations(problem, tr):
     return int(np.sum(bad_x | bad_u))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", list(designs()), ids=lambda c: c[0])
 def test_safe_controllers_never_violate(case, capsys):
     name, problem, kw, direction = case
@@ -76,6 +77,7 @@ def test_safe_controllers_never_violate(case, capsys):
         print("\n" + "\n".join(report))
 
 
+@pytest.mark.slow
 def test_safe_controllers_hold_the_constraints_in_float32():
     """Boundary starts in float32 (x64 is on in the tests: the dtype of x0 decides): the safe
     variants stay in X up to float32 rounding, the published ones leave it."""

@@ -5,7 +5,10 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
 
+
+@pytest.mark.slow
 def test_sweep_on_four_cpu_devices_equals_vmap():
     code = textwrap.dedent(
         """
