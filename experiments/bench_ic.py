@@ -38,9 +38,10 @@ from reproduce_paper import machine, step_latency  # noqa: E402
 BATCHES = (1, 64, 1024, 8192)
 
 
-def throughput(ctrl, batch: int, dtype, seconds: float, sharded: bool) -> float:
+def throughput(ctrl, batch: int, dtype, seconds: float, sharded: bool, compiled_in: bool = False) -> float:
     """Median controller-steps/s over repeated calls of the jitted batched closed loop (the
-    dtype of the inputs decides the dtype of the loop)."""
+    dtype of the inputs decides the dtype of the loop). ``compiled_in``: the controller is
+    closed over, so its arrays are constants of the compiled loop (one compile per design)."""
     rng = np.random.default_rng(0)
     refs, _ = icjax.references.random_references(rng, batch, N=150, domain=ctrl.omega_low)
     x0j, refj = jnp.zeros((batch, 2), dtype), jnp.asarray(refs, dtype)
@@ -48,7 +49,11 @@ def throughput(ctrl, batch: int, dtype, seconds: float, sharded: bool) -> float:
     if sharded and batch % len(devices) == 0:  # what icjax.sweep does, inputs placed once (not timed)
         sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
         x0j, refj = jax.device_put(x0j, sharding), jax.device_put(refj, sharding)
-    run = lambda: icjax.simulate_batch(ctrl, x0j, refj).x
+    if compiled_in:
+        loop = jax.jit(lambda x0, r: icjax.simulate_batch(ctrl, x0, r).x)
+        run = lambda: loop(x0j, refj)
+    else:
+        run = lambda: icjax.simulate_batch(ctrl, x0j, refj).x
     run().block_until_ready()  # compile
     times, t_end = [], time.perf_counter() + seconds
     while time.perf_counter() < t_end or len(times) < 3:
@@ -75,17 +80,20 @@ def measure(quick: bool, sharded: bool) -> dict:
     seconds = 0.3 if quick else 2.0
     batches = (1, 64) if quick else BATCHES
     rows = []
-    for name, ctrl in ctrls.items():
-        for dtype in (jnp.float64, jnp.float32):
-            if quick and dtype == jnp.float32 and name != "IC":
-                continue
-            row = {"controller": name, "dtype": dtype.__name__, "devices": len(jax.devices())}
-            for b in batches:
-                row[f"batch {b}"] = throughput(ctrl, b, dtype, seconds, sharded)
-            if not sharded:
-                row.update({f"latency {k}": v for k, v in latency(ctrl, dtype).items()})
-            rows.append(row)
-            print(json.dumps(row), flush=True)
+    configs = [(name, dtype, False) for name in ctrls for dtype in (jnp.float64, jnp.float32)]
+    configs += [("IC", jnp.float64, True), ("eIC", jnp.float64, True)]
+    for name, dtype, compiled_in in configs:
+        ctrl = ctrls[name]
+        if quick and (dtype == jnp.float32 or compiled_in) and name != "IC":
+            continue
+        label = name + (" (compiled in)" if compiled_in else "")
+        row = {"controller": label, "dtype": dtype.__name__, "devices": len(jax.devices())}
+        for b in batches:
+            row[f"batch {b}"] = throughput(ctrl, b, dtype, seconds, sharded, compiled_in)
+        if not sharded and not compiled_in:
+            row.update({f"latency {k}": v for k, v in latency(ctrl, dtype).items()})
+        rows.append(row)
+        print(json.dumps(row), flush=True)
     return {"rows": rows}
 
 
@@ -103,7 +111,10 @@ def to_markdown(rows, meta) -> str:
         f"JAX {meta['machine']['jax']}  \nDate: {meta['machine']['date']}\n\n"
         "Controller-steps per second of `simulate_batch` (devices = 1) or `sweep` (batch sharded over "
         "host devices), 150-step closed loops of random sine/step/triangle references, median of repeated "
-        "calls, compile excluded. Latency: one jitted controller step called from Python.\n\n"
+        "calls, compile excluded. The controller is an argument of the compiled loop (one compile serves "
+        "every design of its sizes), except in the '(compiled in)' rows, where it is closed over "
+        "(`jax.jit(lambda x0, r: icjax.simulate_batch(ctrl, x0, r))`: its numbers become constants). "
+        "Latency: one jitted `icjax.step` called from Python, controller closed over.\n\n"
     )
     return head + "\n".join(lines) + "\n"
 
