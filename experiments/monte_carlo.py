@@ -1,171 +1,200 @@
-"""Monte Carlo study on the paper's example: random references and random admissible starts.
+"""Monte Carlo study with ``icjax.monte_carlo``: 10^6 closed loops per controller in bounded memory.
 
-    python experiments/monte_carlo.py --out results/monte_carlo [--quick] [--count 12000] [--mpc 300]
+    python experiments/monte_carlo.py --out results/monte_carlo [--runs 1000000] [--mpc 300] [--quick]
+    python experiments/monte_carlo.py --out results/monte_carlo --processes 2      # 2 local processes
 
-References: the sine, step and triangle families with random amplitude, frequency, phase and
-level, each scaled into 0.98 * Omega_v (the paper requires r in Omega_v). Starts: random
-points of 0.98 * Omega_v (a third at 0.98 * a vertex, the hard case). Every JAX controller
-(IC, eIC, saturated LQR and their safe variants) runs all ``--count`` closed loops in chunks;
-MPC (ProxSuite, horizon 150, shrinking) runs the first ``--mpc`` of them, batched. Writes
-``monte_carlo.md``/``.json``, per-run costs ``runs.npz`` (after every chunk, so an
-interrupted run keeps its chunks) and histograms ``hist_J.png``, ``hist_ratio.png``.
+Plants: the paper's example (IC, eIC, saturated LQR, each safe and not) and the 3-D plant of the
+tests (IC, LQR, each safe and not). Runs: ``icjax.references.paper_family`` of the controller
+family's ``Omega_v``: random sine/step/triangle references scaled into 0.98 Omega_v, starts
+random in 0.98 Omega_v with a third at 0.98 x a vertex (``starts="mixed"``), and a boundary
+study (``starts="vertex"``, a tenth of the runs). Run ``i`` is ``family(fold_in(key(seed), i))``
+for every controller, so they face the same runs; MPC (ProxSuite, shrinking horizon) takes the
+first ``--mpc`` of them for the J / J_MPC column. Writes ``monte_carlo.md``/``.json``, the
+boundary table, histograms, and the first 10^4 per-run summaries (``runs_sample.npz``); the
+full per-run arrays stay in the checkpoints (``--checkpoint``, default ``OUT/checkpoints``), so
+an interrupted study resumes where it stopped.
+
+Several hosts (JAX's own runtime; the library never initialises it, this script does): on each
+of ``P`` hosts run the same command with ``--coordinator HOST0:PORT --num-processes P
+--process-id I`` (``I = 0 .. P-1``; host 0 writes the results). ``--processes P`` starts ``P``
+such processes on this machine (localhost, gloo CPU collectives).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import socket
+import subprocess
 import sys
 import time
 from pathlib import Path
 
-import jax
 
-jax.config.update("jax_enable_x64", True)
-import matplotlib
+def _distributed(args):
+    """Initialise jax.distributed before any other JAX call (a script's choice)."""
+    import jax
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from tqdm import tqdm  # noqa: E402
-
-import icjax  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from reproduce_paper import design, machine, write_table  # noqa: E402
+    if args.num_processes > 1:
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize(args.coordinator, num_processes=args.num_processes, process_id=args.process_id)
+    jax.config.update("jax_enable_x64", True)
 
 
-def random_starts(rng, omega, count, margin=0.98):
-    """Random starts in ``margin * Omega_v``, a third at ``margin *`` a vertex; and that flag."""
-    V = omega.vertices()
-    third = count // 3
-    at_vertex = margin * V[rng.integers(0, len(V), third)]
-    w = rng.dirichlet(np.ones(len(V)) * 0.5, count - third)
-    inside = (w @ V) * rng.uniform(0.0, margin, (count - third, 1))
-    order = rng.permutation(count)
-    return np.vstack([at_vertex, inside])[order], (np.arange(count) < third)[order]
+def _plants(quick: bool):
+    import numpy as np
+
+    import icjax
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from systems import random_plant, weights
+
+    paper = icjax.paper_problem()
+    yield "paper example", paper, {
+        "IC": lambda safe: icjax.design_ic(paper, safe=safe),
+        "eIC": lambda safe: icjax.design_eic(paper, safe=safe),
+        "LQR (saturated)": lambda safe: icjax.design_lqr(paper, safe=safe),
+    }, dict(N=150), icjax.MPC(paper)
+    q = random_plant(3, 1, 1)
+    hi, lo = weights(q)
+    direction = np.ones(3) / np.sqrt(3.0)
+    yield "3-D plant of the tests", q, {
+        "IC": lambda safe: icjax.design_ic(q, high=hi, low=lo, safe=safe),
+        "LQR (saturated)": lambda safe: icjax.design_lqr(q, law=hi, low=lo, safe=safe),
+    }, dict(N=60, direction=direction, amplitude=(0.5, 2.0), level=(-1.0, 1.0)), icjax.MPC(q)
 
 
-def histogram(samples: dict, path: Path, xlabel: str, ylabel: str, title: str, **hist):
-    """Step histograms of ``{label: values}`` on one axes, saved as a PNG."""
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for label, values in samples.items():
-        ax.hist(values, histtype="step", lw=1.3, label=label, **hist)
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.legend(fontsize="small")
-    fig.tight_layout()
-    fig.savefig(path, dpi=150)
-    plt.close(fig)
+def _fmt(v):
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def study(args, out: Path) -> dict:
+    import jax
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    import icjax
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from reproduce_paper import machine
+
+    lead = jax.process_index() == 0
+    report = {"meta": {"command": " ".join(["python", *sys.argv]), "machine": machine(), "runs": args.runs,
+                       "mpc_runs": args.mpc, "seed": args.seed, "processes": jax.process_count(),
+                       "devices": len(jax.devices())}, "plants": {}}
+    md = [f"# Monte Carlo: {args.runs} runs per controller (icjax.monte_carlo)", ""]
+    samples = {}
+    for plant, problem, designs, family_kw, mpc in _plants(args.quick):
+        domain = designs["IC"](False).domain
+        rows, boundary, J = [], [], {}
+        for starts, runs, table in (("mixed", args.runs, rows), ("vertex", max(1, args.runs // 10), boundary)):
+            family = icjax.references.paper_family(domain, starts=starts, **family_kw)
+            results = {}
+            for name, design in designs.items():
+                for safe in (False, True):
+                    label = name + (" safe" if safe else "")
+                    ck = args.checkpoint / plant.replace(" ", "_") / f"{starts}-{label.replace(' ', '_')}"
+                    results[label] = icjax.monte_carlo(design(safe), family, runs, key=args.seed, checkpoint=ck)
+            n_mpc = min(args.mpc, runs)
+            if n_mpc:
+                results["MPC"] = icjax.monte_carlo(mpc, family, n_mpc, key=args.seed,
+                                                  checkpoint=args.checkpoint / plant.replace(" ", "_") / f"{starts}-MPC")
+            for label, res in results.items():
+                t = res.table()
+                ratio = res.summary.cost[:n_mpc] / results["MPC"].summary.cost if n_mpc else np.nan
+                table.append({"controller": label, **t, "mean J / J_MPC": float(np.mean(ratio)), "seconds": res.seconds})
+                if starts == "mixed":
+                    J[label] = res.summary.cost
+                    samples[f"{plant}|{label}"] = np.stack([np.asarray(a, float)[:10_000] for a in res.summary])
+        report["plants"][plant] = {"mixed": rows, "vertex": boundary}
+        cols = ["controller", "runs", "mean J", "median J", "p90 J", "p99 J", "mean J / J_MPC", "runs violating X or U",
+                "runs with infeasible steps", "runs with empty S(x)", "runs with filtered steps", "seconds"]
+        for title, table in ((f"## {plant}: starts in 0.98 Omega_v, a third at 0.98 x a vertex", rows),
+                             (f"### {plant}: boundary starts only (0.98 x a vertex)", boundary)):
+            md += [title, "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+            md += ["| " + " | ".join(_fmt(r[c]) for c in cols) + " |" for r in table]
+            md += [""]
+        if lead:
+            tag = "paper" if plant.startswith("paper") else "3d"
+            hi = np.percentile(np.concatenate(list(J.values())), 99)
+            fig, ax = plt.subplots(figsize=(7, 4))
+            for label, cost in J.items():
+                ax.hist(cost, bins=np.linspace(0, hi, 80), histtype="step", density=True, lw=1.2, label=label)
+            ax.set_xlabel("J (eq. (1))")
+            ax.set_ylabel("density")
+            ax.set_title(f"{plant}: tracking cost over {args.runs} runs per controller")
+            ax.legend(fontsize="small")
+            fig.tight_layout()
+            fig.savefig(out / f"hist_J_{tag}.png", dpi=150)
+            plt.close(fig)
+            if "MPC" in J:
+                fig, ax = plt.subplots(figsize=(7, 4))
+                for label, cost in J.items():
+                    if label != "MPC":
+                        ax.hist(cost[: len(J["MPC"])] / J["MPC"], bins=40, histtype="step", lw=1.2, label=label)
+                ax.set_xlabel("J / J_MPC")
+                ax.set_ylabel("runs")
+                ax.set_title(f"{plant}: cost relative to MPC on its {len(J['MPC'])} runs")
+                ax.legend(fontsize="small")
+                fig.tight_layout()
+                fig.savefig(out / f"hist_ratio_{tag}.png", dpi=150)
+                plt.close(fig)
+    md += ["J of eq. (1). J / J_MPC: on the first runs, which MPC also did (same keys). Violating: a state "
+           "outside X or an input outside U by more than 1e-7. Infeasible: steps where the interpolation LP had "
+           "no solution (low-gain fallback); empty S(x): steps where the safe filter could not act. Seconds: "
+           "the wall time of each study on this machine."]
+    if lead:
+        (out / "monte_carlo.md").write_text("\n".join(md) + "\n")
+        (out / "monte_carlo.json").write_text(json.dumps(report, indent=1, default=float))
+        np.savez_compressed(out / "runs_sample.npz", fields=np.array(icjax.RunSummary._fields), **samples)
+        print("\n".join(md))
+    return report
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("results/monte_carlo"))
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--count", type=int, default=None, help="closed loops per JAX controller (default 12000)")
-    ap.add_argument("--mpc", type=int, default=None, help="closed loops for MPC (default 300)")
+    ap.add_argument("--runs", type=int, default=None, help="runs per controller (default 10^6, quick 2000)")
+    ap.add_argument("--mpc", type=int, default=None, help="runs for MPC, the first of the same runs (default 300, quick 10)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--checkpoint", type=Path, default=None, help="checkpoint folder (default OUT/checkpoints)")
+    ap.add_argument("--processes", type=int, default=1, help="start this many local processes (localhost)")
+    ap.add_argument("--coordinator", default="127.0.0.1:12355", help="HOST:PORT of process 0 (multi-host)")
+    ap.add_argument("--num-processes", type=int, default=1)
+    ap.add_argument("--process-id", type=int, default=0)
     args = ap.parse_args(argv)
-    count = args.count or (300 if args.quick else 12_000)
-    n_mpc = min(count, args.mpc if args.mpc is not None else (20 if args.quick else 300))
-    chunk = min(count, 3000)
-    out = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    t_start = time.perf_counter()
-
-    problem = icjax.paper_problem()
-    ctrls = design(problem)
-    omega = ctrls["IC"].omega_low
-    rng = np.random.default_rng(args.seed)
-    refs, families = icjax.references.random_references(rng, count, N=150, domain=omega)
-    families = np.array(families)
-    x0s, boundary = random_starts(rng, omega, count)
-
-    runs = {name: {"J": [], "violating": [], "infeasible_steps": []} for name in ctrls}
-
-    def add(run, s):
-        run["J"].append(np.asarray(s.cost))
-        run["violating"].append(s.violating(1e-7))
-        run["infeasible_steps"].append(np.asarray(s.infeasible + s.empty + s.qp_failed))
-
-    for lo in tqdm(range(0, count, chunk), desc="JAX controllers", unit="chunk"):
-        sl = slice(lo, lo + chunk)
-        for name, c in ctrls.items():
-            add(runs[name], icjax.summarize(icjax.sweep(c, x0s[sl], refs[sl]), refs[sl], problem))
-        np.savez(out / "runs.npz", **{f"{k}|{f}": np.concatenate(v[f]) for k, v in runs.items() for f in v})
-
-    t_mpc = time.perf_counter()
-    mpc = icjax.MPC(problem)
-    runs["MPC"] = {"J": [], "violating": [], "infeasible_steps": []}
-    add(runs["MPC"], icjax.summarize(mpc.simulate_batch(x0s[:n_mpc], refs[:n_mpc]), refs[:n_mpc], problem))
-    t_mpc = time.perf_counter() - t_mpc
-    data = {k: {f: np.concatenate(v[f]) for f in v} for k, v in runs.items()}
-    np.savez(
-        out / "runs.npz",
-        **{f"{k}|{f}": a for k, v in data.items() for f, a in v.items()},
-        families=families,
-        boundary_start=boundary,
-    )
-
-    J_mpc = data["MPC"]["J"]
-    header = ["controller", "runs", "mean J", "median J", "p90 J", "mean J / J_MPC (first runs)",
-              "runs with violations", "runs with infeasible steps", "infeasible steps"]
-    rows, summary = [], {}
-    for name, d in data.items():
-        ratio = d["J"][:n_mpc] / J_mpc
-        row = [name, len(d["J"]), float(np.mean(d["J"])), float(np.median(d["J"])), float(np.percentile(d["J"], 90)),
-               float(np.mean(ratio)), int(d["violating"].sum()), int((d["infeasible_steps"] > 0).sum()),
-               int(d["infeasible_steps"].sum())]
-        rows.append(row)
-        summary[name] = dict(zip(header[1:], row[1:]))
-        on_boundary = boundary[: len(d["J"])]
-        summary[name]["boundary starts"] = {
-            "runs": int(on_boundary.sum()),
-            "mean J": float(np.mean(d["J"][on_boundary])) if on_boundary.any() else float("nan"),
-            "runs with violations": int(d["violating"][on_boundary].sum()),
-            "runs with infeasible steps": int((d["infeasible_steps"][on_boundary] > 0).sum()),
-        }
-        summary[name]["mean J per family"] = {
-            fam: float(np.mean(d["J"][fams])) if (fams := families[: len(d["J"])] == fam).any() else float("nan")
-            for fam in ("sine", "step", "triangle")
-        }
-    write_table(
-        out,
-        "monte_carlo",
-        header,
-        rows,
-        f"Monte Carlo: {count} random references and starts in 0.98 * Omega_v (MPC: first {n_mpc})",
-        "J of eq. (1). The ratio column compares each controller with MPC on the runs MPC also did. "
-        "Violations: any state outside X or input outside U (tol 1e-7). Infeasible: the state left "
-        "the controller's domain (interpolation LP infeasible, or S(x) empty for safe variants).",
-    )
-    b_header = ["controller", "boundary runs", "mean J", "runs with violations", "runs with infeasible steps"]
-    b_rows = [[k, *summary[k]["boundary starts"].values()] for k in summary]
-    write_table(
-        out,
-        "monte_carlo_boundary",
-        b_header,
-        b_rows,
-        "Monte Carlo, boundary starts only (x0 = 0.98 * a vertex of Omega_v)",
-    )
-    meta = {"command": " ".join(["python", *sys.argv]), "machine": machine(), "count": count, "mpc_runs": n_mpc,
-            "seconds_total": time.perf_counter() - t_start, "seconds_mpc": t_mpc}
-    (out / "monte_carlo.json").write_text(json.dumps({"meta": meta, "summary": summary}, indent=2))
-
-    bins = np.linspace(0, np.percentile(np.concatenate([d["J"] for d in data.values()]), 99), 60)
-    histogram(
-        {k: data[k]["J"] for k in ("IC", "eIC", "LQR (saturated)", "IC safe", "MPC")},
-        out / "hist_J.png", "J (eq. (1))", "density",
-        f"Tracking cost over {count} random references and starts", bins=bins, density=True,
-    )
-    histogram(
-        {k: data[k]["J"][:n_mpc] / J_mpc for k in ("IC", "eIC", "LQR (saturated)", "IC safe", "eIC safe")},
-        out / "hist_ratio.png", "J / J_MPC", "runs", f"Cost relative to MPC on {n_mpc} runs", bins=40,
-    )
-    print((out / "monte_carlo.md").read_text())
-    print(f"wrote {out}/ in {time.perf_counter() - t_start:.1f} s")
+    args.runs = args.runs or (2000 if args.quick else 1_000_000)
+    args.mpc = args.mpc if args.mpc is not None else (10 if args.quick else 300)
+    args.checkpoint = args.checkpoint or args.out / "checkpoints"
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.processes > 1:  # this machine as P hosts: the same command per process
+        given, base = list(argv if argv is not None else sys.argv[1:]), []
+        while given:
+            a = given.pop(0)
+            if a == "--processes":
+                given.pop(0)
+            elif not a.startswith("--processes="):
+                base.append(a)
+        with socket.socket() as sock:  # a free port for the coordinator
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        cmds = [[sys.executable, __file__, *base, "--coordinator", f"127.0.0.1:{port}",
+                 "--num-processes", str(args.processes), "--process-id", str(i)] for i in range(args.processes)]
+        procs = [subprocess.Popen(c, env=dict(os.environ, JAX_PLATFORMS="cpu")) for c in cmds]
+        codes = [p.wait() for p in procs]
+        if any(codes):
+            raise SystemExit(f"processes exited with {codes}")
+        return None
+    _distributed(args)
+    t0 = time.perf_counter()
+    report = study(args, args.out)
+    print(f"wrote {args.out}/ in {time.perf_counter() - t0:.1f} s")
+    return report
 
 
 if __name__ == "__main__":

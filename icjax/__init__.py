@@ -12,6 +12,7 @@ from ._controllers import Controller, EICController, HostController, ICControlle
 from ._design import design_eic, design_ic, design_lqr, redesign, stack
 from ._lp_loop import LPController
 from ._lqr import TrackingLQR, dlqr, feedforward, tracking_lqr
+from ._monte_carlo import MonteCarloResult, monte_carlo
 from ._mpc import MPC, MPCSolveError
 from ._online import ControllerState, StepInfo, init, interpolate, simulate, simulate_batch, step
 from ._polytope import Polytope
@@ -60,6 +61,8 @@ __all__ = [
     "simulate",
     "simulate_batch",
     "sweep",
+    "monte_carlo",
+    "MonteCarloResult",
     "interpolate",
     # results
     "Trajectory",

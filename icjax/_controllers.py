@@ -61,7 +61,11 @@ class Controller(abc.ABC):
 
 
 class HostController(Controller):
-    """A controller that runs its own loop on the host and returns a `Trajectory`."""
+    """A controller that runs its own loop on the host and returns a `Trajectory`.
+
+    ``problem`` (anything with ``Q, R, X, U``) defines its summaries."""
+
+    problem = None
 
     @abc.abstractmethod
     def simulate(self, x0, reference):
@@ -101,6 +105,9 @@ class JaxController(Controller):
         the constraint polytopes; ``box`` is ``U`` as bounds (the plant clips onto it).
     weights
         ``{name: (Q, R)}`` of every law the design uses (``LAW_NAMES`` and ``SET_NAMES``).
+    cost
+        ``(Q, R)`` of the tracking cost (1) of the problem the controller was designed for
+        (what `icjax.summarize` and `icjax.monte_carlo` report).
     structure
         the combinatorial `Structure` found offline (int arrays).
     laws
@@ -118,6 +125,7 @@ class JaxController(Controller):
     X: Polytope
     U: Polytope
     box: InputBox
+    cost: tuple
     weights: dict
     structure: Structure
     laws: tuple
@@ -145,6 +153,16 @@ class JaxController(Controller):
     @property
     def safe(self) -> bool:
         return self.safety is not None
+
+    @property
+    def Q(self):
+        """The state weight of the cost (1)."""
+        return self.cost[0]
+
+    @property
+    def R(self):
+        """The input weight of the cost (1)."""
+        return self.cost[1]
 
     def _set(self, name: str) -> Polytope:
         return self.sets[self.SET_NAMES.index(name)]

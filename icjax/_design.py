@@ -123,6 +123,7 @@ def assemble(kind, structure: Structure, plant: dict, weights: dict, horizon: in
         X=X,
         U=U,
         box=plant["box"],
+        cost=plant["cost"],
         weights=weights,
         structure=structure,
         laws=tuple(laws[name] for name in kind.LAW_NAMES),
@@ -132,12 +133,12 @@ def assemble(kind, structure: Structure, plant: dict, weights: dict, horizon: in
     )
 
 
-def _plant(A, B, X: Polytope, U: Polytope, box: InputBox) -> dict:
-    return dict(A=A, B=B, X=X, U=U, box=box)
+def _plant(A, B, X: Polytope, U: Polytope, box: InputBox, cost) -> dict:
+    return dict(A=A, B=B, X=X, U=U, box=box, cost=tuple(cost))
 
 
 def _plant_of(ctrl: JaxController) -> dict:
-    return _plant(ctrl.A, ctrl.B, ctrl.X, ctrl.U, ctrl.box)
+    return _plant(ctrl.A, ctrl.B, ctrl.X, ctrl.U, ctrl.box, ctrl.cost)
 
 
 def _assemble_float64(kind, structure, plant, weights, horizon):
@@ -164,7 +165,7 @@ def design(kind, problem: TrackingProblem, weights: dict, safe: bool = False, si
         raise ValueError(f"problem must be an icjax.TrackingProblem, got {type(problem).__name__}")
     box = _input_box(problem.U)
     structure = _at_least(discover(kind, problem, weights, safe), sizes)
-    plant = _plant(problem.A, problem.B, problem.X, problem.U, box)
+    plant = _plant(problem.A, problem.B, problem.X, problem.U, box, (problem.Q, problem.R))
     return _assemble_float64(kind, structure, plant, weights, problem.horizon)
 
 

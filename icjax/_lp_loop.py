@@ -85,6 +85,11 @@ class LPController(HostController):
             raise ValueError("LPController: the safe variants are simulated by icjax.simulate only")
         self.controller = jax.device_get(controller)
 
+    @property
+    def problem(self):
+        """The controller: its ``Q, R, X, U`` define the summaries."""
+        return self.controller
+
     def _law(self, x, r, ff, k):
         """``(u, c per pair, infeasible)`` of the chain law with LPs, at step ``k``."""
         ctrl = self.controller

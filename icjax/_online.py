@@ -26,6 +26,7 @@ from ._controllers import Decomposition, HostController, JaxController, decompos
 from ._linalg import cast, matvec
 from ._lqr import feedforwards
 from ._safety import apply_filter
+from ._summary import summary_end, summary_init, summary_step
 from ._trajectory import STATUS_DTYPE, Status, Trajectory
 from ._validate import tolerance
 
@@ -193,12 +194,18 @@ def _closed_loop(controller, x0, reference):
 
 
 def _closed_loop_chunk(controller, x0, reference):
+    return rollout(controller, x0, reference)[0]
+
+
+def rollout(controller, x0, reference, trajectory: bool = True, summary: bool = False):
     """``_control`` in a ``lax.scan`` over time, batched: ``x0 (B, n)``, ``reference (B, M+1, n)``.
 
-    Time-major inside (``(M+1, B, n)``): one transposition in, one out, and the feedforward
-    scan feeds the closed-loop scan without re-layout (``vmap`` of a per-sample scan spent
-    40% of its time in such transposes, measured). The scan's inputs ``r_k``, ``l_k`` are what
-    `step` reads from its state at index ``k``.
+    Returns ``(Trajectory or None, RunSummary or None)``: the stored closed loop, and/or its
+    summary folded in as it runs (`summary_step`; the cost of the controller's problem), which
+    stores nothing of size ``B x M``. Time-major inside (``(M+1, B, n)``): one transposition in,
+    one out, and the feedforward scan feeds the closed-loop scan without re-layout (``vmap`` of
+    a per-sample scan spent 40% of its time in such transposes, measured). The scan's inputs
+    ``r_k``, ``l_k`` are what `step` reads from its state at index ``k``.
     """
     A, B = controller.A, controller.B
     R = jnp.swapaxes(reference, 0, 1)  # (M+1, B, n)
@@ -208,16 +215,24 @@ def _closed_loop_chunk(controller, x0, reference):
         u, info = _control(controller, x, r, ff)
         return matvec(A, x) + matvec(B, u), (u, info)
 
-    def advance(x, inputs):
+    def advance(carry, inputs):
+        x, acc = carry
         r, ff = inputs
-        x_next, out = jax.vmap(step_one)(x, r, ff)
-        return x_next, (x_next, out)
+        x_next, (u, info) = jax.vmap(step_one)(x, r, ff)
+        if summary:
+            acc = summary_step(acc, x, u, r, info.status, controller)
+        return (x_next, acc), ((x_next, u, info) if trajectory else None)
 
-    _, (states, (u, info)) = jax.lax.scan(advance, x0, (R[:-1], ffs))
-    x = jnp.concatenate([x0[:, None], jnp.swapaxes(states, 0, 1)], axis=1)
-    u, c, status = (jnp.swapaxes(a, 0, 1) for a in (u, info.c, info.status))
-    outside = ~controller.domain.contains(reference[:, :-1], tol=tolerance(x0.dtype, 10.0))
-    return Trajectory(x=x, u=u, c=c, status=status, reference_outside=outside)
+    acc0 = summary_init(x0.shape[:1], x0.dtype) if summary else None
+    (x_M, acc), out = jax.lax.scan(advance, (x0, acc0), (R[:-1], ffs))
+    traj = None
+    if trajectory:
+        states, (u, info) = out[0], out[1:]
+        x = jnp.concatenate([x0[:, None], jnp.swapaxes(states, 0, 1)], axis=1)
+        u, c, status = (jnp.swapaxes(a, 0, 1) for a in (u, info.c, info.status))
+        outside = ~controller.domain.contains(reference[:, :-1], tol=tolerance(x0.dtype, 10.0))
+        traj = Trajectory(x=x, u=u, c=c, status=status, reference_outside=outside)
+    return traj, (summary_end(acc, x_M, R[-1], controller) if summary else None)
 
 
 def _as_float(x0, reference):

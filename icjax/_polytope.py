@@ -92,18 +92,21 @@ class Polytope:
         return np if all(isinstance(a, (np.ndarray, float, int, list, tuple)) for a in arrays) else jnp
 
     def _slack(self, x):
-        """``F x - g`` over a batch ``(..., n) -> (..., p)``."""
+        """``F x - g`` over a batch ``(..., n) -> (..., p)``; JAX inputs: in the dtype of ``x``."""
         xp = self._xp(x)
         x = xp.asarray(x)
-        if xp is np or self.F.shape[1] > 8:
-            return xp.einsum("pn,...n->...p", self.F, x) - self.g
+        if xp is np:
+            return np.einsum("pn,...n->...p", self.F, x) - self.g
+        dtype = x.dtype if jnp.issubdtype(x.dtype, jnp.floating) else jnp.result_type(float)
+        x, F, g = x.astype(dtype), jnp.asarray(self.F, dtype), jnp.asarray(self.g, dtype)
+        if F.shape[1] > 8:
+            return jnp.einsum("pn,...n->...p", F, x) - g
         # Unrolled over the few columns: elementwise work XLA fuses with the reduction that
         # follows (a dot here cost 25% of a batched closed loop, measured).
-        F = jnp.asarray(self.F)
         out = x[..., 0, None] * F[:, 0]
         for j in range(1, F.shape[1]):
             out = out + x[..., j, None] * F[:, j]
-        return out - self.g
+        return out - g
 
     def contains(self, x, tol: float = 1e-9):
         """``F x <= g + tol`` row-wise; works on a batch ``(..., n)`` and under ``jit``."""

@@ -1,8 +1,10 @@
 """Per-run summaries of closed loops: cost (1), constraint violations, status counts.
 
 One definition used by every experiment, test and the Monte Carlo driver, so that "J",
-"violating" and "infeasible" mean the same thing everywhere. Pure JAX: it runs batched and
-inside ``jit`` (the Monte Carlo loop keeps summaries only, never trajectories).
+"violating" and "infeasible" mean the same thing everywhere. It is a fold over time
+(`SummaryState`, `summary_step`, `summary_end`): ``summarize`` folds a stored `Trajectory`,
+and the Monte Carlo loop folds the closed loop as it runs, without storing trajectories,
+with the same arithmetic. Pure JAX: batched and inside ``jit``.
 """
 
 from __future__ import annotations
@@ -13,9 +15,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._trajectory import Status, Trajectory, has, tracking_cost
+from ._trajectory import Status, Trajectory
 
-__all__ = ["RunSummary", "summarize"]
+__all__ = ["RunSummary", "summarize", "SummaryState", "summary_init", "summary_step", "summary_end"]
+
+_COUNTED = (Status.SATURATED, Status.INFEASIBLE, Status.FILTERED, Status.EMPTY, Status.QP_FAILED)
 
 
 class RunSummary(NamedTuple):
@@ -50,9 +54,50 @@ class RunSummary(NamedTuple):
         return (np.asarray(self.violation_x) > tol) | (np.asarray(self.violation_u) > tol)
 
 
-def _largest_violation(P, z):
-    """``max(0, max_k P.violation(z_k))`` over the time axis (the second to last)."""
-    return jnp.maximum(jnp.max(P.violation(jnp.asarray(z)), axis=-1), 0.0)
+class SummaryState(NamedTuple):
+    """The running fold of a summary: cost so far, largest violations, status counts ``(..., 5)``."""
+
+    cost: jax.Array
+    violation_x: jax.Array
+    violation_u: jax.Array
+    counts: jax.Array
+
+
+def _quad(e, W):
+    return jnp.einsum("...i,ij,...j->...", e, W, e)
+
+
+def summary_init(batch_shape, dtype) -> SummaryState:
+    zero = jnp.zeros(batch_shape, dtype)
+    return SummaryState(cost=zero, violation_x=zero, violation_u=zero, counts=jnp.zeros(batch_shape + (len(_COUNTED),), jnp.int32))
+
+
+def summary_step(acc: SummaryState, x, u, r, status, problem) -> SummaryState:
+    """Fold in step ``k``: ``(x_k - r_k)'Q(x_k - r_k) + u_k'R u_k``, violations of ``x_k``, ``u_k``."""
+    bits = jnp.stack([(status & int(f)) != 0 for f in _COUNTED], axis=-1).astype(jnp.int32)
+    return SummaryState(
+        cost=acc.cost + _quad(x - r, jnp.asarray(problem.Q, x.dtype)) + _quad(u, jnp.asarray(problem.R, x.dtype)),
+        violation_x=jnp.maximum(acc.violation_x, problem.X.violation(x)),
+        violation_u=jnp.maximum(acc.violation_u, problem.U.violation(u)),
+        counts=acc.counts + bits,
+    )
+
+
+def summary_end(acc: SummaryState, x_M, r_M, problem) -> RunSummary:
+    """The terminal term ``(x_M - r_M)'Q(x_M - r_M)``, the violation of ``x_M``, and the summary."""
+    e = x_M - r_M
+    counts = [acc.counts[..., i] for i in range(len(_COUNTED))]
+    return RunSummary(
+        cost=acc.cost + _quad(e, jnp.asarray(problem.Q, x_M.dtype)),
+        violation_x=jnp.maximum(jnp.maximum(acc.violation_x, problem.X.violation(x_M)), 0.0),
+        violation_u=jnp.maximum(acc.violation_u, 0.0),
+        saturated=counts[0],
+        infeasible=counts[1],
+        filtered=counts[2],
+        empty=counts[3],
+        qp_failed=counts[4],
+        final_error=jnp.linalg.norm(e, axis=-1),
+    )
 
 
 def summarize(trajectory: Trajectory, reference, problem) -> RunSummary:
@@ -63,28 +108,21 @@ def summarize(trajectory: Trajectory, reference, problem) -> RunSummary:
     trajectory : Trajectory
         One run or a batch (leading axes).
     reference : array (..., M+1, n)
-    problem : TrackingProblem
-        Its ``Q, R`` define J, its ``X, U`` the violations.
+    problem : TrackingProblem or JaxController
+        Anything with ``Q, R`` (the cost (1)) and ``X, U`` (the constraints).
 
     Returns
     -------
     RunSummary
         Every field with the batch axes of ``trajectory``.
     """
-    x, u, r = jnp.asarray(trajectory.x), jnp.asarray(trajectory.u), jnp.asarray(reference)
+    x = jnp.asarray(trajectory.x)
+    u, r = jnp.asarray(trajectory.u, x.dtype), jnp.asarray(reference, x.dtype)
     status = jnp.asarray(trajectory.status)
+    time_major = [jnp.moveaxis(a, -2 if a.ndim == x.ndim else -1, 0) for a in (x[..., :-1, :], u, r[..., :-1, :], status)]
 
-    def count(flag):
-        return jnp.sum(has(status, flag), axis=-1, dtype=jnp.int32)
+    def fold(acc, step):
+        return summary_step(acc, *step, problem), None
 
-    return RunSummary(
-        cost=tracking_cost(x, u, r.astype(x.dtype), problem.Q, problem.R),
-        violation_x=_largest_violation(problem.X, x),
-        violation_u=_largest_violation(problem.U, u),
-        saturated=count(Status.SATURATED),
-        infeasible=count(Status.INFEASIBLE),
-        filtered=count(Status.FILTERED),
-        empty=count(Status.EMPTY),
-        qp_failed=count(Status.QP_FAILED),
-        final_error=jnp.linalg.norm(x[..., -1, :] - r[..., -1, :].astype(x.dtype), axis=-1),
-    )
+    acc, _ = jax.lax.scan(fold, summary_init(x.shape[:-2], x.dtype), tuple(time_major))
+    return summary_end(acc, x[..., -1, :], r[..., -1, :], problem)

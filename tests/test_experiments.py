@@ -42,11 +42,15 @@ def design_facets(out):
 
 @pytest.mark.slow
 def test_monte_carlo_quick(tmp_path):
-    load("monte_carlo").main(["--out", str(tmp_path), "--quick", "--count", "60", "--mpc", "6"])
-    summary = json.loads((tmp_path / "monte_carlo.json").read_text())["summary"]
-    assert summary["IC"]["runs"] == 60 and summary["MPC"]["runs"] == 6
-    for name in ("IC safe", "eIC safe", "LQR safe"):
-        assert summary[name]["runs with violations"] == 0
-        assert summary[name]["runs with infeasible steps"] == 0
-    for name in ("hist_J.png", "hist_ratio.png", "monte_carlo.md", "runs.npz"):
+    load("monte_carlo").main(["--out", str(tmp_path), "--quick", "--runs", "600", "--mpc", "4"])
+    plants = json.loads((tmp_path / "monte_carlo.json").read_text())["plants"]
+    rows = {r["controller"]: r for r in plants["paper example"]["mixed"]}
+    assert rows["IC"]["runs"] == 600 and rows["MPC"]["runs"] == 4
+    for plant in plants.values():
+        for table in plant.values():
+            for row in table:
+                if "safe" in row["controller"] or row["controller"] == "MPC":
+                    assert row["runs violating X or U"] == 0 and row["runs with infeasible steps"] == 0, row
+    assert rows["IC"]["runs violating X or U"] > 0  # the published IC leaves X on these runs
+    for name in ("hist_J_paper.png", "hist_ratio_paper.png", "hist_J_3d.png", "monte_carlo.md", "runs_sample.npz"):
         assert (tmp_path / name).stat().st_size > 0

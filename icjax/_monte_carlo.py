@@ -1,0 +1,343 @@
+"""Monte Carlo studies: millions of closed loops in bounded memory, on every device and process.
+
+Run ``i`` of a study is ``family(jax.random.fold_in(key, i))``: a user's pure JAX function
+that draws ``(x0, reference)``, so any single run can be regenerated. Runs are computed in
+chunks; a chunk is sharded over all devices (`jax.sharding` mesh, ``shard_map``), and each
+device works through its shard in blocks of 256 runs: the family, the closed loop and its
+summary folded in as it runs (`rollout`, nothing of size ``runs x M`` is stored), with the
+controller's arrays compiled in as constants. Every block has the same shape whatever the
+chunk size, the device count or the number of processes, so the per-run summaries are the
+same float64 numbers in every layout (float32 too, on one CPU build; across hardware only
+up to rounding).
+
+Several hosts: initialise JAX's multi-process runtime in every process *before* calling
+(the library never does it), then call `monte_carlo` with the same arguments everywhere;
+``jax.devices()`` then lists the devices of every process, chunks are sharded over all of
+them, and every process receives the full result (``process_allgather``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from pathlib import Path
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.experimental import multihost_utils
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from tqdm.auto import tqdm
+
+from ._controllers import HostController, JaxController
+from ._linalg import cast
+from ._online import _CHUNK as BLOCK
+from ._online import rollout
+from ._summary import RunSummary, summarize
+
+__all__ = ["monte_carlo", "MonteCarloResult"]
+
+_FORMAT = 1  # of the checkpoint files
+
+
+@dataclasses.dataclass(frozen=True)
+class MonteCarloResult:
+    """Per-run summaries of a study, as NumPy arrays of shape ``(runs,)``.
+
+    Attributes
+    ----------
+    summary : RunSummary
+        Cost (1), largest violations of ``X`` and ``U``, status counts and final error per run.
+    extra : dict
+        The user's statistics (``summaries=``), ``name -> (runs, ...)``.
+    runs : int
+    seconds : float
+        Wall time of the call (chunks loaded from a checkpoint cost nothing).
+    resumed_chunks : int
+        Chunks loaded from the checkpoint instead of computed.
+    """
+
+    summary: RunSummary
+    extra: dict
+    runs: int
+    seconds: float
+    resumed_chunks: int = 0
+
+    def table(self, tol: float = 1e-7) -> dict:
+        """Means, quantiles and counts of the study (violations above ``tol``)."""
+        s = self.summary
+        J = np.asarray(s.cost)
+        q = np.percentile(J, [50, 90, 99])
+        return {
+            "runs": self.runs,
+            "mean J": float(J.mean()),
+            "median J": float(q[0]),
+            "p90 J": float(q[1]),
+            "p99 J": float(q[2]),
+            "max J": float(J.max()),
+            "runs violating X or U": int(np.sum(s.violating(tol))),
+            "max violation of X": float(np.max(s.violation_x)),
+            "max violation of U": float(np.max(s.violation_u)),
+            "runs with infeasible steps": int(np.sum(s.infeasible > 0)),
+            "runs with empty S(x)": int(np.sum(s.empty > 0)),
+            "runs with QP failures": int(np.sum(s.qp_failed > 0)),
+            "runs with filtered steps": int(np.sum(s.filtered > 0)),
+            "runs with saturated steps": int(np.sum(s.saturated > 0)),
+            "mean final error": float(np.mean(s.final_error)),
+        }
+
+
+def _as_key(key):
+    if isinstance(key, (int, np.integer)):
+        return jax.random.key(int(key))
+    if not (isinstance(key, jax.Array) and jnp.issubdtype(key.dtype, jax.dtypes.prng_key) and key.shape == ()):
+        raise ValueError(f"key must be an int or a scalar jax.random.key, got {key!r}")
+    return key
+
+
+def _check_family(family, key, n: int):
+    try:
+        x0, r = jax.eval_shape(family, key)
+    except Exception as err:  # noqa: BLE001  (report any failure of the user's function)
+        raise ValueError(f"family(key) failed: {err}") from err
+    if x0.shape != (n,) or len(r.shape) != 2 or r.shape[1] != n or r.shape[0] < 2:
+        raise ValueError(f"family(key) must return x0 of shape ({n},) and a reference (M+1, {n}), M >= 1; got {x0.shape} and {r.shape}")
+    return x0, r
+
+
+def _family_block(family, key):
+    """``(x0, refs, finite)`` of the runs ``idx (BLOCK,)``; non-finite draws are zeroed and flagged."""
+
+    def block(idx):
+        x0, refs = jax.vmap(lambda i: family(jax.random.fold_in(key, i)))(idx)
+        finite = jnp.all(jnp.isfinite(x0), axis=-1) & jnp.all(jnp.isfinite(refs), axis=(-2, -1))
+        return jnp.where(finite[:, None], x0, 0.0), jnp.where(finite[:, None, None], refs, 0.0), finite
+
+    return block
+
+
+def _device_chunk(controller, family, key, chunk: int, mesh: Mesh, hooks: dict, dtype):
+    """A jitted ``start -> {summary, extra, finite}`` for the runs ``start .. start + chunk - 1``."""
+    ctrl = cast(controller, dtype)  # compiled in: its numbers become constants of the loop
+    draw = _family_block(family, key)
+
+    def block(idx):
+        x0, refs, finite = draw(idx)
+        traj, summary = rollout(ctrl, x0, refs, trajectory=bool(hooks), summary=True)
+        extra = {name: jax.vmap(fn)(traj, refs) for name, fn in hooks.items()}
+        return {"summary": summary._asdict(), "extra": extra, "finite": finite}
+
+    def local(idx):  # one device's shard, in blocks of the same shape
+        out = jax.lax.map(block, idx.reshape(-1, BLOCK))
+        return jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), out)
+
+    spec = PartitionSpec("runs")
+    # check_vma=False: scan carries start from constants (replicated) and become per-device
+    sharded = jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+
+    @jax.jit
+    def run(start):
+        idx = jax.lax.with_sharding_constraint(start + jnp.arange(chunk, dtype=jnp.int32), NamedSharding(mesh, spec))
+        return sharded(idx)
+
+    def compute(start: int, stop: int) -> dict:
+        out = run(np.int32(start))
+        if jax.process_count() > 1:
+            return multihost_utils.process_allgather(out, tiled=True)
+        return jax.device_get(out)
+
+    return compute
+
+
+def _host_chunk(controller: HostController, family, key):
+    """The same runs for a host controller (MPC): families drawn in blocks of the same shape
+    (the same references as the device path), only the runs asked for simulated."""
+    draw = jax.jit(lambda idx: jax.lax.map(_family_block(family, key), idx.reshape(-1, BLOCK)))
+
+    def compute(start: int, stop: int) -> dict:
+        idx = start + jnp.arange(-(-(stop - start) // BLOCK) * BLOCK, dtype=jnp.int32)
+        x0, refs, finite = (np.asarray(a).reshape((-1,) + a.shape[2:])[: stop - start] for a in draw(idx))
+        summary = jax.device_get(summarize(controller.simulate_batch(x0, refs), refs, controller.problem))
+        return {"summary": summary._asdict(), "extra": {}, "finite": finite}
+
+    return compute
+
+
+# ---------------------------------------------------------------------------- checkpoints
+def _digest(tree) -> str:
+    h = hashlib.sha256(str(jax.tree_util.tree_structure(tree)).encode())
+    for leaf in jax.tree_util.tree_leaves(tree):
+        a = np.asarray(leaf)
+        h.update(str((a.dtype, a.shape)).encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+class _Checkpoint:
+    """Finished chunks as ``chunk_NNNNNN.npz`` (written atomically) under a manifest of the arguments."""
+
+    def __init__(self, path, fingerprint: dict):
+        self.path = Path(path)
+        self.path.mkdir(parents=True, exist_ok=True)
+        manifest = self.path / "manifest.json"
+        if manifest.exists():
+            old = json.loads(manifest.read_text())
+            differ = sorted(k for k in set(old) | set(fingerprint) if old.get(k) != fingerprint.get(k))
+            if differ:
+                raise ValueError(
+                    f"checkpoint {str(self.path)!r} belongs to another study (it differs in {', '.join(differ)}); "
+                    "pass another path or delete it"
+                )
+        else:
+            self._write(manifest, lambda f: f.write(json.dumps(fingerprint, indent=1).encode()))
+
+    def _file(self, c: int) -> Path:
+        return self.path / f"chunk_{c:06d}.npz"
+
+    def _write(self, target: Path, write):
+        tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)  # atomic: a kill at any moment leaves the old state or the new one
+
+    def done(self, c: int) -> bool:
+        return self._file(c).exists()
+
+    def load(self, c: int) -> dict:
+        with np.load(self._file(c)) as data:
+            flat = {k: data[k] for k in data.files}
+        return _unflatten(flat)
+
+    def save(self, c: int, out: dict):
+        self._write(self._file(c), lambda f: np.savez(f, **_flatten(out)))
+
+
+def _flatten(out: dict) -> dict:
+    flat = {f"summary.{k}": v for k, v in out["summary"].items()}
+    flat.update({f"extra.{k}": v for k, v in out["extra"].items()})
+    flat["finite"] = out["finite"]
+    return flat
+
+
+def _unflatten(flat: dict) -> dict:
+    out = {"summary": {}, "extra": {}, "finite": flat["finite"]}
+    for k, v in flat.items():
+        if "." in k:
+            group, name = k.split(".", 1)
+            out[group][name] = v
+    return out
+
+
+# ---------------------------------------------------------------------------- the study
+def monte_carlo(
+    controller,
+    family: Callable,
+    runs: int,
+    key=0,
+    chunk: Optional[int] = None,
+    devices=None,
+    checkpoint=None,
+    progress: bool = True,
+    summaries: Optional[dict] = None,
+) -> MonteCarloResult:
+    """Closed loops of ``runs`` random draws of ``family``, summarised per run, in bounded memory.
+
+    Parameters
+    ----------
+    controller : Controller
+        A JAX controller (compiled in, sharded over ``devices``), or a host controller such as
+        `MPC` (its own loop, same runs and keys: for the J / J_MPC columns of a subset).
+    family : callable
+        Pure JAX ``family(key) -> (x0 (n,), reference (M+1, n))``, e.g.
+        `icjax.references.paper_family`. Run ``i`` is ``family(jax.random.fold_in(k, i))``
+        with ``k = jax.random.key(key)``.
+    runs : int
+        Number of closed loops, ``>= 1``.
+    key : int or jax.random.key
+    chunk : int, optional
+        Runs per chunk (rounded up to a multiple of 256 times the device count): the unit of
+        memory (``O(chunk x M)``), of progress and of checkpoints. Default: 8 blocks per device
+        (16 runs per chunk for host controllers).
+    devices : list of jax.Device, optional
+        Default ``jax.devices()``: every local device, and with ``jax.distributed``
+        initialised, every device of every process (each process gets the full result).
+    checkpoint : str or Path, optional
+        A directory: finished chunks are saved as they complete; a study killed at any moment
+        and started again with the same arguments resumes without recomputing them and returns
+        the same result. A checkpoint of other arguments is refused.
+    progress : bool
+        A tqdm bar with runs/s (process 0 only).
+    summaries : dict, optional
+        ``name -> fn(trajectory, reference)`` of one run (JAX), computed inside the loop.
+
+    Returns
+    -------
+    MonteCarloResult
+
+    Raises
+    ------
+    ValueError
+        ``runs < 1``, a family of the wrong shape, a family that returns NaN or inf (naming the
+        run), or a checkpoint of another study.
+    """
+    t_start = time.perf_counter()
+    if isinstance(runs, bool) or int(runs) != runs or runs < 1:
+        raise ValueError(f"runs must be an integer >= 1, got {runs!r}")
+    runs = int(runs)
+    k = _as_key(key)
+    host = isinstance(controller, HostController)
+    n = controller.problem.n if host else np.shape(controller.A)[-1]
+    x0_spec, _ = _check_family(family, k, n)
+    hooks = dict(summaries or {})
+    if host:
+        if hooks:
+            raise ValueError("summaries: user statistics need a JAX controller")
+        chunk = int(chunk or 16)
+        compute = _host_chunk(controller, family, k)
+    else:
+        if not isinstance(controller, JaxController):
+            raise TypeError(f"monte_carlo: expected a controller, got {type(controller).__name__}")
+        devices = list(jax.devices() if devices is None else devices)
+        quantum = BLOCK * len(devices)
+        chunk = quantum * max(1, -(-(chunk or 8 * quantum) // quantum))
+        mesh = Mesh(np.array(devices), ("runs",))
+        compute = _device_chunk(controller, family, k, chunk, mesh, hooks, x0_spec.dtype)
+    n_chunks = -(-runs // chunk)
+    store = None
+    if checkpoint is not None:
+        probe = jax.jit(jax.vmap(lambda i: family(jax.random.fold_in(k, i))))(jnp.asarray([0, 1, runs - 1], jnp.int32))
+        store = _Checkpoint(checkpoint, {
+            "format": _FORMAT, "runs": runs, "chunk": chunk, "key": np.asarray(jax.random.key_data(k)).tolist(),
+            "controller": type(controller).__name__ + ":" + (_digest(controller) if not host else repr(controller)),
+            "family": _digest(probe), "summaries": sorted(hooks), "dtype": str(x0_spec.dtype),
+        })
+    done = np.array([store is not None and store.done(c) for c in range(n_chunks)])
+    if jax.process_count() > 1:  # processes resume only the chunks all of them have
+        done = np.all(multihost_utils.process_allgather(done), axis=0)
+    parts = [None] * n_chunks
+    bar = tqdm(total=runs, unit="run", unit_scale=True, desc=f"monte_carlo {type(controller).__name__}",
+               disable=not progress or jax.process_index() != 0)
+    for c in range(n_chunks):
+        lo, hi = c * chunk, min(runs, (c + 1) * chunk)
+        out = store.load(c) if done[c] else compute(lo, hi)
+        bad = np.flatnonzero(~np.asarray(out["finite"])[: hi - lo])
+        if bad.size:
+            i = lo + int(bad[0])
+            raise ValueError(f"family returned NaN or inf in x0 or the reference of run {i} "
+                             f"(regenerate it with family(jax.random.fold_in(jax.random.key(key), {i})))")
+        if not done[c] and store is not None:
+            store.save(c, out)
+        parts[c] = jax.tree_util.tree_map(lambda a, m=hi - lo: np.asarray(a)[:m], out)
+        bar.update(hi - lo)
+    bar.close()
+    joined = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)
+    return MonteCarloResult(
+        summary=RunSummary(**joined["summary"]), extra=joined["extra"], runs=runs,
+        seconds=time.perf_counter() - t_start, resumed_chunks=int(done.sum()),
+    )

@@ -1,0 +1,198 @@
+"""icjax.monte_carlo: per-run summaries equal regenerated runs, and do not depend on the chunk
+size, the device count or the process count; checkpoints resume after kill -9; bad input."""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import icjax
+
+P = icjax.paper_problem()
+RUNS = 600
+
+
+@pytest.fixture(scope="module")
+def safe_ic():
+    return icjax.design_ic(P, safe=True)
+
+
+@pytest.fixture(scope="module")
+def family(safe_ic):
+    return icjax.references.paper_family(safe_ic.domain, N=60)
+
+
+@pytest.fixture(scope="module")
+def study(safe_ic, family):
+    return icjax.monte_carlo(safe_ic, family, RUNS, key=7, chunk=256, progress=False)
+
+
+def as_array(result):
+    return np.stack([np.asarray(a, float) for a in result.summary])
+
+
+def test_summaries_equal_regenerated_runs(safe_ic, family, study):
+    """Run i is family(fold_in(key, i)): re-simulated alone it gives the study's numbers."""
+    k = jax.random.key(7)
+    for i in (0, 1, 255, 256, RUNS - 1):
+        x0, r = family(jax.random.fold_in(k, i))
+        tr = icjax.simulate(safe_ic, x0, r)
+        J = float(icjax.tracking_cost(tr.x, tr.u, r, P.Q, P.R))
+        assert float(study.summary.cost[i]) == pytest.approx(J, rel=1e-12)
+        s = icjax.summarize(tr, r, P)
+        for field in ("saturated", "infeasible", "filtered", "empty"):
+            assert int(getattr(study.summary, field)[i]) == int(getattr(s, field))
+        np.testing.assert_allclose(study.summary.final_error[i], np.linalg.norm(tr.x[-1] - r[-1]), rtol=1e-10)
+        assert float(study.summary.violation_x[i]) == float(s.violation_x) == 0.0
+    assert study.summary.cost.shape == (RUNS,) and study.table()["runs"] == RUNS
+    assert study.table()["runs with filtered steps"] > 0  # the filter acted on these runs
+
+
+def test_the_published_ic_violates_on_the_same_runs(family, study):
+    """Not vacuous: the unsafe IC on the same keys leaves X on some runs, the safe one never."""
+    unsafe = icjax.monte_carlo(icjax.design_ic(P), family, RUNS, key=7, progress=False)
+    assert unsafe.table()["runs violating X or U"] > 0 and unsafe.table()["runs with infeasible steps"] > 0
+    assert study.table()["runs violating X or U"] == 0 and study.table()["runs with empty S(x)"] == 0
+
+
+def test_identical_for_two_chunk_sizes(safe_ic, family, study):
+    other = icjax.monte_carlo(safe_ic, family, RUNS, key=7, chunk=1024, progress=False)
+    np.testing.assert_array_equal(as_array(other), as_array(study))
+
+
+def test_a_user_family_and_a_user_statistic(safe_ic):
+    """A family written by the user (steps from random starts inside a box), and a per-run
+    statistic computed in the loop from the trajectory."""
+
+    def family(key):
+        a, b = jax.random.split(key)
+        level = jax.random.uniform(a, (), minval=-3.0, maxval=3.0)
+        r = jnp.stack([jnp.full(41, level), jnp.zeros(41)], axis=1)
+        return jax.random.uniform(b, (2,), minval=-0.5, maxval=0.5), r
+
+    stats = {"max_u": lambda tr, r: jnp.max(jnp.abs(tr.u)), "last_x": lambda tr, r: tr.x[-1]}
+    res = icjax.monte_carlo(safe_ic, family, 300, key=1, summaries=stats, progress=False)
+    assert res.extra["max_u"].shape == (300,) and res.extra["last_x"].shape == (300, 2)
+    x0, r = family(jax.random.fold_in(jax.random.key(1), 123))
+    tr = icjax.simulate(safe_ic, x0, r)
+    np.testing.assert_allclose(res.extra["max_u"][123], np.max(np.abs(tr.u)), rtol=1e-12)
+    np.testing.assert_allclose(res.extra["last_x"][123], tr.x[-1], rtol=1e-10, atol=1e-12)
+    # without the hook the summaries are the same numbers
+    plain = icjax.monte_carlo(safe_ic, family, 300, key=1, progress=False)
+    np.testing.assert_array_equal(as_array(plain), as_array(res))
+
+
+def test_mpc_joins_on_the_same_runs(family, study):
+    mpc = icjax.MPC(P, horizon=60)
+    res = icjax.monte_carlo(mpc, family, 5, key=7, progress=False)
+    k = jax.random.key(7)
+    x0, r = family(jax.random.fold_in(k, 3))
+    tr = mpc.simulate(np.asarray(x0), np.asarray(r))
+    assert float(res.summary.cost[3]) == pytest.approx(float(icjax.summarize(tr, r, P).cost), rel=1e-9)
+    assert np.all(res.summary.cost <= np.asarray(study.summary.cost[:5]) * (1 + 1e-9))  # MPC is the optimum
+
+
+def test_bad_input(safe_ic, family, tmp_path):
+    with pytest.raises(ValueError, match="runs must be an integer >= 1"):
+        icjax.monte_carlo(safe_ic, family, 0)
+    with pytest.raises(ValueError, match=r"x0 of shape \(2,\) and a reference"):
+        icjax.monte_carlo(safe_ic, lambda k: (jnp.zeros(3), jnp.zeros((5, 2))), 10)
+    with pytest.raises(ValueError, match=r"x0 of shape \(2,\) and a reference"):
+        icjax.monte_carlo(safe_ic, lambda k: (jnp.zeros(2), jnp.zeros(5)), 10)
+
+    def sometimes_nan(key):
+        x0, r = family(key)
+        return x0, jnp.where(jax.random.uniform(key) < 0.01, jnp.nan, r)  # about 1 run in 100
+
+    with pytest.raises(ValueError, match="NaN or inf .* of run") as err:
+        icjax.monte_carlo(safe_ic, sometimes_nan, 4000, progress=False)
+    i = int(str(err.value).split("of run ")[1].split()[0])
+    assert not np.all(np.isfinite(sometimes_nan(jax.random.fold_in(jax.random.key(0), i))[1]))
+    icjax.monte_carlo(safe_ic, family, 300, key=1, checkpoint=tmp_path / "ck", progress=False)
+    with pytest.raises(ValueError, match="belongs to another study .*key"):
+        icjax.monte_carlo(safe_ic, family, 300, key=2, checkpoint=tmp_path / "ck", progress=False)
+    with pytest.raises(ValueError, match="belongs to another study .*controller"):
+        icjax.monte_carlo(icjax.design_ic(P), family, 300, key=1, checkpoint=tmp_path / "ck", progress=False)
+
+
+def _run_python(code, env=None, timeout=600):
+    env = dict(os.environ, JAX_PLATFORMS="cpu", **(env or {}))
+    return subprocess.Popen([sys.executable, "-c", textwrap.dedent(code)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+STUDY = """
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np, icjax
+ctrl = icjax.design_ic(icjax.paper_problem(), safe=True)
+family = icjax.references.paper_family(ctrl.domain, N=60)
+"""
+
+
+@pytest.mark.slow
+def test_resume_after_kill_9_gives_the_identical_result(safe_ic, family, tmp_path):
+    ck = tmp_path / "ck"
+    runs = 256 * 24
+    proc = _run_python(STUDY + f"icjax.monte_carlo(ctrl, family, {runs}, key=5, chunk=256, checkpoint={str(ck)!r}, progress=False)")
+    deadline = time.time() + 300
+    while time.time() < deadline and len(list(ck.glob("chunk_*.npz"))) < 3:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)  # at whatever moment it is
+    proc.wait()
+    finished = sorted(ck.glob("chunk_*.npz"))
+    assert 3 <= len(finished) < 24, len(finished)
+    stamps = {f: f.stat().st_mtime_ns for f in finished}
+    resumed = icjax.monte_carlo(safe_ic, family, runs, key=5, chunk=256, checkpoint=ck, progress=False)
+    assert resumed.resumed_chunks == len(finished)
+    assert all(f.stat().st_mtime_ns == t for f, t in stamps.items())  # not recomputed, not rewritten
+    fresh = icjax.monte_carlo(safe_ic, family, runs, key=5, chunk=256, progress=False)
+    np.testing.assert_array_equal(as_array(resumed), as_array(fresh))
+
+
+@pytest.mark.slow
+def test_identical_on_two_host_devices(study):
+    proc = _run_python(STUDY + f"""
+assert len(jax.devices()) == 2
+res = icjax.monte_carlo(ctrl, family, {RUNS}, key=7, chunk=256, progress=False)
+print("RESULT", np.stack([np.asarray(a, float) for a in res.summary]).tobytes().hex())
+""", env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    out, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err[-3000:]
+    got = np.frombuffer(bytes.fromhex(out.split("RESULT ")[1].strip())).reshape(as_array(study).shape)
+    np.testing.assert_array_equal(got, as_array(study))
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_identical_on_two_processes(study, tmp_path):
+    """Two processes on localhost with JAX's own runtime (gloo CPU collectives): each gets the
+    full result, equal to the single-process one."""
+    port = _free_port()
+    code = """
+import sys, jax
+jax.config.update("jax_cpu_collectives_implementation", "gloo")
+jax.distributed.initialize("127.0.0.1:{port}", num_processes=2, process_id={pid})
+""" + STUDY + """
+assert jax.process_count() == 2 and len(jax.devices()) == 2
+res = icjax.monte_carlo(ctrl, family, {runs}, key=7, chunk=256, progress=False)
+np.save({out!r}, np.stack([np.asarray(a, float) for a in res.summary]))
+"""
+    procs = [_run_python(code.format(port=port, pid=i, runs=RUNS, out=str(tmp_path / f"p{i}.npy"))) for i in range(2)]
+    for p in procs:
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err[-3000:]
+    for i in range(2):
+        np.testing.assert_array_equal(np.load(tmp_path / f"p{i}.npy"), as_array(study))
