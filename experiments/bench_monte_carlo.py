@@ -6,8 +6,8 @@ Measured in one run, on the paper's example (float64, 150-step closed loops):
 
 1. runs/s and controller-steps/s of ``monte_carlo`` (references drawn on the device, summaries
    folded in the loop, controller compiled in) against ``simulate_batch`` at batch 8192
-   (references given, trajectories returned), for IC, safe IC and eIC; the study's rate is
-   the marginal one between two sizes, so that its compilation does not count;
+   (references given, trajectories returned), for IC, safe IC and eIC; both compiled and
+   warmed up first (a repeated study reuses its compiled chunk);
 2. peak resident memory (``ru_maxrss`` of a fresh process) of studies of 10^4, 10^5 and 10^6
    runs, beside ``sweep`` over NumPy references (what the first round's script did) at 10^4
    and 10^5 runs;
@@ -53,7 +53,7 @@ def python(code: str, *args, env=None) -> dict:
 
 
 THROUGHPUT = """
-name, runs = sys.argv[1], [int(v) for v in sys.argv[2:4]]  # controller, two study sizes
+name, runs = sys.argv[1], [int(v) for v in sys.argv[2:3]]  # controller, study size
 ctrl = CTRLS[name]()
 fam = icjax.references.paper_family(ctrl.domain)
 x0, refs = jax.jit(jax.vmap(fam))(jax.random.split(jax.random.key(1), 8192))
@@ -62,11 +62,11 @@ sim()
 t = []
 for _ in range(5):
     t0 = time.perf_counter(); sim(); t.append(time.perf_counter() - t0)
-sec = {{}}
-for n in runs:
-    t0 = time.perf_counter(); icjax.monte_carlo(ctrl, fam, n, progress=False); sec[n] = time.perf_counter() - t0
-mc = (runs[1] - runs[0]) / (sec[runs[1]] - sec[runs[0]])
-print(json.dumps({{"simulate_batch runs/s": 8192 / float(np.median(t)), "monte_carlo runs/s": mc, "seconds": sec}}))
+icjax.monte_carlo(ctrl, fam, 8192, progress=False)  # compile (the chunk of 8 blocks is reused below)
+mc = []
+for _ in range(3):
+    t0 = time.perf_counter(); icjax.monte_carlo(ctrl, fam, runs[0], progress=False); mc.append(time.perf_counter() - t0)
+print(json.dumps({"simulate_batch runs/s": 8192 / float(np.median(t)), "monte_carlo runs/s": runs[0] / float(np.median(mc)), "seconds": mc}))
 """
 
 MEMORY = """
@@ -80,7 +80,7 @@ else:  # the first round's way: NumPy references, one sweep, trajectories back
     refs, _ = icjax.references.random_references(np.random.default_rng(0), runs, domain=ctrl.omega_low)
     tr = icjax.sweep(ctrl, np.zeros((runs, 2)), refs)
     J = float(icjax.tracking_cost(tr.x, tr.u, refs, P.Q, P.R).mean())
-print(json.dumps({{"peak_rss_MB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "seconds": time.perf_counter() - t0, "mean J": J}}))
+print(json.dumps({"peak_rss_MB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "seconds": time.perf_counter() - t0, "mean J": J}))
 """
 
 PROCESSES = """
@@ -91,8 +91,8 @@ icjax.monte_carlo(ctrl, fam, 2048 * len(jax.devices()), progress=False)  # compi
 t0 = time.perf_counter()
 res = icjax.monte_carlo(ctrl, fam, runs, progress=False)
 dt = time.perf_counter() - t0
-print(json.dumps({{"runs/s": runs / dt, "seconds": dt, "processes": jax.process_count(), "devices": len(jax.devices()),
-                  "digest": float(np.sum(res.summary.cost))}}))
+print(json.dumps({"runs/s": runs / dt, "seconds": dt, "processes": jax.process_count(), "devices": len(jax.devices()),
+                  "digest": float(np.sum(res.summary.cost))}))
 """
 
 
@@ -123,7 +123,7 @@ def main(argv=None):
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from reproduce_paper import machine
 
-    sizes = (8192, 3 * 8192) if args.quick else (8 * 8192, 40 * 8192)
+    sizes = (2 * 8192,) if args.quick else (16 * 8192,)
     rows = []
     for name in ("IC", "IC safe", "eIC"):
         r = python(THROUGHPUT, name, *sizes)
@@ -157,8 +157,8 @@ def main(argv=None):
     ]
     md += [f"| {r['controller']} | {r['simulate_batch runs/s']:.0f} | {r['monte_carlo runs/s']:.0f} | "
            f"{r['monte_carlo runs/s'] * 150 / 1e6:.2f} | {r['ratio']:.2f} |" for r in rows]
-    md += ["", f"monte_carlo's rate is marginal: (runs_2 - runs_1) / (t_2 - t_1) for {sizes[0]} and {sizes[1]} runs, "
-           "so that its compilation (once per call) does not count. simulate_batch: median of 5 calls.", "",
+    md += ["", f"monte_carlo: median of 3 studies of {sizes[0]} runs each, after one that compiled its chunk "
+           "(8 blocks of 256 runs per device); simulate_batch: median of 5 calls on 8192 given runs.", "",
            "## Peak resident memory (a fresh process per row; safe IC)", "",
            "| method | runs | peak RSS [MB] | seconds | mean J |", "|---|---|---|---|---|"]
     md += [f"| {m['mode']} | {m['runs']} | {m['peak_rss_MB']:.0f} | {m['seconds']:.1f} | {m['mean J']:.2f} |" for m in memory]

@@ -91,11 +91,14 @@ def study(args, out: Path) -> dict:
     for plant, problem, designs, family_kw, mpc in _plants(args.quick):
         domain = designs["IC"](False).domain
         rows, boundary, J = [], [], {}
-        for starts, runs, table in (("mixed", args.runs, rows), ("vertex", max(1, args.runs // 10), boundary)):
+        studies = [("mixed", args.runs, rows), ("vertex", max(1, args.runs // 10), boundary)]
+        for starts, runs, table in studies[:1] if args.quick else studies:
             family = icjax.references.paper_family(domain, starts=starts, **family_kw)
             results = {}
             for name, design in designs.items():
                 for safe in (False, True):
+                    if args.quick and not (name == "IC" and (safe or plant.startswith("paper"))):
+                        continue  # a smoke run: IC (both ways on the paper's plant, safe on the other)
                     label = name + (" safe" if safe else "")
                     ck = args.checkpoint / plant.replace(" ", "_") / f"{starts}-{label.replace(' ', '_')}"
                     results[label] = icjax.monte_carlo(design(safe), family, runs, key=args.seed, checkpoint=ck)
@@ -115,6 +118,8 @@ def study(args, out: Path) -> dict:
                 "runs with infeasible steps", "runs with empty S(x)", "runs with filtered steps", "seconds"]
         for title, table in ((f"## {plant}: starts in 0.98 Omega_v, a third at 0.98 x a vertex", rows),
                              (f"### {plant}: boundary starts only (0.98 x a vertex)", boundary)):
+            if not table:
+                continue
             md += [title, "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
             md += ["| " + " | ".join(_fmt(r[c]) for c in cols) + " |" for r in table]
             md += [""]

@@ -120,6 +120,21 @@ def _family_block(family, key):
     return block
 
 
+_COMPILED: dict = {}  # a few compiled studies, so that a repeated or resumed study does not recompile
+
+
+def _cached_device_chunk(controller, family, key, chunk: int, mesh: Mesh, hooks: dict, dtype):
+    """`_device_chunk`, kept for the last few (controller, family, ...) by identity. The entry
+    holds the objects themselves, so their ids cannot be reused while it exists."""
+    ident = (id(controller), id(family), np.asarray(jax.random.key_data(key)).tobytes(), chunk,
+             tuple(d.id for d in mesh.devices.flat), tuple((k, id(f)) for k, f in hooks.items()), str(dtype))
+    if ident not in _COMPILED:
+        if len(_COMPILED) >= 4:
+            _COMPILED.pop(next(iter(_COMPILED)))
+        _COMPILED[ident] = (controller, family, hooks, _device_chunk(controller, family, key, chunk, mesh, hooks, dtype))
+    return _COMPILED[ident][-1]
+
+
 def _device_chunk(controller, family, key, chunk: int, mesh: Mesh, hooks: dict, dtype):
     """A jitted ``start -> {summary, extra, finite}`` for the runs ``start .. start + chunk - 1``."""
     ctrl = cast(controller, dtype)  # compiled in: its numbers become constants of the loop
@@ -307,7 +322,7 @@ def monte_carlo(
         quantum = BLOCK * len(devices)
         chunk = quantum * max(1, -(-(chunk or 8 * quantum) // quantum))
         mesh = Mesh(np.array(devices), ("runs",))
-        compute = _device_chunk(controller, family, k, chunk, mesh, hooks, x0_spec.dtype)
+        compute = _cached_device_chunk(controller, family, k, chunk, mesh, hooks, x0_spec.dtype)
     n_chunks = -(-runs // chunk)
     store = None
     if checkpoint is not None:

@@ -55,40 +55,49 @@ class RunSummary(NamedTuple):
 
 
 class SummaryState(NamedTuple):
-    """The running fold of a summary: cost so far, largest violations, status counts ``(..., 5)``."""
+    """The running fold of a summary: cost so far, largest violations, one count per status bit."""
 
     cost: jax.Array
     violation_x: jax.Array
     violation_u: jax.Array
-    counts: jax.Array
+    counts: tuple
 
 
 def _quad(e, W):
-    return jnp.einsum("...i,ij,...j->...", e, W, e)
+    """``e' W e`` over a batch ``e (..., k)``, unrolled: elementwise work that fuses into the
+    closed loop (a batched dot with an inner size of 2 ran 30% slower, measured). Known zero
+    weights are skipped (adding an exact zero changes nothing)."""
+    k = e.shape[-1]
+    if isinstance(W, jax.core.Tracer):
+        pairs = [(i, j, W[i, j]) for i in range(k) for j in range(k)]
+    else:
+        W = np.asarray(W, dtype=float)
+        pairs = [(i, j, float(W[i, j])) for i in range(k) for j in range(k) if W[i, j] != 0.0]
+    return sum((w * e[..., i] * e[..., j] for i, j, w in pairs), jnp.zeros(e.shape[:-1], e.dtype))
 
 
 def summary_init(batch_shape, dtype) -> SummaryState:
     zero = jnp.zeros(batch_shape, dtype)
-    return SummaryState(cost=zero, violation_x=zero, violation_u=zero, counts=jnp.zeros(batch_shape + (len(_COUNTED),), jnp.int32))
+    counts = tuple(jnp.zeros(batch_shape, jnp.int32) for _ in _COUNTED)
+    return SummaryState(cost=zero, violation_x=zero, violation_u=zero, counts=counts)
 
 
 def summary_step(acc: SummaryState, x, u, r, status, problem) -> SummaryState:
     """Fold in step ``k``: ``(x_k - r_k)'Q(x_k - r_k) + u_k'R u_k``, violations of ``x_k``, ``u_k``."""
-    bits = jnp.stack([(status & int(f)) != 0 for f in _COUNTED], axis=-1).astype(jnp.int32)
     return SummaryState(
-        cost=acc.cost + _quad(x - r, jnp.asarray(problem.Q, x.dtype)) + _quad(u, jnp.asarray(problem.R, x.dtype)),
+        cost=acc.cost + _quad(x - r, problem.Q) + _quad(u, problem.R),
         violation_x=jnp.maximum(acc.violation_x, problem.X.violation(x)),
         violation_u=jnp.maximum(acc.violation_u, problem.U.violation(u)),
-        counts=acc.counts + bits,
+        counts=tuple(n + ((status & int(f)) != 0).astype(jnp.int32) for n, f in zip(acc.counts, _COUNTED)),
     )
 
 
 def summary_end(acc: SummaryState, x_M, r_M, problem) -> RunSummary:
     """The terminal term ``(x_M - r_M)'Q(x_M - r_M)``, the violation of ``x_M``, and the summary."""
     e = x_M - r_M
-    counts = [acc.counts[..., i] for i in range(len(_COUNTED))]
+    counts = acc.counts
     return RunSummary(
-        cost=acc.cost + _quad(e, jnp.asarray(problem.Q, x_M.dtype)),
+        cost=acc.cost + _quad(e, problem.Q),
         violation_x=jnp.maximum(jnp.maximum(acc.violation_x, problem.X.violation(x_M)), 0.0),
         violation_u=jnp.maximum(acc.violation_u, 0.0),
         saturated=counts[0],

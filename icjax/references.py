@@ -126,8 +126,8 @@ def paper_family(
     into ``margin * domain`` (the paper requires ``r in Omega_v``), and a start:
 
     * ``"zero"``: ``x0 = 0``;
-    * ``"inside"``: a random point of ``margin * domain`` (Dirichlet(0.5) weights over its
-      vertices times a radius uniform in ``[0, margin]``);
+    * ``"inside"``: a random point of ``margin * domain`` (Dirichlet(1/2) weights over its
+      vertices times a radius uniform in ``[0, margin]``, as `random_references`' starts);
     * ``"vertex"``: ``margin *`` a random vertex (the hard case);
     * ``"mixed"``: a vertex start with probability 1/3, else inside (the first round's study).
 
@@ -156,6 +156,10 @@ def paper_family(
     if direction.shape != (n,):
         raise ValueError(f"direction must have shape ({n},), got {direction.shape}")
     V = domain.vertices() if starts != "zero" else np.zeros((1, n))
+    Fd = real.F @ direction  # the rows that bound s > 0 (Fd > 0) and s < 0 (Fd < 0)
+    with np.errstate(divide="ignore"):
+        room_up = np.min(np.where(Fd > 0, real.g / np.where(Fd > 0, Fd, 1.0), np.inf))
+        room_down = np.min(np.where(Fd < 0, real.g / np.where(Fd < 0, -Fd, 1.0), np.inf))
     t = _samples(N) / N
 
     def family(key):
@@ -166,10 +170,15 @@ def paper_family(
         ph = jax.random.uniform(k[3])
         lv = jax.random.uniform(k[4], (), minval=level[0], maxval=level[1])
         profile = jnp.stack([_SHAPES[s](t, f, ph, jnp) for s in shapes])[which]
-        r = (lv + a * profile)[:, None] * jnp.asarray(direction)[None, :]
-        r = fit_inside(r, real, margin, jnp)
+        # r_k = s_k d, so fit_inside's min over samples and rows separates: F r_k = s_k (F d)
+        s = lv + a * profile
+        scale = jnp.minimum(jnp.min(room_up / jnp.maximum(s, 0.0)), jnp.min(room_down / jnp.maximum(-s, 0.0)))
+        r = jnp.minimum(1.0, margin * scale) * s[:, None] * jnp.asarray(direction)[None, :]
         Vj = jnp.asarray(V)
-        inside = (jax.random.dirichlet(k[5], 0.5 * jnp.ones(len(V))) @ Vj) * jax.random.uniform(k[6], (), maxval=margin)
+        # Dirichlet(1/2) weights over the vertices, as z_i^2 / |z|^2 with z ~ N(0, I) (Gamma(1/2) is
+        # chi^2_1 / 2): exact, and far cheaper to compile than jax.random.dirichlet's rejection sampler
+        z = jax.random.normal(k[5], (len(V),)) ** 2
+        inside = (z / jnp.sum(z)) @ Vj * jax.random.uniform(k[6], (), maxval=margin)
         vertex = margin * Vj[jax.random.randint(k[7], (), 0, len(V))]
         x0 = {
             "zero": jnp.zeros(n),

@@ -42,15 +42,16 @@ def design_facets(out):
 
 @pytest.mark.slow
 def test_monte_carlo_quick(tmp_path):
-    load("monte_carlo").main(["--out", str(tmp_path), "--quick", "--runs", "600", "--mpc", "4"])
+    load("monte_carlo").main(["--out", str(tmp_path), "--quick", "--runs", "512", "--mpc", "4"])
     plants = json.loads((tmp_path / "monte_carlo.json").read_text())["plants"]
     rows = {r["controller"]: r for r in plants["paper example"]["mixed"]}
-    assert rows["IC"]["runs"] == 600 and rows["MPC"]["runs"] == 4
+    assert rows["IC"]["runs"] == 512 and rows["MPC"]["runs"] == 4
     for plant in plants.values():
         for table in plant.values():
             for row in table:
                 if "safe" in row["controller"] or row["controller"] == "MPC":
                     assert row["runs violating X or U"] == 0 and row["runs with infeasible steps"] == 0, row
     assert rows["IC"]["runs violating X or U"] > 0  # the published IC leaves X on these runs
+    assert {r["controller"] for r in plants["3-D plant of the tests"]["mixed"]} == {"IC safe", "MPC"}
     for name in ("hist_J_paper.png", "hist_ratio_paper.png", "hist_J_3d.png", "monte_carlo.md", "runs_sample.npz"):
         assert (tmp_path / name).stat().st_size > 0
