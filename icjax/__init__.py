@@ -10,6 +10,7 @@ Design (offline, NumPy/SciPy discovery + JAX assembly): `design_ic`, `design_eic
 from . import references
 from ._controllers import Controller, EICController, HostController, ICController, JaxController, SaturatedLQR
 from ._design import design_eic, design_ic, design_lqr, redesign, stack
+from ._export_c import export_c
 from ._lp_loop import LPController
 from ._lqr import TrackingLQR, dlqr, feedforward, tracking_lqr
 from ._monte_carlo import MonteCarloResult, monte_carlo
@@ -64,6 +65,8 @@ __all__ = [
     "monte_carlo",
     "MonteCarloResult",
     "interpolate",
+    # deployment
+    "export_c",
     # results
     "Trajectory",
     "Status",

@@ -1,0 +1,469 @@
+"""C99 code for the online law of every JAX controller: fixed cost, no allocation, double or float.
+
+`export_c` writes ``NAME.h`` and ``NAME.c``: the controller's arrays as ``static const`` data
+and one function
+
+    int NAME_step(const T x[NAME_NX], const T preview[(NAME_NP + 1) * NAME_NX], T u[NAME_NU]);
+
+with ``preview = (r_k, r_{k+1}, ..., r_{k+N})``, zero past the end of the reference, returning
+the `Status` bits (1 saturated, 2 LP infeasible and fallback used, 4 filter changed the input,
+8 safe set empty). The C code is the same maths as the JAX law (`icjax.step`), read through
+the controller protocol (laws, chain of sets and pairs, box, filter):
+
+1. feedforward of every law over the preview window, ``l_k = sum_{i=1}^N Lbar_i r_{k+i}``
+   (eq. (12) with the truncation of the DESIGN conventions; the JAX code runs the equivalent
+   backward recursion over the whole reference);
+2. IC/eIC: the closed-form coefficient of every pair (LP (24)-(27), (32)-(35), (38)-(41)), its
+   cells, the innermost feasible pair's convex combination of tracking laws, the low-gain
+   fallback; the saturated LQR: ``K x + l_k``;
+3. the clip onto the box ``U``;
+4. safe variants: the projection onto ``S(x)`` (an interval for ``m = 1``, the enumeration of
+   candidate active sets for ``m = 2, 3``).
+
+Every loop runs over a fixed size of the design (no data-dependent trip count); the header
+states the worst-case operation count. Only ``<math.h>`` is used (``HUGE_VAL``).
+"""
+
+from __future__ import annotations
+
+import datetime
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from ._controllers import JaxController
+from ._lqr import gains_of
+
+__all__ = ["export_c", "operation_count"]
+
+_TEMPLATE = r"""
+/* ---------------------------------------------------------------- the online law (fixed cost) */
+#define TOLF ((T)1e3 * @EPS@)
+#define BIG ((T)@HUGE@)
+
+/* l_k of every law: sum_{i=1}^{NP} Lbar_i r_{k+i} (zero samples past the end of the reference). */
+static void feedforward(const T preview[(NP + 1) * NX], T ff[NLAWS][NU])
+{
+    int a, i, j, l;
+    for (a = 0; a < NLAWS; ++a)
+        for (i = 0; i < NU; ++i) {
+            T s = 0;
+            for (l = 1; l <= NP; ++l)
+                for (j = 0; j < NX; ++j)
+                    s += LBAR[a][l - 1][i][j] * preview[l * NX + j];
+            ff[a][i] = s;
+        }
+}
+
+#if NPAIRS > 0
+/* The closed-form optimum of min c s.t. x in c (P + po) + (1 - c)(O + io) for pair p. */
+static int solve_pair(int p, const T x[NX], const T po[NX], const T io[NX], T *c_out, T z[NX])
+{
+    T num[NJ], den[NJ], rhs[NX + 2], best = 0, c, tol = TOLF * TOL_SCALE[p];
+    int j, i, k, jstar = 0, cell = 0, feasible = 1;
+    for (j = 0; j < NJ; ++j) {
+        T an = 0, ad = 0, ratio;
+        for (i = 0; i < NX; ++i) {
+            an += NORMALS[p][j][i] * (x[i] - io[i]);
+            ad += NORMALS[p][j][i] * (po[i] - io[i]);
+        }
+        num[j] = an - H_INNER[p][j];
+        den[j] = H_OUTER[p][j] - H_INNER[p][j] + ad;
+        ratio = den[j] > tol ? num[j] / den[j] : -BIG;
+        if (j == 0 || ratio > best) { best = ratio; jstar = j; }  /* the first maximum */
+    }
+    c = best < 0 ? 0 : (best > 1 ? 1 : best);
+    for (j = 0; j < NJ; ++j)
+        if (!(num[j] <= c * den[j] + tol)) feasible = 0;
+    for (i = 0; i < NX; ++i) rhs[i] = x[i] - c * po[i] - (1 - c) * io[i];
+    rhs[NX] = c;
+    rhs[NX + 1] = 1 - c;
+#if NC > 1
+    {   /* the cell of the active facet with the largest smallest weight */
+        T top = 0;
+        for (k = 0; k < NC; ++k) {
+            T low = BIG, score;
+            for (i = 0; i < NX + 1; ++i) {
+                T w = 0;
+                int l;
+                for (l = 0; l < NX + 2; ++l) w += CELL_PINV[p][jstar][k][i][l] * rhs[l];
+                if (w < low) low = w;
+            }
+            score = CELL_VALID[p][jstar][k] ? low : -BIG;
+            if (k == 0 || score > top) { top = score; cell = k; }
+        }
+    }
+#endif
+    for (i = 0; i < NX; ++i) {
+        T s = 0;
+        for (k = 0; k < NX + 2; ++k) s += CELL_MAP[p][jstar][cell][i][k] * rhs[k];
+        z[i] = c > 0 ? s + c * po[i] : 0;  /* c = 0: nothing on the outer side */
+    }
+    *c_out = c;
+    return feasible;
+}
+#endif
+
+#if NPAIRS > 0
+/* c kappa_a(x_a) + (1 - c) kappa_b(x_b) with z = c x_a: Ka z + c la + Kb (x - z) + (1 - c) lb */
+static void blend(int a, int b, const T la[NU], const T lb[NU], const T x[NX], const T z[NX], T c, T u[NU])
+{
+    int i, j;
+    for (i = 0; i < NU; ++i) {
+        T s = 0, t = 0;
+        for (j = 0; j < NX; ++j) {
+            s += K[a][i][j] * z[j];
+            t += K[b][i][j] * (x[j] - z[j]);
+        }
+        u[i] = s + c * la[i] + t + (1 - c) * lb[i];
+    }
+}
+#endif
+
+#if SAFE
+/* The Euclidean projection of u onto S(x) = {u : G u <= h0 - H x}; returns its status bits. */
+static int project(const T x[NX], T u[NU])
+{
+    T h[NF], tol, out[NU], hmax = 0;
+    int i, j, empty = 0, changed = 0;
+    for (i = 0; i < NF; ++i) {
+        T s = 0;
+        for (j = 0; j < NX; ++j) s += FH[i][j] * x[j];
+        h[i] = FH0[i] - s;
+        if ((h[i] < 0 ? -h[i] : h[i]) > hmax) hmax = h[i] < 0 ? -h[i] : h[i];
+    }
+    tol = TOLF * (1 + hmax);
+#if NU == 1
+    {
+        T hi = BIG, lo = -BIG;
+        for (i = 0; i < NF; ++i) {
+            T g = FG[i][0];
+            if (g > tol) { if (h[i] / g < hi) hi = h[i] / g; }
+            else if (g < -tol) { if (h[i] / g > lo) lo = h[i] / g; }
+            else if (!(h[i] >= -tol)) empty = 1;
+        }
+        if (lo > hi + tol) empty = 1;
+        out[0] = u[0] < lo ? lo : u[0];
+        if (out[0] > (lo > hi ? lo : hi)) out[0] = lo > hi ? lo : hi;
+    }
+#else
+    {   /* the closest feasible candidate: u itself, then the projection onto each active set */
+        T cand[NU], dist, bestd = BIG;
+        int t, found = 0;
+        for (t = -1; t < NT; ++t) {
+            int ok = 1;
+            for (i = 0; i < NU; ++i) {
+                T s = u[i];
+                if (t >= 0) {
+                    for (j = 0; j < NU; ++j) s += -CAND_PROJ[t][i][j] * u[j] + CAND_PINV[t][i][j] * h[CAND_ROWS[t][j]] * CAND_MASK[t][j];
+                }
+                cand[i] = s;
+            }
+            for (j = 0; j < NF; ++j) {
+                T g = 0;
+                for (i = 0; i < NU; ++i) g += FG[j][i] * cand[i];
+                if (!(g <= h[j] + tol)) ok = 0;
+            }
+            dist = 0;
+            for (i = 0; i < NU; ++i) dist += (cand[i] - u[i]) * (cand[i] - u[i]);
+            if (ok && (!found || dist < bestd)) {
+                bestd = dist;
+                found = 1;
+                for (i = 0; i < NU; ++i) out[i] = cand[i];
+            }
+        }
+        empty = !found;
+    }
+#endif
+    for (i = 0; i < NU; ++i) {
+        if (empty) out[i] = u[i];
+        if ((out[i] - u[i] < 0 ? u[i] - out[i] : out[i] - u[i]) > tol) changed = 1;
+        u[i] = out[i];
+    }
+    return (changed ? 4 : 0) | (empty ? 8 : 0);
+}
+#endif
+
+int @NAME@_step(const T x[NX], const T preview[(NP + 1) * NX], T u[NU])
+{
+    T ff[NLAWS][NU], raw[NU], span = 0;
+    int i, status = 0;
+    feedforward(preview, ff);
+#if NPAIRS > 0
+    {   /* the chain: the innermost feasible pair decides; none: the low-gain law, c = 1 */
+        const T *r = preview;  /* r_k */
+        T zero[NX], z[NX], c, zi[NX], ci, ui[NU];
+        int p, any;
+        for (i = 0; i < NX; ++i) zero[i] = 0;
+        any = solve_pair(0, x, zero, r, &c, z);
+        if (!any) { c = 1; for (i = 0; i < NX; ++i) z[i] = x[i]; }
+        blend(0, 1, ff[0], ff[1], x, z, c, raw);
+        for (p = 1; p < NPAIRS; ++p)
+            if (solve_pair(p, x, r, r, &ci, zi)) {
+                any = 1;
+                blend(p, p + 1, ff[p], ff[p + 1], x, zi, ci, ui);
+                for (i = 0; i < NU; ++i) raw[i] = ui[i];
+            }
+        if (!any) status |= 2;
+    }
+#else
+    {
+        int j;
+        for (i = 0; i < NU; ++i) {
+            T s = 0;
+            for (j = 0; j < NX; ++j) s += K[0][i][j] * x[j];
+            raw[i] = s + ff[0][i];
+        }
+    }
+#endif
+    for (i = 0; i < NU; ++i) {
+        T d = UPPER[i] - LOWER[i];
+        if ((d < 0 ? -d : d) > span) span = d < 0 ? -d : d;
+    }
+    for (i = 0; i < NU; ++i) {
+        T v = raw[i] < LOWER[i] ? LOWER[i] : (raw[i] > UPPER[i] ? UPPER[i] : raw[i]);
+        if ((v - raw[i] < 0 ? raw[i] - v : v - raw[i]) > TOLF * (1 + span)) status |= 1;
+        u[i] = v;
+    }
+#if SAFE
+    status |= project(x, u);
+#endif
+    return status;
+}
+"""
+
+
+def _literal(value, precision: str) -> str:
+    if precision == "double":
+        return repr(float(value))
+    return f"{float(np.float32(value))!r}f"
+
+
+def _braces(a, precision: str, depth: int = 0) -> str:
+    """A nested C initialiser of ``a``; the innermost rows one per line."""
+    a = np.asarray(a)
+    if a.ndim == 0:
+        return _literal(a, precision) if np.issubdtype(a.dtype, np.floating) else str(int(a))
+    if a.ndim == 1:
+        return "{" + ", ".join(_braces(v, precision) for v in a) + "}"
+    pad = "\n" + "    " * (depth + 1)
+    return "{" + pad + ("," + pad).join(_braces(v, precision, depth + 1) for v in a) + "\n" + "    " * depth + "}"
+
+
+def _array(name: str, a, ctype: str, precision: str) -> tuple[str, int]:
+    """``static const ctype name[d0][d1]... = {...};`` and its size in bytes."""
+    a = np.asarray(a)
+    if np.issubdtype(a.dtype, np.floating):
+        size = a.size * (8 if precision == "double" else 4)
+    else:
+        size = a.size * (1 if ctype == "unsigned char" else 4)
+    dims = "".join(f"[{d}]" for d in a.shape)
+    return f"static const {ctype} {name}{dims} = {_braces(a, precision)};\n", size
+
+
+def _padded_pairs(ctrl: JaxController):
+    """The pairs' arrays padded to a common facet and cell count (padding is inert)."""
+    J = max(np.shape(p.normals)[0] for p in ctrl.pairs)
+    C = max(np.shape(p.cell_valid)[1] for p in ctrl.pairs)
+    n = np.shape(ctrl.A)[0]
+
+    def pad(a, shape, fill=0):
+        a = np.asarray(a)
+        out = np.full(shape + a.shape[len(shape) :], fill, dtype=a.dtype)
+        out[tuple(slice(0, s) for s in a.shape[: len(shape)])] = a
+        return out
+
+    out = dict(
+        NORMALS=np.stack([pad(p.normals, (J,)) for p in ctrl.pairs]),
+        H_OUTER=np.stack([pad(p.h_outer, (J,)) for p in ctrl.pairs]),
+        H_INNER=np.stack([pad(p.h_inner, (J,)) for p in ctrl.pairs]),
+        TOL_SCALE=np.asarray([np.asarray(p.tol_scale) for p in ctrl.pairs]),
+        CELL_PINV=np.stack([pad(p.cell_pinv, (J, C)) for p in ctrl.pairs]),
+        CELL_MAP=np.stack([pad(p.cell_map, (J, C)) for p in ctrl.pairs]),
+        CELL_VALID=np.stack([pad(p.cell_valid, (J, C), False) for p in ctrl.pairs]).astype(np.uint8),
+    )
+    assert out["CELL_PINV"].shape[-2:] == (n + 1, n + 2)
+    return out, J, C
+
+
+def operation_count(ctrl: JaxController) -> int:
+    """Worst-case floating-point operations (adds, multiplies, divides, compares) of one C step."""
+    n, m = np.shape(ctrl.B)
+    N, L = ctrl.horizon, len(ctrl.laws)
+    ops = 2 * L * N * m * n  # feedforward
+    if ctrl.pairs:
+        _, J, C = _padded_pairs(ctrl)
+        per_pair = J * (6 * n + 6) + 2 * J + 4 * n + 4  # facets, feasibility, right-hand side
+        per_pair += (C * (n + 1) * (2 * (n + 2) + 1) + 2 * C) if C > 1 else 0  # cells
+        per_pair += n * (2 * (n + 2) + 3)  # the decomposition
+        ops += len(ctrl.pairs) * (per_pair + m * (4 * n + 6))  # and one blend per pair
+    else:
+        ops += m * 2 * n
+    ops += 10 * m  # saturation
+    if ctrl.safety is not None:
+        p = np.shape(ctrl.safety.G)[0]
+        T = np.shape(ctrl.safety.cand_rows)[0]
+        ops += p * (2 * n + 3)
+        ops += p * 6 + 4 if m == 1 else (T + 1) * (m * (5 * m + 1) + p * (2 * m + 1) + 3 * m + 2)
+        ops += 4 * m
+    return int(ops)
+
+
+_EXAMPLE = r"""/* {name}_example.c: the closed loop x+ = A x + B u of {name}_step along a reference, and J of
+ * eq. (1). Generated by icjax; build: cc -std=c99 -O2 {name}_example.c {name}.c -o example */
+#include <stdio.h>
+#include "{name}.h"
+
+#define M {M}
+typedef {name}_real T;
+static const T A[{n}][{n}] = {A};
+static const T B[{n}][{m}] = {B};
+static const T Q[{n}][{n}] = {Q};
+static const T R[{m}][{m}] = {R};
+static const T REF[M + 1][{n}] = {ref};
+
+int main(void)
+{{
+    T x[{n}] = {x0}, preview[({up}_NP + 1) * {up}_NX], u[{m}], J = 0;
+    int k, i, j, l, flagged = 0;
+    for (k = 0; k <= M; ++k) {{
+        T e[{n}];
+        for (i = 0; i < {n}; ++i) e[i] = x[i] - REF[k][i];
+        for (i = 0; i < {n}; ++i)
+            for (j = 0; j < {n}; ++j) J += e[i] * Q[i][j] * e[j];
+        if (k == M) break;
+        for (l = 0; l <= {up}_NP; ++l)  /* r_k .. r_(k+N), zero past the end */
+            for (i = 0; i < {n}; ++i) preview[l * {n} + i] = k + l <= M ? REF[k + l][i] : 0;
+        flagged += {name}_step(x, preview, u) != 0;
+        for (i = 0; i < {m}; ++i)
+            for (j = 0; j < {m}; ++j) J += u[i] * R[i][j] * u[j];
+        {{
+            T next[{n}];
+            for (i = 0; i < {n}; ++i) {{
+                next[i] = 0;
+                for (j = 0; j < {n}; ++j) next[i] += A[i][j] * x[j];
+                for (j = 0; j < {m}; ++j) next[i] += B[i][j] * u[j];
+            }}
+            for (i = 0; i < {n}; ++i) x[i] = next[i];
+        }}
+    }}
+    printf("J = %.6f (%d steps with status bits set)\n", (double)J, flagged);
+    return 0;
+}}
+"""
+
+
+def export_c(
+    controller: JaxController, directory, name: str = "icjax_ctrl", precision: str = "double", reference=None, x0=None
+) -> dict:
+    """Write ``NAME.h`` and ``NAME.c``: the controller's online law as plain C99.
+
+    Parameters
+    ----------
+    controller : JaxController
+        IC, eIC or saturated LQR, safe or not (one design, not a stack).
+    directory : str or Path
+        Created if missing.
+    name : str
+        A C identifier: the prefix of the files, the macros and the step function.
+    precision : {"double", "float"}
+        The type ``T`` of the generated code and data.
+    reference : array (M+1, n), optional
+        Also write ``NAME_example.c``: a ``main`` that runs the closed loop from ``x0``
+        (default 0) along this reference in C and prints J of eq. (1).
+
+    Returns
+    -------
+    dict
+        ``header``, ``source`` (and ``example``) paths, ``data_bytes``, ``operations`` (the
+        worst case per step).
+    """
+    if not isinstance(controller, JaxController):
+        raise TypeError(f"export_c: expected a JAX controller, got {type(controller).__name__}")
+    if precision not in ("double", "float"):
+        raise ValueError(f"precision must be 'double' or 'float', got {precision!r}")
+    if not name.isidentifier() or not name.isascii():
+        raise ValueError(f"name must be a C identifier, got {name!r}")
+    if np.ndim(controller.A) != 2:
+        raise ValueError("export_c: a stack of controllers cannot be exported; export each design")
+    ctrl = jax.device_get(controller)
+    n, m = np.shape(ctrl.B)
+    N = ctrl.horizon
+    lbar = np.stack([np.asarray(gains_of(law))[1:] for law in ctrl.laws])  # (L, N, m, n)
+    data = {"LBAR": lbar, "K": np.stack([np.asarray(law.K) for law in ctrl.laws]),
+            "LOWER": np.asarray(ctrl.box.lower), "UPPER": np.asarray(ctrl.box.upper)}
+    J = C = 0
+    if ctrl.pairs:
+        pairs, J, C = _padded_pairs(ctrl)
+        if C == 1:  # one cell per facet: no selection, no weights needed
+            del pairs["CELL_PINV"], pairs["CELL_VALID"]
+        data.update(pairs)
+    Tc = 0
+    if ctrl.safety is not None:
+        f = ctrl.safety
+        Tc = np.shape(f.cand_rows)[0]
+        data.update(FG=f.G, FH=f.H, FH0=f.h0)
+        if m > 1:  # the candidates of the enumeration (m = 1 is an interval)
+            data.update(CAND_ROWS=np.asarray(f.cand_rows, np.int32), CAND_MASK=np.asarray(f.cand_mask, float),
+                        CAND_PINV=f.cand_pinv, CAND_PROJ=f.cand_proj)
+    arrays, size = [], 0
+    for key, value in data.items():
+        ctype = "unsigned char" if key == "CELL_VALID" else ("int" if key == "CAND_ROWS" else "T")
+        text, nbytes = _array(key, value, ctype, precision)
+        arrays.append(text)
+        size += nbytes
+    ops = operation_count(ctrl)
+    up = name.upper()
+    weights = "; ".join(f"{k}: Q = {np.asarray(q).tolist()}, R = {np.asarray(r).tolist()}" for k, (q, r) in ctrl.weights.items())
+    facets = ", ".join(f"{s}: {P.n_facets}" for s, P in zip(ctrl.SET_NAMES, ctrl.sets))
+    pair_facets = ", ".join(str(p.n_facets) for p in ctrl.pairs) or "none"
+    comment = (
+        f"/* {name}: {type(ctrl).__name__}{' (safe)' if ctrl.safe else ''}, generated by icjax on "
+        f"{datetime.date.today().isoformat()}.\n"
+        f" * Plant: n = {n} states, m = {m} inputs; preview N = {N} (the feedforward window).\n"
+        f" * Weights: {weights}.\n"
+        f" * Invariant sets (facets): {facets}; interpolation pairs (Minkowski facets): {pair_facets};\n"
+        f" *   cells per facet: {C or '-'}; safety filter: {'rows ' + str(np.shape(ctrl.safety.G)[0]) + ', candidates ' + str(Tc) if ctrl.safe else 'none'}.\n"
+        f" * Data: {size} bytes of static const {precision} (and int) arrays.\n"
+        f" * Worst-case cost of {name}_step: {ops} floating-point operations, no allocation, no\n"
+        f" *   data-dependent loop bounds, no global mutable state.\n"
+        " */\n"
+    )
+    header = (
+        comment + f"#ifndef {up}_H\n#define {up}_H\n\n"
+        f"#define {up}_NX {n}\n#define {up}_NU {m}\n#define {up}_NP {N}\n"
+        f"#define {up}_SATURATED 1\n#define {up}_INFEASIBLE 2\n#define {up}_FILTERED 4\n#define {up}_EMPTY 8\n"
+        f"typedef {precision} {name}_real;\n\n"
+        f"/* u = the input at state x; preview = r_k, r_(k+1), ..., r_(k+N), zero past the end of the\n"
+        f" * reference. Returns the status bits above. */\n"
+        f"int {name}_step(const {name}_real x[{up}_NX], const {name}_real preview[({up}_NP + 1) * {up}_NX], "
+        f"{name}_real u[{up}_NU]);\n\n#endif\n"
+    )
+    defines = (
+        f"#define T {name}_real\n#define NX {n}\n#define NU {m}\n#define NP {N}\n#define NLAWS {len(ctrl.laws)}\n"
+        f"#define NPAIRS {len(ctrl.pairs)}\n#define NJ {J or 1}\n#define NC {C or 1}\n#define SAFE {int(ctrl.safe)}\n"
+        + (f"#define NF {np.shape(ctrl.safety.G)[0]}\n#define NT {Tc}\n" if ctrl.safe else "")
+    )
+    eps = "DBL_EPSILON" if precision == "double" else "FLT_EPSILON"
+    source = (
+        comment + f'#include <float.h>\n#include <math.h>\n#include "{name}.h"\n\n' + defines + "\n"
+        + "\n".join(arrays)
+        + _TEMPLATE.replace("@NAME@", name).replace("@EPS@", eps).replace("@HUGE@", "HUGE_VAL")
+    )
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / f"{name}.h").write_text(header)
+    (directory / f"{name}.c").write_text(source)
+    out = {"header": directory / f"{name}.h", "source": directory / f"{name}.c", "data_bytes": size, "operations": ops}
+    if reference is not None:
+        r = np.asarray(reference, dtype=float)
+        if r.ndim != 2 or r.shape[1] != n or len(r) < 2:
+            raise ValueError(f"reference must have shape (M+1, {n}), got {r.shape}")
+        x0 = np.zeros(n) if x0 is None else np.asarray(x0, dtype=float)
+        text = _EXAMPLE.format(name=name, up=up, M=len(r) - 1, n=n, m=m, A=_braces(ctrl.A, precision),
+                               B=_braces(ctrl.B, precision), Q=_braces(ctrl.Q, precision), R=_braces(ctrl.R, precision),
+                               ref=_braces(r, precision), x0=_braces(x0, precision))
+        (directory / f"{name}_example.c").write_text(text)
+        out["example"] = directory / f"{name}_example.c"
+    return out

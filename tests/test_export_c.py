@@ -1,0 +1,149 @@
+"""Generated C99 code: compiled with the system compiler (strict flags), loaded with ctypes, and
+compared with the JAX law: closed loops, randomised states (inside and outside the domain)."""
+
+import ctypes
+import shutil
+import subprocess
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import icjax
+from systems import random_plant, weights
+
+CC = shutil.which("cc")
+pytestmark = pytest.mark.skipif(CC is None, reason="no C compiler on this machine")
+FLAGS = ["-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic"]
+
+
+def build(ctrl, tmp_path, precision="double", name="ctrl"):
+    """Export, compile to a shared library (strict flags), load the step function."""
+    out = icjax.export_c(ctrl, tmp_path, name=name, precision=precision)
+    lib = tmp_path / f"lib{name}.so"
+    subprocess.run([CC, *FLAGS, "-shared", "-fPIC", str(out["source"]), "-o", str(lib), "-lm"], check=True, capture_output=True, text=True)
+    T = ctypes.c_double if precision == "double" else ctypes.c_float
+    step = getattr(ctypes.CDLL(str(lib)), f"{name}_step")
+    step.restype = ctypes.c_int
+    step.argtypes = [ctypes.POINTER(T)] * 3
+    dtype = np.float64 if precision == "double" else np.float32
+    m = np.shape(ctrl.B)[1]
+
+    def call(x, preview):
+        x, preview, u = (np.ascontiguousarray(a, dtype) for a in (x, preview, np.zeros(m)))
+        status = step(*(a.ctypes.data_as(ctypes.POINTER(T)) for a in (x, preview, u)))
+        return u, status
+
+    return call, out
+
+
+def closed_loop(call, ctrl, x0, r, dtype=np.float64):
+    """The C step in a Python loop with the preview window of the DESIGN conventions."""
+    N, M, n = ctrl.horizon, len(r) - 1, len(x0)
+    A, B = np.asarray(ctrl.A, dtype), np.asarray(ctrl.B, dtype)
+    padded = np.concatenate([r, np.zeros((N, n))]).astype(dtype)
+    x, xs, us, status = np.asarray(x0, dtype), [np.asarray(x0, dtype)], [], []
+    for k in range(M):
+        u, s = call(x, padded[k : k + N + 1].ravel())
+        x = A @ x + B @ u
+        xs.append(x)
+        us.append(u)
+        status.append(s)
+    return np.array(xs), np.array(us), np.array(status)
+
+
+def _cases():
+    p = icjax.paper_problem()
+    yield "2d-IC", lambda safe: icjax.design_ic(p, safe=safe), icjax.references.sine(150)
+    yield "2d-eIC", lambda safe: icjax.design_eic(p, safe=safe), icjax.references.step(150)
+    yield "2d-LQR", lambda safe: icjax.design_lqr(p, safe=safe), icjax.references.triangle(150)
+    for tag, (n, m, seed) in (("3d", (3, 1, 1)), ("2in", (3, 2, 1))):
+        q = random_plant(n, m, seed)
+        hi, lo = weights(q)
+        t = np.arange(61)
+        r = np.outer(3.0 * np.sin(2 * np.pi * t / 30), np.ones(n) / np.sqrt(n))
+        yield f"{tag}-IC", lambda safe, q=q, hi=hi, lo=lo: icjax.design_ic(q, high=hi, low=lo, safe=safe), r
+        yield f"{tag}-LQR", lambda safe, q=q, hi=hi, lo=lo: icjax.design_lqr(q, law=hi, low=lo, safe=safe), r
+
+
+CASES = [(f"{name}{'-safe' if safe else ''}", design, r, safe) for name, design, r in _cases() for safe in (False, True)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,design,r,safe", CASES, ids=[c[0] for c in CASES])
+def test_c_closed_loop_equals_simulate(name, design, r, safe, tmp_path):
+    """Double: inputs and states equal icjax.simulate to 1e-9, the status bits equal its flags;
+    from a start near the boundary of Omega_v so that saturation and the filter act."""
+    ctrl = design(safe)
+    call, out = build(ctrl, tmp_path)
+    x0 = 0.98 * ctrl.domain.vertices()[0]
+    xs, us, status = closed_loop(call, ctrl, x0, r)
+    tr = icjax.simulate(ctrl, x0, r)
+    np.testing.assert_allclose(us, np.asarray(tr.u), atol=1e-9)
+    np.testing.assert_allclose(xs, np.asarray(tr.x), atol=1e-9)
+    np.testing.assert_array_equal(status, np.asarray(tr.status))
+    assert status.any()  # something was flagged: the comparison of the bits is not vacuous
+    assert out["data_bytes"] > 0 and out["operations"] > 0
+
+
+@pytest.mark.parametrize("name", ["2d-IC-safe", "2d-eIC", "2in-IC-safe"])
+def test_c_randomised_states_equal_the_jax_step(name, tmp_path):
+    """Random (x, r), a third of the states outside Omega_v: the same input and status bits as
+    icjax.step at k = 0 along the preview window."""
+    _, design, r, safe = next(c for c in CASES if c[0] == name)
+    ctrl = design(safe)
+    call, _ = build(ctrl, tmp_path)
+    rng = np.random.default_rng(0)
+    V = ctrl.domain.vertices()
+    n, N = V.shape[1], ctrl.horizon
+    count = 300
+    inside = rng.dirichlet(np.ones(len(V)), count) @ V * rng.uniform(0.2, 1.0, (count, 1))
+    beyond = V[rng.integers(0, len(V), count)] * rng.uniform(1.02, 1.5, (count, 1))  # outside: Omega_v is convex, 0 inside
+    x = np.where((np.arange(count) % 3 == 0)[:, None], beyond, inside)
+    refs = (rng.dirichlet(np.ones(len(V)), count) @ V)[:, None, :] * rng.uniform(0, 0.9, (count, N + 1, 1))
+    jax_step = jax.jit(jax.vmap(lambda x, w: icjax.step(ctrl, icjax.init(ctrl, w), x)))
+    u_jax, _, info = jax_step(jnp.asarray(x), jnp.asarray(refs))
+    outside = 0
+    for i in range(count):
+        u, status = call(x[i], refs[i].ravel())
+        np.testing.assert_allclose(u, np.asarray(u_jax[i]), atol=1e-9, err_msg=f"sample {i}")
+        assert status == int(info.status[i]), (i, status, int(info.status[i]))
+        outside += not bool(ctrl.domain.contains(x[i]))
+    assert outside > 50 and np.any(np.asarray(info.status) & (icjax.Status.INFEASIBLE | icjax.Status.EMPTY))
+
+
+@pytest.mark.parametrize("name", ["2d-IC", "2d-eIC-safe", "2in-LQR-safe"])
+def test_c_float_closed_loop_cost(name, tmp_path):
+    """float: J within 1e-3 (relative) of the JAX float32 closed loop."""
+    _, design, r, safe = next(c for c in CASES if c[0] == name)
+    ctrl = design(safe)
+    call, _ = build(ctrl, tmp_path, "float")
+    x0 = 0.5 * ctrl.domain.vertices()[0]
+    xs, us, _ = closed_loop(call, ctrl, x0, r, np.float32)
+    tr = icjax.simulate(ctrl, x0.astype(np.float32), r.astype(np.float32))
+    J_c = float(icjax.tracking_cost(xs.astype(float), us.astype(float), r, ctrl.Q, ctrl.R))
+    assert J_c == pytest.approx(float(icjax.tracking_cost(tr.x, tr.u, r, ctrl.Q, ctrl.R)), rel=1e-3)
+
+
+def test_example_main_prints_the_paper_cost(tmp_path):
+    """The generated example runs the paper's sine closed loop in C and prints J (Table I: 301.76)."""
+    ctrl = icjax.design_ic(icjax.paper_problem())
+    out = icjax.export_c(ctrl, tmp_path, name="ic", reference=icjax.references.sine(150))
+    exe = tmp_path / "example"
+    subprocess.run([CC, *FLAGS, str(out["source"]), str(out["example"]), "-o", str(exe), "-lm"], check=True)
+    text = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout
+    J = float(text.split("J = ")[1].split()[0])
+    assert J == pytest.approx(301.7576, abs=1e-3)
+    header = (tmp_path / "ic.h").read_text()
+    assert "#define IC_NX 2" in header and "#define IC_NP 150" in header and "floating-point operations" in header
+
+
+def test_bad_arguments(tmp_path):
+    ctrl = icjax.design_lqr(icjax.paper_problem())
+    with pytest.raises(ValueError, match="precision"):
+        icjax.export_c(ctrl, tmp_path, precision="half")
+    with pytest.raises(ValueError, match="C identifier"):
+        icjax.export_c(ctrl, tmp_path, name="my-ctrl")
+    with pytest.raises(ValueError, match="stack"):
+        icjax.export_c(icjax.stack([ctrl, ctrl]), tmp_path)
