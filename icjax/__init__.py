@@ -7,7 +7,7 @@ Design (offline, NumPy/SciPy discovery + JAX assembly): `design_ic`, `design_eic
 `tracking_cost` (eq. (1)), `summarize`. Tuning by gradient: `icjax.tuning`.
 """
 
-from . import references
+from . import disturbances, references
 from ._controllers import Controller, EICController, HostController, ICController, JaxController, SaturatedLQR
 from ._design import design_eic, design_ic, design_lqr, redesign, stack
 from ._export_c import export_c
@@ -74,4 +74,5 @@ __all__ = [
     "summarize",
     "RunSummary",
     "references",
+    "disturbances",
 ]

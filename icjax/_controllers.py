@@ -68,12 +68,12 @@ class HostController(Controller):
     problem = None
 
     @abc.abstractmethod
-    def simulate(self, x0, reference):
-        """Closed loop from ``x0 (n,)`` along ``reference (M+1, n)``."""
+    def simulate(self, x0, reference, w=None):
+        """Closed loop from ``x0 (n,)`` along ``reference (M+1, n)``, disturbances ``w (M, n)``."""
 
     @abc.abstractmethod
-    def simulate_batch(self, x0s, references):
-        """Closed loops of a batch ``x0s (B, n)``, ``references (B, M+1, n)``."""
+    def simulate_batch(self, x0s, references, w=None):
+        """Closed loops of a batch ``x0s (B, n)``, ``references (B, M+1, n)``, ``w (B, M, n)``."""
 
 
 @jax.tree_util.register_dataclass
@@ -118,6 +118,10 @@ class JaxController(Controller):
         the `InterpolationPair` between consecutive sets (interpolating kinds).
     safety
         the `SafetyFilter` onto ``S(x)`` (safe variants), else None.
+    w_vertices
+        the vertices of the disturbance set ``W`` of a robust design, else None.
+    scales
+        per set, the factor ``lambda`` it was shrunk by to nest into the previous one (1: none).
     """
 
     A: jax.Array
@@ -132,6 +136,8 @@ class JaxController(Controller):
     sets: tuple
     pairs: tuple
     safety: Optional[SafetyFilter] = None
+    w_vertices: Optional[jax.Array] = None
+    scales: tuple = ()
 
     LAW_NAMES: ClassVar[tuple] = ()
     SET_NAMES: ClassVar[tuple] = ()
@@ -153,6 +159,11 @@ class JaxController(Controller):
     @property
     def safe(self) -> bool:
         return self.safety is not None
+
+    @property
+    def robust(self) -> bool:
+        """Designed for a disturbance set ``W`` (robust sets and filter)."""
+        return self.w_vertices is not None
 
     @property
     def Q(self):

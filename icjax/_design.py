@@ -26,6 +26,7 @@ by designing afresh at every accepted step.
 
 from __future__ import annotations
 
+import dataclasses
 from functools import partial
 
 import jax
@@ -36,12 +37,12 @@ from ._controllers import EICController, ICController, InputBox, JaxController, 
 from ._interpolation import assemble_pair, discover_pair
 from ._lqr import design_gain, tracking_lqr
 from ._polytope import Polytope
-from ._problem import PAPER_WEIGHTS, TrackingProblem, paper_problem
+from ._problem import PAPER_WEIGHTS, TrackingProblem, disturbance_vertices, paper_problem
 from ._safety import assemble_filter, discover_filter
 from ._sets import assemble_set, assemble_vertices, max_invariant_set, set_structure
 from ._structure import Structure
 
-__all__ = ["discover", "assemble", "design", "design_ic", "design_eic", "design_lqr", "redesign", "pad", "stack"]
+__all__ = ["discover", "assemble", "design", "design_ic", "design_eic", "design_lqr", "redesign", "pad", "stack", "auto_low", "fit_scale"]
 
 
 def _input_box(U: Polytope) -> InputBox:
@@ -69,18 +70,40 @@ def _weight_pair(weights, name: str):
     return weights
 
 
-def _check_inside(inner: Polytope, V_inner, outer: Polytope, inner_name: str, outer_name: str) -> None:
-    worst = float(np.max(outer.violation(V_inner)))
-    if worst > 1e-8:
+def fit_scale(F, g, V, xp=np):
+    """The largest ``lambda <= 1`` with ``lambda conv(V) subset {x : F x <= g}`` (``0`` inside):
+    ``min(1, min_{v, i : F_i v > 0} g_i / (F_i v))`` over the vertices ``V`` (padding rows and
+    vertices at the origin give ``F_i v = 0`` and do not count)."""
+    FV = V @ F.T  # (vertices, rows)
+    ratio = xp.where(FV > 1e-12, g / xp.where(FV > 1e-12, FV, 1.0), xp.inf)
+    return xp.minimum(1.0, xp.min(ratio))
+
+
+NESTS = ("shrink", "check")
+
+
+def _nest(outer: Polytope, V_in, inner_name: str, outer_name: str, nest: str) -> float:
+    """The scale of the inner set: 1 if nested; else ``nest="shrink"``: the largest that fits."""
+    worst = float(np.max(outer.violation(V_in)))
+    if worst <= 1e-8:
+        return 1.0
+    if nest == "check":
         raise ValueError(
             f"Omega_{inner_name} is not contained in Omega_{outer_name} (a vertex is outside by {worst:.3g}); "
-            f"choose weights so that the sets are nested"
+            f'choose weights so that the sets are nested, or nest="shrink"'
         )
+    lam = float(fit_scale(np.asarray(outer.F), np.asarray(outer.g), V_in))
+    if lam < 1e-3:
+        raise ValueError(f"Omega_{inner_name} would have to shrink by lambda = {lam:.3g} to fit into Omega_{outer_name}")
+    return lam
 
 
 # ---------------------------------------------------------------------------- discover (NumPy)
-def discover(kind, problem: TrackingProblem, weights: dict, safe: bool) -> Structure:
-    """The combinatorial `Structure` of a ``kind`` controller for ``problem`` and ``weights``."""
+def discover(kind, problem: TrackingProblem, weights: dict, safe: bool, nest: str = "shrink") -> Structure:
+    """The combinatorial `Structure` of a ``kind`` controller for ``problem`` and ``weights``
+    (robust sets when ``problem.W`` is set)."""
+    if nest not in NESTS:
+        raise ValueError(f"nest must be one of {NESTS}, got {nest!r}")
     A, B, X, U = problem.A, problem.B, problem.X, problem.U
     gains = {}
     for name in dict.fromkeys(kind.LAW_NAMES + kind.SET_NAMES):
@@ -89,16 +112,24 @@ def discover(kind, problem: TrackingProblem, weights: dict, safe: bool) -> Struc
             gains[name] = design_gain(A, B, Q, R)
         except ValueError as err:
             raise ValueError(f"{name}: {err}") from None
-    sets = [max_invariant_set(A, B, gains[name], X, U) for name in kind.SET_NAMES]
+    sets = []
+    for name in kind.SET_NAMES:
+        try:
+            sets.append(max_invariant_set(A, B, gains[name], X, U, W=problem.W))
+        except ValueError as err:
+            raise ValueError(f"{name}: {err}") from None
     interpolating = len(kind.SET_NAMES) > 1
     found = [set_structure(S, vertices=interpolating) for S in sets]
-    pairs = []
-    for i in range(len(sets) - 1):
-        (_, V_out), (_, V_in) = found[i], found[i + 1]
-        _check_inside(sets[i + 1], V_in, sets[i], kind.SET_NAMES[i + 1], kind.SET_NAMES[i])
-        pairs.append(discover_pair(V_out, V_in))
+    structures, vertices, scales, pairs = [found[0][0]], [found[0][1]], [1.0], []
+    for i in range(1, len(sets)):  # each set nested into the previous one (itself maybe shrunk)
+        st, V = found[i]
+        outer = Polytope(sets[i - 1].F, scales[-1] * sets[i - 1].g)
+        scales.append(_nest(outer, V, kind.SET_NAMES[i], kind.SET_NAMES[i - 1], nest))
+        structures.append(dataclasses.replace(st, shrink=np.asarray(scales[-1] < 1.0)))
+        vertices.append(scales[-1] * V)
+        pairs.append(discover_pair(vertices[i - 1], vertices[i]))
     return Structure(
-        sets=tuple(st for st, _ in found),
+        sets=tuple(structures),
         pairs=tuple(pairs),
         filter=discover_filter(A, B, sets[0], U) if safe else None,
     )
@@ -109,14 +140,18 @@ def discover(kind, problem: TrackingProblem, weights: dict, safe: bool) -> Struc
 def assemble(kind, structure: Structure, plant: dict, weights: dict, horizon: int) -> JaxController:
     """Every array of a ``kind`` controller from ``structure``, ``plant`` (``A, B, X, U, box``)
     and ``weights`` ``{name: (Q, R)}`` (pure JAX; see the module docstring)."""
-    A, B, X, U = plant["A"], plant["B"], plant["X"], plant["U"]
+    A, B, X, U, WV = plant["A"], plant["B"], plant["X"], plant["U"], plant["w_vertices"]
     laws = {name: tracking_lqr(A, B, *weights[name], horizon) for name in dict.fromkeys(kind.LAW_NAMES + kind.SET_NAMES)}
-    sets = [assemble_set(st, A, B, laws[name].K, X, U) for st, name in zip(structure.sets, kind.SET_NAMES)]
-    pairs = []
+    sets = [assemble_set(st, A, B, laws[name].K, X, U, WV) for st, name in zip(structure.sets, kind.SET_NAMES)]
+    scales, V = [jnp.ones((), sets[0].g.dtype)], []
     if structure.pairs:
         V = [assemble_vertices(st, S) for st, S in zip(structure.sets, sets)]
-        pairs = [assemble_pair(ps, V[i], V[i + 1]) for i, ps in enumerate(structure.pairs)]
-    safety = None if structure.filter is None else assemble_filter(structure.filter, A, B, sets[0], U)
+        for i in range(1, len(sets)):  # nest="shrink": lambda S_i into S_{i-1}, in closed form
+            lam = jnp.where(structure.sets[i].shrink, fit_scale(sets[i - 1].F, sets[i - 1].g, V[i], jnp), 1.0)
+            sets[i], V[i] = Polytope(sets[i].F, lam * sets[i].g), lam * V[i]
+            scales.append(lam)
+    pairs = [assemble_pair(ps, V[i], V[i + 1]) for i, ps in enumerate(structure.pairs)]
+    safety = None if structure.filter is None else assemble_filter(structure.filter, A, B, sets[0], U, WV)
     return kind(
         A=jnp.asarray(A),
         B=jnp.asarray(B),
@@ -130,15 +165,17 @@ def assemble(kind, structure: Structure, plant: dict, weights: dict, horizon: in
         sets=tuple(sets),
         pairs=tuple(pairs),
         safety=safety,
+        w_vertices=WV,
+        scales=tuple(scales),
     )
 
 
-def _plant(A, B, X: Polytope, U: Polytope, box: InputBox, cost) -> dict:
-    return dict(A=A, B=B, X=X, U=U, box=box, cost=tuple(cost))
+def _plant(A, B, X: Polytope, U: Polytope, box: InputBox, cost, w_vertices=None) -> dict:
+    return dict(A=A, B=B, X=X, U=U, box=box, cost=tuple(cost), w_vertices=w_vertices)
 
 
 def _plant_of(ctrl: JaxController) -> dict:
-    return _plant(ctrl.A, ctrl.B, ctrl.X, ctrl.U, ctrl.box, ctrl.cost)
+    return _plant(ctrl.A, ctrl.B, ctrl.X, ctrl.U, ctrl.box, ctrl.cost, ctrl.w_vertices)
 
 
 def _assemble_float64(kind, structure, plant, weights, horizon):
@@ -158,15 +195,52 @@ def _at_least(structure: Structure, sizes) -> Structure:
     return structure.pad({k: max(v, sizes.get(k, 0)) for k, v in own.items()})
 
 
-def design(kind, problem: TrackingProblem, weights: dict, safe: bool = False, sizes=None) -> JaxController:
+def design(kind, problem: TrackingProblem, weights: dict, safe: bool = False, sizes=None, nest: str = "shrink") -> JaxController:
     """``assemble(discover(...))`` for any kind; ``sizes`` pads the structure to at least these
     array sizes (``Structure.sizes()`` keys)."""
     if not isinstance(problem, TrackingProblem):
         raise ValueError(f"problem must be an icjax.TrackingProblem, got {type(problem).__name__}")
     box = _input_box(problem.U)
-    structure = _at_least(discover(kind, problem, weights, safe), sizes)
-    plant = _plant(problem.A, problem.B, problem.X, problem.U, box, (problem.Q, problem.R))
+    structure = _at_least(discover(kind, problem, weights, safe, nest), sizes)
+    WV = None if problem.W is None else disturbance_vertices(problem.W)
+    plant = _plant(problem.A, problem.B, problem.X, problem.U, box, (problem.Q, problem.R), WV)
     return _assemble_float64(kind, structure, plant, weights, problem.horizon)
+
+
+def auto_low(kind, problem: TrackingProblem, weights: dict, scales_q=(1.0, 0.1, 0.01, 0.001), scales_r=(1.0, 10.0, 100.0, 1000.0)):
+    """``low="auto"``: the low-gain weights ``(sigma Q_hi, rho R_hi)`` of the grid with the largest
+    ``Omega_v`` (its volume) among those whose next inner set nests without shrinking.
+
+    ``Q_hi, R_hi`` are the weights of the next law (IC: ``high``, eIC: ``mid``; the saturated
+    LQR: its law, no nesting needed). Raises ``ValueError`` listing what was tried if none nests.
+    """
+    from scipy.spatial import ConvexHull
+
+    inner = "law" if kind is SaturatedLQR else kind.SET_NAMES[1]
+    Qh, Rh = (np.asarray(a, dtype=float) for a in _weight_pair(weights[inner], inner))
+    A, B, X, U = problem.A, problem.B, problem.X, problem.U
+    inner_set = None
+    if kind is not SaturatedLQR:
+        inner_set = max_invariant_set(A, B, design_gain(A, B, Qh, Rh), X, U, W=problem.W)
+        V_in = inner_set.vertices()
+    tried, best = [], None
+    for sq in scales_q:
+        for sr in scales_r:
+            low = (sq * Qh, sr * Rh)
+            try:
+                S = max_invariant_set(A, B, design_gain(A, B, *low), X, U, W=problem.W)
+            except ValueError as err:
+                tried.append(f"({sq:g} Q, {sr:g} R): {err}")
+                continue
+            lam = 1.0 if inner_set is None else float(fit_scale(*S._np(), V_in))
+            volume = ConvexHull(S.vertices()).volume
+            tried.append(f"({sq:g} Q, {sr:g} R): lambda {lam:.3g}, volume {volume:.3g}")
+            if lam >= 1.0 - 1e-9 and (best is None or volume > best[0]):
+                best = (volume, low)
+    if best is None:
+        raise ValueError(f"low='auto': no low-gain weights of the grid nest Omega_{inner} (lambda < 1 is how much it "
+                         f"would have to shrink); tried " + "; ".join(tried))
+    return best[1]
 
 
 def _default_low(problem: TrackingProblem):
@@ -179,7 +253,7 @@ def _default_low(problem: TrackingProblem):
     raise ValueError("low: give the low-gain weights (Qv, Rv) for problems other than the paper's 2-D example")
 
 
-def design_ic(problem: TrackingProblem, high=None, low=None, safe: bool = False, sizes=None) -> ICController:
+def design_ic(problem: TrackingProblem, high=None, low=None, safe: bool = False, sizes=None, nest: str = "shrink") -> ICController:
     """Design IC (Section IV): interpolation between a low- and a high-gain tracking LQR.
 
     Parameters
@@ -188,15 +262,24 @@ def design_ic(problem: TrackingProblem, high=None, low=None, safe: bool = False,
         Plant, constraints, cost weights and horizon ``N``.
     high : tuple (Q, R), optional
         High-gain weights (the paper's ``Omega^o`` law). Default: the problem's ``(Q, R)``.
-    low : tuple (Qv, Rv), optional
+    low : tuple (Qv, Rv) or "auto", optional
         Low-gain weights (``Omega^v``, the domain). Default: eq. (46) for the paper's plant
-        (44); required for any other plant.
+        (44); required for any other plant. ``"auto"``: `auto_low`, the largest ``Omega_v``
+        over a grid of scalings of the high-gain weights that nests ``Omega_o``.
     safe : bool
         Add the input filter onto ``S(x) = {u in U : A x + B u in Omega_v}``, which keeps the
-        state in ``Omega_v`` (proof in the README).
+        state in ``Omega_v`` (proof in the README). With ``problem.W`` every set is robust and
+        the filter keeps ``X`` and ``U`` for every disturbance sequence in ``W``.
     sizes : dict, optional
         Pad the structure to at least these array sizes (`Structure.sizes` keys), so that
         designs with different structures share compiled code.
+    nest : {"shrink", "check"}
+        If ``Omega_o`` is not inside ``Omega_v``: use ``lambda Omega_o`` with the largest
+        ``lambda <= 1`` that fits (``"shrink"``, reported in ``ctrl.scales``; without
+        disturbances ``lambda Omega_o`` is still invariant and admissible for the high gain, a
+        scaled invariant set of a linear loop with constraints containing 0; with ``W`` it is
+        not robustly invariant, which IC does not need: the safe filter's guarantee rests on
+        the robust ``Omega_v`` alone), or raise (``"check"``).
 
     Returns
     -------
@@ -210,11 +293,21 @@ def design_ic(problem: TrackingProblem, high=None, low=None, safe: bool = False,
         ``Omega_o`` not inside ``Omega_v``, or sets too degenerate for the closed form.
     """
     high = high if high is not None else (problem.Q, problem.R)
-    low = low if low is not None else _default_low(problem)
-    return design(ICController, problem, {"low": low, "high": high}, safe, sizes)
+    return _design_with(ICController, problem, {"low": low, "high": high}, safe, sizes, nest)
 
 
-def design_eic(problem: TrackingProblem, high=None, mid=None, low=None, safe: bool = False, sizes=None) -> EICController:
+def _design_with(kind, problem, weights, safe, sizes, nest):
+    """`design` after resolving the defaults of ``low`` (None: the paper's, "auto": `auto_low`)."""
+    if weights["low"] is None:
+        weights = dict(weights, low=_default_low(problem))
+    elif isinstance(weights["low"], str):
+        if weights["low"] != "auto":
+            raise ValueError(f"low must be a pair (Q, R), None or 'auto', got {weights['low']!r}")
+        weights = dict(weights, low=auto_low(kind, problem, weights))
+    return design(kind, problem, weights, safe, sizes, nest)
+
+
+def design_eic(problem: TrackingProblem, high=None, mid=None, low=None, safe: bool = False, sizes=None, nest: str = "shrink") -> EICController:
     """Design eIC (Section IV-B): three laws and nested sets ``Omega_o < Omega_s < Omega_v``.
 
     Parameters
@@ -223,8 +316,8 @@ def design_eic(problem: TrackingProblem, high=None, mid=None, low=None, safe: bo
     high, mid, low : tuple (Q, R), optional
         Weights of the three laws. Defaults: ``(Q, R)``, ``(Q, 10 R)`` (eq. (46)) and ``low``
         as in `design_ic`.
-    safe, sizes
-        As in `design_ic`.
+    safe, sizes, nest
+        As in `design_ic` (``low="auto"`` nests ``Omega_s``; ``nest`` applies to both pairs).
 
     Returns
     -------
@@ -233,8 +326,7 @@ def design_eic(problem: TrackingProblem, high=None, mid=None, low=None, safe: bo
     """
     high = high if high is not None else (problem.Q, problem.R)
     mid = mid if mid is not None else (problem.Q, 10.0 * problem.R)
-    low = low if low is not None else _default_low(problem)
-    return design(EICController, problem, {"low": low, "mid": mid, "high": high}, safe, sizes)
+    return _design_with(EICController, problem, {"low": low, "mid": mid, "high": high}, safe, sizes, nest)
 
 
 def design_lqr(problem: TrackingProblem, law=None, low=None, safe: bool = False, sizes=None) -> SaturatedLQR:
@@ -256,8 +348,7 @@ def design_lqr(problem: TrackingProblem, law=None, low=None, safe: bool = False,
     SaturatedLQR
     """
     law = law if law is not None else (problem.Q, problem.R)
-    low = low if low is not None else _default_low(problem)
-    return design(SaturatedLQR, problem, {"law": law, "low": low}, safe, sizes)
+    return _design_with(SaturatedLQR, problem, {"law": law, "low": low}, safe, sizes, "check")
 
 
 # ---------------------------------------------------------------------------- redesign, stack

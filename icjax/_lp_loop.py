@@ -105,9 +105,10 @@ class LPController(HostController):
         u = np.asarray(outer.K) @ z + ci * ff[level][k] + np.asarray(inner.K) @ (x - z) + (1 - ci) * ff[level + 1][k]
         return u, c, sol is None
 
-    def simulate(self, x0, reference) -> Trajectory:
+    def simulate(self, x0, reference, w=None) -> Trajectory:
         ctrl = self.controller
         r = np.asarray(reference, dtype=float)
+        w = np.zeros((len(r) - 1, len(r[0]))) if w is None else np.asarray(w, dtype=float)
         A, B = np.asarray(ctrl.A), np.asarray(ctrl.B)
         ff = [_window_feedforward(law, r) for law in ctrl.laws]
         M = len(r) - 1
@@ -119,12 +120,13 @@ class LPController(HostController):
             u = np.clip(u_raw, ctrl.box.lower, ctrl.box.upper)
             times[k] = time.perf_counter() - t0
             status[k] = (Status.SATURATED if np.any(np.abs(u - u_raw) > 1e-12) else 0) | (Status.INFEASIBLE if infeasible else 0)
-            x = A @ x + B @ u
+            x = A @ x + B @ u + w[k]
             xs.append(x)
             us.append(u)
             cs.append(c[0] if len(c) == 1 else c)
         return Trajectory(x=np.array(xs), u=np.array(us), c=np.array(cs), status=status, solve_time=times)
 
-    def simulate_batch(self, x0s, references) -> Trajectory:
-        runs = [self.simulate(x0, r) for x0, r in zip(x0s, references)]
+    def simulate_batch(self, x0s, references, w=None) -> Trajectory:
+        ws = [None] * len(x0s) if w is None else w
+        runs = [self.simulate(x0, r, wk) for x0, r, wk in zip(x0s, references, ws)]
         return jax.tree_util.tree_map(lambda *a: np.stack(a), *runs)

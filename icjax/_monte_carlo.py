@@ -101,21 +101,32 @@ def _as_key(key):
 
 def _check_family(family, key, n: int):
     try:
-        x0, r = jax.eval_shape(family, key)
+        out = jax.eval_shape(family, key)
     except Exception as err:  # noqa: BLE001  (report any failure of the user's function)
         raise ValueError(f"family(key) failed: {err}") from err
-    if x0.shape != (n,) or len(r.shape) != 2 or r.shape[1] != n or r.shape[0] < 2:
-        raise ValueError(f"family(key) must return x0 of shape ({n},) and a reference (M+1, {n}), M >= 1; got {x0.shape} and {r.shape}")
-    return x0, r
+    shapes = tuple(getattr(a, "shape", None) for a in out) if isinstance(out, tuple) else (None,)
+    ok = len(shapes) in (2, 3) and shapes[0] == (n,) and len(shapes[1]) == 2 and shapes[1][1] == n and shapes[1][0] >= 2
+    if ok and len(shapes) == 3:
+        ok = shapes[2] == (shapes[1][0] - 1, n)
+    if not ok:
+        raise ValueError(
+            f"family(key) must return x0 of shape ({n},) and a reference (M+1, {n}), M >= 1 (and optionally "
+            f"disturbances (M, {n})); got shapes {shapes}"
+        )
+    return out[0], len(shapes) == 3
 
 
 def _family_block(family, key):
-    """``(x0, refs, finite)`` of the runs ``idx (BLOCK,)``; non-finite draws are zeroed and flagged."""
+    """``(x0, refs, w, finite)`` of the runs ``idx (BLOCK,)`` (``w`` None for a nominal family);
+    non-finite draws are zeroed and flagged."""
 
     def block(idx):
-        x0, refs = jax.vmap(lambda i: family(jax.random.fold_in(key, i)))(idx)
-        finite = jnp.all(jnp.isfinite(x0), axis=-1) & jnp.all(jnp.isfinite(refs), axis=(-2, -1))
-        return jnp.where(finite[:, None], x0, 0.0), jnp.where(finite[:, None, None], refs, 0.0), finite
+        out = jax.vmap(lambda i: family(jax.random.fold_in(key, i)))(idx)
+        finite = jnp.ones(idx.shape, bool)
+        for a in out:
+            finite = finite & jnp.all(jnp.isfinite(a).reshape(a.shape[0], -1), axis=1)
+        clean = [jnp.where(finite.reshape((-1,) + (1,) * (a.ndim - 1)), a, 0.0) for a in out]
+        return clean[0], clean[1], (clean[2] if len(clean) == 3 else None), finite
 
     return block
 
@@ -141,8 +152,8 @@ def _device_chunk(controller, family, key, chunk: int, mesh: Mesh, hooks: dict, 
     draw = _family_block(family, key)
 
     def block(idx):
-        x0, refs, finite = draw(idx)
-        traj, summary = rollout(ctrl, x0, refs, trajectory=bool(hooks), summary=True)
+        x0, refs, w, finite = draw(idx)
+        traj, summary = rollout(ctrl, x0, refs, w, trajectory=bool(hooks), summary=True)
         extra = {name: jax.vmap(fn)(traj, refs) for name, fn in hooks.items()}
         return {"summary": summary._asdict(), "extra": extra, "finite": finite}
 
@@ -175,8 +186,8 @@ def _host_chunk(controller: HostController, family, key):
 
     def compute(start: int, stop: int) -> dict:
         idx = start + jnp.arange(-(-(stop - start) // BLOCK) * BLOCK, dtype=jnp.int32)
-        x0, refs, finite = (np.asarray(a).reshape((-1,) + a.shape[2:])[: stop - start] for a in draw(idx))
-        summary = jax.device_get(summarize(controller.simulate_batch(x0, refs), refs, controller.problem))
+        x0, refs, w, finite = (None if a is None else np.asarray(a).reshape((-1,) + a.shape[2:])[: stop - start] for a in draw(idx))
+        summary = jax.device_get(summarize(controller.simulate_batch(x0, refs, w=w), refs, controller.problem))
         return {"summary": summary._asdict(), "extra": {}, "finite": finite}
 
     return compute
@@ -269,9 +280,9 @@ def monte_carlo(
         A JAX controller (compiled in, sharded over ``devices``), or a host controller such as
         `MPC` (its own loop, same runs and keys: for the J / J_MPC columns of a subset).
     family : callable
-        Pure JAX ``family(key) -> (x0 (n,), reference (M+1, n))``, e.g.
-        `icjax.references.paper_family`. Run ``i`` is ``family(jax.random.fold_in(k, i))``
-        with ``k = jax.random.key(key)``.
+        Pure JAX ``family(key) -> (x0 (n,), reference (M+1, n))``, or ``(x0, reference, w
+        (M, n))`` with additive disturbances, e.g. `icjax.references.paper_family`. Run ``i``
+        is ``family(jax.random.fold_in(k, i))`` with ``k = jax.random.key(key)``.
     runs : int
         Number of closed loops, ``>= 1``.
     key : int or jax.random.key
@@ -308,7 +319,7 @@ def monte_carlo(
     k = _as_key(key)
     host = isinstance(controller, HostController)
     n = controller.problem.n if host else np.shape(controller.A)[-1]
-    x0_spec, _ = _check_family(family, k, n)
+    x0_spec, _ = _check_family(family, k, n)  # (with disturbances when it returns three arrays)
     hooks = dict(summaries or {})
     if host:
         if hooks:

@@ -9,6 +9,19 @@ parallel threads; ``simulate`` is a batch of one.
 With ``shrinking=True`` the horizon is ``N_k = min(N, M - k)``, so with ``N >= M`` the closed
 loop reproduces the optimum of the finite-horizon problem (1) over the whole run (Bellman).
 With ``shrinking=False`` it is always ``N`` and reference samples past ``r_M`` are held at ``r_M``.
+
+Under disturbances ``x_{k+1} = A x_k + B u_k + w_k``, ``w_k in W``, the MPC measures the real
+state at every step (so its shifted warm start is no longer the optimum). ``tighten=True``
+makes it robust (Chisci, Rossiter and Zappa 2001): with ``K`` the LQR gain of ``(Q, R)`` and
+``Ac = A + B K``, the predicted states at step ``l`` must lie in ``X`` tightened by
+``sum_{s<l} Ac^s W`` and the predicted inputs in ``U`` tightened by ``sum_{s<l} K Ac^s W``
+(support functions, row by row). Recursive feasibility with the shrinking horizon: if the QP
+of step ``k`` is feasible with plan ``u_{l|k}``, then ``u_{l|k+1} = u_{l+1|k} + K Ac^l w_k``
+is feasible at ``k + 1`` for any ``w_k in W``, because its states are
+``x_{l+1|k} + Ac^l w_k`` and ``X - sum_{s<l+1} Ac^s W + Ac^l W subset X - sum_{s<l} Ac^s W``
+(likewise for the inputs); the horizon shrinks, so no terminal set is needed. The applied
+input is in ``U`` and ``x_{k+1} = x_{1|k} + w_k in (X - W) + W subset X``: the closed loop
+satisfies ``X`` and ``U`` for every disturbance sequence in ``W`` once the first QP is feasible.
 """
 
 from __future__ import annotations
@@ -22,7 +35,9 @@ import numpy as np
 
 from ._controllers import HostController
 from ._problem import TrackingProblem
-from ._qp import CondensedQP, Prediction, box_bounds, two_sided
+from ._lqr import design_gain
+from ._problem import disturbance_vertices
+from ._qp import CondensedQP, Prediction, box_bounds, tightening, two_sided
 from ._qp_backends import QPSOLVERS_BACKENDS, QPSOLVERS_DEFAULT_OPTIONS, ProxSuiteBackend, QpsolversBackend
 from ._trajectory import Status, Trajectory
 
@@ -112,6 +127,7 @@ class MPC(HostController):
         solver_options: Optional[dict] = None,
         u_tol: float = 1e-7,
         dense_backend: str = "PrimalDualLDLT",
+        tighten: bool = False,
     ):
         if not isinstance(problem, TrackingProblem):
             raise ValueError(f"problem must be an icjax.TrackingProblem, got {type(problem).__name__}")
@@ -140,6 +156,20 @@ class MPC(HostController):
             self.backend = QpsolversBackend(solver, options, self._u_box)
         self._qps: dict[int, CondensedQP] = {}
         self._pred: Optional[Prediction] = None
+        self.tighten, self._tight = bool(tighten), None
+        if tighten:
+            if problem.W is None:
+                raise ValueError("tighten=True needs a disturbance set: problem.W is None")
+            if not shrinking:
+                raise ValueError("tighten=True needs shrinking=True (recursive feasibility without a terminal set)")
+            K = design_gain(problem.A, problem.B, problem.Q, problem.R)
+            Ac, WV = problem.A + problem.B @ K, disturbance_vertices(problem.W)
+            (Dx, lox, hix), (Du, lou, hiu) = self._x_rows, self._u_rows
+            self._tight = (tightening(-Dx, Ac, WV, self.horizon), tightening(Dx, Ac, WV, self.horizon),
+                           tightening(-Du @ K, Ac, WV, self.horizon), tightening(Du @ K, Ac, WV, self.horizon))
+            gap = min(np.min((hix - lox) - self._tight[0] - self._tight[1]), np.min((hiu - lou) - self._tight[2] - self._tight[3]))
+            if gap <= 0:
+                raise ValueError(f"tighten=True: W is too large, the tightened constraints are empty (by {-gap:.3g})")
 
     # ------------------------------------------------------------------ offline data
     def horizon_at(self, k: int, M: int) -> int:
@@ -152,7 +182,7 @@ class MPC(HostController):
             p = self.problem
             if self._pred is None or self._pred.N < N:
                 self._pred = Prediction(p.A, p.B, p.Q, self._x_rows[0], max(N, self.horizon))
-            qp = self._qps[N] = CondensedQP(self._pred, N, p.R, self._x_rows, self._u_rows)
+            qp = self._qps[N] = CondensedQP(self._pred, N, p.R, self._x_rows, self._u_rows, self._tight)
         return qp
 
     def _workspace(self, qp: CondensedQP, thread: int = 0):
@@ -232,7 +262,7 @@ class MPC(HostController):
             raise ValueError(f"{name} = {x0} is outside the state constraint set X (violation {viol:.3g})")
         return x0
 
-    def simulate(self, x0, reference) -> Trajectory:
+    def simulate(self, x0, reference, w=None) -> Trajectory:
         """Closed loop ``x_{k+1} = A x_k + B u_k``, ``k = 0..M-1``: a batch of one.
 
         Returns a `Trajectory` of NumPy arrays with ``c`` zeros and ``solve_time[k]`` the
@@ -241,10 +271,11 @@ class MPC(HostController):
         """
         x0 = self._check_x0(x0, "x0")
         r = self._check_reference(reference)
-        batch = self._run(x0[None], r[None], n_threads=1)
+        w = None if w is None else self._check_w(w, r.shape[0] - 1)[None]
+        batch = self._run(x0[None], r[None], n_threads=1, w=w)
         return Trajectory(**{f: getattr(batch, f)[0] for f in ("x", "u", "c", "status", "solve_time")})
 
-    def simulate_batch(self, x0s, references, n_threads: Optional[int] = None) -> Trajectory:
+    def simulate_batch(self, x0s, references, n_threads: Optional[int] = None, w=None) -> Trajectory:
         """``B`` closed loops in lock-step, the ``B`` QPs of each step solved in parallel.
 
         ``x0s (B, n)``; ``references (B, M+1, n)``, or one ``(M+1, n)`` shared by all loops. Loop
@@ -264,7 +295,20 @@ class MPC(HostController):
             raise ValueError(f"reference batch must have shape ({len(x0s)}, M+1, {n}) or (M+1, {n}), got {np.shape(references)}")
         refs = np.stack([self._check_reference(r) for r in refs])
         x0s = np.stack([self._check_x0(x, f"x0s[{b}]") for b, x in enumerate(x0s)])
-        return self._run(x0s, refs, n_threads)
+        if w is not None:
+            w = np.asarray(w, dtype=float)
+            if w.shape[0] != len(x0s):
+                raise ValueError(f"w must have shape ({len(x0s)}, M, {n}), got {w.shape}")
+            w = np.stack([self._check_w(wb, refs.shape[1] - 1) for wb in w])
+        return self._run(x0s, refs, n_threads, w)
+
+    def _check_w(self, w, M: int) -> np.ndarray:
+        w = np.asarray(w, dtype=float)
+        if w.shape != (M, self.problem.n):
+            raise ValueError(f"w must have shape ({M}, {self.problem.n}) (one disturbance per step), got {w.shape}")
+        if not np.all(np.isfinite(w)):
+            raise ValueError("w contains NaN or inf")
+        return w
 
     def _apply(self, k, U, ok, guess):
         """The input to apply and its status bits. Failure: the documented fallback."""
@@ -279,7 +323,7 @@ class MPC(HostController):
             return self.project_u(u), int(Status.SATURATED)
         return u, 0
 
-    def _run(self, x0s, refs, n_threads) -> Trajectory:
+    def _run(self, x0s, refs, n_threads, w=None) -> Trajectory:
         """The batched loop over validated ``x0s (B, n)``, ``refs (B, M+1, n)``."""
         p, backend = self.problem, self.backend
         Bn, M, m = len(x0s), refs.shape[1] - 1, p.m
@@ -338,11 +382,12 @@ class MPC(HostController):
                     has_dual[b] = sol.ok and sol.dual is not None
                     has_plan[b] = sol.ok or guess[b] is not None
                 plans, duals, plan_N = new_plans, new_duals, qp.N
-                xs[:, k + 1] = X @ p.A.T + us[:, k] @ p.B.T
+                xs[:, k + 1] = X @ p.A.T + us[:, k] @ p.B.T + (0.0 if w is None else w[:, k])
         finally:
             if pool is not None:
                 pool.shutdown()
         return Trajectory(x=xs, u=us, c=np.zeros((Bn, M)), status=status, solve_time=times)
 
     def __repr__(self) -> str:
-        return f"MPC(solver={self.solver!r}, horizon={self.horizon}, shrinking={self.shrinking}, warm_start={self.warm_start!r})"
+        return (f"MPC(solver={self.solver!r}, horizon={self.horizon}, shrinking={self.shrinking}, "
+                f"warm_start={self.warm_start!r}, tighten={self.tighten})")

@@ -154,9 +154,15 @@ def interpolate(controller: JaxController, x, r) -> Decomposition:
 
 
 # ---------------------------------------------------------------------------- the closed loop
-def _check_inputs(controller, x0, reference, batched: bool):
+def _check_inputs(controller, x0, reference, batched: bool, w=None):
     """Shape and finiteness checks before tracing (skipped for traced arguments)."""
     n = np.shape(controller.A)[-1]
+    if w is not None:
+        want = np.shape(reference)[:-2] + (np.shape(reference)[-2] - 1, n)
+        if np.shape(w) != want:
+            raise ValueError(f"w must have shape {want} (one disturbance per step), got {np.shape(w)}")
+        if not isinstance(w, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(w))):
+            raise ValueError("w contains NaN or inf")
     lead = np.shape(x0)[:1] if batched else ()
     want_r = "(batch, M+1, n)" if batched else "(M+1, n)"
     shape_r = np.shape(reference)
@@ -173,7 +179,7 @@ _CHUNK = 256  # closed loops advanced together: their per-step working set stays
 
 
 @jax.jit
-def _closed_loop(controller, x0, reference):
+def _closed_loop(controller, x0, reference, w=None):
     """Batched closed loop in chunks of ``_CHUNK`` runs, one chunk after the other.
 
     A chunk's per-step arrays (``(256, J)`` for the coefficient solve) stay in the CPU
@@ -182,23 +188,20 @@ def _closed_loop(controller, x0, reference):
     controller = cast(controller, x0.dtype)
     B = x0.shape[0]
     if B <= _CHUNK:
-        return _closed_loop_chunk(controller, x0, reference)
+        return rollout(controller, x0, reference, w)[0]
     n_chunks = -(-B // _CHUNK)
     pad = n_chunks * _CHUNK - B
+    runs = (x0, reference) if w is None else (x0, reference, w)
     if pad:  # repeat the last run; the copies are dropped below
-        x0 = jnp.concatenate([x0, jnp.repeat(x0[-1:], pad, axis=0)])
-        reference = jnp.concatenate([reference, jnp.repeat(reference[-1:], pad, axis=0)])
-    chunks = (x0.reshape((n_chunks, _CHUNK) + x0.shape[1:]), reference.reshape((n_chunks, _CHUNK) + reference.shape[1:]))
-    out = jax.lax.map(lambda a: _closed_loop_chunk(controller, *a), chunks)
+        runs = tuple(jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) for a in runs)
+    chunks = tuple(a.reshape((n_chunks, _CHUNK) + a.shape[1:]) for a in runs)
+    out = jax.lax.map(lambda a: rollout(controller, *a)[0], chunks)
     return jax.tree_util.tree_map(lambda a: a.reshape((n_chunks * _CHUNK,) + a.shape[2:])[:B], out)
 
 
-def _closed_loop_chunk(controller, x0, reference):
-    return rollout(controller, x0, reference)[0]
-
-
-def rollout(controller, x0, reference, trajectory: bool = True, summary: bool = False):
-    """``_control`` in a ``lax.scan`` over time, batched: ``x0 (B, n)``, ``reference (B, M+1, n)``.
+def rollout(controller, x0, reference, w=None, trajectory: bool = True, summary: bool = False):
+    """``_control`` in a ``lax.scan`` over time, batched: ``x0 (B, n)``, ``reference (B, M+1, n)``,
+    disturbances ``w (B, M, n)`` (None: nominal), ``x_{k+1} = A x_k + B u_k + w_k``.
 
     Returns ``(Trajectory or None, RunSummary or None)``: the stored closed loop, and/or its
     summary folded in as it runs (`summary_step`; the cost of the controller's problem), which
@@ -211,20 +214,24 @@ def rollout(controller, x0, reference, trajectory: bool = True, summary: bool = 
     R = jnp.swapaxes(reference, 0, 1)  # (M+1, B, n)
     ffs = feedforwards(controller.laws, R)  # each (M, B, m)
 
+    W = None if w is None else jnp.swapaxes(w, 0, 1)  # (M, B, n)
+
     def step_one(x, r, ff):
         u, info = _control(controller, x, r, ff)
         return matvec(A, x) + matvec(B, u), (u, info)
 
     def advance(carry, inputs):
         x, acc = carry
-        r, ff = inputs
+        r, ff, wk = inputs
         x_next, (u, info) = jax.vmap(step_one)(x, r, ff)
+        if wk is not None:
+            x_next = x_next + wk
         if summary:
             acc = summary_step(acc, x, u, r, info.status, controller)
         return (x_next, acc), ((x_next, u, info) if trajectory else None)
 
     acc0 = summary_init(x0.shape[:1], x0.dtype) if summary else None
-    (x_M, acc), out = jax.lax.scan(advance, (x0, acc0), (R[:-1], ffs))
+    (x_M, acc), out = jax.lax.scan(advance, (x0, acc0), (R[:-1], ffs, W))
     traj = None
     if trajectory:
         states, (u, info) = out[0], out[1:]
@@ -240,7 +247,7 @@ def _as_float(x0, reference):
     return x0, jnp.asarray(reference, x0.dtype)
 
 
-def simulate(controller, x0, reference) -> Trajectory:
+def simulate(controller, x0, reference, w=None) -> Trajectory:
     """Closed loop ``x_{k+1} = A x_k + B u_k``, ``k = 0 .. M-1``, of any controller.
 
     JAX controllers (IC, eIC, saturated LQR, safe or not) run `step`'s law in one
@@ -253,6 +260,8 @@ def simulate(controller, x0, reference) -> Trajectory:
     controller : Controller
     x0 : array (n,)
     reference : array (M+1, n)
+    w : array (M, n), optional
+        Additive disturbances, ``x_{k+1} = A x_k + B u_k + w_k`` (e.g. `icjax.disturbances`).
 
     Returns
     -------
@@ -261,17 +270,18 @@ def simulate(controller, x0, reference) -> Trajectory:
     Raises
     ------
     ValueError
-        Wrong shapes, or NaN/inf in ``x0`` or the reference (checked unless traced).
+        Wrong shapes, or NaN/inf in ``x0``, the reference or ``w`` (checked unless traced).
     """
     if isinstance(controller, HostController):
-        return controller.simulate(x0, reference)
-    _check_inputs(controller, x0, reference, batched=False)
+        return controller.simulate(x0, reference, w=w)
+    _check_inputs(controller, x0, reference, batched=False, w=w)
     x0, reference = _as_float(x0, reference)
-    batch = _closed_loop(controller, x0[None], reference[None])
+    w = None if w is None else jnp.asarray(w, x0.dtype)[None]
+    batch = _closed_loop(controller, x0[None], reference[None], w)
     return jax.tree_util.tree_map(lambda a: a[0], batch)
 
 
-def simulate_batch(controller, x0s, references) -> Trajectory:
+def simulate_batch(controller, x0s, references, w=None) -> Trajectory:
     """Closed loops of a batch; equal to ``vmap(simulate)``, laid out time-major inside (faster).
 
     Parameters
@@ -279,6 +289,8 @@ def simulate_batch(controller, x0s, references) -> Trajectory:
     controller : Controller
     x0s : array (B, n)
     references : array (B, M+1, n)
+    w : array (B, M, n), optional
+        Additive disturbances of every run.
 
     Returns
     -------
@@ -286,7 +298,7 @@ def simulate_batch(controller, x0s, references) -> Trajectory:
         Every field with a leading batch axis.
     """
     if isinstance(controller, HostController):
-        return controller.simulate_batch(x0s, references)
-    _check_inputs(controller, x0s, references, batched=True)
+        return controller.simulate_batch(x0s, references, w=w)
+    _check_inputs(controller, x0s, references, batched=True, w=w)
     x0s, references = _as_float(x0s, references)
-    return _closed_loop(controller, x0s, references)
+    return _closed_loop(controller, x0s, references, None if w is None else jnp.asarray(w, x0s.dtype))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import Optional
 
 import numpy as np
 
@@ -12,23 +13,47 @@ from ._polytope import Polytope
 __all__ = ["TrackingProblem", "paper_problem", "PAPER_WEIGHTS"]
 
 
-def _as_polytope(P, name: str, n: int) -> Polytope:
+def _as_polytope(P, name: str, n: int, require_interior: bool = True) -> Polytope:
     if not isinstance(P, Polytope):
         raise ValueError(f"{name} must be an icjax.Polytope, got {type(P).__name__}")
     P = Polytope.from_arrays(P.F, P.g)
     if P.dim != n:
         raise ValueError(f"{name} lives in R^{P.dim}, expected R^{n}")
-    return P.validate(name)
+    return P.validate(name, require_interior=require_interior)
+
+
+def disturbance_vertices(W: Polytope) -> np.ndarray:
+    """The vertices of ``W``: by Qhull if ``W`` has an interior; for a flat box (some bounds
+    equal, a disturbance that acts on some states only) its distinct corners."""
+    F, g = W._np()
+    _, radius = W.chebyshev_center()
+    if radius > 1e-12:
+        return W.vertices()
+    nz = [np.flatnonzero(np.abs(row) > 1e-14) for row in F]
+    if not all(len(i) == 1 for i in nz):
+        raise ValueError("W: a disturbance set without interior must be a box (rows +-e_i)")
+    n = F.shape[1]
+    lower, upper = np.full(n, -np.inf), np.full(n, np.inf)
+    for row, b, (i,) in zip(F, g, nz):
+        if row[i] > 0:
+            upper[i] = min(upper[i], b / row[i])
+        else:
+            lower[i] = max(lower[i], b / row[i])
+    corners = np.array(np.meshgrid(*[np.unique([lo, hi]) for lo, hi in zip(lower, upper)], indexing="ij"))
+    return corners.reshape(n, -1).T
 
 
 @dataclasses.dataclass(frozen=True)
 class TrackingProblem:
-    """Plant ``x+ = A x + B u``, constraints ``x in X``, ``u in U``, cost (1) with ``Q``, ``R``.
+    """Plant ``x+ = A x + B u (+ w)``, constraints ``x in X``, ``u in U``, cost (1) with ``Q``, ``R``.
 
     ``horizon`` is the length ``N`` of the feedforward window (IC) and of the MPC horizon.
-    All arrays are float64 NumPy (offline data); validated when built: shapes, ``Q``
+    ``W`` (optional) is a polytope of additive disturbances ``w in W``: designs then use robust
+    invariant sets and the safe variants keep ``X`` and ``U`` for every disturbance sequence in
+    ``W``. All arrays are float64 NumPy (offline data); validated when built: shapes, ``Q``
     symmetric PSD, ``R`` symmetric PD, ``(A, B)`` stabilisable, ``X``/``U`` non-empty and
-    bounded with non-empty interior, and ``0`` in both (the LQR sets are built around 0).
+    bounded with non-empty interior, ``0`` in both (the LQR sets are built around 0), ``W``
+    non-empty and bounded (flat only as a box).
     """
 
     A: np.ndarray
@@ -38,6 +63,7 @@ class TrackingProblem:
     Q: np.ndarray
     R: np.ndarray
     horizon: int = 150
+    W: Optional[Polytope] = None
 
     def __post_init__(self):
         # shapes, Q PSD, R PD, (A, B) stabilisable and a stabilising DARE solution
@@ -50,7 +76,10 @@ class TrackingProblem:
             raise ValueError("X and U must contain the origin (the LQR invariant sets are built around it)")
         if int(self.horizon) != self.horizon or self.horizon < 1:
             raise ValueError(f"horizon must be a positive integer, got {self.horizon!r}")
-        for field, value in dict(A=A, B=B, Q=Q, R=R, X=X, U=U, horizon=int(self.horizon)).items():
+        W = None if self.W is None else _as_polytope(self.W, "W", n, require_interior=False)
+        if W is not None:
+            disturbance_vertices(W)  # a flat W must be a box
+        for field, value in dict(A=A, B=B, Q=Q, R=R, X=X, U=U, horizon=int(self.horizon), W=W).items():
             object.__setattr__(self, field, value)
 
     @property
@@ -63,6 +92,10 @@ class TrackingProblem:
 
     def with_horizon(self, horizon: int) -> "TrackingProblem":
         return dataclasses.replace(self, horizon=horizon)
+
+    def with_disturbance(self, W: Optional[Polytope]) -> "TrackingProblem":
+        """The same problem with the disturbance set ``W`` (None: nominal)."""
+        return dataclasses.replace(self, W=W)
 
 
 #: Controller weights of eq. (46): high gain (Q, R), low gain (Qv, Rv), eIC middle (Q, 10 R).

@@ -94,10 +94,26 @@ class Prediction:
                 self.DxG[: N * px, : N * m], self.DxPhi[: N * px])
 
 
-class CondensedQP:
-    """The QP data of one horizon length ``N`` (everything except ``x_k`` and the reference)."""
+def tightening(D, Ac, W_vertices, stages: int):
+    """``t[l, i] = sum_{s<l} h_W(D_i Ac^s)`` for ``l = 0 .. stages`` (``h_W`` over the vertices of ``W``):
+    what the rows ``D`` lose at prediction step ``l`` to the disturbances of the steps before."""
+    t = np.zeros((stages + 1, D.shape[0]))
+    rows = np.asarray(D, dtype=float)
+    for l in range(1, stages + 1):
+        t[l] = t[l - 1] + np.max(rows @ W_vertices.T, axis=1)
+        rows = rows @ Ac
+    return t
 
-    def __init__(self, pred: Prediction, N: int, R, x_rows, u_rows):
+
+class CondensedQP:
+    """The QP data of one horizon length ``N`` (everything except ``x_k`` and the reference).
+
+    ``tight`` (constraint tightening, Chisci, Rossiter and Zappa 2001): ``(x_lo, x_hi, u_lo,
+    u_hi)``, per prediction step ``l`` the amounts the two-sided state rows (``l = 1..N``) and
+    input rows (``l = 0..N-1``) are tightened by; None: nominal.
+    """
+
+    def __init__(self, pred: Prediction, N: int, R, x_rows, u_rows, tight=None):
         Phi, Gamma, QG, DxG, DxPhi = pred.blocks(N)
         (_, lox, hix), (Du, lou, hiu) = x_rows, u_rows
         self.N, self.m = N, R.shape[0]
@@ -109,6 +125,10 @@ class CondensedQP:
         self.C = np.vstack([DxG, np.kron(np.eye(N), Du)])
         self.lo0 = np.concatenate([np.tile(lox, N), np.tile(lou, N)])
         self.hi0 = np.concatenate([np.tile(hix, N), np.tile(hiu, N)])
+        if tight is not None:
+            x_lo, x_hi, u_lo, u_hi = tight
+            self.lo0 += np.concatenate([x_lo[1 : N + 1].ravel(), u_lo[:N].ravel()])
+            self.hi0 -= np.concatenate([x_hi[1 : N + 1].ravel(), u_hi[:N].ravel()])
         self.n_state_rows = DxG.shape[0]
         self.px, self.pu = len(lox), len(lou)
         self.nv = N * self.m

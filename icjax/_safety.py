@@ -8,6 +8,13 @@ by the definition of ``S``; by induction ``x_k in Omega subset X`` and ``u_k in 
 ``k`` (constraint satisfaction), and ``S(x_k)`` stays non-empty (recursive feasibility).
 Since ``Omega_low`` is the domain of IC/eIC, the interpolation LP stays feasible too.
 
+With disturbances ``x+ = A x + B u + w``, ``w in W``: ``Omega`` is the *robust* set, so
+``(A + B K_low) x + w in Omega`` for every ``w in W`` and ``K_low x in U`` for ``x in Omega``.
+The filter projects onto ``S_W(x) = {u in U : A x + B u + W subset Omega}`` (each row of
+``Omega`` tightened by ``h_W``), which contains ``K_low x`` and is therefore non-empty on
+``Omega``; any ``u in S_W(x_k)`` gives ``x_{k+1} in Omega`` whatever ``w_k in W``, and the same
+induction holds for every disturbance sequence in ``W``.
+
 ``S(x) = {u : G u <= h(x)}`` with ``G = [Fu; F B]``, ``h(x) = [gu; g - F A x]`` (the rows of
 ``U`` first, so that padding the set's rows leaves every row index of ``U`` in place). For
 ``m = 1`` it is an interval with closed-form ends and the projection is a clip. For ``m >= 2``
@@ -88,9 +95,13 @@ class SafetyFilter:
     cand_proj: jax.Array
 
 
-def _rows(A, B, omega: Polytope, U: Polytope, xp):
+def _rows(A, B, omega: Polytope, U: Polytope, xp, W_vertices=None):
+    """``G, H, h0`` of ``S(x)``; with disturbances the rows of ``omega`` are tightened by
+    ``h_W(F_j) = max_{w in W} F_j w`` (``S_W(x) = {u in U : A x + B u + W in omega}``)."""
     F, g = xp.asarray(omega.F), xp.asarray(omega.g)
     Fu, gu = xp.asarray(U.F), xp.asarray(U.g)
+    if W_vertices is not None:
+        g = g - xp.max(F @ xp.asarray(W_vertices, F.dtype).T, axis=1)
     G = xp.concatenate([Fu, F @ B])
     H = xp.concatenate([xp.zeros((Fu.shape[0], A.shape[0]), F.dtype), F @ A])
     return G, H, xp.concatenate([gu, g])
@@ -117,11 +128,11 @@ def discover_filter(A, B, omega: Polytope, U: Polytope) -> FilterStructure:
     )
 
 
-def assemble_filter(fs: FilterStructure, A, B, omega: Polytope, U: Polytope) -> SafetyFilter:
-    """The filter's arrays for the rows of ``omega`` (pure JAX)."""
+def assemble_filter(fs: FilterStructure, A, B, omega: Polytope, U: Polytope, W_vertices=None) -> SafetyFilter:
+    """The filter's arrays for the rows of ``omega`` (pure JAX); robust with ``W_vertices``."""
     F = jnp.asarray(omega.F)
     A, B = jnp.asarray(A, F.dtype), jnp.asarray(B, F.dtype)
-    G, H, h0 = _rows(A, B, omega, U, jnp)
+    G, H, h0 = _rows(A, B, omega, U, jnp, W_vertices)
     mask = jnp.asarray(fs.cand_mask, F.dtype)
     GT = G[fs.cand_rows] * mask[..., None]  # (T, m, m), zero rows for padding
     # G_T G_T' + diag(1 - mask) is invertible and leaves the padded columns of G_T^+ zero.

@@ -8,12 +8,24 @@ Algorithm 1 of the paper (Gilbert and Tan, 1991): with ``Ac = A + BK`` and the b
 checked by one LP (HiGHS) per candidate row ``F0[i] Ac^{t+1}``: a row that does not cut the
 current set is implied by it and is never added, so the H-representation stays small.
 
+With additive disturbances ``x+ = Ac x + w``, ``w in W`` (Kolmanovsky and Gilbert, 1998), the
+maximal *robust* positively invariant set has the same rows with tightened offsets,
+
+    O_inf^W = {x : F0[i] Ac^t x <= g0[i] - sum_{s=0}^{t-1} h_W(Ac^s' F0[i]')  for all i, t},
+
+``h_W(a) = max_{w in W} a'w`` (the support function, a maximum over the vertices of ``W``):
+``Ac^t x + sum_{s<t} Ac^s w_s`` must satisfy row ``i`` for every disturbance sequence. It is
+finitely determined when ``Ac`` is Schur stable and the set is non-empty; Algorithm 1 runs
+unchanged on the tightened rows.
+
 *Discovery* (NumPy/SciPy, `max_invariant_set`) records the result's *structure*: which base
 row ``i_j`` and power ``t_j`` each facet came from, and for each vertex the ``n`` rows whose
 intersection it is. *Assembly* (`assemble_set`, pure JAX, ``jit``/``grad``/``vmap``) rebuilds
 the arrays from that structure for any gain:
 
-    F_j = F0(K)[i_j] Ac^{t_j} / |.|,   g_j = g0[i_j] / |.|,   v = F[rows_v]^{-1} g[rows_v].
+    F_j = F0(K)[i_j] Ac^{t_j} / |.|,   g_j = (g0[i_j] - tight_{i_j, t_j}) / |.|,   v = F[rows_v]^{-1} g[rows_v],
+
+with ``tight_{i,t} = sum_{s<t} h_W(Ac^s' F0[i]')`` (zero without disturbances).
 
 Padding (for stacking designs of different sizes) is inert: rows ``0'x <= 1``, vertices at
 the origin, both marked invalid.
@@ -28,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._polytope import Polytope, _linprog
+from ._problem import disturbance_vertices as _disturbance_vertices
 
 __all__ = ["InvariantSet", "SetStructure", "max_invariant_set", "assemble_set", "POWER_BITS"]
 
@@ -73,6 +86,9 @@ class SetStructure:
         ``(V,)`` False for padding vertices.
     iterations
         ``()`` the iterations of Algorithm 1 (reported, not used online).
+    shrink
+        ``()`` bool: the set is scaled by the largest ``lambda <= 1`` that fits it into the
+        previous set of its chain (``nest="shrink"``; assembled in closed form, ``_design``).
     """
 
     base: np.ndarray
@@ -81,6 +97,7 @@ class SetStructure:
     vertex_rows: np.ndarray
     vertex_valid: np.ndarray
     iterations: np.ndarray
+    shrink: np.ndarray = dataclasses.field(default_factory=lambda: np.asarray(False))
 
 
 def _base_rows(K, X: Polytope, U: Polytope, xp=np):
@@ -90,8 +107,21 @@ def _base_rows(K, X: Polytope, U: Polytope, xp=np):
 
 
 # ---------------------------------------------------------------------------- discovery
-def max_invariant_set(A, B, K, X: Polytope, U: Polytope, max_iter: int = 500, tol: float = 1e-9) -> InvariantSet:
-    """Algorithm 1: the maximal positively invariant set of ``A + BK`` in ``X`` with ``Kx in U``.
+def _support(directions, W_vertices):
+    """``h_W(a) = max_{w in W} a'w`` for the rows ``a`` of ``directions`` (NumPy)."""
+    return np.max(np.asarray(directions) @ np.asarray(W_vertices).T, axis=-1)
+
+
+def _empty_by(F, g) -> float:
+    """How far ``{x : F x <= g}`` is from non-empty: ``min_x max_i (F x - g)_i > 0`` (an LP)."""
+    n = F.shape[1]
+    res = _linprog(np.r_[np.zeros(n), 1.0], np.hstack([F, -np.ones((len(g), 1))]), g)
+    return float(res.x[-1]) if res.status == 0 else float("inf")
+
+
+def max_invariant_set(A, B, K, X: Polytope, U: Polytope, W: Polytope | None = None, max_iter: int = 500,
+                      tol: float = 1e-9) -> InvariantSet:
+    """Algorithm 1: the maximal (robust) positively invariant set of ``A + BK`` in ``X`` with ``Kx in U``.
 
     Parameters
     ----------
@@ -99,6 +129,9 @@ def max_invariant_set(A, B, K, X: Polytope, U: Polytope, max_iter: int = 500, to
         The plant and the gain (``u = K x``).
     X, U : Polytope
         State and input constraints.
+    W : Polytope, optional
+        Additive disturbances ``x+ = (A + BK) x + w``, ``w in W``: the robust set (module
+        docstring). None: the nominal set.
     max_iter : int
         Bound on the iterations ``t`` (below ``2**POWER_BITS``).
     tol : float
@@ -112,8 +145,8 @@ def max_invariant_set(A, B, K, X: Polytope, U: Polytope, max_iter: int = 500, to
     Raises
     ------
     ValueError
-        ``A + BK`` not Schur stable, an empty set, or no convergence within ``max_iter``
-        (not finitely determined, or too slow).
+        ``A + BK`` not Schur stable, an empty set (with ``W``: ``W`` too large for the gain; the
+        message says by how much), or no convergence within ``max_iter``.
     """
     if max_iter >= 2**POWER_BITS:
         raise ValueError(f"max_iter must be below {2**POWER_BITS} (powers are assembled over {POWER_BITS} bits)")
@@ -128,22 +161,37 @@ def max_invariant_set(A, B, K, X: Polytope, U: Polytope, max_iter: int = 500, to
     norms0 = np.linalg.norm(F0, axis=1)
     if np.any(norms0 == 0):
         raise ValueError("X/U: a constraint row (or a row of Fu K) is zero")
+    WV = None if W is None else _disturbance_vertices(W)
+
+    def empty(F, g, t):
+        by = _empty_by(F, g)
+        if W is None:
+            return ValueError("X/U: the invariant set is empty")
+        return ValueError(
+            f"K: the robust invariant set is empty, W is too large for this gain (at t = {t} the tightened "
+            f"constraints cannot all hold: the best point violates them by {by:.3g}); shrink W or choose other weights"
+        )
 
     rows = [(i, 0) for i in range(len(g0))]
     F_cur, g_cur = F0 / norms0[:, None], g0 / norms0
     power = np.eye(A.shape[0])
+    tight = np.zeros(len(g0))  # sum_{s<t} h_W(F0[i] Ac^s)
     for t in range(1, max_iter + 1):
+        if WV is not None:
+            tight = tight + _support(F0 @ power, WV)
         power = power @ Ac
         cand = F0 @ power
         added = False
         for i in range(len(g0)):
             norm = np.linalg.norm(cand[i])
             if norm <= 1e-14 * norms0[i]:
-                if g0[i] < 0:
-                    raise ValueError("X/U: the invariant set is empty")
+                if g0[i] - tight[i] < 0:
+                    raise empty(F_cur, g_cur, t)
                 continue  # Ac^t has killed this direction: the row reads 0 <= g
-            a, b = cand[i] / norm, g0[i] / norm
+            a, b = cand[i] / norm, (g0[i] - tight[i]) / norm
             res = _linprog(-a, F_cur, g_cur)
+            if res.status == 2:
+                raise empty(F_cur, g_cur, t)
             if res.status != 0:
                 raise ValueError(f"X/U: invariant-set LP failed at t={t} ({res.message})")
             if -res.fun > b + tol * max(1.0, abs(b)):
@@ -157,6 +205,8 @@ def max_invariant_set(A, B, K, X: Polytope, U: Polytope, max_iter: int = 500, to
             f"max_invariant_set did not converge within max_iter={max_iter} steps "
             f"(spectral radius of A+BK = {rho:.6g}); raise max_iter or check the design"
         )
+    if WV is not None and _empty_by(F_cur, g_cur) > -1e-12:
+        raise empty(F_cur, g_cur, t)  # non-empty, but without interior: no use as a domain
     keep = ~Polytope(F_cur, g_cur).redundant_rows(tol)
     kept = np.asarray(rows, dtype=np.int32)[keep]
     return InvariantSet(F=F_cur[keep], g=g_cur[keep], base=kept[:, 0], power=kept[:, 1], iterations=t)
@@ -218,14 +268,31 @@ def _matrix_power_rows(rows, Ac, power):
     return rows
 
 
-def assemble_set(st: SetStructure, A, B, K, X: Polytope, U: Polytope) -> Polytope:
-    """``(F, g)`` of the set with structure ``st`` for the gain ``K`` (unit rows; padding ``0'x <= 1``)."""
+def _tightening(F0, Ac, W_vertices, power):
+    """``sum_{s<t} h_W(F0[i] Ac^s)`` at ``(i, t) = (base, power)``: a scan over every power the
+    structure can hold (``2^POWER_BITS``: the same trace for every design)."""
+
+    def step(carry, _):
+        rows, total = carry
+        return (rows @ Ac, total + jnp.max(rows @ W_vertices.T, axis=-1)), total
+
+    _, table = jax.lax.scan(step, (F0, jnp.zeros(F0.shape[0], F0.dtype)), None, length=2**POWER_BITS)
+    return table  # (2^POWER_BITS, rows of F0): row t holds the sum over s < t
+
+
+def assemble_set(st: SetStructure, A, B, K, X: Polytope, U: Polytope, W_vertices=None) -> Polytope:
+    """``(F, g)`` of the set with structure ``st`` for the gain ``K`` (unit rows; padding ``0'x <= 1``);
+    with ``W_vertices`` the offsets are tightened (the robust set)."""
     A, B, K = jnp.asarray(A), jnp.asarray(B), jnp.asarray(K)
     F0, g0 = _base_rows(K, X, U, xp=jnp)
-    rows = _matrix_power_rows(F0[st.base], A + B @ K, st.power)
+    Ac = A + B @ K
+    rows = _matrix_power_rows(F0[st.base], Ac, st.power)
+    offsets = g0[st.base]
+    if W_vertices is not None:
+        offsets = offsets - _tightening(F0, Ac, jnp.asarray(W_vertices, F0.dtype), st.power)[st.power, st.base]
     norms = jnp.where(st.valid, jnp.linalg.norm(rows, axis=1), 1.0)
     F = jnp.where(st.valid[:, None], rows / norms[:, None], 0.0)
-    g = jnp.where(st.valid, g0[st.base] / norms, 1.0)
+    g = jnp.where(st.valid, offsets / norms, 1.0)
     return Polytope(F, g)
 
 

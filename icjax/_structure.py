@@ -72,6 +72,7 @@ class Structure:
                     vertex_rows=_pad(s.vertex_rows, (v,), 0),
                     vertex_valid=_pad(s.vertex_valid, (v,), False),
                     iterations=np.asarray(s.iterations),
+                    shrink=np.asarray(s.shrink),
                 )
             )
         pairs = []
@@ -113,7 +114,7 @@ class Structure:
             verts = [frozenset(rows[r] for r in vr) for vr, ok in zip(np.asarray(s.vertex_rows), np.asarray(s.vertex_valid)) if ok]
             row_names.append(rows)
             vertex_names.append(verts)
-            sets.append(frozenset(r for r, ok in zip(rows, valid) if ok))
+            sets.append((frozenset(r for r, ok in zip(rows, valid) if ok), bool(np.asarray(s.shrink))))
         pairs = []
         for i, ps in enumerate(self.pairs):
             names = vertex_names[i] + vertex_names[i + 1]  # unpadded vertex names, stacked

@@ -118,6 +118,7 @@ def paper_family(
     level=(-3.0, 3.0),
     direction=None,
     margin: float = 0.98,
+    disturbance=None,
 ):
     """A random family of the paper's references and starts, as a pure JAX function.
 
@@ -139,6 +140,9 @@ def paper_family(
         Length of the reference (``N + 1`` samples).
     direction : array (n,), optional
         The tracked direction; default ``e_1`` (the paper tracks the first state).
+    disturbance : callable, optional
+        ``draw(key, M)`` of `icjax.disturbances`: the family then also returns the run's
+        disturbances ``w (N, n)``.
 
     Returns
     -------
@@ -186,6 +190,8 @@ def paper_family(
             "vertex": vertex,
             "mixed": jnp.where(jax.random.uniform(jax.random.fold_in(k[7], 1)) < 1.0 / 3.0, vertex, inside),
         }[starts]
-        return x0, r
+        if disturbance is None:
+            return x0, r
+        return x0, r, disturbance(jax.random.fold_in(key, 0xD157), N)
 
     return family

@@ -26,3 +26,13 @@ def weights(problem: icjax.TrackingProblem):
     """High-gain ``(Q, R)`` and a low-gain pair that enlarges the invariant set."""
     n, m = problem.n, problem.m
     return (np.eye(n), 0.1 * np.eye(m)), (0.1 * np.eye(n), 10.0 * np.eye(m))
+
+
+def integrator_chain(order: int) -> icjax.TrackingProblem:
+    """``x+ = (I + N) x + e_n u``: a chain of ``order`` discrete integrators, ``|x_i| <= 5``,
+    ``|u| <= 1``, ``Q = I``, ``R = 1`` (natural low-gain weights ``(I, 10)`` do not nest)."""
+    A = np.eye(order) + np.eye(order, k=1)
+    B = np.zeros((order, 1))
+    B[-1] = 1.0
+    box = icjax.Polytope.box(-5.0 * np.ones(order), 5.0 * np.ones(order))
+    return icjax.TrackingProblem(A, B, box, icjax.Polytope.box([-1.0], [1.0]), np.eye(order), np.eye(1), horizon=30)
