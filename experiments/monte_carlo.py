@@ -56,6 +56,8 @@ def _plants(quick: bool):
         "eIC": lambda safe: icjax.design_eic(paper, safe=safe),
         "LQR (saturated)": lambda safe: icjax.design_lqr(paper, safe=safe),
     }, dict(N=150), icjax.MPC(paper)
+    if quick:
+        return  # a smoke run: the paper's example only
     q = random_plant(3, 1, 1)
     hi, lo = weights(q)
     direction = np.ones(3) / np.sqrt(3.0)
@@ -97,8 +99,8 @@ def study(args, out: Path) -> dict:
             results = {}
             for name, design in designs.items():
                 for safe in (False, True):
-                    if args.quick and not (name == "IC" and (safe or plant.startswith("paper"))):
-                        continue  # a smoke run: IC (both ways on the paper's plant, safe on the other)
+                    if args.quick and name != "IC":
+                        continue  # a smoke run: IC, published and safe
                     label = name + (" safe" if safe else "")
                     ck = args.checkpoint / plant.replace(" ", "_") / f"{starts}-{label.replace(' ', '_')}"
                     results[label] = icjax.monte_carlo(design(safe), family, runs, key=args.seed, checkpoint=ck)

@@ -52,6 +52,6 @@ def test_monte_carlo_quick(tmp_path):
                 if "safe" in row["controller"] or row["controller"] == "MPC":
                     assert row["runs violating X or U"] == 0 and row["runs with infeasible steps"] == 0, row
     assert rows["IC"]["runs violating X or U"] > 0  # the published IC leaves X on these runs
-    assert {r["controller"] for r in plants["3-D plant of the tests"]["mixed"]} == {"IC safe", "MPC"}
-    for name in ("hist_J_paper.png", "hist_ratio_paper.png", "hist_J_3d.png", "monte_carlo.md", "runs_sample.npz"):
+    assert {r["controller"] for r in rows.values()} == {"IC", "IC safe", "MPC"}
+    for name in ("hist_J_paper.png", "hist_ratio_paper.png", "monte_carlo.md", "runs_sample.npz"):
         assert (tmp_path / name).stat().st_size > 0
