@@ -34,7 +34,9 @@ from typing import ClassVar, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from ._active_set import ActiveSetPair, cold_memory, solve_pair_active_set
 from ._interpolation import InterpolationPair, solve_pair
 from ._linalg import matvec
 from ._lqr import TrackingLQR
@@ -86,11 +88,15 @@ class InputBox:
 
 
 class LawOutput(NamedTuple):
-    """A kind's input before saturation: ``u``, its coefficient(s) ``c``, LP infeasibility."""
+    """A kind's input before saturation: ``u``, its coefficient(s) ``c``, LP infeasibility, an
+    active-set solve that hit its pivot limit, and the law's memory for the next step."""
 
     u: jax.Array
     c: jax.Array
     infeasible: jax.Array
+    maxed: jax.Array
+    memory: tuple
+    pivots: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,9 +149,21 @@ class JaxController(Controller):
     SET_NAMES: ClassVar[tuple] = ()
 
     @abc.abstractmethod
-    def law_input(self, x, r, ff) -> LawOutput:
+    def law_input(self, x, r, ff, memory) -> LawOutput:
         """The input of the kind's law at state ``x``, reference sample ``r = r_k`` and this
-        step's feedforward terms ``ff`` (one ``(m,)`` per law of ``laws``), before saturation."""
+        step's feedforward terms ``ff`` (one ``(m,)`` per law of ``laws``), before saturation.
+        ``memory`` is what the previous step returned (`initial_memory` at ``k = 0``): the
+        warm-start bases of active-set pairs."""
+
+    def initial_memory(self) -> tuple:
+        """The law's memory at ``k = 0``: per pair, the cold basis of an active-set solve (None
+        for the closed form)."""
+        n = np.shape(self.A)[-1]
+        return tuple(
+            cold_memory(pair, np.shape(self.sets[i].g)[-1], np.shape(self.sets[i + 1].g)[-1], n, jnp.asarray(self.sets[i].g).dtype)
+            if isinstance(pair, ActiveSetPair) else None
+            for i, pair in enumerate(self.pairs)
+        )
 
     @property
     def domain(self) -> Polytope:
@@ -196,10 +214,30 @@ def _offsets(i: int, x, r):
     return (jnp.zeros_like(x) if i == 0 else r), r
 
 
-def _chain(ctrl: "_Interpolating", x, r):
+class _PairResult(NamedTuple):
+    c: jax.Array
+    z: jax.Array
+    feasible: jax.Array
+    maxed: jax.Array
+    memory: object
+    pivots: jax.Array
+
+
+def _solve(ctrl, i: int, x, r, memory) -> _PairResult:
+    """Pair ``i`` by its own solver: the closed form, or the warm-started active set."""
+    pair, (po, io) = ctrl.pairs[i], _offsets(i, x, r)
+    if isinstance(pair, ActiveSetPair):
+        s = solve_pair_active_set(pair, ctrl.sets[i], po, ctrl.sets[i + 1], io, x, memory)
+        return _PairResult(s.c, s.z, s.feasible, s.maxed, s.memory, s.pivots)
+    s = solve_pair(pair, x, po, io)
+    return _PairResult(s.c, s.z, s.feasible, jnp.zeros((), bool), memory, jnp.zeros((), jnp.int32))
+
+
+def _chain(ctrl: "_Interpolating", x, r, memory):
     """Solve every pair; return the index of the deciding pair (innermost feasible, else 0),
-    its ``(c, z)`` with the fallback ``(1, x)`` folded into pair 0, and whether any is feasible."""
-    sols = [solve_pair(p, x, *_offsets(i, x, r)) for i, p in enumerate(ctrl.pairs)]
+    its ``(c, z)`` with the fallback ``(1, x)`` folded into pair 0, whether any is feasible,
+    whether a solve hit its pivot limit, and the pairs' memory for the next step."""
+    sols = [_solve(ctrl, i, x, r, mem) for i, mem in enumerate(memory)]
     ok0 = sols[0].feasible
     c, z = jnp.where(ok0, sols[0].c, 1.0), jnp.where(ok0, sols[0].z, x)
     chosen, cs, zs = jnp.zeros((), jnp.int32), [c], [z]
@@ -208,20 +246,24 @@ def _chain(ctrl: "_Interpolating", x, r):
         cs.append(s.c)
         zs.append(s.z)
     feasible = jnp.any(jnp.stack([s.feasible for s in sols]))
-    return chosen, cs, zs, feasible
+    maxed = jnp.any(jnp.stack([s.maxed for s in sols]))
+    pivots = sum(s.pivots for s in sols)
+    return chosen, cs, zs, feasible, maxed, tuple(s.memory for s in sols), pivots
 
 
 class _Interpolating(JaxController):
     """IC and eIC: the chain law of the module docstring over ``SET_NAMES`` (= ``LAW_NAMES``)."""
 
-    def law_input(self, x, r, ff) -> LawOutput:
-        chosen, cs, zs, feasible = _chain(self, x, r)
+    def law_input(self, x, r, ff, memory) -> LawOutput:
+        chosen, cs, zs, feasible, maxed, memory, pivots = _chain(self, x, r, memory)
         u = None
         for i, (c, z) in enumerate(zip(cs, zs)):
             ui = _blend(self.laws[i], ff[i], self.laws[i + 1], ff[i + 1], x, z, c)
             u = ui if u is None else jnp.where(chosen == i, ui, u)
         c = jnp.stack([jnp.where(chosen == i, ci, 0.0) for i, ci in enumerate(cs)])
-        return LawOutput(u=u, c=c[0] if len(cs) == 1 else c, infeasible=~feasible)
+        # a solve at its pivot limit is not feasible: the low-gain fallback, flagged MAX_PIVOTS
+        return LawOutput(u=u, c=c[0] if len(cs) == 1 else c, infeasible=~feasible & ~maxed, maxed=maxed, memory=memory,
+                         pivots=pivots)
 
     @property
     def omega_high(self) -> Polytope:
@@ -246,7 +288,8 @@ class ICController(_Interpolating):
     SET_NAMES: ClassVar[tuple] = ("low", "high")
 
     @property
-    def pair(self) -> InterpolationPair:
+    def pair(self):
+        """The `InterpolationPair` (closed form) or `ActiveSetPair` of LP (24)-(27)."""
         return self.pairs[0]
 
 
@@ -288,8 +331,10 @@ class SaturatedLQR(JaxController):
     LAW_NAMES: ClassVar[tuple] = ("law",)
     SET_NAMES: ClassVar[tuple] = ("low",)
 
-    def law_input(self, x, r, ff) -> LawOutput:
-        return LawOutput(u=matvec(self.laws[0].K, x) + ff[0], c=jnp.zeros((), x.dtype), infeasible=jnp.zeros((), bool))
+    def law_input(self, x, r, ff, memory) -> LawOutput:
+        false = jnp.zeros((), bool)
+        return LawOutput(u=matvec(self.laws[0].K, x) + ff[0], c=jnp.zeros((), x.dtype), infeasible=false, maxed=false,
+                         memory=memory, pivots=jnp.zeros((), jnp.int32))
 
     @property
     def law(self) -> TrackingLQR:
@@ -310,8 +355,8 @@ class Decomposition(NamedTuple):
 
 
 def decompose(ctrl: _Interpolating, x, r) -> Decomposition:
-    """The optimal decomposition of ``x`` for reference sample ``r`` (pure JAX)."""
-    chosen, cs, zs, feasible = _chain(ctrl, x, r)
+    """The optimal decomposition of ``x`` for reference sample ``r`` (pure JAX, cold start)."""
+    chosen, cs, zs, feasible, _, _, _ = _chain(ctrl, x, r, ctrl.initial_memory())
     c = jnp.stack(cs)[chosen]
     z = jnp.stack(zs)[chosen]
     tiny = jnp.finfo(x.dtype).tiny ** 0.5

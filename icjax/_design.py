@@ -33,13 +33,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._active_set import MAX_PIVOTS, ActiveSetPair, independent_rows
 from ._controllers import EICController, ICController, InputBox, JaxController, SaturatedLQR
 from ._interpolation import assemble_pair, discover_pair
 from ._lqr import design_gain, tracking_lqr
 from ._polytope import Polytope
+from ._polytope import _linprog
 from ._problem import PAPER_WEIGHTS, TrackingProblem, disturbance_vertices, paper_problem
 from ._safety import assemble_filter, discover_filter
-from ._sets import assemble_set, assemble_vertices, max_invariant_set, set_structure
+from ._sets import assemble_set, assemble_vertices, max_invariant_set, set_structure, vertex_rows
 from ._structure import Structure
 
 __all__ = ["discover", "assemble", "design", "design_ic", "design_eic", "design_lqr", "redesign", "pad", "stack", "auto_low", "fit_scale"]
@@ -80,6 +82,54 @@ def fit_scale(F, g, V, xp=np):
 
 
 NESTS = ("shrink", "check")
+SOLVERS = ("auto", "closed_form", "active_set")
+
+
+def _purify(F: np.ndarray, g: np.ndarray, x: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    """A vertex of ``{F x <= g}`` on the smallest face containing ``x`` (an optimum of an LP stays
+    optimal): move in the null space of the active rows until another row is active, until
+    ``n`` independent rows are."""
+    n = F.shape[1]
+    scale = 1.0 + np.abs(g).max()
+    for _ in range(n + 1):
+        active = np.abs(F @ x - g) <= tol * scale
+        null = np.linalg.svd(F[active] if active.any() else np.zeros((1, n)))[2][np.linalg.matrix_rank(F[active], tol=1e-9) if active.any() else 0:]
+        if len(null) == 0:
+            return x
+        d = null[0]
+        Fd = F @ d
+        if not np.any(np.abs(Fd[~active]) > 1e-12):
+            raise ValueError("active set: a face of a set is unbounded")
+        # the first row met along +d (or -d if none ahead)
+        d = d if np.any(Fd[~active] > 1e-12) else -d
+        Fd = F @ d
+        slack = g - F @ x
+        step = np.min(np.where((Fd > 1e-12) & ~active, slack / np.where(Fd > 1e-12, Fd, 1.0), np.inf))
+        x = x + step * d
+    return x
+
+
+def _support_vertices(inner: Polytope, directions: np.ndarray) -> np.ndarray:
+    """The vertices of ``inner`` that attain its support in each direction (one HiGHS LP each,
+    purified to a vertex): all a nesting test or the shrink factor needs, without enumerating
+    every vertex."""
+    F, g = inner._np()
+    out = []
+    for a in directions:
+        res = _linprog(-a, F, g)
+        if res.status != 0:
+            raise ValueError(f"active set: support LP failed ({res.message})")
+        out.append(_purify(F, g, res.x))
+    return np.unique(np.round(np.array(out), 12), axis=0)
+
+
+def _choose_solver(solver: str, n: int) -> str:
+    """``"auto"``: the closed form up to ``n = 3`` (where its facets and cells stay few: cheaper
+    per step, measured in ``experiments/bench_ic.py``), the active set beyond (the vertex
+    enumeration of the closed form grows combinatorially and gets fragile at ``n >= 5``)."""
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    return ("closed_form" if n <= 3 else "active_set") if solver == "auto" else solver
 
 
 def _nest(outer: Polytope, V_in, inner_name: str, outer_name: str, nest: str) -> float:
@@ -99,11 +149,12 @@ def _nest(outer: Polytope, V_in, inner_name: str, outer_name: str, nest: str) ->
 
 
 # ---------------------------------------------------------------------------- discover (NumPy)
-def discover(kind, problem: TrackingProblem, weights: dict, safe: bool, nest: str = "shrink") -> Structure:
+def discover(kind, problem: TrackingProblem, weights: dict, safe: bool, nest: str = "shrink", solver: str = "auto") -> Structure:
     """The combinatorial `Structure` of a ``kind`` controller for ``problem`` and ``weights``
-    (robust sets when ``problem.W`` is set)."""
+    (robust sets when ``problem.W`` is set; the pairs for the closed form or the active set)."""
     if nest not in NESTS:
         raise ValueError(f"nest must be one of {NESTS}, got {nest!r}")
+    solver = _choose_solver(solver, problem.n)
     A, B, X, U = problem.A, problem.B, problem.X, problem.U
     gains = {}
     for name in dict.fromkeys(kind.LAW_NAMES + kind.SET_NAMES):
@@ -118,16 +169,23 @@ def discover(kind, problem: TrackingProblem, weights: dict, safe: bool, nest: st
             sets.append(max_invariant_set(A, B, gains[name], X, U, W=problem.W))
         except ValueError as err:
             raise ValueError(f"{name}: {err}") from None
-    interpolating = len(kind.SET_NAMES) > 1
-    found = [set_structure(S, vertices=interpolating) for S in sets]
+    closed_form = len(sets) > 1 and solver == "closed_form"
+    found = [set_structure(S, vertices=closed_form) for S in sets]
     structures, vertices, scales, pairs = [found[0][0]], [found[0][1]], [1.0], []
     for i in range(1, len(sets)):  # each set nested into the previous one (itself maybe shrunk)
         st, V = found[i]
         outer = Polytope(sets[i - 1].F, scales[-1] * sets[i - 1].g)
+        if not closed_form:  # the inner set's vertices that attain its support along the outer rows
+            V = _support_vertices(sets[i], np.asarray(sets[i - 1].F))
+            st = dataclasses.replace(st, vertex_rows=vertex_rows(sets[i], V), vertex_valid=np.ones(len(V), bool))
         scales.append(_nest(outer, V, kind.SET_NAMES[i], kind.SET_NAMES[i - 1], nest))
         structures.append(dataclasses.replace(st, shrink=np.asarray(scales[-1] < 1.0)))
         vertices.append(scales[-1] * V)
-        pairs.append(discover_pair(vertices[i - 1], vertices[i]))
+        if closed_form:
+            pairs.append(discover_pair(vertices[i - 1], vertices[i]))
+        else:
+            n = problem.n
+            pairs.append(ActiveSetPair(init_rows=independent_rows(sets[i - 1].F), max_pivots=MAX_PIVOTS * (n + 1)))
     return Structure(
         sets=tuple(structures),
         pairs=tuple(pairs),
@@ -150,7 +208,11 @@ def assemble(kind, structure: Structure, plant: dict, weights: dict, horizon: in
             lam = jnp.where(structure.sets[i].shrink, fit_scale(sets[i - 1].F, sets[i - 1].g, V[i], jnp), 1.0)
             sets[i], V[i] = Polytope(sets[i].F, lam * sets[i].g), lam * V[i]
             scales.append(lam)
-    pairs = [assemble_pair(ps, V[i], V[i + 1]) for i, ps in enumerate(structure.pairs)]
+    pairs = [
+        dataclasses.replace(ps, init_inv=jnp.linalg.inv(sets[i].F[ps.init_rows])) if isinstance(ps, ActiveSetPair)
+        else assemble_pair(ps, V[i], V[i + 1])
+        for i, ps in enumerate(structure.pairs)
+    ]
     safety = None if structure.filter is None else assemble_filter(structure.filter, A, B, sets[0], U, WV)
     return kind(
         A=jnp.asarray(A),
@@ -195,13 +257,14 @@ def _at_least(structure: Structure, sizes) -> Structure:
     return structure.pad({k: max(v, sizes.get(k, 0)) for k, v in own.items()})
 
 
-def design(kind, problem: TrackingProblem, weights: dict, safe: bool = False, sizes=None, nest: str = "shrink") -> JaxController:
+def design(kind, problem: TrackingProblem, weights: dict, safe: bool = False, sizes=None, nest: str = "shrink",
+           solver: str = "auto") -> JaxController:
     """``assemble(discover(...))`` for any kind; ``sizes`` pads the structure to at least these
     array sizes (``Structure.sizes()`` keys)."""
     if not isinstance(problem, TrackingProblem):
         raise ValueError(f"problem must be an icjax.TrackingProblem, got {type(problem).__name__}")
     box = _input_box(problem.U)
-    structure = _at_least(discover(kind, problem, weights, safe, nest), sizes)
+    structure = _at_least(discover(kind, problem, weights, safe, nest, solver), sizes)
     WV = None if problem.W is None else disturbance_vertices(problem.W)
     plant = _plant(problem.A, problem.B, problem.X, problem.U, box, (problem.Q, problem.R), WV)
     return _assemble_float64(kind, structure, plant, weights, problem.horizon)
@@ -253,7 +316,8 @@ def _default_low(problem: TrackingProblem):
     raise ValueError("low: give the low-gain weights (Qv, Rv) for problems other than the paper's 2-D example")
 
 
-def design_ic(problem: TrackingProblem, high=None, low=None, safe: bool = False, sizes=None, nest: str = "shrink") -> ICController:
+def design_ic(problem: TrackingProblem, high=None, low=None, safe: bool = False, sizes=None, nest: str = "shrink",
+              solver: str = "auto") -> ICController:
     """Design IC (Section IV): interpolation between a low- and a high-gain tracking LQR.
 
     Parameters
@@ -280,6 +344,11 @@ def design_ic(problem: TrackingProblem, high=None, low=None, safe: bool = False,
         scaled invariant set of a linear loop with constraints containing 0; with ``W`` it is
         not robustly invariant, which IC does not need: the safe filter's guarantee rests on
         the robust ``Omega_v`` alone), or raise (``"check"``).
+    solver : {"auto", "closed_form", "active_set"}
+        How the online law solves LP (24)-(27): the closed form over the precomputed facets of
+        the Minkowski sum and their cells (``_interpolation``), or the warm-started dual
+        simplex (``_active_set``), which needs no vertex enumeration at design time (nesting
+        by support LPs). ``"auto"``: the closed form up to ``n = 3``, the active set beyond.
 
     Returns
     -------
@@ -293,10 +362,10 @@ def design_ic(problem: TrackingProblem, high=None, low=None, safe: bool = False,
         ``Omega_o`` not inside ``Omega_v``, or sets too degenerate for the closed form.
     """
     high = high if high is not None else (problem.Q, problem.R)
-    return _design_with(ICController, problem, {"low": low, "high": high}, safe, sizes, nest)
+    return _design_with(ICController, problem, {"low": low, "high": high}, safe, sizes, nest, solver)
 
 
-def _design_with(kind, problem, weights, safe, sizes, nest):
+def _design_with(kind, problem, weights, safe, sizes, nest, solver="auto"):
     """`design` after resolving the defaults of ``low`` (None: the paper's, "auto": `auto_low`)."""
     if weights["low"] is None:
         weights = dict(weights, low=_default_low(problem))
@@ -304,10 +373,11 @@ def _design_with(kind, problem, weights, safe, sizes, nest):
         if weights["low"] != "auto":
             raise ValueError(f"low must be a pair (Q, R), None or 'auto', got {weights['low']!r}")
         weights = dict(weights, low=auto_low(kind, problem, weights))
-    return design(kind, problem, weights, safe, sizes, nest)
+    return design(kind, problem, weights, safe, sizes, nest, solver)
 
 
-def design_eic(problem: TrackingProblem, high=None, mid=None, low=None, safe: bool = False, sizes=None, nest: str = "shrink") -> EICController:
+def design_eic(problem: TrackingProblem, high=None, mid=None, low=None, safe: bool = False, sizes=None, nest: str = "shrink",
+               solver: str = "auto") -> EICController:
     """Design eIC (Section IV-B): three laws and nested sets ``Omega_o < Omega_s < Omega_v``.
 
     Parameters
@@ -316,8 +386,8 @@ def design_eic(problem: TrackingProblem, high=None, mid=None, low=None, safe: bo
     high, mid, low : tuple (Q, R), optional
         Weights of the three laws. Defaults: ``(Q, R)``, ``(Q, 10 R)`` (eq. (46)) and ``low``
         as in `design_ic`.
-    safe, sizes, nest
-        As in `design_ic` (``low="auto"`` nests ``Omega_s``; ``nest`` applies to both pairs).
+    safe, sizes, nest, solver
+        As in `design_ic` (``low="auto"`` nests ``Omega_s``; ``nest`` and ``solver`` apply to both pairs).
 
     Returns
     -------
@@ -326,7 +396,7 @@ def design_eic(problem: TrackingProblem, high=None, mid=None, low=None, safe: bo
     """
     high = high if high is not None else (problem.Q, problem.R)
     mid = mid if mid is not None else (problem.Q, 10.0 * problem.R)
-    return _design_with(EICController, problem, {"low": low, "mid": mid, "high": high}, safe, sizes, nest)
+    return _design_with(EICController, problem, {"low": low, "mid": mid, "high": high}, safe, sizes, nest, solver)
 
 
 def design_lqr(problem: TrackingProblem, law=None, low=None, safe: bool = False, sizes=None) -> SaturatedLQR:

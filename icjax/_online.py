@@ -34,14 +34,17 @@ __all__ = ["ControllerState", "StepInfo", "init", "step", "simulate", "simulate_
 
 
 class StepInfo(NamedTuple):
-    """What one step did: ``c`` the interpolation coefficient(s), ``status`` the `Status` bits."""
+    """What one step did: ``c`` the interpolation coefficient(s), ``status`` the `Status` bits,
+    ``pivots`` of the active-set solves (0 for the closed form)."""
 
     c: jax.Array
     status: jax.Array
+    pivots: jax.Array
 
 
 class ControllerState(NamedTuple):
-    """State of `step`: the step index, the reference and the precomputed feedforwards.
+    """State of `step`: the step index, the reference, the precomputed feedforwards, and the
+    law's memory (the warm-start bases of active-set solves).
 
     ``feedforward[i]`` is ``(M+1, m)`` for law ``i``: ``l_0 .. l_{M-1}`` and a zero row, which
     `step` uses (with ``r_M``) once the reference has ended.
@@ -50,21 +53,22 @@ class ControllerState(NamedTuple):
     k: jax.Array
     reference: jax.Array
     feedforward: tuple
+    memory: tuple = ()
 
 
-def _control(ctrl: JaxController, x, r, ff):
-    """One step of the law on a controller already cast to ``x.dtype``: ``(u, StepInfo)``."""
-    law = ctrl.law_input(x, r, ff)
+def _control(ctrl: JaxController, x, r, ff, memory):
+    """One step of the law on a controller already cast to ``x.dtype``: ``(u, StepInfo, memory)``."""
+    law = ctrl.law_input(x, r, ff, memory)
     lower, upper = ctrl.box.lower, ctrl.box.upper
     u = jnp.clip(law.u, lower, upper)
     tol = tolerance(x.dtype, 1.0 + jnp.max(jnp.abs(upper - lower)))
     status = jnp.where(jnp.any(jnp.abs(u - law.u) > tol), int(Status.SATURATED), 0)
-    status = status | jnp.where(law.infeasible, int(Status.INFEASIBLE), 0)
+    status = status | jnp.where(law.infeasible, int(Status.INFEASIBLE), 0) | jnp.where(law.maxed, int(Status.MAX_PIVOTS), 0)
     if ctrl.safety is not None:
         res = apply_filter(ctrl.safety, x, u)
         u = res.u
         status = status | jnp.where(res.changed, int(Status.FILTERED), 0) | jnp.where(res.empty, int(Status.EMPTY), 0)
-    return u, StepInfo(c=law.c, status=status.astype(STATUS_DTYPE))
+    return u, StepInfo(c=law.c, status=status.astype(STATUS_DTYPE), pivots=law.pivots.astype(jnp.int16)), law.memory
 
 
 def _float(x):
@@ -95,7 +99,8 @@ def init(controller: JaxController, reference, dtype=None) -> ControllerState:
     ff = feedforwards(ctrl.laws, reference)
     zero = jnp.zeros((1, ctrl.B.shape[1]), reference.dtype)
     return ControllerState(
-        k=jnp.zeros((), jnp.int32), reference=reference, feedforward=tuple(jnp.concatenate([l, zero]) for l in ff)
+        k=jnp.zeros((), jnp.int32), reference=reference, feedforward=tuple(jnp.concatenate([l, zero]) for l in ff),
+        memory=ctrl.initial_memory(),
     )
 
 
@@ -128,8 +133,8 @@ def step(controller: JaxController, state: ControllerState, x):
     ctrl = cast(controller, x.dtype)
     k = jnp.minimum(state.k, state.reference.shape[0] - 1)
     ff = tuple(l[k].astype(x.dtype) for l in state.feedforward)
-    u, info = _control(ctrl, x, state.reference[k].astype(x.dtype), ff)
-    return u, state._replace(k=state.k + 1), info
+    u, info, memory = _control(ctrl, x, state.reference[k].astype(x.dtype), ff, state.memory)
+    return u, state._replace(k=state.k + 1, memory=memory), info
 
 
 def interpolate(controller: JaxController, x, r) -> Decomposition:
@@ -216,29 +221,30 @@ def rollout(controller, x0, reference, w=None, trajectory: bool = True, summary:
 
     W = None if w is None else jnp.swapaxes(w, 0, 1)  # (M, B, n)
 
-    def step_one(x, r, ff):
-        u, info = _control(controller, x, r, ff)
-        return matvec(A, x) + matvec(B, u), (u, info)
+    def step_one(x, r, ff, memory):
+        u, info, memory = _control(controller, x, r, ff, memory)
+        return matvec(A, x) + matvec(B, u), (u, info), memory
 
     def advance(carry, inputs):
-        x, acc = carry
+        x, acc, memory = carry
         r, ff, wk = inputs
-        x_next, (u, info) = jax.vmap(step_one)(x, r, ff)
+        x_next, (u, info), memory = jax.vmap(step_one)(x, r, ff, memory)
         if wk is not None:
             x_next = x_next + wk
         if summary:
             acc = summary_step(acc, x, u, r, info.status, controller)
-        return (x_next, acc), ((x_next, u, info) if trajectory else None)
+        return (x_next, acc, memory), ((x_next, u, info) if trajectory else None)
 
     acc0 = summary_init(x0.shape[:1], x0.dtype) if summary else None
-    (x_M, acc), out = jax.lax.scan(advance, (x0, acc0), (R[:-1], ffs, W))
+    memory0 = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, x0.shape[:1] + a.shape), controller.initial_memory())
+    (x_M, acc, _), out = jax.lax.scan(advance, (x0, acc0, memory0), (R[:-1], ffs, W))
     traj = None
     if trajectory:
         states, (u, info) = out[0], out[1:]
         x = jnp.concatenate([x0[:, None], jnp.swapaxes(states, 0, 1)], axis=1)
-        u, c, status = (jnp.swapaxes(a, 0, 1) for a in (u, info.c, info.status))
+        u, c, status, pivots = (jnp.swapaxes(a, 0, 1) for a in (u, info.c, info.status, info.pivots))
         outside = ~controller.domain.contains(reference[:, :-1], tol=tolerance(x0.dtype, 10.0))
-        traj = Trajectory(x=x, u=u, c=c, status=status, reference_outside=outside)
+        traj = Trajectory(x=x, u=u, c=c, status=status, reference_outside=outside, pivots=pivots)
     return traj, (summary_end(acc, x_M, R[-1], controller) if summary else None)
 
 

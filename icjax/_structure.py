@@ -18,6 +18,7 @@ from typing import Optional
 import jax
 import numpy as np
 
+from ._active_set import ActiveSetPair
 from ._interpolation import PairStructure
 from ._safety import FilterStructure
 from ._sets import SetStructure
@@ -52,6 +53,8 @@ class Structure:
             out[f"set{i}.rows"] = int(np.shape(s.base)[0])
             out[f"set{i}.vertices"] = int(np.shape(s.vertex_rows)[0])
         for i, p in enumerate(self.pairs):
+            if isinstance(p, ActiveSetPair):
+                continue  # nothing to pad: the solve reads the sets' rows
             out[f"pair{i}.facets"] = int(np.shape(p.facet_edges)[0])
             out[f"pair{i}.cells"] = int(np.shape(p.cell_columns)[1])
         if self.filter is not None:
@@ -77,6 +80,9 @@ class Structure:
             )
         pairs = []
         for i, ps in enumerate(self.pairs):
+            if isinstance(ps, ActiveSetPair):  # its rows index the outer set, whose padding comes last
+                pairs.append(ps)
+                continue
             J, C = sizes[f"pair{i}.facets"], sizes[f"pair{i}.cells"]
             old, new = np.shape(self.sets[i].vertex_rows)[0], sizes[f"set{i}.vertices"]
 
@@ -117,6 +123,9 @@ class Structure:
             sets.append((frozenset(r for r, ok in zip(rows, valid) if ok), bool(np.asarray(s.shrink))))
         pairs = []
         for i, ps in enumerate(self.pairs):
+            if isinstance(ps, ActiveSetPair):
+                pairs.append("active set")
+                continue
             names = vertex_names[i] + vertex_names[i + 1]  # unpadded vertex names, stacked
             n_outer = np.shape(self.sets[i].vertex_rows)[0]
             real = np.flatnonzero(np.asarray(self.sets[i].vertex_valid)).tolist()

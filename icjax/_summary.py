@@ -19,7 +19,7 @@ from ._trajectory import Status, Trajectory
 
 __all__ = ["RunSummary", "summarize", "SummaryState", "summary_init", "summary_step", "summary_end"]
 
-_COUNTED = (Status.SATURATED, Status.INFEASIBLE, Status.FILTERED, Status.EMPTY, Status.QP_FAILED)
+_COUNTED = (Status.SATURATED, Status.INFEASIBLE, Status.FILTERED, Status.EMPTY, Status.QP_FAILED, Status.MAX_PIVOTS)
 
 
 class RunSummary(NamedTuple):
@@ -33,7 +33,7 @@ class RunSummary(NamedTuple):
         Largest violation ``max_k max_i (F_x x_k - g_x)_i`` of ``X``; 0 if none.
     violation_u : array
         The same for ``U`` over the applied inputs.
-    saturated, infeasible, filtered, empty, qp_failed : int array
+    saturated, infeasible, filtered, empty, qp_failed, max_pivots : int array
         The number of steps with that `Status` bit.
     final_error : array
         ``||x_M - r_M||``.
@@ -48,6 +48,7 @@ class RunSummary(NamedTuple):
     empty: jax.Array
     qp_failed: jax.Array
     final_error: jax.Array
+    max_pivots: jax.Array = 0
 
     def violating(self, tol: float = 1e-7):
         """Runs whose states left ``X`` or inputs left ``U`` by more than ``tol``."""
@@ -106,6 +107,7 @@ def summary_end(acc: SummaryState, x_M, r_M, problem) -> RunSummary:
         empty=counts[3],
         qp_failed=counts[4],
         final_error=jnp.linalg.norm(e, axis=-1),
+        max_pivots=counts[5],
     )
 
 

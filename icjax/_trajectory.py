@@ -26,6 +26,7 @@ class Status(enum.IntFlag):
     FILTERED = 4  #: the safety filter moved the input onto ``S(x)``
     EMPTY = 8  #: ``S(x)`` was empty (``x`` outside ``Omega_v``): nothing could be guaranteed
     QP_FAILED = 16  #: MPC: the QP failed; the shifted previous plan was applied
+    MAX_PIVOTS = 32  #: the active-set LP solve hit its pivot limit: the low-gain fallback was used
 
 
 STATUS_DTYPE = jnp.int8
@@ -58,6 +59,9 @@ class Trajectory:
     reference_outside : bool array (M,) or None
         ``r_k`` is outside the controller's domain ``Omega_v`` (the paper requires
         ``r in Omega_v``; the law still runs, but the published IC may then violate X).
+    pivots : int16 array (M,) or None
+        Pivots of the active-set LP solves per step (0 with the closed form); None for host
+        controllers.
     """
 
     x: jax.Array
@@ -66,6 +70,7 @@ class Trajectory:
     status: jax.Array
     solve_time: Optional[jax.Array] = None
     reference_outside: Optional[jax.Array] = None
+    pivots: Optional[jax.Array] = None
 
     @property
     def saturated(self):
@@ -91,6 +96,11 @@ class Trajectory:
     def qp_failed(self):
         """MPC steps whose QP failed (the fallback input was applied)."""
         return has(self.status, Status.QP_FAILED)
+
+    @property
+    def max_pivots(self):
+        """Steps whose active-set LP solve reached its pivot limit (the fallback was applied)."""
+        return has(self.status, Status.MAX_PIVOTS)
 
 
 def tracking_cost(x, u, r, Q, R):

@@ -1,0 +1,156 @@
+"""The warm-started active-set (dual simplex) solve of LP (24)-(27): exact against HiGHS for
+n = 2 .. 8 (random, degenerate and infeasible samples), closed loops equal to the HiGHS loop and
+to the closed form, gradients, the pivot limit, and designs without vertex enumeration."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import icjax
+from icjax._lp_loop import solve_pair_lp
+from systems import integrator_chain, random_plant, weights
+
+P = icjax.paper_problem()
+
+
+def plant(n):
+    """The paper's example for n = 2; a random plant of tests/systems.py otherwise."""
+    if n == 2:
+        return P, {}
+    q = random_plant(n, 1, n)
+    hi, lo = weights(q)
+    return q, dict(high=hi, low=lo)
+
+
+def samples(domain, count, rng):
+    """States inside, on the boundary (a facet) and outside the domain; references inside and
+    on its boundary."""
+    F, g = np.asarray(domain.F), np.asarray(domain.g)
+    n = F.shape[1]
+    d = rng.standard_normal((count, n))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    Fd = d @ F.T
+    radius = np.min(np.where(Fd > 0, g / np.where(Fd > 0, Fd, 1.0), np.inf), axis=1)  # to the boundary along d
+    scale = rng.choice([0.3, 0.7, 1.0, 1.0, 1.3, 2.0], count)  # 1.0: exactly on a facet
+    x = d * (radius * scale)[:, None]
+    e = rng.standard_normal((count, n))
+    e /= np.linalg.norm(e, axis=1, keepdims=True)
+    Fe = e @ F.T
+    r_rad = np.min(np.where(Fe > 0, g / np.where(Fe > 0, Fe, 1.0), np.inf), axis=1)
+    r = e * (r_rad * rng.choice([0.0, 0.5, 0.9, 1.0], count))[:, None]  # 1.0: r on the boundary
+    return x, r, scale
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 5, 6, 8])
+def test_active_set_equals_highs(n):
+    problem, kw = plant(n)
+    ctrl = icjax.design_ic(problem, solver="active_set", **kw)
+    assert ctrl.structure.sets[0].vertex_rows.shape[0] == 0  # no vertex enumeration of Omega_v
+    rng = np.random.default_rng(n)
+    x, r, scale = samples(ctrl.domain, 600, rng)
+    dec = jax.jit(jax.vmap(lambda x, r: icjax.interpolate(ctrl, x, r)))(jnp.asarray(x), jnp.asarray(r))
+    outer, inner = ctrl.sets
+    counts = {"feasible": 0, "infeasible": 0, "boundary": 0}
+    for i in range(len(x)):
+        ref = solve_pair_lp(outer, inner, x[i], np.zeros(n), r[i])
+        feasible = bool(dec.feasible[i])
+        assert feasible == (ref is not None), (i, scale[i])
+        if ref is None:
+            counts["infeasible"] += 1
+            continue
+        counts["feasible"] += 1
+        counts["boundary"] += scale[i] == 1.0
+        c = float(dec.c[i])
+        assert abs(c - ref[0]) <= 1e-9, (i, c, ref[0])
+        # the decomposition: x = c outer + (1 - c) inner, outer in Omega_v, inner - r in Omega_o
+        recon = c * np.asarray(dec.outer[i]) + (1 - c) * np.asarray(dec.inner[i])
+        np.testing.assert_allclose(recon, x[i], atol=1e-9)
+        if c > 1e-9:
+            assert outer.violation(np.asarray(dec.outer[i])) <= 1e-9
+        if c < 1 - 1e-9:
+            assert inner.violation(np.asarray(dec.inner[i]) - r[i]) <= 1e-9
+    assert counts["feasible"] > 100 and counts["infeasible"] > 50 and counts["boundary"] > 20, counts
+
+
+@pytest.mark.parametrize("n", [3, 5, 8])
+def test_closed_loop_equals_the_highs_loop(n):
+    """J to 1e-8 against icjax.LPController (HiGHS every step) on random plants, warm starts on."""
+    problem, kw = plant(n)
+    ctrl = icjax.design_ic(problem, solver="active_set", **kw)
+    family = icjax.references.paper_family(ctrl.domain, N=40, starts="inside", direction=np.ones(n) / np.sqrt(n),
+                                           amplitude=(0.5, 2.0), level=(-1.0, 1.0))
+    x0, refs = jax.jit(jax.vmap(family))(jax.random.split(jax.random.key(n), 6))
+    tr = icjax.simulate_batch(ctrl, x0, refs)
+    assert float(jnp.mean(tr.pivots)) < 2.0 and not np.any(tr.max_pivots)  # warm starts: few pivots
+    lp = icjax.LPController(ctrl)
+    for i in range(6):
+        ref = icjax.simulate(lp, np.asarray(x0[i]), np.asarray(refs[i]))
+        J = float(icjax.tracking_cost(tr.x[i], tr.u[i], refs[i], problem.Q, problem.R))
+        J_ref = float(icjax.tracking_cost(ref.x, ref.u, refs[i], problem.Q, problem.R))
+        assert abs(J - J_ref) <= 1e-8 * J_ref, (i, J, J_ref)
+        np.testing.assert_array_equal(np.asarray(tr.infeasible[i]), ref.infeasible)
+
+
+@pytest.mark.parametrize("design", [icjax.design_ic, icjax.design_eic], ids=["ic", "eic"])
+@pytest.mark.parametrize("safe", [False, True], ids=["published", "safe"])
+def test_active_set_and_closed_form_give_the_same_closed_loop(design, safe):
+    x0s = np.array([[0.0, 0.0], [6.0, -2.0], [-9.5, 4.5]])  # the last one outside Omega_v
+    refs = np.stack([icjax.references.sine(150), icjax.references.step(150), icjax.references.triangle(150)])
+    a = icjax.simulate_batch(design(P, safe=safe, solver="closed_form"), x0s, refs)
+    b = icjax.simulate_batch(design(P, safe=safe, solver="active_set"), x0s, refs)
+    np.testing.assert_allclose(np.asarray(a.x), np.asarray(b.x), atol=1e-10)
+    np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
+    assert np.any(np.asarray(b.infeasible) | np.asarray(b.empty))  # the outside start was exercised
+
+
+def test_three_d_closed_form_and_active_set_agree():
+    problem, kw = plant(3)
+    cf, aset = icjax.design_ic(problem, solver="closed_form", **kw), icjax.design_ic(problem, solver="active_set", **kw)
+    family = icjax.references.paper_family(cf.domain, N=40, direction=np.ones(3) / np.sqrt(3), amplitude=(0.5, 2.0), level=(-1, 1))
+    x0, refs = jax.jit(jax.vmap(family))(jax.random.split(jax.random.key(0), 64))
+    a, b = icjax.simulate_batch(cf, x0, refs), icjax.simulate_batch(aset, x0, refs)
+    np.testing.assert_allclose(np.asarray(a.x), np.asarray(b.x), atol=1e-9)
+    np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
+
+
+def test_gradient_through_the_active_set_loop():
+    """d J / d log(Rv) through redesign and the active-set closed loop equals a central difference."""
+    ctrl = icjax.design_ic(P, solver="active_set")
+    r = jnp.asarray(icjax.references.sine(150))
+    Qv = jnp.asarray(icjax.PAPER_WEIGHTS["low"][0])
+
+    def J(log_rv):
+        c = icjax.redesign(ctrl, low=(Qv, jnp.exp(log_rv) * jnp.eye(1)))
+        tr = icjax.simulate(c, jnp.array([0.5, -0.2]), r)
+        return icjax.tracking_cost(tr.x, tr.u, r, P.Q, P.R)
+
+    x0, h = jnp.log(10.0), 1e-5
+    g = float(jax.jit(jax.grad(J))(x0))
+    fd = float((jax.jit(J)(x0 + h) - jax.jit(J)(x0 - h)) / (2 * h))
+    assert np.isfinite(g) and g == pytest.approx(fd, rel=1e-5)
+    # and with respect to the reference, through the LP solution (the other path of the gradient)
+    amp = lambda a: icjax.tracking_cost(*(lambda tr: (tr.x, tr.u))(icjax.simulate(ctrl, jnp.zeros(2), a * r)), a * r, P.Q, P.R)  # noqa: E731
+    ga = float(jax.jit(jax.grad(amp))(0.8))
+    fa = float((jax.jit(amp)(0.8 + 1e-6) - jax.jit(amp)(0.8 - 1e-6)) / 2e-6)
+    assert ga == pytest.approx(fa, rel=1e-5)
+
+
+def test_pivot_limit_is_flagged_and_falls_back():
+    ctrl = icjax.design_ic(P, solver="active_set")
+    tight = dataclasses.replace(ctrl, pairs=(dataclasses.replace(ctrl.pairs[0], max_pivots=1),))
+    tr = icjax.simulate(tight, np.array([6.0, -2.0]), icjax.references.sine(150))
+    assert np.any(tr.max_pivots) and np.all(np.isfinite(np.asarray(tr.x)))
+    assert not np.any(np.asarray(tr.max_pivots) & np.asarray(tr.infeasible))  # a separate bit
+    np.testing.assert_array_equal(np.asarray(tr.c)[np.asarray(tr.max_pivots)], 1.0)  # the low-gain fallback
+
+
+def test_auto_picks_by_dimension_and_designs_an_order_8_chain_quickly():
+    assert isinstance(icjax.design_ic(P).pair, icjax._interpolation.InterpolationPair)  # n = 2: closed form
+    chain = integrator_chain(8)
+    ctrl = icjax.design_ic(chain, low=(np.eye(8), 10.0 * np.eye(1)))  # n = 8: active set, shrink
+    assert type(ctrl.pair).__name__ == "ActiveSetPair" and float(ctrl.scales[1]) < 1.0
+    tr = icjax.simulate(ctrl, np.zeros(8), np.outer(np.sin(np.linspace(0, 6, 61)), np.eye(8)[0]))
+    assert np.all(np.isfinite(np.asarray(tr.x))) and not np.any(tr.max_pivots)
