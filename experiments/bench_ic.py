@@ -7,6 +7,11 @@ sizes 1, 64, 1024, 8192 (sine-family references, 150 steps), in float64 and floa
 JAX device and, in a second process, with the batch sharded by ``sweep`` over as many host
 devices as there are cores; and the per-step latency of one trajectory (a jitted step called
 from Python). Writes ``bench_ic.md`` and ``bench_ic.json`` into ``--out``.
+
+First, the scaling table (``--scaling-only`` for just that, into ``bench_scaling.{md,json}``):
+IC with the closed form and with the warm-started active set for n = 2 .. 8 (the paper's example,
+integrator chains with ``nest="shrink"``, a random 5-D plant), facets/cells, design time,
+steps/s at batch 8192, one step's latency, pivots per step, and ProxSuite MPC's time per step.
 """
 
 from __future__ import annotations
@@ -97,6 +102,91 @@ def measure(quick: bool, sharded: bool) -> dict:
     return {"rows": rows}
 
 
+def scaling_plants(quick: bool):
+    """The paper's example, integrator chains (nest="shrink") and the issue's random plant, n = 2 .. 8."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from systems import integrator_chain, random_plant, weights
+
+    yield "paper example", icjax.paper_problem(), {}, np.eye(2)[0], 150
+    for n in (3, 4) if quick else (3, 4, 5, 6, 8):
+        yield f"chain n = {n}", integrator_chain(n), dict(low=(np.eye(n), 10.0 * np.eye(1))), np.eye(n)[0], 60
+    if not quick:
+        q = random_plant(5, 1, 5)
+        hi, lo = weights(q)
+        yield "random n = 5", q, dict(high=hi, low=lo), np.ones(5) / np.sqrt(5.0), 60
+
+
+def scaling(quick: bool) -> list:
+    """Per-step cost of the closed form and the active set against the state size, and MPC's."""
+    batch = 1024 if quick else 8192
+    rows = []
+    for plant, problem, kw, direction, M in scaling_plants(quick):
+        n = problem.n
+        solvers = ("closed_form", "active_set") if n <= 4 else ("active_set",)
+        for solver in solvers:
+            t0 = time.perf_counter()
+            try:
+                ctrl = icjax.design_ic(problem, solver=solver, **kw)
+            except ValueError as err:
+                rows.append({"plant": plant, "n": n, "solver": solver, "error": str(err)[:120]})
+                continue
+            design_s = time.perf_counter() - t0
+            family = icjax.references.paper_family(ctrl.domain, N=M, starts="inside", direction=direction,
+                                                   amplitude=(0.5, 3.0), level=(-1.0, 1.0))
+            x0, refs = jax.jit(jax.vmap(family))(jax.random.split(jax.random.key(0), batch))
+            loop = jax.jit(lambda a, b, c=ctrl: icjax.simulate_batch(c, a, b))
+            tr = loop(x0, refs)
+            jax.block_until_ready(tr.x)
+            times = []
+            for _ in range(3):
+                t1 = time.perf_counter()
+                jax.block_until_ready(loop(x0, refs).x)
+                times.append(time.perf_counter() - t1)
+            lat = step_latency(ctrl, np.asarray(refs[0]))
+            rows.append({
+                "plant": plant, "n": n, "solver": solver, "design_s": design_s,
+                "sets": f"{ctrl.omega_low.n_facets} / {ctrl.omega_high.n_facets}",
+                "facets": ctrl.pair.n_facets if solver == "closed_form" else None,
+                "cells": ctrl.pair.n_cells if solver == "closed_form" else None,
+                "lambda": float(ctrl.scales[1]),
+                "steps_per_s": batch * M / float(np.median(times)),
+                "latency_us": float(np.median(lat) * 1e6),
+                "pivots_mean": float(np.mean(np.asarray(tr.pivots))), "pivots_max": int(np.max(np.asarray(tr.pivots))),
+                "pivot_limit_steps": int(np.sum(np.asarray(tr.max_pivots))),
+            })
+            print(json.dumps(rows[-1]), flush=True)
+        if any(r["plant"] == plant and "error" not in r for r in rows):  # MPC on the same runs
+            mpc = icjax.MPC(problem)
+            mpc.prepare(M)
+            st = np.concatenate([mpc.simulate(np.asarray(x0[i]), np.asarray(refs[i])).solve_time for i in range(3 if quick else 10)])
+            for r in rows:
+                if r["plant"] == plant:
+                    r["mpc_step_us"] = float(np.median(st) * 1e6)
+    return rows
+
+
+def scaling_markdown(rows) -> str:
+    head = ("\n## Scaling with the state size: closed form against active set (IC)\n\n"
+            "Batch 8192 of random references and starts inside Omega_v (`paper_family`), the controller compiled "
+            "in; latency: one jitted `icjax.step` from Python; MPC: ProxSuite, the plant's horizon (shrinking), "
+            "median solver time per step. Chains: `tests/systems.py`, natural low gain (I, 10) with nest=\"shrink\" "
+            "(lambda); the random plant: `random_plant(5, 1, 5)` with high (I, 0.1), low (0.1 I, 10).\n\n")
+    header = ["plant", "n", "solver", "sets v / o", "Minkowski facets / cells", "lambda", "design [s]", "M steps/s",
+              "ns per step", "step latency [us]", "pivots mean / max", "pivot-limit steps", "MPC step [us]"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for r in rows:
+        if "error" in r:
+            lines.append(f"| {r['plant']} | {r['n']} | {r['solver']} | design failed: {r['error']} |" + " |" * (len(header) - 4))
+            continue
+        fc = f"{r['facets']} / {r['cells']}" if r["facets"] is not None else "-"
+        lines.append(
+            f"| {r['plant']} | {r['n']} | {r['solver']} | {r['sets']} | {fc} | {r['lambda']:.3g} | {r['design_s']:.1f} | "
+            f"{r['steps_per_s'] / 1e6:.3f} | {1e9 / r['steps_per_s']:.0f} | {r['latency_us']:.0f} | "
+            f"{r['pivots_mean']:.2f} / {r['pivots_max']} | {r['pivot_limit_steps']} | {r.get('mpc_step_us', float('nan')):.0f} |"
+        )
+    return head + "\n".join(lines) + "\n"
+
+
 def to_markdown(rows, meta) -> str:
     batch_keys = [k for k in rows[0] if k.startswith("batch")]
     header = ["controller", "dtype", "devices"] + [f"{k} [M steps/s]" for k in batch_keys] + ["step latency median / max [us]"]
@@ -124,9 +214,21 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=Path("results"))
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--devices", type=int, default=None, help=argparse.SUPPRESS)  # child process
+    ap.add_argument("--scaling-only", action="store_true", help="only the table of state sizes n = 2 .. 8")
     args = ap.parse_args(argv)
     if args.devices:
         print("CHILD " + json.dumps(measure(args.quick, sharded=True)))
+        return
+    meta = {"command": " ".join(["python", *sys.argv]), "machine": machine()}
+    args.out.mkdir(parents=True, exist_ok=True)
+    scale_rows = scaling(args.quick)
+    scale_md = scaling_markdown(scale_rows)
+    (args.out / "bench_scaling.json").write_text(json.dumps({"meta": meta, "rows": scale_rows}, indent=2))
+    (args.out / "bench_scaling.md").write_text(f"# bench_ic: scaling\n\nCommand: `{meta['command']}`  \nMachine: "
+                                               f"{meta['machine']['platform']}, {meta['machine']['cpus']} CPUs  \n"
+                                               f"Date: {meta['machine']['date']}\n" + scale_md)
+    print(scale_md)
+    if args.scaling_only:
         return
     single = measure(args.quick, sharded=False)["rows"]
     cores = os.cpu_count() or 1
@@ -135,11 +237,9 @@ def main(argv=None):
         cmd = [sys.executable, __file__, "--devices", str(cores)] + (["--quick"] if args.quick else [])
         res = subprocess.run(cmd, capture_output=True, text=True, check=True)
         multi = json.loads(res.stdout.split("CHILD ", 1)[1])["rows"]
-    meta = {"command": " ".join(["python", *sys.argv]), "machine": machine()}
-    args.out.mkdir(parents=True, exist_ok=True)
     rows = single + multi
-    (args.out / "bench_ic.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
-    md = to_markdown(rows, meta)
+    (args.out / "bench_ic.json").write_text(json.dumps({"meta": meta, "rows": rows, "scaling": scale_rows}, indent=2))
+    md = to_markdown(rows, meta) + scale_md
     (args.out / "bench_ic.md").write_text(md)
     print(md)
 

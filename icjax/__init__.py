@@ -11,6 +11,7 @@ from . import disturbances, references
 from ._controllers import Controller, EICController, HostController, ICController, JaxController, SaturatedLQR
 from ._design import design_eic, design_ic, design_lqr, redesign, stack
 from ._export_c import export_c
+from ._interpolation import ClosedFormError
 from ._lp_loop import LPController
 from ._lqr import TrackingLQR, dlqr, feedforward, tracking_lqr
 from ._monte_carlo import MonteCarloResult, monte_carlo
@@ -40,6 +41,7 @@ __all__ = [
     "Structure",
     "max_invariant_set",
     "InvariantSet",
+    "ClosedFormError",
     "dlqr",
     "tracking_lqr",
     "TrackingLQR",

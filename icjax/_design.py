@@ -32,10 +32,11 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy.spatial import QhullError
 
 from ._active_set import MAX_PIVOTS, ActiveSetPair, independent_rows
 from ._controllers import EICController, ICController, InputBox, JaxController, SaturatedLQR
-from ._interpolation import assemble_pair, discover_pair
+from ._interpolation import ClosedFormError, assemble_pair, discover_pair, step_flops
 from ._lqr import design_gain, tracking_lqr
 from ._polytope import Polytope
 from ._polytope import _linprog
@@ -123,13 +124,18 @@ def _support_vertices(inner: Polytope, directions: np.ndarray) -> np.ndarray:
     return np.unique(np.round(np.array(out), 12), axis=0)
 
 
-def _choose_solver(solver: str, n: int) -> str:
-    """``"auto"``: the closed form up to ``n = 3`` (where its facets and cells stay few: cheaper
-    per step, measured in ``experiments/bench_ic.py``), the active set beyond (the vertex
-    enumeration of the closed form grows combinatorially and gets fragile at ``n >= 5``)."""
+# ``"auto"``: the closed form up to n = 3 (always the faster there, measured); at n = 4 it tries
+# the closed form and keeps it while one step of each pair costs at most AUTO_MAX_FLOPS
+# (`step_flops`). Measured (experiments/bench_ic.py, closed loop, batch 8192, 2 cores): the
+# triple integrator's closed form (~900 flops) runs 0.88 M steps/s against the active set's 0.44;
+# the 4-chain's (~8700 flops: one facet of ~100 cells pads every step) 0.15 against 0.17.
+AUTO_MAX_N = 4
+AUTO_MAX_FLOPS = 4000
+
+
+def _check_solver(solver: str) -> None:
     if solver not in SOLVERS:
         raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
-    return ("closed_form" if n <= 3 else "active_set") if solver == "auto" else solver
 
 
 def _nest(outer: Polytope, V_in, inner_name: str, outer_name: str, nest: str) -> float:
@@ -151,10 +157,29 @@ def _nest(outer: Polytope, V_in, inner_name: str, outer_name: str, nest: str) ->
 # ---------------------------------------------------------------------------- discover (NumPy)
 def discover(kind, problem: TrackingProblem, weights: dict, safe: bool, nest: str = "shrink", solver: str = "auto") -> Structure:
     """The combinatorial `Structure` of a ``kind`` controller for ``problem`` and ``weights``
-    (robust sets when ``problem.W`` is set; the pairs for the closed form or the active set)."""
+    (robust sets when ``problem.W`` is set; the pairs for the closed form or the active set).
+
+    ``solver="auto"``: the closed form if ``n <= 3``; at ``n = AUTO_MAX_N = 4`` if its discovery
+    succeeds and each pair costs at most ``AUTO_MAX_FLOPS`` per step; the active set otherwise."""
     if nest not in NESTS:
         raise ValueError(f"nest must be one of {NESTS}, got {nest!r}")
-    solver = _choose_solver(solver, problem.n)
+    _check_solver(solver)
+    if solver != "auto":
+        return _discover(kind, problem, weights, safe, nest, solver)
+    if problem.n <= 3:
+        return _discover(kind, problem, weights, safe, nest, "closed_form")
+    if problem.n <= AUTO_MAX_N:
+        try:
+            s = _discover(kind, problem, weights, safe, nest, "closed_form")
+        except ClosedFormError:
+            s = None
+        if s is not None and all(step_flops(p) <= AUTO_MAX_FLOPS for p in s.pairs):
+            return s
+    return _discover(kind, problem, weights, safe, nest, "active_set")
+
+
+def _discover(kind, problem: TrackingProblem, weights: dict, safe: bool, nest: str, solver: str) -> Structure:
+    """`discover` for ``solver`` in ``{"closed_form", "active_set"}``."""
     A, B, X, U = problem.A, problem.B, problem.X, problem.U
     gains = {}
     for name in dict.fromkeys(kind.LAW_NAMES + kind.SET_NAMES):
@@ -170,7 +195,11 @@ def discover(kind, problem: TrackingProblem, weights: dict, safe: bool, nest: st
         except ValueError as err:
             raise ValueError(f"{name}: {err}") from None
     closed_form = len(sets) > 1 and solver == "closed_form"
-    found = [set_structure(S, vertices=closed_form) for S in sets]
+    try:
+        found = [set_structure(S, vertices=closed_form) for S in sets]
+    except QhullError as err:  # the vertex enumeration (halfspace intersection) of a set
+        raise ClosedFormError(f"closed form: Qhull failed enumerating the vertices of an invariant set "
+                              f"({str(err).splitlines()[0]}); use solver='active_set'") from None
     structures, vertices, scales, pairs = [found[0][0]], [found[0][1]], [1.0], []
     for i in range(1, len(sets)):  # each set nested into the previous one (itself maybe shrunk)
         st, V = found[i]
@@ -348,7 +377,10 @@ def design_ic(problem: TrackingProblem, high=None, low=None, safe: bool = False,
         How the online law solves LP (24)-(27): the closed form over the precomputed facets of
         the Minkowski sum and their cells (``_interpolation``), or the warm-started dual
         simplex (``_active_set``), which needs no vertex enumeration at design time (nesting
-        by support LPs). ``"auto"``: the closed form up to ``n = 3``, the active set beyond.
+        by support LPs). ``"auto"``: the closed form up to ``n = 3``, at ``n = 4`` while it is cheap
+        per step (at most ``AUTO_MAX_FLOPS``, `step_flops`), the active set otherwise.
+        The closed form raises `ClosedFormError` (a ``ValueError``) when Qhull fails on
+        the sets (typically ``n >= 5``).
 
     Returns
     -------

@@ -32,6 +32,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from ._active_set import ActiveSetPair
 from ._controllers import JaxController
 from ._lqr import gains_of
 
@@ -56,7 +57,7 @@ static void feedforward(const T preview[(NP + 1) * NX], T ff[NLAWS][NU])
         }
 }
 
-#if NPAIRS > 0
+#if NPAIRS > 0 && !ACTIVE_SET
 /* The closed-form optimum of min c s.t. x in c (P + po) + (1 - c)(O + io) for pair p. */
 static int solve_pair(int p, const T x[NX], const T po[NX], const T io[NX], T *c_out, T z[NX])
 {
@@ -102,6 +103,129 @@ static int solve_pair(int p, const T x[NX], const T po[NX], const T io[NX], T *c
     }
     *c_out = c;
     return feasible;
+}
+#endif
+
+#if NPAIRS > 0 && ACTIVE_SET
+/* The same optimum by the dual simplex method from the cold basis {c >= 0} + INIT rows, at
+ * most MAXPIV pivots (icjax/_active_set.py): rows of A y <= b are the outer set's, the inner
+ * set's (both padded to NS rows with 0'x <= 1), c >= 0 and c <= 1. Returns 1 optimal, 0
+ * infeasible, -1 the pivot limit. The state of the loop: 0 running, 1 optimal, 2 infeasible,
+ * 3 the pivot limit. */
+#define NR (2 * NS + 2)
+static int solve_pair(int p, const T x[NX], const T po[NX], const T io[NX], T *c_out, T z[NX])
+{
+    T A[NR][NX + 1], b[NR], inv[NX + 1][NX + 1], y[NX + 1], s[NR], cost[NX + 1], tol, big = 0, c;
+    int B[NX + 1], i, j, k, it, state = 0, q = 0;
+    for (i = 0; i < NS; ++i) {
+        T fpp = 0, foo = 0, fox = 0;
+        for (j = 0; j < NX; ++j) {
+            fpp += SETF[p][i][j] * po[j];
+            foo += SETF[p + 1][i][j] * io[j];
+            fox += SETF[p + 1][i][j] * x[j];
+            A[i][j] = SETF[p][i][j];
+            A[NS + i][j] = -SETF[p + 1][i][j];
+        }
+        A[i][NX] = -(SETG[p][i] + fpp);
+        b[i] = 0;
+        A[NS + i][NX] = SETG[p + 1][i] + foo;
+        b[NS + i] = SETG[p + 1][i] + foo - fox;
+    }
+    for (j = 0; j < NX; ++j) A[2 * NS][j] = A[2 * NS + 1][j] = 0;
+    A[2 * NS][NX] = -1; b[2 * NS] = 0;
+    A[2 * NS + 1][NX] = 1; b[2 * NS + 1] = 1;
+    for (i = 0; i < NR; ++i) {
+        T m = b[i] < 0 ? -b[i] : b[i];
+        if (m > big) big = m;
+    }
+    {
+        T amax = 0;
+        for (i = 0; i < NR; ++i)
+            for (j = 0; j <= NX; ++j) if ((A[i][j] < 0 ? -A[i][j] : A[i][j]) > amax) amax = A[i][j] < 0 ? -A[i][j] : A[i][j];
+        tol = TOLF * (1 + big + amax);
+    }
+    /* the perturbed objective e_c + eps w, w = (-sum_{i in I} F_i, 0) */
+    for (j = 0; j < NX; ++j) {
+        T sum = 0;
+        for (i = 0; i < NX; ++i) sum += SETF[p][INIT[p][i]][j];
+        cost[j] = -(T)1e-10 * sum;
+    }
+    cost[NX] = 1;
+    /* the cold basis and its inverse [[F_I^{-1} h, F_I^{-1}], [-1, 0]], h = A[I][NX] */
+    B[0] = 2 * NS;
+    for (i = 0; i < NX; ++i) B[i + 1] = INIT[p][i];
+    for (i = 0; i < NX; ++i) {
+        T t = 0;
+        for (j = 0; j < NX; ++j) { t += INITINV[p][i][j] * A[INIT[p][j]][NX]; inv[i][j + 1] = INITINV[p][i][j]; }
+        inv[i][0] = t;
+    }
+    inv[NX][0] = -1;
+    for (j = 1; j <= NX; ++j) inv[NX][j] = 0;
+    for (it = 0; it <= MAXPIV; ++it) {  /* a fixed number of passes; a finished solve idles */
+        T d[NX + 1], mu[NX + 1], best = BIG;
+        int first = -1, l = -1;
+        if (state) break;
+        for (i = 0; i <= NX; ++i) {
+            y[i] = 0;
+            for (j = 0; j <= NX; ++j) y[i] += inv[i][j] * b[B[j]];
+        }
+        q = 0;
+        for (k = 0; k < NR; ++k) {
+            T a = 0;
+            for (j = 0; j <= NX; ++j) a += A[k][j] * y[j];
+            s[k] = b[k] - a;
+            if (s[k] < s[q]) q = k;  /* the most violated row: the first minimum */
+            if (first < 0 && s[k] < -tol) first = k;
+        }
+        if (first < 0) { state = 1; break; }  /* optimal */
+        if (it == MAXPIV) { state = 3; break; }  /* the pivot limit */
+        if (it >= 4 * (NX + 1)) q = first;  /* Bland's rule as a safeguard */
+        for (i = 0; i <= NX; ++i) {
+            d[i] = 0;
+            mu[i] = 0;
+            for (j = 0; j <= NX; ++j) { d[i] += inv[j][i] * A[q][j]; mu[i] -= inv[j][i] * cost[j]; }
+            if (mu[i] < 0) mu[i] = 0;
+        }
+        for (i = 0; i <= NX; ++i)
+            if (d[i] > tol && mu[i] / d[i] < best) best = mu[i] / d[i];
+        for (i = 0; i <= NX; ++i)  /* ties leave by the smallest row */
+            if (d[i] > tol && mu[i] / d[i] <= best + tol * (1 + (best < 0 ? -best : best)) && (l < 0 || B[i] < B[l])) l = i;
+        if (l < 0) { state = 2; break; }  /* no d > 0: infeasible */
+        {   /* Sherman-Morrison for row l of A_B replaced by a_q */
+            T w[NX + 1], col[NX + 1], dl = d[l];
+            for (j = 0; j <= NX; ++j) {
+                T t = 0;
+                for (k = 0; k <= NX; ++k) t += A[q][k] * inv[k][j];
+                w[j] = t - (j == l ? 1 : 0);
+            }
+            for (i = 0; i <= NX; ++i) col[i] = inv[i][l];
+            for (i = 0; i <= NX; ++i)
+                for (j = 0; j <= NX; ++j) inv[i][j] -= col[i] * w[j] / dl;
+            B[l] = q;
+        }
+    }
+    if (state != 1) {  /* infeasible (0) or the pivot limit (-1): the caller's fallback */
+        *c_out = 1;
+        for (i = 0; i < NX; ++i) z[i] = x[i];
+        return state == 3 ? -1 : 0;
+    }
+    {   /* one step of iterative refinement, as the JAX solve */
+        T res[NX + 1], y2[NX + 1];
+        for (i = 0; i <= NX; ++i) {
+            T a = 0;
+            for (j = 0; j <= NX; ++j) a += A[B[i]][j] * y[j];
+            res[i] = b[B[i]] - a;
+        }
+        for (i = 0; i <= NX; ++i) {
+            T t = 0;
+            for (j = 0; j <= NX; ++j) t += inv[i][j] * res[j];
+            y2[i] = y[i] + t;
+        }
+        c = y2[NX] < 0 ? 0 : (y2[NX] > 1 ? 1 : y2[NX]);
+        for (i = 0; i < NX; ++i) z[i] = c > 0 ? y2[i] : 0;
+    }
+    *c_out = c;
+    return 1;
 }
 #endif
 
@@ -196,16 +320,21 @@ int @NAME@_step(const T x[NX], const T preview[(NP + 1) * NX], T u[NU])
         T zero[NX], z[NX], c, zi[NX], ci, ui[NU];
         int p, any;
         for (i = 0; i < NX; ++i) zero[i] = 0;
-        any = solve_pair(0, x, zero, r, &c, z);
+        int got = solve_pair(0, x, zero, r, &c, z), maxed = got < 0;
+        any = got > 0;
         if (!any) { c = 1; for (i = 0; i < NX; ++i) z[i] = x[i]; }
         blend(0, 1, ff[0], ff[1], x, z, c, raw);
-        for (p = 1; p < NPAIRS; ++p)
-            if (solve_pair(p, x, r, r, &ci, zi)) {
+        for (p = 1; p < NPAIRS; ++p) {
+            got = solve_pair(p, x, r, r, &ci, zi);
+            maxed |= got < 0;
+            if (got > 0) {
                 any = 1;
                 blend(p, p + 1, ff[p], ff[p + 1], x, zi, ci, ui);
                 for (i = 0; i < NU; ++i) raw[i] = ui[i];
             }
-        if (!any) status |= 2;
+        }
+        if (maxed) status |= 32;  /* the pivot limit: the low-gain fallback */
+        else if (!any) status |= 2;
     }
 #else
     {
@@ -292,7 +421,12 @@ def operation_count(ctrl: JaxController) -> int:
     n, m = np.shape(ctrl.B)
     N, L = ctrl.horizon, len(ctrl.laws)
     ops = 2 * L * N * m * n  # feedforward
-    if ctrl.pairs:
+    if ctrl.pairs and isinstance(ctrl.pairs[0], ActiveSetPair):
+        NR, n1 = 2 * max(np.shape(S.g)[0] for S in ctrl.sets) + 2, n + 1
+        per_pass = 2 * NR * n1 + 9 * n1 * n1 + 8 * n1  # vertex, slacks, direction, ratios, update
+        per_pair = NR * (4 * n + 4) + 2 * n * n + (ctrl.pairs[0].max_pivots + 1) * per_pass + 4 * n1 * n1
+        ops += len(ctrl.pairs) * (per_pair + m * (4 * n + 6))
+    elif ctrl.pairs:
         _, J, C = _padded_pairs(ctrl)
         per_pair = J * (6 * n + 6) + 2 * J + 4 * n + 4  # facets, feasibility, right-hand side
         per_pair += (C * (n + 1) * (2 * (n + 2) + 1) + 2 * C) if C > 1 else 0  # cells
@@ -394,7 +528,17 @@ def export_c(
     data = {"LBAR": lbar, "K": np.stack([np.asarray(law.K) for law in ctrl.laws]),
             "LOWER": np.asarray(ctrl.box.lower), "UPPER": np.asarray(ctrl.box.upper)}
     J = C = 0
-    if ctrl.pairs:
+    active_set = bool(ctrl.pairs) and isinstance(ctrl.pairs[0], ActiveSetPair)
+    NS = max(np.shape(S.g)[0] for S in ctrl.sets)
+    if active_set:
+        def pad_rows(S):
+            F, g = np.asarray(S.F), np.asarray(S.g)
+            return np.vstack([F, np.zeros((NS - len(g), n))]), np.concatenate([g, np.ones(NS - len(g))])
+        padded = [pad_rows(S) for S in ctrl.sets]
+        data.update(SETF=np.stack([F for F, _ in padded]), SETG=np.stack([g for _, g in padded]),
+                    INIT=np.stack([np.asarray(p.init_rows, np.int32) for p in ctrl.pairs]),
+                    INITINV=np.stack([np.asarray(p.init_inv) for p in ctrl.pairs]))
+    elif ctrl.pairs:
         pairs, J, C = _padded_pairs(ctrl)
         if C == 1:  # one cell per facet: no selection, no weights needed
             del pairs["CELL_PINV"], pairs["CELL_VALID"]
@@ -409,7 +553,7 @@ def export_c(
                         CAND_PINV=f.cand_pinv, CAND_PROJ=f.cand_proj)
     arrays, size = [], 0
     for key, value in data.items():
-        ctype = "unsigned char" if key == "CELL_VALID" else ("int" if key == "CAND_ROWS" else "T")
+        ctype = "unsigned char" if key == "CELL_VALID" else ("int" if key in ("CAND_ROWS", "INIT") else "T")
         text, nbytes = _array(key, value, ctype, precision)
         arrays.append(text)
         size += nbytes
@@ -417,7 +561,7 @@ def export_c(
     up = name.upper()
     weights = "; ".join(f"{k}: Q = {np.asarray(q).tolist()}, R = {np.asarray(r).tolist()}" for k, (q, r) in ctrl.weights.items())
     facets = ", ".join(f"{s}: {P.n_facets}" for s, P in zip(ctrl.SET_NAMES, ctrl.sets))
-    pair_facets = ", ".join(str(p.n_facets) for p in ctrl.pairs) or "none"
+    pair_facets = ", ".join(("active set" if isinstance(p, ActiveSetPair) else str(p.n_facets)) for p in ctrl.pairs) or "none"
     comment = (
         f"/* {name}: {type(ctrl).__name__}{' (safe)' if ctrl.safe else ''}, generated by icjax on "
         f"{datetime.date.today().isoformat()}.\n"
@@ -434,6 +578,7 @@ def export_c(
         comment + f"#ifndef {up}_H\n#define {up}_H\n\n"
         f"#define {up}_NX {n}\n#define {up}_NU {m}\n#define {up}_NP {N}\n"
         f"#define {up}_SATURATED 1\n#define {up}_INFEASIBLE 2\n#define {up}_FILTERED 4\n#define {up}_EMPTY 8\n"
+        f"#define {up}_MAX_PIVOTS 32\n"
         f"typedef {precision} {name}_real;\n\n"
         f"/* u = the input at state x; preview = r_k, r_(k+1), ..., r_(k+N), zero past the end of the\n"
         f" * reference. Returns the status bits above. */\n"
@@ -443,6 +588,8 @@ def export_c(
     defines = (
         f"#define T {name}_real\n#define NX {n}\n#define NU {m}\n#define NP {N}\n#define NLAWS {len(ctrl.laws)}\n"
         f"#define NPAIRS {len(ctrl.pairs)}\n#define NJ {J or 1}\n#define NC {C or 1}\n#define SAFE {int(ctrl.safe)}\n"
+        f"#define ACTIVE_SET {int(active_set)}\n#define NS {NS}\n"
+        + (f"#define MAXPIV {ctrl.pairs[0].max_pivots}\n" if active_set else "")
         + (f"#define NF {np.shape(ctrl.safety.G)[0]}\n#define NT {Tc}\n" if ctrl.safe else "")
     )
     eps = "DBL_EPSILON" if precision == "double" else "FLT_EPSILON"

@@ -51,9 +51,15 @@ from scipy.spatial import ConvexHull, Delaunay, QhullError
 from ._linalg import matvec
 from ._validate import tolerance
 
-__all__ = ["InterpolationPair", "PairStructure", "PairSolution", "discover_pair", "assemble_pair", "solve_pair"]
+__all__ = ["ClosedFormError", "InterpolationPair", "PairStructure", "PairSolution", "discover_pair", "assemble_pair",
+           "solve_pair", "step_flops"]
 
 MAX_CELLS = 4096  # per facet, before giving up on a (very degenerate) face pair
+
+
+class ClosedFormError(ValueError):
+    """The closed form cannot be built for these sets (Qhull failed, or a facet or cell is
+    numerically degenerate); ``solver="active_set"`` needs no vertices and still applies."""
 
 
 @jax.tree_util.register_dataclass
@@ -148,7 +154,10 @@ def _minkowski_normals(Vp: np.ndarray, Vo: np.ndarray) -> np.ndarray:
     except QhullError:
         # Many coplanar sums (parallel faces) can defeat Qhull's default merging; allow wide
         # merges (every facet is verified below).
-        hull = ConvexHull(sums, qhull_options="Qt Q12")
+        try:
+            hull = ConvexHull(sums, qhull_options="Qt Q12")
+        except QhullError as err:
+            raise ClosedFormError(f"interpolation: Qhull failed on the Minkowski sum ({str(err).splitlines()[0]})") from None
     normals = hull.equations[:, :-1]
     normals = normals / np.linalg.norm(normals, axis=1, keepdims=True)
     # Qhull splits non-simplicial facets into simplices: merge equal normals.
@@ -170,7 +179,10 @@ def _cells(points: np.ndarray, outer: np.ndarray, normal: np.ndarray) -> list:
     coords = points @ basis.T
     spread = max(1.0, float(np.ptp(coords))) if coords.size else 1.0
     cayley = np.hstack([coords, spread * outer[:, None]])
-    simplices = [np.arange(n + 1)] if len(cayley) == n + 1 else Delaunay(cayley, qhull_options="Qbb Qc Qz Q12 Qt").simplices
+    try:
+        simplices = [np.arange(n + 1)] if len(cayley) == n + 1 else Delaunay(cayley, qhull_options="Qbb Qc Qz Q12 Qt").simplices
+    except QhullError as err:
+        raise ClosedFormError(f"interpolation: Qhull failed on the cells of a facet ({str(err).splitlines()[0]})") from None
     cells = []
     for s in simplices:
         mask = outer[s]
@@ -181,7 +193,7 @@ def _cells(points: np.ndarray, outer: np.ndarray, normal: np.ndarray) -> list:
         if sv[-1] > 1e-10 * sv[0]:  # a flat simplex of the triangulation covers nothing
             cells.append(np.asarray(s))
     if len(cells) > MAX_CELLS:
-        raise ValueError(f"interpolation: a facet needs {len(cells)} > {MAX_CELLS} cells")
+        raise ClosedFormError(f"interpolation: a facet needs {len(cells)} > {MAX_CELLS} cells")
     return cells
 
 
@@ -225,7 +237,7 @@ def discover_pair(Vp: np.ndarray, Vo: np.ndarray, tol: float = 1e-9) -> PairStru
         face = np.concatenate([idx_p, idx_o])  # stacked vertex indices of the face pair
         span = np.vstack([V[idx_p[1:]] - V[idx_p[0]], V[idx_o[1:]] - V[idx_o[0]]])
         if np.linalg.matrix_rank(span, tol=1e-7 * scale) != n - 1:
-            raise ValueError(
+            raise ClosedFormError(
                 f"interpolation: Qhull returned a facet of P + O that is not (n-1)-dimensional "
                 f"(normal {a}); the sets are numerically too degenerate"
             )
@@ -233,10 +245,10 @@ def discover_pair(Vp: np.ndarray, Vo: np.ndarray, tol: float = 1e-9) -> PairStru
         cof = cofactor_normal(np.array([V[t] - V[s] for s, t in e]), np) if len(e) == n - 1 else np.zeros(n)
         sign = 1 if cof @ a >= 0 else -1
         if np.abs(sign * cof / max(np.linalg.norm(cof), 1e-300) - a).max() > 1e-6:
-            raise ValueError(f"interpolation: no well-conditioned edges span facet {j} of P + O (degenerate sets)")
+            raise ClosedFormError(f"interpolation: no well-conditioned edges span facet {j} of P + O (degenerate sets)")
         c = [face[s] for s in _cells(V[face], (face < len(Vp)).astype(float), a)]
         if not c:
-            raise ValueError(f"interpolation: facet {j} of the Minkowski sum has no cell (degenerate)")
+            raise ClosedFormError(f"interpolation: facet {j} of the Minkowski sum has no cell (degenerate)")
         edges.append(e)
         outer_v.append(idx_p[0])
         inner_v.append(idx_o[0])
@@ -256,6 +268,15 @@ def discover_pair(Vp: np.ndarray, Vo: np.ndarray, tol: float = 1e-9) -> PairStru
         cell_columns=cols,
         cell_valid=valid,
     )
+
+
+def step_flops(ps: PairStructure) -> int:
+    """Floating-point operations of one `solve_pair` on this structure: ``2 (J n + C (n+1)(n+2))``
+    (facet ratios, then every cell of the active facet; ``C`` is the padded cell count, so the
+    facet with the most cells sets the cost of every step)."""
+    J, C = np.shape(ps.cell_valid)
+    n = np.shape(ps.cell_columns)[-1] - 1
+    return int(2 * (J * n + (C * (n + 1) * (n + 2) if C > 1 else 0) + n * (n + 2)))
 
 
 # ---------------------------------------------------------------------------- assembly (JAX)

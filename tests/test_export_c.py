@@ -58,12 +58,15 @@ def _cases():
     yield "2d-IC", lambda safe: icjax.design_ic(p, safe=safe), icjax.references.sine(150)
     yield "2d-eIC", lambda safe: icjax.design_eic(p, safe=safe), icjax.references.step(150)
     yield "2d-LQR", lambda safe: icjax.design_lqr(p, safe=safe), icjax.references.triangle(150)
+    yield "2d-eIC-as", lambda safe: icjax.design_eic(p, safe=safe, solver="active_set"), icjax.references.step(150)
     for tag, (n, m, seed) in (("3d", (3, 1, 1)), ("2in", (3, 2, 1))):
         q = random_plant(n, m, seed)
         hi, lo = weights(q)
         t = np.arange(61)
         r = np.outer(3.0 * np.sin(2 * np.pi * t / 30), np.ones(n) / np.sqrt(n))
         yield f"{tag}-IC", lambda safe, q=q, hi=hi, lo=lo: icjax.design_ic(q, high=hi, low=lo, safe=safe), r
+        if tag == "3d":  # the active-set solver in C: eIC above, IC here
+            yield f"{tag}-IC-as", lambda safe, q=q, hi=hi, lo=lo: icjax.design_ic(q, high=hi, low=lo, safe=safe, solver="active_set"), r
         yield f"{tag}-LQR", lambda safe, q=q, hi=hi, lo=lo: icjax.design_lqr(q, law=hi, low=lo, safe=safe), r
 
 
@@ -87,7 +90,7 @@ def test_c_closed_loop_equals_simulate(name, design, r, safe, tmp_path):
     assert out["data_bytes"] > 0 and out["operations"] > 0
 
 
-@pytest.mark.parametrize("name", ["2d-IC-safe", "2d-eIC", "2in-IC-safe"])
+@pytest.mark.parametrize("name", ["2d-IC-safe", "2d-eIC", "2in-IC-safe", "2d-eIC-as-safe", "3d-IC-as"])
 def test_c_randomised_states_equal_the_jax_step(name, tmp_path):
     """Random (x, r), a third of the states outside Omega_v: the same input and status bits as
     icjax.step at k = 0 along the preview window."""
