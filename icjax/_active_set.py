@@ -45,12 +45,14 @@ that a new reference changes in ``A``.
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._linalg import matvec
 from ._polytope import Polytope
 from ._validate import tolerance
 
@@ -122,27 +124,128 @@ def cold_memory(pair: ActiveSetPair, outer_rows: int, inner_rows: int, n: int, d
 
 
 def _system(outer: Polytope, p, inner: Polytope, o, x):
-    """``A (rows, n+1)`` and ``b (rows,)`` of the LP; rows: outer, inner, ``c >= 0``, ``c <= 1``."""
-    n = x.shape[0]
+    """``A = (F, col)`` and ``b (rows,)`` of the LP, ``A = [F, col]`` of ``(rows, n+1)``; rows: outer,
+    inner, ``c >= 0``, ``c <= 1``. Kept in two parts: ``F`` is the sets' rows, shared by a whole
+    batch, only ``col`` and ``b`` depend on the reference and the state."""
     Fp, gp, Fo, go = outer.F, outer.g, inner.F, inner.g
-    go_shift = go + Fo @ o
-    A = jnp.concatenate([
-        jnp.concatenate([Fp, -(gp + Fp @ p)[:, None]], axis=1),
-        jnp.concatenate([-Fo, go_shift[:, None]], axis=1),
-        jnp.concatenate([jnp.zeros((2, n), x.dtype), jnp.array([[-1.0], [1.0]], x.dtype)], axis=1),
-    ])
-    b = jnp.concatenate([jnp.zeros_like(gp), go_shift - Fo @ x, jnp.array([0.0, 1.0], x.dtype)])
-    return A, b
+    go_shift = go + matvec(Fo, o)
+    F = jnp.concatenate([Fp, -Fo, jnp.zeros((2, Fp.shape[1]), x.dtype)])
+    col = jnp.concatenate([-(gp + matvec(Fp, p)), go_shift, jnp.array([-1.0, 1.0], x.dtype)])
+    b = jnp.concatenate([jnp.zeros_like(gp), go_shift - matvec(Fo, x), jnp.array([0.0, 1.0], x.dtype)])
+    return (F, col), b
+
+
+def _times(A, y):
+    """``A y`` for ``A = (F, col)`` (products as unrolled sums, `matvec`: under vmap a batched dot
+    of these tiny matrices is a slow separate kernel on CPU)."""
+    F, col = A
+    return matvec(F, y[:-1]) + col * y[-1]
+
+
+def _row(A, i):
+    F, col = A
+    return jnp.concatenate([F[i], col[i][..., None]], axis=-1)
+
+
+def _vertex(B, inv, A, b):
+    y = matvec(inv, b[B])
+    return y, b - _times(A, y)
+
+
+def _searching(state, tol, max_pivots):
+    """A solve still pivots: a row is violated, infeasibility not proven, the limit not reached."""
+    B, inv, y, s, piv, infeasible = state
+    return jnp.any(s < -tol) & ~infeasible & (piv < max_pivots)
+
+
+def _pivot(state, A, b, tol, cost, max_pivots):
+    """One dual simplex pivot (module docstring); a no-op once the solve stops searching."""
+    B, inv, y, s, piv, _ = state
+    rows, n1 = b.shape[0], inv.shape[0]
+    idx = jnp.arange(rows, dtype=jnp.int32)
+    # the most violated row enters (Dantzig: few pivots); after 4(n+1) pivots the first
+    # violated one (Bland's rule, which cannot cycle on degenerate bases)
+    dantzig = jnp.argmin(s).astype(jnp.int32)
+    bland = jnp.min(jnp.where(s < -tol, idx, rows)).astype(jnp.int32)
+    q = jnp.where(piv < 4 * n1, dantzig, bland)
+    aq = _row(A, q)
+    d = matvec(inv.T, aq)  # also a_q' inv, the row that Sherman-Morrison needs
+    mu = jnp.maximum(-matvec(inv.T, cost), 0.0)  # dual feasible up to rounding
+    pos = d > tol
+    ratio = jnp.where(pos, mu / jnp.where(pos, d, 1.0), jnp.inf)
+    best = jnp.min(ratio)
+    l = jnp.argmin(jnp.where(ratio <= best + tol * (1.0 + jnp.abs(best)), B, rows))  # ties: the smallest row
+    infeasible = ~jnp.any(pos)
+    dl = jnp.where(infeasible, 1.0, d[l])
+    # Sherman-Morrison for row l of A_B replaced by a_q: inv - inv[:, l] (a_q' inv - e_l') / d_l
+    new_inv = inv - jnp.outer(inv[:, l], d - jax.nn.one_hot(l, n1, dtype=inv.dtype)) / dl
+    B, inv = jnp.where(infeasible, B, B.at[l].set(q)), jnp.where(infeasible, inv, new_inv)
+    y, s = _vertex(B, inv, A, b)
+    new = (B, inv, y, s, piv + jnp.where(infeasible, 0, 1).astype(jnp.int32), infeasible)
+    go = _searching(state, tol, max_pivots)
+    return jax.tree_util.tree_map(lambda a, o: jnp.where(go, a, o), new, state)
+
+
+#: Under ``vmap``, once few solves of the batch still pivot, only those are gathered and
+#: pivoted, in the smallest of these batch fractions (1/2 .. 1/512) that holds them (a plain vmapped while loop
+#: pivots the whole batch as often as its slowest solve needs: measured 24 pivots against a
+#: mean of 0.7 at n = 5; these five levels measured 0.31 M steps/s there, one level 1/4 0.23, none 0.16).
+COMPACT_FRACTIONS = (2, 8, 32, 128, 512)
+
+
+def _pivots(B0, inv0, A, b, tol, cost, max_pivots: int):
+    """Pivot from the basis ``B0`` (inverse ``inv0``) until optimal, infeasible or the limit:
+    ``(B, inv, y, s, pivots, infeasible)``. Inputs carry no derivative (see `solve_pair_active_set`)."""
+
+    @jax.custom_batching.custom_vmap
+    def run(B0, inv0, A, b, tol, cost):
+        state = (B0, inv0, *_vertex(B0, inv0, A, b), jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+        return jax.lax.while_loop(lambda st: _searching(st, tol, max_pivots),
+                                  lambda st: _pivot(st, A, b, tol, cost, max_pivots), state)
+
+    @run.def_vmap
+    def run_batch(axis_size, in_batched, B0, inv0, A, b, tol, cost):
+        # the batch, compacted: pivot everyone while many search, then gather the few that do
+        spread = lambda a, bat: a if bat else jnp.broadcast_to(a, (axis_size,) + a.shape)  # noqa: E731
+        B0, inv0, b, tol = (spread(a, bat) for a, bat in zip((B0, inv0, b, tol), (in_batched[0], in_batched[1], in_batched[3], in_batched[4])))
+        data, data_batched = (A, b, tol, cost), (in_batched[2], True, True, in_batched[5])
+        axes = jax.tree_util.tree_map(lambda bat: 0 if bat else None, data_batched)
+        y0, s0 = jax.vmap(_vertex, in_axes=(0, 0, axes[0], 0))(B0, inv0, A, b)
+        state = (B0, inv0, y0, s0, jnp.zeros(axis_size, jnp.int32), jnp.zeros(axis_size, bool))
+        searching = jax.vmap(lambda st, t: _searching(st, t, max_pivots))
+        pivot = jax.vmap(lambda st, A, b, t, c: _pivot(st, A, b, t, c, max_pivots), in_axes=(0, *axes))
+        chunks = sorted({max(1, axis_size // f) for f in COMPACT_FRACTIONS if axis_size // f < axis_size})
+
+        def everyone(st):
+            return pivot(st, *data)
+
+        def gathered(chunk, st):
+            idx = jnp.nonzero(searching(st, tol), size=chunk, fill_value=axis_size)[0]  # padding: out of range
+            take = lambda a: jnp.take(a, idx, axis=0, mode="clip")  # noqa: E731
+            sub_data = jax.tree_util.tree_map(lambda a, bat: take(a) if bat else a, data, data_batched)
+            sub = pivot(jax.tree_util.tree_map(take, st), *sub_data)
+            return jax.tree_util.tree_map(lambda a, v: a.at[idx].set(v, mode="drop"), st, sub)
+
+        branches = [partial(gathered, c) for c in chunks] + [everyone]
+
+        def body(st):
+            count = jnp.sum(searching(st, tol))
+            level = jnp.searchsorted(jnp.asarray(chunks), count)  # the smallest chunk that holds them
+            return jax.lax.switch(level, branches, st)
+
+        out = jax.lax.while_loop(lambda st: jnp.any(searching(st, tol)), body, state)
+        return out, (True,) * 6
+
+    return run(B0, inv0, A, b, tol, cost)
 
 
 def solve_pair_active_set(pair: ActiveSetPair, outer: Polytope, p, inner: Polytope, o, x, memory: ActiveSetMemory) -> ActiveSetSolution:
     """Optimum of LP (24)-(27) for the pair by the dual simplex method (module docstring)."""
     n = x.shape[0]
     A, b = _system(outer, p, inner, o, x)
-    rows = A.shape[0]
+    rows = b.shape[0]
     A_c, b_c = jax.lax.stop_gradient(A), jax.lax.stop_gradient(b)
-    tol = tolerance(x.dtype, 1.0 + jnp.max(jnp.abs(b_c)) + jnp.max(jnp.abs(A_c)))
-    idx = jnp.arange(rows, dtype=jnp.int32)
+    tol = tolerance(x.dtype, 1.0 + jnp.max(jnp.abs(b_c)) + jnp.maximum(jnp.max(jnp.abs(A_c[0])), jnp.max(jnp.abs(A_c[1]))))
 
     # the perturbed objective e_c + eps w (module docstring): mu_B = -A_B^{-T} (e_c + eps w)
     init = jnp.asarray(pair.init_rows, jnp.int32)
@@ -150,65 +253,36 @@ def solve_pair_active_set(pair: ActiveSetPair, outer: Polytope, p, inner: Polyto
     cost = jnp.concatenate([-_EPS * jnp.sum(Fp_init, axis=0), jnp.ones(1, x.dtype)])
 
     def multipliers(inv):
-        return -inv.T @ cost
+        return -matvec(inv.T, cost)
 
     # the cold basis and its explicit inverse
     cold = jnp.concatenate([jnp.asarray([rows - 2], jnp.int32), init])
     Finv = jax.lax.stop_gradient(pair.init_inv)
-    h = A_c[init, n]  # -(g_I + F_I p)
+    h = A_c[1][init]  # -(g_I + F_I p)
     inv_cold = jnp.concatenate([
-        jnp.concatenate([(Finv @ h)[:, None], Finv], axis=1),  # z = F_I^{-1} (b_I + h b_0), h = -(g_I + F_I p)
+        jnp.concatenate([matvec(Finv, h)[:, None], Finv], axis=1),  # z = F_I^{-1} (b_I + h b_0), h = -(g_I + F_I p)
         jnp.concatenate([-jnp.ones((1, 1), x.dtype), jnp.zeros((1, n), x.dtype)], axis=1),
     ])
     # the warm basis: the previous inverse updated for the new last column (Sherman-Morrison)
-    delta = A_c[memory.basis, n] - memory.column
-    u = memory.inverse @ delta
-    denom = 1.0 + memory.inverse[n, :] @ delta
+    delta = A_c[1][memory.basis] - memory.column
+    u = matvec(memory.inverse, delta)
+    denom = 1.0 + u[n]
     inv_warm = memory.inverse - jnp.outer(u, memory.inverse[n, :]) / jnp.where(jnp.abs(denom) > tol, denom, 1.0)
     warm_ok = memory.valid & (jnp.abs(denom) > 1e-8) & jnp.all(multipliers(inv_warm) >= 0.0) & jnp.all(jnp.isfinite(inv_warm))
     B0 = jnp.where(warm_ok, memory.basis, cold)
     inv0 = jnp.where(warm_ok, inv_warm, inv_cold)
 
-    def vertex(B, inv):
-        y = inv @ b_c[B]
-        return y, b_c - A_c @ y
-
-    y0, s0 = vertex(B0, inv0)
-
-    def cond(state):
-        B, inv, y, s, piv, infeasible = state
-        return jnp.any(s < -tol) & ~infeasible & (piv < pair.max_pivots)
-
-    def body(state):
-        B, inv, y, s, piv, _ = state
-        # the most violated row enters (Dantzig: few pivots); after 2(n+1) pivots the first
-        # violated one (Bland's rule, which cannot cycle on degenerate bases)
-        dantzig = jnp.argmin(s).astype(jnp.int32)
-        bland = jnp.min(jnp.where(s < -tol, idx, rows)).astype(jnp.int32)
-        q = jnp.where(piv < 4 * (n + 1), dantzig, bland)
-        aq = A_c[q]
-        d = inv.T @ aq
-        mu = jnp.maximum(multipliers(inv), 0.0)  # dual feasible up to rounding
-        pos = d > tol
-        ratio = jnp.where(pos, mu / jnp.where(pos, d, 1.0), jnp.inf)
-        best = jnp.min(ratio)
-        l = jnp.argmin(jnp.where(ratio <= best + tol * (1.0 + jnp.abs(best)), B, rows))  # ties: the smallest row
-        infeasible = ~jnp.any(pos)
-        dl = jnp.where(infeasible, 1.0, d[l])
-        # Sherman-Morrison for row l of A_B replaced by a_q: inv - inv[:, l] (a_q' inv - e_l') / d_l
-        new_inv = inv - jnp.outer(inv[:, l], aq @ inv - jax.nn.one_hot(l, n + 1, dtype=inv.dtype)) / dl
-        B, inv = jnp.where(infeasible, B, B.at[l].set(q)), jnp.where(infeasible, inv, new_inv)
-        y, s = vertex(B, inv)
-        return B, inv, y, s, piv + jnp.where(infeasible, 0, 1).astype(jnp.int32), infeasible
-
-    state = (B0, inv0, y0, s0, jnp.zeros((), jnp.int32), jnp.zeros((), bool))
-    B, inv, y, s, piv, infeasible = jax.lax.while_loop(cond, body, state)
-    optimal = jnp.all(s >= -tol) & ~infeasible
+    B, inv, y, s, piv, infeasible = _pivots(B0, inv0, A_c, b_c, tol, cost, pair.max_pivots)
+    # A "proof" of infeasibility from a rounding-size violation (x on the boundary of the domain,
+    # c = 1 + 5e-12 after many Sherman-Morrison updates) is not one: the vertex is optimal when
+    # its violation is within the error of y = A_B^{-1} b_B, about tol (n + 1) max|A_B^{-1}|.
+    loose = tol * (1.0 + (n + 1) * jnp.max(jnp.abs(inv)))
+    optimal = (jnp.all(s >= -tol) & ~infeasible) | (infeasible & jnp.all(s >= -loose))
     maxed = ~optimal & ~infeasible
     # the value y, and the derivative of A_B^{-1} b_B on this piece (module docstring)
     y = jax.lax.stop_gradient(y)
-    y = y + jax.lax.stop_gradient(inv) @ (b[B] - A[B] @ y)
+    y = y + matvec(jax.lax.stop_gradient(inv), b[B] - _times((A[0][B], A[1][B]), y))
     c = jnp.clip(y[n], 0.0, 1.0)
     z = jnp.where(c > 0.0, y[:n], jnp.zeros_like(x))
-    memory = ActiveSetMemory(basis=B, inverse=inv, column=A_c[B, n], valid=optimal)
+    memory = ActiveSetMemory(basis=B, inverse=inv, column=A_c[1][B], valid=optimal)
     return ActiveSetSolution(c=c, z=z, feasible=optimal, memory=memory, pivots=piv, maxed=maxed)

@@ -190,7 +190,14 @@ static int solve_pair(int p, const T x[NX], const T po[NX], const T io[NX], T *c
             if (d[i] > tol && mu[i] / d[i] < best) best = mu[i] / d[i];
         for (i = 0; i <= NX; ++i)  /* ties leave by the smallest row */
             if (d[i] > tol && mu[i] / d[i] <= best + tol * (1 + (best < 0 ? -best : best)) && (l < 0 || B[i] < B[l])) l = i;
-        if (l < 0) { state = 2; break; }  /* no d > 0: infeasible */
+        if (l < 0) {  /* no d > 0: infeasible, unless the violation is rounding (as the JAX solve) */
+            T imax = 0, smin = 0;
+            for (i = 0; i <= NX; ++i)
+                for (j = 0; j <= NX; ++j) if ((inv[i][j] < 0 ? -inv[i][j] : inv[i][j]) > imax) imax = inv[i][j] < 0 ? -inv[i][j] : inv[i][j];
+            for (k = 0; k < NR; ++k) if (s[k] < smin) smin = s[k];
+            state = smin >= -tol * (1 + (NX + 1) * imax) ? 1 : 2;
+            break;
+        }
         {   /* Sherman-Morrison for row l of A_B replaced by a_q */
             T w[NX + 1], col[NX + 1], dl = d[l];
             for (j = 0; j <= NX; ++j) {
