@@ -38,7 +38,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 import icjax  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from reproduce_paper import machine, step_latency  # noqa: E402
+from reproduce_paper import machine, reliable_mpc, step_latency  # noqa: E402
 
 BATCHES = (1, 64, 1024, 8192)
 
@@ -142,6 +142,7 @@ def scaling(quick: bool) -> list:
                 t1 = time.perf_counter()
                 jax.block_until_ready(loop(x0, refs).x)
                 times.append(time.perf_counter() - t1)
+            print(f"  {plant} {solver}: design and loop {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
             lat = step_latency(ctrl, np.asarray(refs[0]))
             rows.append({
                 "plant": plant, "n": n, "solver": solver, "design_s": design_s,
@@ -156,12 +157,15 @@ def scaling(quick: bool) -> list:
             })
             print(json.dumps(rows[-1]), flush=True)
         if any(r["plant"] == plant and "error" not in r for r in rows):  # MPC on the same runs
-            mpc = icjax.MPC(problem)
+            t_mpc = time.perf_counter()
+            mpc = reliable_mpc(problem, x0[0], refs[0])
             mpc.prepare(M)
-            st = np.concatenate([mpc.simulate(np.asarray(x0[i]), np.asarray(refs[i])).solve_time for i in range(3 if quick else 10)])
+            st = np.concatenate([mpc.simulate(np.asarray(x0[i]), np.asarray(refs[i])).solve_time for i in range(1 if quick else 5)])
+            print(f"  MPC on {plant}: {time.perf_counter() - t_mpc:.1f} s", file=sys.stderr, flush=True)
             for r in rows:
                 if r["plant"] == plant:
                     r["mpc_step_us"] = float(np.median(st) * 1e6)
+                    r["mpc_solver"] = mpc.solver
     return rows
 
 
@@ -169,10 +173,11 @@ def scaling_markdown(rows) -> str:
     head = ("\n## Scaling with the state size: closed form against active set (IC)\n\n"
             "Batch 8192 of random references and starts inside Omega_v (`paper_family`), the controller compiled "
             "in; latency: one jitted `icjax.step` from Python; MPC: ProxSuite, the plant's horizon (shrinking), "
+            "on 5 of the runs, quadprog where ProxSuite fails on the first run (`reliable_mpc`), "
             "median solver time per step. Chains: `tests/systems.py`, natural low gain (I, 10) with nest=\"shrink\" "
             "(lambda); the random plant: `random_plant(5, 1, 5)` with high (I, 0.1), low (0.1 I, 10).\n\n")
     header = ["plant", "n", "solver", "sets v / o", "Minkowski facets / cells", "lambda", "design [s]", "M steps/s",
-              "ns per step", "step latency [us]", "pivots mean / max", "pivot-limit steps", "MPC step [us]"]
+              "ns per step", "step latency [us]", "pivots mean / max", "pivot-limit steps", "MPC step [us]", "MPC solver"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in rows:
         if "error" in r:
@@ -182,7 +187,8 @@ def scaling_markdown(rows) -> str:
         lines.append(
             f"| {r['plant']} | {r['n']} | {r['solver']} | {r['sets']} | {fc} | {r['lambda']:.3g} | {r['design_s']:.1f} | "
             f"{r['steps_per_s'] / 1e6:.3f} | {1e9 / r['steps_per_s']:.0f} | {r['latency_us']:.0f} | "
-            f"{r['pivots_mean']:.2f} / {r['pivots_max']} | {r['pivot_limit_steps']} | {r.get('mpc_step_us', float('nan')):.0f} |"
+            f"{r['pivots_mean']:.2f} / {r['pivots_max']} | {r['pivot_limit_steps']} | {r.get('mpc_step_us', float('nan')):.0f} | "
+            f"{r.get('mpc_solver', '-')} |"
         )
     return head + "\n".join(lines) + "\n"
 

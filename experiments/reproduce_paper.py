@@ -60,6 +60,19 @@ def machine() -> dict:
     }
 
 
+def reliable_mpc(problem, x0, reference):
+    """ProxSuite MPC, unless it fails on a probe run (``x0``, ``reference``): then quadprog.
+
+    ProxSuite at its absolute tolerance 1e-9 fails every step on the condensed QPs of the
+    4- and 5-integrator chains (entries ~1e4), and the documented fallback (the shifted plan, zero
+    at first) then lets the chain diverge; quadprog solves them exactly."""
+    mpc = icjax.MPC(problem)
+    probe = mpc.simulate(np.asarray(x0), np.asarray(reference))
+    if np.any(np.asarray(probe.qp_failed)):
+        return icjax.MPC(problem, solver="quadprog")
+    return mpc
+
+
 class Results:
     """Everything measured so far, rewritten to ``results.json`` after every addition."""
 

@@ -127,8 +127,8 @@ def _support_vertices(inner: Polytope, directions: np.ndarray) -> np.ndarray:
 # ``"auto"``: the closed form up to n = 3 (always the faster there, measured); at n = 4 it tries
 # the closed form and keeps it while one step of each pair costs at most AUTO_MAX_FLOPS
 # (`step_flops`). Measured (experiments/bench_ic.py, closed loop, batch 8192, 2 cores): the
-# triple integrator's closed form (~900 flops) runs 0.88 M steps/s against the active set's 0.44;
-# the 4-chain's (~8700 flops: one facet of ~100 cells pads every step) 0.15 against 0.17.
+# triple integrator's closed form (~900 flops) runs 1.04 M steps/s against the active set's 0.83;
+# the 4-chain's (~8700 flops: one facet of 107 cells pads every step) 0.21 against 0.38.
 AUTO_MAX_N = 4
 AUTO_MAX_FLOPS = 4000
 
@@ -299,22 +299,43 @@ def design(kind, problem: TrackingProblem, weights: dict, safe: bool = False, si
     return _assemble_float64(kind, structure, plant, weights, problem.horizon)
 
 
+def _size(S, n_exact: int = 4) -> float:
+    """The size ``auto_low`` compares: the volume of ``S`` up to ``n = n_exact`` (Qhull over its
+    vertices), beyond it (vertex enumeration fragile: ~10^4 vertices at n = 5) or if Qhull fails,
+    the volume of its bounding box, ``prod_i (h_S(e_i) + h_S(-e_i))`` by ``2 n`` support LPs."""
+    from scipy.spatial import ConvexHull
+
+    F, g = S._np()
+    n = F.shape[1]
+    if n <= n_exact:
+        try:
+            return float(ConvexHull(S.vertices()).volume)
+        except QhullError:
+            pass
+    widths = []
+    for i in range(n):
+        e = np.eye(n)[i]
+        hi, lo = _linprog(-e, F, g), _linprog(e, F, g)
+        if hi.status != 0 or lo.status != 0:
+            raise ValueError(f"low='auto': a support LP of a candidate Omega failed ({hi.message}; {lo.message})")
+        widths.append(-hi.fun - lo.fun)
+    return float(np.prod(widths))
+
+
 def auto_low(kind, problem: TrackingProblem, weights: dict, scales_q=(1.0, 0.1, 0.01, 0.001), scales_r=(1.0, 10.0, 100.0, 1000.0)):
     """``low="auto"``: the low-gain weights ``(sigma Q_hi, rho R_hi)`` of the grid with the largest
-    ``Omega_v`` (its volume) among those whose next inner set nests without shrinking.
+    ``Omega_v`` (its volume; beyond ``n = 4`` the volume of its bounding box, `_size`) among those
+    whose next inner set nests without shrinking (tested by support LPs, no vertex enumeration).
 
     ``Q_hi, R_hi`` are the weights of the next law (IC: ``high``, eIC: ``mid``; the saturated
     LQR: its law, no nesting needed). Raises ``ValueError`` listing what was tried if none nests.
     """
-    from scipy.spatial import ConvexHull
-
     inner = "law" if kind is SaturatedLQR else kind.SET_NAMES[1]
     Qh, Rh = (np.asarray(a, dtype=float) for a in _weight_pair(weights[inner], inner))
     A, B, X, U = problem.A, problem.B, problem.X, problem.U
     inner_set = None
     if kind is not SaturatedLQR:
         inner_set = max_invariant_set(A, B, design_gain(A, B, Qh, Rh), X, U, W=problem.W)
-        V_in = inner_set.vertices()
     tried, best = [], None
     for sq in scales_q:
         for sr in scales_r:
@@ -324,11 +345,13 @@ def auto_low(kind, problem: TrackingProblem, weights: dict, scales_q=(1.0, 0.1, 
             except ValueError as err:
                 tried.append(f"({sq:g} Q, {sr:g} R): {err}")
                 continue
-            lam = 1.0 if inner_set is None else float(fit_scale(*S._np(), V_in))
-            volume = ConvexHull(S.vertices()).volume
-            tried.append(f"({sq:g} Q, {sr:g} R): lambda {lam:.3g}, volume {volume:.3g}")
-            if lam >= 1.0 - 1e-9 and (best is None or volume > best[0]):
-                best = (volume, low)
+            # lambda from the inner set's vertices that attain its support along S's rows: the
+            # same number as over all its vertices
+            lam = 1.0 if inner_set is None else float(fit_scale(*S._np(), _support_vertices(inner_set, S._np()[0])))
+            size = _size(S)
+            tried.append(f"({sq:g} Q, {sr:g} R): lambda {lam:.3g}, size {size:.3g}")
+            if lam >= 1.0 - 1e-9 and (best is None or size > best[0]):
+                best = (size, low)
     if best is None:
         raise ValueError(f"low='auto': no low-gain weights of the grid nest Omega_{inner} (lambda < 1 is how much it "
                          f"would have to shrink); tried " + "; ".join(tried))
