@@ -22,7 +22,7 @@ def other_ic(request):
     n, m, seed = request.param
     p = random_plant(n, m, seed)
     hi, lo = weights(p)
-    return icjax.design_ic(p, high=hi, low=lo)
+    return icjax.design_ic(p, high=hi, low=lo, solver="closed_form")  # the closed form itself, at n = 3 and 4
 
 
 def solve_pair(pair, x, outer_offset, inner_offset):
