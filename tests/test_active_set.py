@@ -75,6 +75,29 @@ def test_active_set_equals_highs(n):
     assert counts["feasible"] > 100 and counts["infeasible"] > 50 and counts["boundary"] > 20, counts
 
 
+def test_both_lps_of_eic_equal_highs():
+    """eIC's two LPs, (Omega_v, Omega_s + r) and (Omega_s + r, Omega_o + r), each solved by the active
+    set from a cold start: c to 1e-9 and feasibility equal to HiGHS on states inside, on and outside."""
+    from icjax._controllers import _solve
+    from icjax._online import cast
+
+    ctrl = cast(icjax.design_eic(P, solver="active_set"), jnp.float64)
+    rng = np.random.default_rng(7)
+    x, r, _ = samples(ctrl.domain, 400, rng)
+    cold = ctrl.initial_memory()
+    for i, (po, io) in enumerate([(lambda r: 0 * r, lambda r: r), (lambda r: r, lambda r: r)]):
+        sol = jax.jit(jax.vmap(lambda x, r, i=i: _solve(ctrl, i, x, r, cold[i])))(jnp.asarray(x), jnp.asarray(r))
+        outer, inner = ctrl.sets[i], ctrl.sets[i + 1]
+        feasible = 0
+        for k in range(len(x)):
+            ref = solve_pair_lp(outer, inner, x[k], po(r[k]), io(r[k]))
+            assert bool(sol.feasible[k]) == (ref is not None), (i, k)
+            if ref is not None:
+                feasible += 1
+                assert abs(float(sol.c[k]) - ref[0]) <= 1e-9, (i, k, float(sol.c[k]), ref[0])
+        assert 50 < feasible < len(x), (i, feasible)  # both outcomes exercised
+
+
 @pytest.mark.parametrize("n", [3, 8])
 def test_closed_loop_equals_the_highs_loop(n):
     """J to 1e-8 against icjax.LPController (HiGHS every step) on random plants, warm starts on."""
