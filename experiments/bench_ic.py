@@ -145,7 +145,7 @@ def scaling(quick: bool) -> list:
             print(f"  {plant} {solver}: design and loop {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
             lat = step_latency(ctrl, np.asarray(refs[0]))
             rows.append({
-                "plant": plant, "n": n, "solver": solver, "design_s": design_s,
+                "plant": plant, "n": n, "solver": solver, "batch": batch, "design_s": design_s,
                 "sets": f"{ctrl.omega_low.n_facets} / {ctrl.omega_high.n_facets}",
                 "facets": ctrl.pair.n_facets if solver == "closed_form" else None,
                 "cells": ctrl.pair.n_cells if solver == "closed_form" else None,
@@ -171,7 +171,7 @@ def scaling(quick: bool) -> list:
 
 def scaling_markdown(rows) -> str:
     head = ("\n## Scaling with the state size: closed form against active set (IC)\n\n"
-            "Batch 8192 of random references and starts inside Omega_v (`paper_family`), the controller compiled "
+            f"Batch {max(r.get('batch', 0) for r in rows)} of random references and starts inside Omega_v (`paper_family`), the controller compiled "
             "in; latency: one jitted `icjax.step` from Python; MPC: ProxSuite, the plant's horizon (shrinking), "
             "on 5 of the runs, quadprog where ProxSuite fails on the first run (`reliable_mpc`), "
             "median solver time per step. Chains: `tests/systems.py`, natural low gain (I, 10) with nest=\"shrink\" "
