@@ -40,7 +40,7 @@ from icjax import plotting  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from reproduce_paper import machine  # noqa: E402
+from reproduce_paper import machine, save_figure  # noqa: E402
 from systems import random_plant, weights  # noqa: E402
 
 KINDS = {"uniform": icjax.disturbances.uniform, "vertex": icjax.disturbances.vertex}
@@ -119,9 +119,7 @@ def disturbed_tables(problem, W, ctrls, mpcs, out):
     ax.set_ylabel(r"$x_2$")
     ax.set_title("Nominal and robust sets of the example, W = +-0.05")
     ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize="small")
-    fig.tight_layout()
-    fig.savefig(out / "sets.png", dpi=150)
-    plt.close(fig)
+    save_figure(fig, out / "sets.png")
     return rows, times
 
 
@@ -177,15 +175,10 @@ def main(argv=None):
         for ax, kind in zip(axes, KINDS):
             costs = {k.split("|")[1]: v for k, v in J.items() if k.startswith(kind) and "MPC" not in k and "safe" in k}
             hi = np.percentile(np.concatenate(list(costs.values())), 99)
-            for name, v in costs.items():
-                ax.hist(v, bins=np.linspace(0, hi, 60), histtype="step", density=True, lw=1.2, label=name)
-            ax.set_title(f"{plant}: {kind} disturbances")
-            ax.set_xlabel("J (eq. (1))")
-            ax.legend(fontsize="x-small")
-        axes[0].set_ylabel("density")
-        fig.tight_layout()
-        fig.savefig(out / f"hist_J_{tag}.png", dpi=150)
-        plt.close(fig)
+            plotting.plot_histograms(costs, ax, bins=np.linspace(0, hi, 60), title=f"{plant}: {kind} disturbances",
+                                     fontsize="x-small")
+        axes[1].set_ylabel("")
+        save_figure(fig, out / f"hist_J_{tag}.png")
     md += ["Nominal: designed for W = 0 (and its safe filter onto S(x) of the nominal set); robust: problem.W set "
            "(robust sets, the filter onto S_W(x)). Violating: a state outside X or an input outside U by more than "
            "1e-7. MPC tightened: constraints tightened by the disturbance tube (Chisci, Rossiter, Zappa 2001), "

@@ -80,9 +80,10 @@ def study(args, out: Path) -> dict:
     import numpy as np
 
     import icjax
+    from icjax import plotting
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from reproduce_paper import machine
+    from reproduce_paper import machine, save_figure
 
     lead = jax.process_index() == 0
     report = {"meta": {"command": " ".join(["python", *sys.argv]), "machine": machine(), "runs": args.runs,
@@ -129,27 +130,15 @@ def study(args, out: Path) -> dict:
             tag = "paper" if plant.startswith("paper") else "3d"
             hi = np.percentile(np.concatenate(list(J.values())), 99)
             fig, ax = plt.subplots(figsize=(7, 4))
-            for label, cost in J.items():
-                ax.hist(cost, bins=np.linspace(0, hi, 80), histtype="step", density=True, lw=1.2, label=label)
-            ax.set_xlabel("J (eq. (1))")
-            ax.set_ylabel("density")
-            ax.set_title(f"{plant}: tracking cost over {args.runs} runs per controller")
-            ax.legend(fontsize="small")
-            fig.tight_layout()
-            fig.savefig(out / f"hist_J_{tag}.png", dpi=150)
-            plt.close(fig)
+            plotting.plot_histograms(J, ax, bins=np.linspace(0, hi, 80),
+                                     title=f"{plant}: tracking cost over {args.runs} runs per controller")
+            save_figure(fig, out / f"hist_J_{tag}.png")
             if "MPC" in J:
                 fig, ax = plt.subplots(figsize=(7, 4))
-                for label, cost in J.items():
-                    if label != "MPC":
-                        ax.hist(cost[: len(J["MPC"])] / J["MPC"], bins=40, histtype="step", lw=1.2, label=label)
-                ax.set_xlabel("J / J_MPC")
-                ax.set_ylabel("runs")
-                ax.set_title(f"{plant}: cost relative to MPC on its {len(J['MPC'])} runs")
-                ax.legend(fontsize="small")
-                fig.tight_layout()
-                fig.savefig(out / f"hist_ratio_{tag}.png", dpi=150)
-                plt.close(fig)
+                ratios = {label: cost[: len(J["MPC"])] / J["MPC"] for label, cost in J.items() if label != "MPC"}
+                plotting.plot_histograms(ratios, ax, bins=40, density=False, xlabel="J / J_MPC",
+                                         title=f"{plant}: cost relative to MPC on its {len(J['MPC'])} runs")
+                save_figure(fig, out / f"hist_ratio_{tag}.png")
     md += ["J of eq. (1). J / J_MPC: on the first runs, which MPC also did (same keys). Violating: a state "
            "outside X or an input outside U by more than 1e-7. Infeasible: steps where the interpolation LP had "
            "no solution (low-gain fallback); empty S(x): steps where the safe filter could not act. Seconds: "

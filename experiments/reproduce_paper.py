@@ -169,14 +169,19 @@ def table1(problem, ctrls, mpc, refs, out, results):
     return trajs
 
 
+def save_figure(fig, path, dpi: int = 150) -> None:
+    """Lay out, write as PNG and close (the experiments' figures)."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+
+
 def figures(problem, ctrls, trajs, refs, out):
     eic = ctrls["eIC"]
     fig, ax = plt.subplots(figsize=(6, 4.5))
     plotting.plot_sets(eic, ax, X=problem.X)
     ax.set_title("Invariant sets of the example (eq. (46))")
-    fig.tight_layout()
-    fig.savefig(out / "sets.png", dpi=150)
-    plt.close(fig)
+    save_figure(fig, out / "sets.png")
     numbers = {"sine": 3, "step": 4, "triangle": 5}
     shown = ["MPC", "IC", "eIC", "LQR (saturated)", "IC safe"]
     for ref_name, runs in trajs.items():
@@ -184,22 +189,16 @@ def figures(problem, ctrls, trajs, refs, out):
         sel = {k: runs[k].x for k in shown if k in runs}
         fig, ax = plt.subplots(figsize=(7, 3.5))
         plotting.plot_tracking(r, sel, ax, title=f"Fig. {numbers[ref_name]}: first state, {ref_name} reference")
-        fig.tight_layout()
-        fig.savefig(out / f"fig{numbers[ref_name]}_{ref_name}.png", dpi=150)
-        plt.close(fig)
+        save_figure(fig, out / f"fig{numbers[ref_name]}_{ref_name}.png")
         fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
         plotting.plot_signals({"IC c": runs["IC"].c, "eIC c": runs["eIC"].c}, a1, ylabel=r"$c_k$")
         plotting.plot_signals({k: runs[k].u for k in shown if k in runs}, a2, ylabel=r"$u_k$")
         a1.set_title(f"Interpolation coefficients and inputs, {ref_name} reference")
-        fig.tight_layout()
-        fig.savefig(out / f"signals_{ref_name}.png", dpi=150)
-        plt.close(fig)
+        save_figure(fig, out / f"signals_{ref_name}.png")
         fig, ax = plt.subplots(figsize=(8, 4.5))
         plotting.plot_state_plane(eic, sel, ax, X=problem.X, reference=r)
         ax.set_title(f"State plane, {ref_name} reference")
-        fig.tight_layout()
-        fig.savefig(out / f"state_plane_{ref_name}.png", dpi=150)
-        plt.close(fig)
+        save_figure(fig, out / f"state_plane_{ref_name}.png")
 
 
 def _time_runs(run, repeats: int, budget_s: float):

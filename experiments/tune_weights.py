@@ -37,7 +37,7 @@ import icjax  # noqa: E402
 from icjax import tuning  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from reproduce_paper import machine  # noqa: E402
+from reproduce_paper import machine, save_figure  # noqa: E402
 
 FAMILIES = ("sine", "step", "triangle")
 
@@ -186,9 +186,7 @@ def main(argv=None) -> dict:
     ax.set_title(f"IC weights ({', '.join(theta0)}) tuned through the closed loop", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(out / "loss.png", dpi=120)
-    plt.close(fig)
+    save_figure(fig, out / "loss.png", dpi=120)
     res["wall_s"] = time.perf_counter() - t_start
     (out / "results.json").write_text(json.dumps(res, indent=2, default=float))
     (out / "results.md").write_text(markdown(res))

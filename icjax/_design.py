@@ -164,22 +164,24 @@ def discover(kind, problem: TrackingProblem, weights: dict, safe: bool, nest: st
     if nest not in NESTS:
         raise ValueError(f"nest must be one of {NESTS}, got {nest!r}")
     _check_solver(solver)
+    sets = _invariant_sets(kind, problem, weights)  # once, whichever solver is tried
+    flt = discover_filter(problem.A, problem.B, sets[0], problem.U) if safe else None
     if solver != "auto":
-        return _discover(kind, problem, weights, safe, nest, solver)
+        return _discover(kind, problem, sets, flt, nest, solver)
     if problem.n <= 3:
-        return _discover(kind, problem, weights, safe, nest, "closed_form")
+        return _discover(kind, problem, sets, flt, nest, "closed_form")
     if problem.n <= AUTO_MAX_N:
         try:
-            s = _discover(kind, problem, weights, safe, nest, "closed_form")
+            s = _discover(kind, problem, sets, flt, nest, "closed_form")
         except ClosedFormError:
             s = None
         if s is not None and all(step_flops(p) <= AUTO_MAX_FLOPS for p in s.pairs):
             return s
-    return _discover(kind, problem, weights, safe, nest, "active_set")
+    return _discover(kind, problem, sets, flt, nest, "active_set")
 
 
-def _discover(kind, problem: TrackingProblem, weights: dict, safe: bool, nest: str, solver: str) -> Structure:
-    """`discover` for ``solver`` in ``{"closed_form", "active_set"}``."""
+def _invariant_sets(kind, problem: TrackingProblem, weights: dict) -> list:
+    """The maximal (robust) invariant sets of ``kind.SET_NAMES``' gains, errors naming the gain."""
     A, B, X, U = problem.A, problem.B, problem.X, problem.U
     gains = {}
     for name in dict.fromkeys(kind.LAW_NAMES + kind.SET_NAMES):
@@ -194,6 +196,11 @@ def _discover(kind, problem: TrackingProblem, weights: dict, safe: bool, nest: s
             sets.append(max_invariant_set(A, B, gains[name], X, U, W=problem.W))
         except ValueError as err:
             raise ValueError(f"{name}: {err}") from None
+    return sets
+
+
+def _discover(kind, problem: TrackingProblem, sets: list, flt, nest: str, solver: str) -> Structure:
+    """`discover` on the sets found, for ``solver`` in ``{"closed_form", "active_set"}``."""
     closed_form = len(sets) > 1 and solver == "closed_form"
     try:
         found = [set_structure(S, vertices=closed_form) for S in sets]
@@ -218,7 +225,7 @@ def _discover(kind, problem: TrackingProblem, weights: dict, safe: bool, nest: s
     return Structure(
         sets=tuple(structures),
         pairs=tuple(pairs),
-        filter=discover_filter(A, B, sets[0], U) if safe else None,
+        filter=flt,
     )
 
 

@@ -205,6 +205,22 @@ class Polytope:
         keep = ~Polytope(F, g).redundant_rows(tol)
         return Polytope(F[keep], g[keep])
 
+    def box_bounds(self):
+        """``(lower, upper)`` if every row is a multiple of some ``+-e_i`` and every bound is finite
+        (an axis-aligned box, possibly flat), else None."""
+        F, g = self._np()
+        nz = [np.flatnonzero(np.abs(row) > 1e-14) for row in F]
+        if not all(len(i) == 1 for i in nz):
+            return None
+        n = F.shape[1]
+        lower, upper = np.full(n, -np.inf), np.full(n, np.inf)
+        for row, b, (i,) in zip(F, g, nz):
+            if row[i] > 0:
+                upper[i] = min(upper[i], b / row[i])
+            else:
+                lower[i] = max(lower[i], b / row[i])
+        return (lower, upper) if np.all(np.isfinite(lower)) and np.all(np.isfinite(upper)) else None
+
     def vertices(self) -> np.ndarray:
         """Vertices ``(v, n)`` by half-space intersection around the Chebyshev centre (Qhull)."""
         F, g = self._np()

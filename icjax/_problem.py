@@ -25,22 +25,15 @@ def _as_polytope(P, name: str, n: int, require_interior: bool = True) -> Polytop
 def disturbance_vertices(W: Polytope) -> np.ndarray:
     """The vertices of ``W``: by Qhull if ``W`` has an interior; for a flat box (some bounds
     equal, a disturbance that acts on some states only) its distinct corners."""
-    F, g = W._np()
     _, radius = W.chebyshev_center()
     if radius > 1e-12:
         return W.vertices()
-    nz = [np.flatnonzero(np.abs(row) > 1e-14) for row in F]
-    if not all(len(i) == 1 for i in nz):
+    box = W.box_bounds()
+    if box is None:
         raise ValueError("W: a disturbance set without interior must be a box (rows +-e_i)")
-    n = F.shape[1]
-    lower, upper = np.full(n, -np.inf), np.full(n, np.inf)
-    for row, b, (i,) in zip(F, g, nz):
-        if row[i] > 0:
-            upper[i] = min(upper[i], b / row[i])
-        else:
-            lower[i] = max(lower[i], b / row[i])
+    lower, upper = box
     corners = np.array(np.meshgrid(*[np.unique([lo, hi]) for lo, hi in zip(lower, upper)], indexing="ij"))
-    return corners.reshape(n, -1).T
+    return corners.reshape(W.dim, -1).T
 
 
 @dataclasses.dataclass(frozen=True)

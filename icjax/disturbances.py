@@ -26,25 +26,9 @@ from ._problem import disturbance_vertices
 __all__ = ["uniform", "vertex", "gaussian"]
 
 
-def _box(W: Polytope):
-    """``(lower, upper)`` if ``W`` is an axis-aligned box, else None."""
-    F, g = W._np()
-    nz = [np.flatnonzero(np.abs(row) > 1e-14) for row in F]
-    if not all(len(i) == 1 for i in nz):
-        return None
-    n = F.shape[1]
-    lower, upper = np.full(n, -np.inf), np.full(n, np.inf)
-    for row, b, (i,) in zip(F, g, nz):
-        if row[i] > 0:
-            upper[i] = min(upper[i], b / row[i])
-        else:
-            lower[i] = max(lower[i], b / row[i])
-    return (lower, upper) if np.all(np.isfinite(lower)) and np.all(np.isfinite(upper)) else None
-
-
 def uniform(W: Polytope):
     """``draw(key, M)``: ``M`` independent samples, uniform in ``W``."""
-    box = _box(W)
+    box = W.box_bounds()
     if box is not None:
         lo, hi = (jnp.asarray(a) for a in box)
         return lambda key, M: lo + (hi - lo) * jax.random.uniform(key, (M, lo.shape[0]))

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["polytope_outline", "plot_polytope", "plot_sets", "plot_state_plane", "plot_tracking", "plot_signals"]
+__all__ = ["polytope_outline", "plot_polytope", "plot_sets", "plot_state_plane", "plot_tracking", "plot_signals",
+           "plot_histograms"]
 
 
 def _axes(ax):
@@ -108,4 +109,18 @@ def plot_signals(signals: dict, ax=None, ylabel="", step=True):
     ax.set_xlabel("k")
     ax.set_ylabel(ylabel)
     ax.legend(loc="best", fontsize="small")
+    return ax
+
+
+def plot_histograms(samples: dict, ax=None, bins=60, density=True, xlabel="J (eq. (1))", title=None, fontsize="small"):
+    """Step histograms of several samples ``{label: (runs,)}`` on the same ``bins`` (e.g. the
+    per-run costs of a `monte_carlo` study per controller)."""
+    ax = _axes(ax)
+    for label, v in samples.items():
+        ax.hist(np.asarray(v), bins=bins, histtype="step", density=density, lw=1.2, label=label)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("density" if density else "runs")
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=fontsize)
     return ax
