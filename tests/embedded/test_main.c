@@ -1,0 +1,277 @@
+/* The embedded test of an exported controller (icjax.export_c), for the STM32F405 of the
+ * Crazyflie (Cortex-M4F, single-precision FPU) under QEMU and for the host, from one source.
+ *
+ * Generic over the controller: "embedded_config.h" (written by tests/embedded/harness.py)
+ * includes the generated NAME.h and defines EMB_STEP (NAME_step), EMB_NX, EMB_NU, EMB_NP, the
+ * real type emb_real, EMB_COUNT vectors, EMB_SEED, and three float tables: EMB_X_RANGE and
+ * EMB_R_RANGE (half-widths of the states' and the references' boxes) and EMB_POINTS (EMB_NV
+ * points of the domain, e.g. vertices of Omega_v; EMB_NV = 0: boxes only).
+ *
+ * The (x, preview) vectors are generated here, on the device (a preview of 801 samples of 4
+ * floats is 12.8 kB: none is stored), from an integer PRNG (xorshift32, one seed per vector)
+ * and +, -, *, / only: with -std=c99 (no contraction) the host and the Cortex-M4F compute the
+ * same bits. States: convex combinations of 1-3 points scaled into the domain, near its
+ * boundary, a bit outside (a point times 1.02..1.5), uniform in the box, near the reference.
+ * References over the window: constant, step, ramp, minimum-jerk 10t^3 - 15t^4 + 6t^5, rough
+ * (per-sample convex combinations) and zero, between levels drawn inside the domain, a quarter
+ * of them ending inside the window (zero past the end, the convention of export_c).
+ *
+ * Output (floats as the hex of their bits, exactly):
+ *   V i input_hash status u_0 .. u_(m-1)     per vector (input_hash: FNV-1a of x and preview)
+ *   X i x_0 ..  and  P i r_0 ..               per vector, with -DEMB_DUMP only (host: for JAX)
+ *   CHECKSUM h, COUNT n, END                  at the end
+ *   ARM ...                                   device-only lines: SysTick ticks of the steps
+ *                                             (QEMU -icount: instructions, not cycles), the DWT
+ *                                             cycle counter, the stack of the step
+ * Everything but the ARM lines must be identical on the host and the device. */
+#include <stdint.h>
+#include <stdio.h>
+#include <string.h>
+
+#include "embedded_config.h"
+
+#if EMB_NV > 0
+#define EMB_HAVE_POINTS 1
+#else
+#define EMB_HAVE_POINTS 0
+#endif
+
+static emb_real x[EMB_NX], preview[(EMB_NP + 1) * EMB_NX], u[EMB_NU];
+
+/* ------------------------------------------------------------------ random numbers */
+static uint32_t rng_state;
+
+static uint32_t mix32(uint32_t z)  /* a splitmix32 finaliser: one seed per vector */
+{
+    z += 0x9e3779b9u;
+    z = (z ^ (z >> 16)) * 0x21f0aaadu;
+    z = (z ^ (z >> 15)) * 0x735a2d97u;
+    return z ^ (z >> 15);
+}
+
+static uint32_t next_u32(void)  /* xorshift32 */
+{
+    uint32_t s = rng_state;
+    s ^= s << 13;
+    s ^= s >> 17;
+    s ^= s << 5;
+    return rng_state = s;
+}
+
+static float unif(void) { return (float)(next_u32() >> 8) * (1.0f / 16777216.0f); }  /* [0, 1) */
+static float between(float a, float b) { return a + (b - a) * unif(); }
+static uint32_t below(uint32_t n) { return next_u32() % n; }
+
+/* A convex combination of 1-3 of the points times scale (without points: uniform in the box
+ * of half-widths range, times scale). */
+static void draw_point(float scale, const float range[EMB_NX], float p[EMB_NX])
+{
+    int j;
+#if EMB_HAVE_POINTS
+    int k, count = 1 + (int)below(3);
+    float w[3], sum = 0;
+    uint32_t idx[3];
+    (void)range;
+    for (k = 0; k < count; ++k) {
+        w[k] = 0.05f + unif();
+        sum += w[k];
+        idx[k] = below(EMB_NV);
+    }
+    for (j = 0; j < EMB_NX; ++j) {
+        float s = 0;
+        for (k = 0; k < count; ++k) s += w[k] / sum * EMB_POINTS[idx[k]][j];
+        p[j] = scale * s;
+    }
+#else
+    for (j = 0; j < EMB_NX; ++j) p[j] = scale * between(-1.0f, 1.0f) * range[j];
+#endif
+}
+
+/* ------------------------------------------------------------------ the test vectors */
+static void make_state(int kind, const float r0[EMB_NX])
+{
+    float p[EMB_NX];
+    int j;
+    switch (kind) {
+    case 0:  /* inside */
+        draw_point(between(0.2f, 1.0f), EMB_X_RANGE, p);
+        break;
+    case 1:  /* near the boundary */
+        draw_point(between(0.9f, 1.0f), EMB_X_RANGE, p);
+        break;
+    case 2:  /* a bit outside: Omega_v is convex and holds 0, so a point (vertex) times > 1 */
+#if EMB_HAVE_POINTS
+        {
+            uint32_t k = below(EMB_NV);
+            float s = between(1.02f, 1.5f);
+            for (j = 0; j < EMB_NX; ++j) p[j] = s * EMB_POINTS[k][j];
+        }
+#else
+        for (j = 0; j < EMB_NX; ++j) p[j] = between(1.0f, 1.5f) * (below(2) ? 1.0f : -1.0f) * EMB_X_RANGE[j];
+#endif
+        break;
+    case 3:  /* uniform in the box, up to 1.2 times its half-widths */
+        {
+            float s = between(0.0f, 1.2f);
+            for (j = 0; j < EMB_NX; ++j) p[j] = s * between(-1.0f, 1.0f) * EMB_X_RANGE[j];
+        }
+        break;
+    default:  /* tracking: near the reference */
+        for (j = 0; j < EMB_NX; ++j) p[j] = r0[j] + 0.05f * between(-1.0f, 1.0f) * EMB_X_RANGE[j];
+        break;
+    }
+    for (j = 0; j < EMB_NX; ++j) x[j] = (emb_real)p[j];
+}
+
+static void make_preview(int shape)
+{
+    float a[EMB_NX], b[EMB_NX], row[EMB_NX];
+    int l, j, t0, len, last;
+    draw_point(between(0.0f, 0.9f), EMB_R_RANGE, a);
+    draw_point(between(0.0f, 0.9f), EMB_R_RANGE, b);
+    t0 = (int)below(EMB_NP + 1);
+    len = 1 + (int)below(EMB_NP > 0 ? EMB_NP : 1);
+    last = below(4) == 0 ? (int)below(EMB_NP + 1) : EMB_NP;  /* the reference ends at r_last */
+    for (l = 0; l <= EMB_NP; ++l) {
+        float t = (float)(l - t0) / (float)len, s;
+        t = t < 0 ? 0 : (t > 1 ? 1 : t);
+        switch (shape) {
+        case 0: s = 0; break;                                              /* constant */
+        case 1: s = l >= t0 ? 1.0f : 0.0f; break;                          /* step */
+        case 2: s = t; break;                                              /* ramp */
+        case 3: s = t * t * t * (10.0f + t * (-15.0f + 6.0f * t)); break;  /* minimum jerk */
+        default: s = 0; break;
+        }
+        if (shape == 4) {  /* rough: u1 a + u2 (1 - u1) b, a convex combination of a, b and 0 */
+            float u1 = unif(), u2 = unif();
+            for (j = 0; j < EMB_NX; ++j) row[j] = u1 * a[j] + u2 * (1.0f - u1) * b[j];
+        } else if (shape == 5) {  /* regulation to 0 */
+            for (j = 0; j < EMB_NX; ++j) row[j] = 0;
+        } else {
+            for (j = 0; j < EMB_NX; ++j) row[j] = a[j] + (b[j] - a[j]) * s;
+        }
+        for (j = 0; j < EMB_NX; ++j) preview[l * EMB_NX + j] = l <= last ? (emb_real)row[j] : (emb_real)0;
+    }
+}
+
+/* ------------------------------------------------------------------ exact output */
+static uint32_t fnv(uint32_t h, const void *data, size_t size)
+{
+    const unsigned char *p = (const unsigned char *)data;
+    size_t i;
+    for (i = 0; i < size; ++i) h = (h ^ p[i]) * 16777619u;
+    return h;
+}
+
+static void put_real(emb_real v)
+{
+    if (sizeof(emb_real) == 4) {
+        uint32_t bits;
+        memcpy(&bits, &v, 4);
+        printf(" %08lx", (unsigned long)bits);
+    } else {
+        uint64_t bits;
+        memcpy(&bits, &v, sizeof bits < sizeof v ? sizeof bits : sizeof v);
+        printf(" %08lx%08lx", (unsigned long)(bits >> 32), (unsigned long)(bits & 0xffffffffu));
+    }
+}
+
+/* ------------------------------------------------------------------ device-only measurements */
+#if defined(__arm__)
+extern void initialise_monitor_handles(void);
+extern char end;  /* the start of the heap (the linker script) */
+#define REG(a) (*(volatile uint32_t *)(a))
+#define SYST_CSR REG(0xE000E010)
+#define SYST_RVR REG(0xE000E014)
+#define SYST_CVR REG(0xE000E018)
+#define DEMCR REG(0xE000EDFC)
+#define DWT_CTRL REG(0xE0001000)
+#define DWT_CYCCNT REG(0xE0001004)
+#define PAINT 0xC5ACCE55u
+#ifndef EMB_STACK_PROBE
+#define EMB_STACK_PROBE 16384u  /* bytes below main's stack pointer painted before each step */
+#endif
+#endif
+
+int main(void)
+{
+    uint32_t total = 2166136261u;
+    int i, j, counts[6] = {0};
+#if defined(__arm__)
+    uint32_t *sp, *floor, ticks_max = 0, ticks_min = 0xffffffffu, overhead, t0, t1, c0, c1;
+    unsigned long long ticks_sum = 0, cycles_sum = 0;
+    unsigned long stack_max = 0;
+    initialise_monitor_handles();
+    __asm__ volatile("mov %0, sp" : "=r"(sp));
+    floor = sp - EMB_STACK_PROBE / 4;
+    if ((char *)floor < &end + 8192) floor = (uint32_t *)(void *)(&end + 8192);  /* leave the heap its room */
+    SYST_RVR = 0xFFFFFFu;  /* SysTick on the processor clock, no interrupt */
+    SYST_CVR = 0;
+    SYST_CSR = 5;
+    DEMCR |= 1u << 24;  /* TRCENA, then the DWT cycle counter (not emulated by QEMU 7.2: reads 0) */
+    DWT_CYCCNT = 0;
+    DWT_CTRL |= 1u;
+    t0 = SYST_CVR;
+    t1 = SYST_CVR;
+    overhead = (t0 - t1) & 0xFFFFFFu;
+#endif
+    for (i = 0; i < EMB_COUNT; ++i) {
+        uint32_t h = 2166136261u;
+        float r0[EMB_NX];
+        int status;
+        rng_state = mix32(EMB_SEED + 0x632be5abu * (uint32_t)i) | 1u;
+        make_preview((int)below(6));
+        for (j = 0; j < EMB_NX; ++j) r0[j] = (float)preview[j];
+        make_state((int)below(5), r0);
+        h = fnv(h, x, sizeof x);
+        h = fnv(h, preview, sizeof preview);
+#if defined(EMB_DUMP)
+        printf("X %d", i);
+        for (j = 0; j < EMB_NX; ++j) put_real(x[j]);
+        printf("\nP %d", i);
+        for (j = 0; j < (EMB_NP + 1) * EMB_NX; ++j) put_real(preview[j]);
+        printf("\n");
+#endif
+#if defined(__arm__)
+        {
+            volatile uint32_t *w;
+            for (w = floor; w < sp - 16; ++w) *w = PAINT;  /* below this frame: unused */
+        }
+        c0 = DWT_CYCCNT;
+        t0 = SYST_CVR;
+        status = EMB_STEP(x, preview, u);
+        t1 = SYST_CVR;
+        c1 = DWT_CYCCNT;
+        {
+            uint32_t d = ((t0 - t1) & 0xFFFFFFu) - overhead;
+            volatile uint32_t *w = floor;
+            unsigned long used;
+            ticks_sum += d;
+            if (d > ticks_max) ticks_max = d;
+            if (d < ticks_min) ticks_min = d;
+            cycles_sum += c1 - c0;
+            while (w < sp && *w == PAINT) ++w;
+            used = (unsigned long)((char *)sp - (char *)w);
+            if (used > stack_max) stack_max = used;
+        }
+#else
+        status = EMB_STEP(x, preview, u);
+#endif
+        for (j = 0; j < 6; ++j) counts[j] += (status >> j) & 1;
+        printf("V %d %08lx %d", i, (unsigned long)h, status);
+        for (j = 0; j < EMB_NU; ++j) put_real(u[j]);
+        printf("\n");
+        total = fnv(total, &h, sizeof h);
+        total = fnv(total, &status, sizeof status);
+        total = fnv(total, u, sizeof u);
+    }
+    printf("COUNT %d bits %d %d %d %d %d %d\n", EMB_COUNT, counts[0], counts[1], counts[2], counts[3], counts[4], counts[5]);
+    printf("CHECKSUM %08lx\n", (unsigned long)total);
+#if defined(__arm__)
+    printf("ARM TICKS %llu %lu %lu %lu\n", ticks_sum, (unsigned long)ticks_min, (unsigned long)ticks_max, (unsigned long)overhead);
+    printf("ARM CYCCNT %llu\n", cycles_sum);
+    printf("ARM STACK %lu %lu\n", stack_max, (unsigned long)((char *)sp - (char *)floor));
+#endif
+    printf("END\n");
+    return 0;
+}

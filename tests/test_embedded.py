@@ -1,0 +1,97 @@
+"""The exported controllers on the Crazyflie's processor: an STM32F405 (Cortex-M4F, 168 MHz,
+single-precision FPU) emulated by QEMU (machine netduinoplus2), against the same C on the host
+and the JAX law.
+
+``tests/embedded/test_main.c`` generates 1000 (x, preview) vectors on the device (an integer
+PRNG and +, -, *, /: no stored vectors, no libm), calls ``NAME_step`` on each and prints the
+inputs and status bits as hex bit patterns; ``tests/embedded/harness.py`` exports, builds
+(``arm-none-eabi-gcc -std=c99 -O2 -mcpu=cortex-m4 -mthumb -mfpu=fpv4-sp-d16 -mfloat-abi=hard
+-Wall -Wextra -Werror -pedantic``; host ``cc -std=c99 -O2 -Wall -Wextra -Werror -pedantic``),
+runs and parses. Claims:
+
+1. the program and the controller fit the STM32F405 (1 MB flash; RAM: the linker script's
+   128 KB, of 192 KB with the CCM);
+2. QEMU's output equals the host's bit for bit (-std=c99 keeps -ffp-contract=off: no fused
+   multiply-add on either side);
+3. in float the inputs are within 1e-5 of the input bound of icjax.step in float32 on the
+   same vectors (read back from the host's dump), and the status bits are equal (no
+   exceptions needed for these designs: max_status_mismatch = 0).
+
+QEMU does not emulate the DWT cycle counter (CYCCNT reads 0 in QEMU 7.2); the harness reports
+instruction counts from SysTick under ``-icount`` instead, which are not cycles.
+
+The tools (Debian: gcc-arm-none-eabi, libnewlib-arm-none-eabi, qemu-system-arm, a host cc): the
+tests skip without them, except when the environment variable CI is set (.ci/run sets it and
+installs them), where a missing tool fails.
+"""
+
+import numpy as np
+import pytest
+
+import icjax
+from embedded import harness  # tests/embedded/harness.py
+from systems import random_plant, weights
+
+MISSING = harness.missing_tools()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _tools():
+    if MISSING:
+        message = (f"embedded bench: {', '.join(MISSING)} not on PATH (Debian: apt-get install gcc-arm-none-eabi "
+                   "libnewlib-arm-none-eabi qemu-system-arm)")
+        if harness.ci():
+            pytest.fail(message + "; CI is set, so a missing tool fails the test")
+        pytest.skip(message)
+
+
+@pytest.fixture(scope="module")
+def paper_ic():
+    return icjax.design_ic(icjax.paper_problem(), safe=True)
+
+
+def check_run(run, ctrl, tol=1e-5):
+    """The claims common to every design: fits, ARM == host, C == JAX; the vectors' coverage."""
+    print("\n" + run.summary())
+    assert run.controller.flash > 0 and run.controller.ram == 0  # static const data only, no mutable state
+    assert run.elf.flash <= harness.FLASH_BYTES, run.elf
+    assert run.elf.ram + run.stack_bytes <= harness.RAM_BYTES, (run.elf, run.stack_bytes)
+    assert run.stack_bytes < run.arm_only["STACK"][1], "the step's stack reached the bottom of the probe"
+    report = harness.compare(run, ctrl, tol=tol)
+    print(f"  C vs JAX: max |u_C - u_JAX| / bound = {report['max_rel_error']:.3g}")
+    # the vectors: states inside and outside the domain, every shape of preview, flagged steps
+    inside = np.asarray(ctrl.domain.contains(run.x.astype(float)))
+    assert 0.2 < inside.mean() < 0.95, inside.mean()
+    ended = np.all(run.preview[:, -1] == 0, axis=1)
+    assert 0.1 < ended.mean() < 0.6, ended.mean()
+    assert np.any(run.status == 0) and np.any(run.status & icjax.Status.SATURATED)
+    assert np.any(run.status & (icjax.Status.INFEASIBLE | icjax.Status.EMPTY)) or not ctrl.pairs
+    return report
+
+
+def test_safe_paper_ic_on_stm32f405(paper_ic, tmp_path):
+    """The safe IC of the paper's example in float: the headline case."""
+    run = harness.run_embedded(paper_ic, tmp_path, name="ic", count=1000)
+    check_run(run, paper_ic)
+    assert run.count == 1000 and run.N == 150
+    assert np.any(run.status & icjax.Status.FILTERED)
+
+
+def test_safe_paper_ic_double_on_stm32f405(paper_ic, tmp_path):
+    """double on the single-precision FPU (software double): still the host's bits, and the
+    float64 JAX law to 1e-9."""
+    run = harness.run_embedded(paper_ic, tmp_path, name="icd", precision="double", count=300)
+    check_run(run, paper_ic, tol=1e-9)
+
+
+@pytest.mark.parametrize("case", ["paper-eIC-safe", "2in-IC-safe"])
+def test_other_designs_on_stm32f405(case, tmp_path):
+    """An eIC (a chain of three pairs) and a two-input IC (the m = 2 projection of the filter)."""
+    if case == "paper-eIC-safe":
+        ctrl = icjax.design_eic(icjax.paper_problem(), safe=True)
+    else:
+        q = random_plant(3, 2, 1)
+        hi, lo = weights(q)
+        ctrl = icjax.design_ic(q, high=hi, low=lo, safe=True)
+    run = harness.run_embedded(ctrl, tmp_path, name="ctrl", count=1000)
+    check_run(run, ctrl)
