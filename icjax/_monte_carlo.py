@@ -18,11 +18,16 @@ them, and every process receives the full result (``process_allgather``).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
+import io
 import json
 import os
+import socket
+import threading
 import time
+import warnings
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -39,9 +44,14 @@ from ._online import _CHUNK as BLOCK
 from ._online import rollout
 from ._summary import RunSummary, summarize
 
-__all__ = ["monte_carlo", "MonteCarloResult"]
+try:
+    import fcntl  # POSIX: the lock of a checkpoint's manifest
+except ImportError:  # pragma: no cover  (Windows)
+    fcntl = None
 
-_FORMAT = 1  # of the checkpoint files
+__all__ = ["monte_carlo", "MonteCarloResult", "CheckpointWarning"]
+
+_FORMAT = 2  # of the checkpoint files; 2: chunk checksums in the manifest (1 had none)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,6 +109,14 @@ def _as_key(key):
     return key
 
 
+def _count(name: str, value) -> int:
+    """``value`` as an int ``>= 1`` (an integral float too, not a bool)."""
+    number = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+    if not number or not float(value).is_integer() or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
 def _check_family(family, key, n: int):
     try:
         out = jax.eval_shape(family, key)
@@ -144,6 +162,19 @@ def _cached_device_chunk(controller, family, key, chunk: int, mesh: Mesh, hooks:
             _COMPILED.pop(next(iter(_COMPILED)))
         _COMPILED[ident] = (controller, family, hooks, _device_chunk(controller, family, key, chunk, mesh, hooks, dtype))
     return _COMPILED[ident][-1]
+
+
+_PROBES: dict = {}  # id(family) -> (family, jitted draws): a resumed study does not recompile its family
+
+
+def _probe(family):
+    """Jitted ``(key, idx) -> family(fold_in(key, i)) for i in idx``, for the fingerprint."""
+    if id(family) not in _PROBES:
+        if len(_PROBES) >= 4:
+            _PROBES.pop(next(iter(_PROBES)))
+        draws = jax.jit(jax.vmap(lambda k, i: family(jax.random.fold_in(k, i)), in_axes=(None, 0)))
+        _PROBES[id(family)] = (family, draws)  # the family itself kept: its id cannot be reused
+    return _PROBES[id(family)][1]
 
 
 def _device_chunk(controller, family, key, chunk: int, mesh: Mesh, hooks: dict, dtype):
@@ -203,50 +234,161 @@ def _digest(tree) -> str:
     return h.hexdigest()
 
 
+class CheckpointWarning(RuntimeWarning):
+    """A chunk file of a `monte_carlo` checkpoint failed verification; it is recomputed."""
+
+
+@contextlib.contextmanager
+def _locked(path: Path):
+    """An exclusive ``flock`` on ``path`` for the block, where the platform and the file system
+    have one; otherwise none (see `_Checkpoint` for why that stays correct)."""
+    if fcntl is None:
+        yield
+        return
+    with open(path, "ab") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX)
+        except OSError:  # a file system without locks
+            pass
+        yield  # closing the file releases the lock
+
+
+def _checksum(data: bytes) -> dict:
+    return {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+
+
+def _damage(data: bytes, want: dict) -> str:
+    """What is wrong with a chunk file's bytes against its recorded checksum ('' if nothing)."""
+    got = _checksum(data)
+    if got == want:
+        return ""
+    if got["bytes"] < want["bytes"]:
+        return f"truncated ({got['bytes']} of {want['bytes']} bytes)"
+    return f"altered (sha256 {got['sha256'][:12]}..., manifest.json records {want['sha256'][:12]}...)"
+
+
 class _Checkpoint:
-    """Finished chunks as ``chunk_NNNNNN.npz`` (written atomically) under a manifest of the arguments."""
+    """Finished chunks as ``chunk_NNNNNN.npz`` under ``manifest.json``: the study's fingerprint,
+    and the size and sha256 of every chunk file's bytes.
+
+    Every file is written atomically (a temporary file, fsync, ``os.replace``). A chunk's
+    checksum is recorded *before* its file is written: a kill between the two leaves a checksum
+    without its file, an ordinary unfinished chunk. So a chunk file without a recorded checksum,
+    of another size or hash, or unreadable, was damaged or altered: `load` names it in a
+    `CheckpointWarning`, and the study recomputes it.
+
+    Several processes (``jax.distributed``) run a study into one directory, each computing and
+    writing every chunk, bitwise the same (same numbers; ``np.savez`` writes no timestamps). The
+    manifest is rewritten as read, merge (this process's entries win), write, under an exclusive
+    ``flock`` of ``.manifest.lock``, so no process drops an entry another added. Without flock
+    (no ``fcntl``, a file system without locks) a race can drop another process's newest entry
+    until that process writes again; each process's writes carry all its own entries, and
+    every process records every chunk, so the manifest ends complete, and an entry missing
+    after a kill costs a warning and a recomputation, never a wrong number.
+    """
 
     def __init__(self, path, fingerprint: dict):
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
-        manifest = self.path / "manifest.json"
-        if manifest.exists():
-            old = json.loads(manifest.read_text())
-            differ = sorted(k for k in set(old) | set(fingerprint) if old.get(k) != fingerprint.get(k))
-            if differ:
-                raise ValueError(
-                    f"checkpoint {str(self.path)!r} belongs to another study (it differs in {', '.join(differ)}); "
-                    "pass another path or delete it"
-                )
-        else:
-            self._write(manifest, lambda f: f.write(json.dumps(fingerprint, indent=1).encode()))
+        self.fingerprint = fingerprint
+        self.own = {}  # file name -> checksum, recorded by this process
+        self.recorded = self._record({})  # and by every process, as found on disk now
 
     def _file(self, c: int) -> Path:
         return self.path / f"chunk_{c:06d}.npz"
 
-    def _write(self, target: Path, write):
-        tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+    def _write(self, target: Path, data: bytes):
+        # named by host, process and thread: writers of several hosts may share the directory (and a pid)
+        tmp = target.with_name(f".{target.name}.{socket.gethostname()}.{os.getpid()}.{threading.get_ident()}.tmp")
         with open(tmp, "wb") as f:
-            write(f)
+            f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, target)  # atomic: a kill at any moment leaves the old state or the new one
 
-    def done(self, c: int) -> bool:
-        return self._file(c).exists()
+    def _read_manifest(self) -> Optional[dict]:
+        """The manifest on disk (None if there is none), refused if it is of another format or study."""
+        manifest = self.path / "manifest.json"
+        if not manifest.exists():
+            return None
+        try:
+            old = json.loads(manifest.read_text())
+        except (OSError, ValueError) as err:
+            raise ValueError(f"checkpoint {str(self.path)!r}: manifest.json is unreadable ({err}); "
+                             "pass another path or delete it") from err
+        if not isinstance(old, dict) or old.get("format") != _FORMAT:
+            raise ValueError(
+                f"checkpoint {str(self.path)!r} has format {old.get('format') if isinstance(old, dict) else None!r}, "
+                f"this icjax reads format {_FORMAT} (chunk checksums): pass another path or delete it"
+            )
+        study = old.get("study", {})
+        differ = sorted(k for k in set(study) | set(self.fingerprint) if study.get(k) != self.fingerprint.get(k))
+        if differ:
+            raise ValueError(
+                f"checkpoint {str(self.path)!r} belongs to another study (it differs in {', '.join(differ)}); "
+                "pass another path or delete it"
+            )
+        return old
 
-    def load(self, c: int) -> dict:
-        with np.load(self._file(c)) as data:
-            flat = {k: data[k] for k in data.files}
-        return _unflatten(flat)
+    def _record(self, entries: dict) -> dict:
+        """Add ``entries`` (file name -> checksum) to the manifest, merged with what is on disk."""
+        self.own.update(entries)
+        with _locked(self.path / ".manifest.lock"):
+            on_disk = self._read_manifest()
+            chunks = {**(on_disk or {}).get("chunks", {}), **self.own}
+            if on_disk is None or chunks != on_disk.get("chunks"):
+                text = json.dumps({"format": _FORMAT, "study": self.fingerprint, "chunks": chunks}, indent=1)
+                self._write(self.path / "manifest.json", text.encode())
+        return chunks
+
+    def load(self, c: int, keys: set, length: int) -> Optional[dict]:
+        """Chunk ``c`` if its file is present and intact (arrays ``keys``, at least ``length``
+        runs each); None if it is absent or, with a `CheckpointWarning`, damaged."""
+        f = self._file(c)
+        if not f.exists():
+            return None
+        problem, out = self._verify(f, keys, length)
+        if problem:
+            warnings.warn(f"checkpoint chunk {f}: {problem}; recomputing it", CheckpointWarning, stacklevel=3)
+            return None
+        return out
+
+    def _verify(self, f: Path, keys: set, length: int):
+        want = self.recorded.get(f.name)
+        if want is None:
+            return "no checksum recorded in manifest.json (its entry was lost, or another writer made it)", None
+        try:
+            data = f.read_bytes()
+        except OSError as err:
+            return f"unreadable ({err})", None
+        problem = _damage(data, want)
+        if problem:
+            return problem, None
+        try:
+            with np.load(io.BytesIO(data)) as z:
+                flat = {k: z[k] for k in z.files}
+        except Exception as err:  # noqa: BLE001  (any failure to parse is damage)
+            return f"unreadable ({type(err).__name__}: {err})", None
+        if set(flat) != keys or any(np.shape(a)[:1] < (length,) for a in flat.values()):
+            return f"unreadable (holds arrays {sorted(flat)}, expected {sorted(keys)} of {length} runs or more)", None
+        return "", _unflatten(flat)
 
     def save(self, c: int, out: dict):
-        self._write(self._file(c), lambda f: np.savez(f, **_flatten(out)))
+        buffer = io.BytesIO()
+        np.savez(buffer, **_flatten(out))
+        data = buffer.getvalue()
+        self._record({self._file(c).name: _checksum(data)})  # first: see the class docstring
+        self._write(self._file(c), data)
+
+
+def _chunk_keys(hooks: dict) -> set:
+    """The arrays of a chunk file."""
+    return {"finite"} | {f"summary.{k}" for k in RunSummary._fields} | {f"extra.{k}" for k in hooks}
 
 
 def _flatten(out: dict) -> dict:
     flat = {f"summary.{k}": v for k, v in out["summary"].items()}
-    flat.update({f"extra.{k}": v for k, v in out["extra"].items()})
+    flat.update({f"extra.{k}": out["extra"][k] for k in sorted(out["extra"])})  # the same bytes for any order of summaries=
     flat["finite"] = out["finite"]
     return flat
 
@@ -287,16 +429,19 @@ def monte_carlo(
         Number of closed loops, ``>= 1``.
     key : int or jax.random.key
     chunk : int, optional
-        Runs per chunk (rounded up to a multiple of 256 times the device count): the unit of
-        memory (``O(chunk x M)``), of progress and of checkpoints. Default: 8 blocks per device
-        (16 runs per chunk for host controllers).
+        Runs per chunk, an integer ``>= 1`` (rounded up to a multiple of 256 times the device
+        count): the unit of memory (``O(chunk x M)``), of progress and of checkpoints. Default:
+        8 blocks per device (16 runs per chunk for host controllers).
     devices : list of jax.Device, optional
         Default ``jax.devices()``: every local device, and with ``jax.distributed``
         initialised, every device of every process (each process gets the full result).
     checkpoint : str or Path, optional
-        A directory: finished chunks are saved as they complete; a study killed at any moment
-        and started again with the same arguments resumes without recomputing them and returns
-        the same result. A checkpoint of other arguments is refused.
+        A directory: finished chunks are saved as they complete, with their sha256 in its
+        ``manifest.json``; a study killed at any moment and started again with the same
+        arguments resumes without recomputing them and returns the same result. A chunk file
+        that is truncated, altered, unreadable or has no recorded checksum is named in a
+        `CheckpointWarning` and recomputed. A checkpoint of other arguments, or of an older
+        format (without checksums), is refused.
     progress : bool
         A tqdm bar with runs/s (process 0 only).
     summaries : dict, optional
@@ -309,13 +454,17 @@ def monte_carlo(
     Raises
     ------
     ValueError
-        ``runs < 1``, a family of the wrong shape, a family that returns NaN or inf (naming the
-        run), or a checkpoint of another study.
+        ``runs`` or ``chunk`` not an integer ``>= 1``, a family of the wrong shape, a family
+        that returns NaN or inf (naming the run), or a checkpoint of another study or format.
+
+    Warns
+    -----
+    CheckpointWarning
+        A damaged chunk file of the checkpoint, named with what is wrong (it is recomputed).
     """
     t_start = time.perf_counter()
-    if isinstance(runs, bool) or int(runs) != runs or runs < 1:
-        raise ValueError(f"runs must be an integer >= 1, got {runs!r}")
-    runs = int(runs)
+    runs = _count("runs", runs)
+    chunk = None if chunk is None else _count("chunk", chunk)
     k = _as_key(key)
     host = isinstance(controller, HostController)
     n = controller.problem.n if host else np.shape(controller.A)[-1]
@@ -337,13 +486,18 @@ def monte_carlo(
     n_chunks = -(-runs // chunk)
     store = None
     if checkpoint is not None:
-        probe = jax.jit(jax.vmap(lambda i: family(jax.random.fold_in(k, i))))(jnp.asarray([0, 1, runs - 1], jnp.int32))
+        probe = _probe(family)(k, jnp.asarray([0, 1, runs - 1], jnp.int32))
         store = _Checkpoint(checkpoint, {
-            "format": _FORMAT, "runs": runs, "chunk": chunk, "key": np.asarray(jax.random.key_data(k)).tolist(),
+            "runs": runs, "chunk": chunk, "key": np.asarray(jax.random.key_data(k)).tolist(),
             "controller": type(controller).__name__ + ":" + (_digest(controller) if not host else repr(controller)),
             "family": _digest(probe), "summaries": sorted(hooks), "dtype": str(x0_spec.dtype),
         })
-    done = np.array([store is not None and store.done(c) for c in range(n_chunks)])
+    loaded = {}  # verified chunks from the checkpoint, read once
+    for c in range(n_chunks if store is not None else 0):
+        out = store.load(c, _chunk_keys(hooks), min(runs, (c + 1) * chunk) - c * chunk)
+        if out is not None:
+            loaded[c] = out
+    done = np.isin(np.arange(n_chunks), list(loaded))
     if jax.process_count() > 1:  # processes resume only the chunks all of them have
         done = np.all(multihost_utils.process_allgather(done), axis=0)
     parts = [None] * n_chunks
@@ -351,7 +505,7 @@ def monte_carlo(
                disable=not progress or jax.process_index() != 0)
     for c in range(n_chunks):
         lo, hi = c * chunk, min(runs, (c + 1) * chunk)
-        out = store.load(c) if done[c] else compute(lo, hi)
+        out = loaded.pop(c) if done[c] else compute(lo, hi)
         bad = np.flatnonzero(~np.asarray(out["finite"])[: hi - lo])
         if bad.size:
             i = lo + int(bad[0])

@@ -93,7 +93,14 @@ def init(controller: JaxController, reference, dtype=None) -> ControllerState:
     Returns
     -------
     ControllerState
+
+    Raises
+    ------
+    ValueError
+        A reference not of shape ``(M+1, n)`` with ``M >= 1`` (static shapes only: it works
+        under ``jit`` and ``vmap``).
     """
+    _check_inputs(controller, reference=reference, finite=False)
     reference = _float(reference) if dtype is None else jnp.asarray(reference, dtype)
     ctrl = cast(controller, reference.dtype)
     ff = feedforwards(ctrl.laws, reference)
@@ -128,7 +135,14 @@ def step(controller: JaxController, state: ControllerState, x):
         The state for the next step (``k + 1``).
     info : StepInfo
         ``c`` and the `Status` bits of this step.
+
+    Raises
+    ------
+    ValueError
+        ``x`` not of shape ``(n,)`` or ``state.reference`` not ``(M+1, n)`` (static shapes
+        only: under ``vmap`` these are the per-example shapes).
     """
+    _check_inputs(controller, x, state.reference, names=("x", "state.reference"), finite=False)
     x = _float(x)
     ctrl = cast(controller, x.dtype)
     k = jnp.minimum(state.k, state.reference.shape[0] - 1)
@@ -159,24 +173,43 @@ def interpolate(controller: JaxController, x, r) -> Decomposition:
 
 
 # ---------------------------------------------------------------------------- the closed loop
-def _check_inputs(controller, x0, reference, batched: bool, w=None):
-    """Shape and finiteness checks before tracing (skipped for traced arguments)."""
-    n = np.shape(controller.A)[-1]
-    if w is not None:
-        want = np.shape(reference)[:-2] + (np.shape(reference)[-2] - 1, n)
-        if np.shape(w) != want:
-            raise ValueError(f"w must have shape {want} (one disturbance per step), got {np.shape(w)}")
-        if not isinstance(w, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(w))):
-            raise ValueError("w contains NaN or inf")
-    lead = np.shape(x0)[:1] if batched else ()
-    want_r = "(batch, M+1, n)" if batched else "(M+1, n)"
-    shape_r = np.shape(reference)
-    if len(shape_r) != len(lead) + 2 or shape_r[-1] != n or shape_r[-2] < 2 or shape_r[: len(lead)] != lead:
-        raise ValueError(f"reference must have shape {want_r} with n = {n}, M >= 1, got {shape_r}")
-    if np.shape(x0) != lead + (n,):
-        raise ValueError(f"x0 must have shape {lead + (n,)}, got {np.shape(x0)}")
-    for name, value in (("reference", reference), ("x0", x0)):
-        if not isinstance(value, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(value))):
+def _check_inputs(controller, x0=None, reference=None, batched: bool = False, w=None, names=("x0", "reference"),
+                  finite: bool = True):
+    """Check the arguments of `init`, `step`, `simulate` and `simulate_batch` before tracing.
+
+    Shapes are read with ``np.shape`` only, so the checks hold under ``jit`` and ``vmap`` (where
+    they see the per-example shapes); finiteness is checked only for concrete values and only
+    with ``finite`` (`init` and `step` skip it: a step in a hardware loop must not wait on the
+    device). ``x0`` or ``reference`` None is not checked. ``names`` are the caller's argument
+    names, used in the messages.
+
+    Raises
+    ------
+    ValueError
+        Naming the argument and the shape it must have, or the argument holding NaN or inf.
+    """
+    n = np.shape(controller.A)[-1]  # the last axes: a stacked controller has leading ones
+    x_name, r_name = names
+    lead = ()
+    if batched:
+        if np.ndim(x0) != 2 or np.shape(x0)[-1] != n:
+            raise ValueError(f"{x_name} must have shape (B, {n}), got {np.shape(x0)}")
+        lead = np.shape(x0)[:1]
+    elif x0 is not None and np.shape(x0) != (n,):
+        raise ValueError(f"{x_name} must have shape ({n},), got {np.shape(x0)}")
+    if reference is not None:
+        shape_r = np.shape(reference)
+        if len(shape_r) != len(lead) + 2 or shape_r[-1] != n or shape_r[-2] < 2 or shape_r[: len(lead)] != lead:
+            want = "(" + "".join(f"{b}, " for b in lead) + f"M+1, {n})"
+            raise ValueError(f"{r_name} must have shape {want} with M >= 1, got {shape_r}")
+        if w is not None:
+            want_w = lead + (shape_r[-2] - 1, n)
+            if np.shape(w) != want_w:
+                raise ValueError(f"w must have shape {want_w} (one disturbance per step), got {np.shape(w)}")
+    if not finite:
+        return
+    for name, value in ((r_name, reference), (x_name, x0), ("w", w)):
+        if value is not None and not isinstance(value, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(value))):
             raise ValueError(f"{name} contains NaN or inf")
 
 
@@ -302,9 +335,14 @@ def simulate_batch(controller, x0s, references, w=None) -> Trajectory:
     -------
     Trajectory
         Every field with a leading batch axis.
+
+    Raises
+    ------
+    ValueError
+        Wrong shapes, or NaN/inf in ``x0s``, the references or ``w`` (checked unless traced).
     """
     if isinstance(controller, HostController):
         return controller.simulate_batch(x0s, references, w=w)
-    _check_inputs(controller, x0s, references, batched=True, w=w)
+    _check_inputs(controller, x0s, references, batched=True, w=w, names=("x0s", "references"))
     x0s, references = _as_float(x0s, references)
     return _closed_loop(controller, x0s, references, None if w is None else jnp.asarray(w, x0s.dtype))

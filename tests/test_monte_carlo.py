@@ -1,13 +1,18 @@
 """icjax.monte_carlo: per-run summaries equal regenerated runs, and do not depend on the chunk
-size, the device count or the process count; checkpoints resume after kill -9; bad input."""
+size, the device count or the process count; checkpoints resume after kill -9, verify their
+chunks and recompute damaged ones; bad input."""
 
+import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
 import textwrap
+import threading
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +20,7 @@ import numpy as np
 import pytest
 
 import icjax
+from icjax._monte_carlo import CheckpointWarning, _Checkpoint
 
 P = icjax.paper_problem()
 RUNS = 600
@@ -123,6 +129,144 @@ def test_bad_input(safe_ic, family, tmp_path):
         icjax.monte_carlo(icjax.design_ic(P), family, 300, key=1, checkpoint=tmp_path / "ck", progress=False)
 
 
+# ---------------------------------------------------------------------------- verified checkpoints
+@pytest.fixture(scope="module")
+def checkpointed(safe_ic, family, study, tmp_path_factory):
+    """The study of ``study`` (3 chunks) into a checkpoint, kept pristine: tests damage copies."""
+    ck = tmp_path_factory.mktemp("pristine") / "ck"
+    res = icjax.monte_carlo(safe_ic, family, RUNS, key=7, chunk=256, checkpoint=ck, progress=False)
+    assert res.resumed_chunks == 0
+    return ck
+
+
+def assert_same_summaries(result, study):
+    for field in icjax.RunSummary._fields:
+        np.testing.assert_array_equal(getattr(result.summary, field), getattr(study.summary, field), err_msg=field)
+
+
+def _manifest(ck):
+    return json.loads((ck / "manifest.json").read_text())
+
+
+def _truncate(f, ck):
+    f.write_bytes(f.read_bytes()[:1000])
+
+
+def _flip_bytes(f, ck):
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2: len(data) // 2 + 8] = bytes(b ^ 0xFF for b in data[len(data) // 2: len(data) // 2 + 8])
+    f.write_bytes(bytes(data))
+
+
+def _rewrite_numbers(f, ck):
+    """A valid npz of the same arrays, one cost changed: only the checksum can tell."""
+    with np.load(f) as z:
+        flat = {k: z[k] for k in z.files}
+    flat["summary.cost"] = flat["summary.cost"].copy()
+    flat["summary.cost"][5] += 1.0
+    size = f.stat().st_size
+    with open(f, "wb") as out:
+        np.savez(out, **flat)
+    assert f.stat().st_size == size  # the same size: not a truncation
+
+
+def _drop_checksum(f, ck):
+    manifest = _manifest(ck)
+    del manifest["chunks"][f.name]
+    (ck / "manifest.json").write_text(json.dumps(manifest))
+
+
+def _garbage_with_its_checksum(f, ck):
+    """Not a zip, and recorded as such: the checksum holds, parsing fails."""
+    import hashlib
+
+    f.write_bytes(b"not a zip file")
+    manifest = _manifest(ck)
+    manifest["chunks"][f.name] = {"bytes": 14, "sha256": hashlib.sha256(b"not a zip file").hexdigest()}
+    (ck / "manifest.json").write_text(json.dumps(manifest))
+
+
+@pytest.mark.parametrize(
+    "damage,problem",
+    [
+        (_truncate, r"truncated \(1000 of \d+ bytes\)"),
+        (_flip_bytes, r"altered \(sha256"),
+        (_rewrite_numbers, r"altered \(sha256"),
+        (_drop_checksum, "no checksum recorded"),
+        (_garbage_with_its_checksum, r"unreadable \("),
+    ],
+    ids=["truncated", "flipped-bytes", "rewritten-numbers", "no-checksum", "unreadable"],
+)
+def test_a_damaged_chunk_is_named_and_recomputed(safe_ic, family, study, checkpointed, tmp_path, damage, problem):
+    ck = tmp_path / "ck"
+    shutil.copytree(checkpointed, ck)
+    damage(ck / "chunk_000001.npz", ck)
+    with pytest.warns(CheckpointWarning, match=r"chunk_000001\.npz: " + problem):
+        resumed = icjax.monte_carlo(safe_ic, family, RUNS, key=7, chunk=256, checkpoint=ck, progress=False)
+    assert resumed.resumed_chunks == 2  # chunks 0 and 2 loaded, 1 recomputed
+    assert_same_summaries(resumed, study)
+    # the recomputed chunk is the original file again, and its checksum is on record
+    assert (ck / "chunk_000001.npz").read_bytes() == (checkpointed / "chunk_000001.npz").read_bytes()
+    assert _manifest(ck)["chunks"] == _manifest(checkpointed)["chunks"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", CheckpointWarning)
+        again = icjax.monte_carlo(safe_ic, family, RUNS, key=7, chunk=256, checkpoint=ck, progress=False)
+    assert again.resumed_chunks == 3
+    assert_same_summaries(again, study)
+
+
+def test_a_chunk_whose_file_is_missing_is_computed_silently(safe_ic, family, study, checkpointed, tmp_path):
+    """A recorded checksum without its file is a kill between the two writes: no warning."""
+    ck = tmp_path / "ck"
+    shutil.copytree(checkpointed, ck)
+    (ck / "chunk_000002.npz").unlink()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", CheckpointWarning)
+        resumed = icjax.monte_carlo(safe_ic, family, RUNS, key=7, chunk=256, checkpoint=ck, progress=False)
+    assert resumed.resumed_chunks == 2
+    assert_same_summaries(resumed, study)
+
+
+def test_an_old_format_checkpoint_is_refused(safe_ic, family, checkpointed, tmp_path):
+    ck = tmp_path / "ck"
+    shutil.copytree(checkpointed, ck)
+    old = dict(_manifest(ck)["study"], format=1)  # format 1: the fingerprint alone, no checksums
+    (ck / "manifest.json").write_text(json.dumps(old))
+    with pytest.raises(ValueError, match="has format 1, this icjax reads format 2"):
+        icjax.monte_carlo(safe_ic, family, RUNS, key=7, chunk=256, checkpoint=ck, progress=False)
+    (ck / "manifest.json").write_text("{not json")
+    with pytest.raises(ValueError, match="manifest.json is unreadable"):
+        icjax.monte_carlo(safe_ic, family, RUNS, key=7, chunk=256, checkpoint=ck, progress=False)
+
+
+def test_concurrent_manifest_writers_lose_no_entry(tmp_path):
+    """Two writers of one checkpoint (as two processes are) each record their own chunks at
+    the same time: every entry of both ends in the manifest."""
+    fingerprint = {"runs": 1}
+    writers = [_Checkpoint(tmp_path, fingerprint) for _ in range(3)]
+    names = [[f"chunk_{w}{i:05d}.npz" for i in range(40)] for w in range(2)]
+
+    def record(w):
+        for name in names[w]:
+            writers[w]._record({name: {"bytes": 1, "sha256": name}})
+
+    threads = [threading.Thread(target=record, args=(w,)) for w in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted(_manifest(tmp_path)["chunks"]) == sorted(names[0] + names[1])
+    # a writer that read the manifest before those entries existed merges them in, not over
+    writers[2]._record({"chunk_late.npz": {"bytes": 1, "sha256": "x"}})
+    assert sorted(_manifest(tmp_path)["chunks"]) == sorted(names[0] + names[1] + ["chunk_late.npz"])
+
+
+@pytest.mark.parametrize("chunk", [0, -256, 2.5, True, "256", float("nan")])
+def test_bad_chunk_sizes(safe_ic, family, chunk):
+    with pytest.raises(ValueError, match="chunk must be an integer >= 1"):
+        icjax.monte_carlo(safe_ic, family, 10, chunk=chunk, progress=False)
+
+
 def _run_python(code, env=None, timeout=600):
     env = dict(os.environ, JAX_PLATFORMS="cpu", **(env or {}))
     return subprocess.Popen([sys.executable, "-c", textwrap.dedent(code)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -177,22 +321,30 @@ def _free_port():
 
 
 @pytest.mark.slow
-def test_identical_on_two_processes(study, tmp_path):
+def test_identical_on_two_processes(safe_ic, family, study, tmp_path):
     """Two processes on localhost with JAX's own runtime (gloo CPU collectives): each gets the
-    full result, equal to the single-process one."""
+    full result, equal to the single-process one. Both write one checkpoint: its manifest
+    records every chunk, and this process resumes all of them without a warning."""
     port = _free_port()
+    ck = tmp_path / "ck"
     code = """
 import sys, jax
 jax.config.update("jax_cpu_collectives_implementation", "gloo")
 jax.distributed.initialize("127.0.0.1:{port}", num_processes=2, process_id={pid})
 """ + STUDY + """
 assert jax.process_count() == 2 and len(jax.devices()) == 2
-res = icjax.monte_carlo(ctrl, family, {runs}, key=7, chunk=256, progress=False)
+res = icjax.monte_carlo(ctrl, family, {runs}, key=7, chunk=256, checkpoint={ck!r}, progress=False)
 np.save({out!r}, np.stack([np.asarray(a, float) for a in res.summary]))
 """
-    procs = [_run_python(code.format(port=port, pid=i, runs=RUNS, out=str(tmp_path / f"p{i}.npy"))) for i in range(2)]
+    procs = [_run_python(code.format(port=port, pid=i, runs=RUNS, ck=str(ck), out=str(tmp_path / f"p{i}.npy"))) for i in range(2)]
     for p in procs:
         _, err = p.communicate(timeout=600)
         assert p.returncode == 0, err[-3000:]
     for i in range(2):
         np.testing.assert_array_equal(np.load(tmp_path / f"p{i}.npy"), as_array(study))
+    assert sorted(_manifest(ck)["chunks"]) == ["chunk_000000.npz", "chunk_000001.npz"]  # 2 chunks of 512
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", CheckpointWarning)
+        resumed = icjax.monte_carlo(safe_ic, family, RUNS, key=7, chunk=512, checkpoint=ck, progress=False)
+    assert resumed.resumed_chunks == 2
+    assert_same_summaries(resumed, study)

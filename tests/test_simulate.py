@@ -1,5 +1,7 @@
 """The jitted closed loop against a plain NumPy + HiGHS loop; vmap, flags and bad input."""
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -94,15 +96,87 @@ def test_reference_outside_the_domain_is_flagged(controllers):
     "x0,r,match",
     [
         (np.zeros(2), np.full((151, 2), np.nan), "reference contains NaN"),
-        (np.zeros(2), np.zeros((151, 3)), r"reference must have shape \(M\+1, n\) with n = 2"),
-        (np.zeros(2), np.zeros(151), "reference must have shape"),
-        (np.zeros(3), np.zeros((151, 2)), r"x0 must have shape \(2,\)"),
+        (np.zeros(2), np.zeros((151, 3)), r"reference must have shape \(M\+1, 2\) with M >= 1, got \(151, 3\)"),
+        (np.zeros(2), np.zeros(151), r"reference must have shape \(M\+1, 2\) with M >= 1, got \(151,\)"),
+        (np.zeros(2), np.zeros((1, 2)), r"reference must have shape \(M\+1, 2\) with M >= 1, got \(1, 2\)"),
+        (np.zeros(2), np.zeros((2, 151, 2)), r"reference must have shape \(M\+1, 2\) with M >= 1, got \(2, 151, 2\)"),
+        (np.zeros(3), np.zeros((151, 2)), r"x0 must have shape \(2,\), got \(3,\)"),
+        (np.zeros((1, 2)), np.zeros((151, 2)), r"x0 must have shape \(2,\), got \(1, 2\)"),
         (np.array([np.inf, 0.0]), np.zeros((151, 2)), "x0 contains NaN"),
     ],
 )
 def test_bad_input(controllers, x0, r, match):
     with pytest.raises(ValueError, match=match):
         icjax.simulate(controllers["ic"], x0, r)
+
+
+@pytest.mark.parametrize(
+    "x0s,refs,w,match",
+    [
+        (np.zeros(2), np.zeros((1, 151, 2)), None, r"x0s must have shape \(B, 2\), got \(2,\)"),
+        (np.zeros((4, 3)), np.zeros((4, 151, 2)), None, r"x0s must have shape \(B, 2\), got \(4, 3\)"),
+        (np.zeros((4, 2)), np.zeros((3, 151, 2)), None, r"references must have shape \(4, M\+1, 2\) with M >= 1, got \(3, 151, 2\)"),
+        (np.zeros((4, 2)), np.zeros((151, 2)), None, r"references must have shape \(4, M\+1, 2\)"),
+        (np.zeros((4, 2)), np.zeros((4, 1, 2)), None, r"references must have shape \(4, M\+1, 2\) with M >= 1"),
+        (np.zeros((4, 2)), np.zeros((4, 151, 2)), np.zeros((4, 151, 2)), r"w must have shape \(4, 150, 2\)"),
+        (np.zeros((4, 2)), np.full((4, 151, 2), np.inf), None, "references contains NaN or inf"),
+    ],
+)
+def test_bad_batch_input(controllers, x0s, refs, w, match):
+    with pytest.raises(ValueError, match=match):
+        icjax.simulate_batch(controllers["ic"], x0s, refs, w=w)
+
+
+def test_w_of_a_reference_that_is_not_2d_names_the_reference(controllers):
+    with pytest.raises(ValueError, match=r"reference must have shape \(M\+1, 2\)"):
+        icjax.simulate(controllers["lqr"], np.zeros(2), np.zeros(151), w=np.zeros((150, 2)))
+
+
+@pytest.mark.parametrize("shape", [(151, 3), (151,), (1, 2), (0, 2), (2, 151, 2)])
+def test_init_names_a_reference_of_the_wrong_shape(controllers, shape):
+    for kind in ("ic", "lqr"):
+        with pytest.raises(ValueError, match=rf"reference must have shape \(M\+1, 2\) with M >= 1, got {re.escape(str(shape))}"):
+            icjax.init(controllers[kind], np.zeros(shape))
+
+
+@pytest.mark.parametrize("shape", [(3,), (), (1, 2)])
+def test_step_names_a_state_of_the_wrong_length(controllers, shape):
+    ctrl = controllers["eic"]
+    state = icjax.init(ctrl, REFS["sine"])
+    want = rf"x must have shape \(2,\), got {re.escape(str(shape))}"
+    with pytest.raises(ValueError, match=want):
+        icjax.step(ctrl, state, np.zeros(shape))
+    with pytest.raises(ValueError, match=want):  # at trace time under jit
+        jax.jit(icjax.step)(ctrl, state, jnp.zeros(shape))
+    with pytest.raises(ValueError, match=want):  # vmap: the per-example shape is named
+        jax.vmap(lambda x: icjax.step(ctrl, state, x))(jnp.zeros((5,) + shape))
+
+
+def test_step_names_a_state_reference_of_the_wrong_shape(controllers):
+    ctrl = controllers["ic"]
+    state = icjax.init(ctrl, REFS["sine"])._replace(reference=jnp.zeros((151, 3)))
+    with pytest.raises(ValueError, match=r"state.reference must have shape \(M\+1, 2\) with M >= 1, got \(151, 3\)"):
+        icjax.step(ctrl, state, np.zeros(2))
+
+
+def test_step_under_jit_and_vmap_with_the_checks(controllers):
+    """The checks read static shapes only: vmap over states and x (per-example shapes), and
+    over a stacked controller (leading axis on every array), gives the single jitted steps."""
+    ctrl = controllers["ic"]
+    refs = jnp.stack([REFS["sine"] * a for a in (0.3, 0.6, 0.9)])
+    xs = jnp.array([[0.5, -0.2], [-1.0, 0.3], [2.0, 0.0]])
+    states = jax.vmap(lambda r: icjax.init(ctrl, r))(refs)
+    us, next_states, infos = jax.jit(jax.vmap(lambda s, x: icjax.step(ctrl, s, x)))(states, xs)
+    assert us.shape == (3, 1) and next_states.reference.shape == (3, 151, 2)
+    step = jax.jit(icjax.step)
+    for i in range(3):
+        u, state, info = step(ctrl, icjax.init(ctrl, refs[i]), xs[i])
+        np.testing.assert_allclose(np.asarray(us[i]), np.asarray(u), atol=1e-12)
+        assert int(infos.status[i]) == int(info.status) and int(next_states.k[i]) == int(state.k) == 1
+    stacked = icjax.stack([ctrl, ctrl])
+    state = icjax.init(ctrl, refs[0])
+    both, _, _ = jax.vmap(icjax.step, in_axes=(0, None, None))(stacked, state, xs[0])
+    np.testing.assert_allclose(np.asarray(both), np.tile(np.asarray(us[0]), (2, 1)), atol=1e-12)
 
 
 def test_tracking_cost_is_eq1():
