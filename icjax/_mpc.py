@@ -1,10 +1,10 @@
-"""Trajectory-tracking MPC, eq. (14) of the paper: a host controller over the condensed QP.
+"""Trajectory-tracking MPC, eq. (14) of the paper: a host controller over a condensed or a sparse QP.
 
-The QP data of each horizon length are fixed (`CondensedQP`); a step forms the linear term and
-the bounds from ``x_k`` and the reference window, warm-starts from the shifted previous
-solution, and asks a backend adapter (`ProxSuiteBackend`, `QpsolversBackend`) for a
-`QPSolution`. One batched loop advances ``B`` closed loops in lock-step, their QPs solved in
-parallel threads; ``simulate`` is a batch of one.
+The QP data of each horizon length are fixed (`CondensedQP`: the inputs only; `SparseQP`: the
+states kept as variables, the dynamics as equalities); a step forms the vectors from ``x_k`` and
+the reference window, warm-starts from the shifted previous solution, and asks a backend adapter
+(`icjax._qp_backends`) for a `QPSolution`. One batched loop advances ``B`` closed loops in
+lock-step, their QPs solved in parallel threads; ``simulate`` is a batch of one.
 
 With ``shrinking=True`` the horizon is ``N_k = min(N, M - k)``, so with ``N >= M`` the closed
 loop reproduces the optimum of the finite-horizon problem (1) over the whole run (Bellman).
@@ -29,98 +29,126 @@ from __future__ import annotations
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import numpy as np
 
 from ._controllers import HostController
-from ._problem import TrackingProblem
 from ._lqr import design_gain
-from ._problem import disturbance_vertices
-from ._qp import CondensedQP, Prediction, box_bounds, tightening, two_sided
-from ._qp_backends import QPSOLVERS_BACKENDS, QPSOLVERS_DEFAULT_OPTIONS, ProxSuiteBackend, QpsolversBackend
+from ._problem import TrackingProblem, disturbance_vertices
+from ._qp import Constraints, QPVectors, shift, tightening
+from ._qp_backends import BACKENDS, WarmStart, make_backend
+from ._qp_condensed import CondensedQP, Prediction
+from ._qp_sparse import SparseQP
 from ._trajectory import Status, Trajectory
 
-__all__ = ["MPC", "MPCSolveError"]
+__all__ = ["MPC", "MPCSolveError", "QPData"]
 
 _WARM_STARTS = ("shift", "shift_primal", "none")
+_FORMULATIONS = ("auto", "condensed", "sparse")
+
+#: ``formulation="auto"`` condenses only while the condensed QP is small and well conditioned:
+#: at most this many variables ``N m`` ...
+CONDENSED_MAX_VARIABLES = 200
+#: ... and a condensed Hessian with ``cond(H) <=`` this (2-norm; the powers ``A^l B`` in
+#: ``Gamma`` make it grow with the horizon on plants with slow modes).
+CONDENSED_MAX_CONDITION = 1e8
+#: the backend ``solver="auto"`` takes for each formulation
+AUTO_SOLVER = {"condensed": "daqp", "sparse": "piqp"}
 
 
 class MPCSolveError(RuntimeError):
     """The MPC QP failed at some step and ``on_failure="raise"`` was requested."""
 
 
-def shift(prev: np.ndarray, N: int, block: int) -> np.ndarray:
-    """The warm start: drop the first stage of each row of ``prev (B, Np * block)`` (stages of
-    ``block`` entries), repeat the last, keep ``N`` stages: ``(B, N * block)``."""
-    stages = prev.reshape(prev.shape[0], -1, block)
-    stages = stages[:, 1:] if stages.shape[1] > 1 else stages
-    if stages.shape[1] < N:
-        stages = np.concatenate([stages, np.repeat(stages[:, -1:], N - stages.shape[1], axis=1)], axis=1)
-    return stages[:, :N].reshape(prev.shape[0], -1)
+class QPData(NamedTuple):
+    """One step's QP in the standard form ``min 1/2 z'Hz + g'z`` s.t. ``A z = b``,
+    ``lo <= C z <= hi``, ``lb <= z <= ub`` (dense arrays, for tests and inspection)."""
+
+    H: np.ndarray
+    g: np.ndarray
+    A: np.ndarray
+    b: np.ndarray
+    C: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
 
 
 class MPC(HostController):
-    """Trajectory-tracking MPC of eq. (14), condensed dense QP, solved every step.
+    """Trajectory-tracking MPC of eq. (14), a QP solved every step.
 
     Parameters
     ----------
     problem
         the `TrackingProblem` (plant, ``X``, ``U``, ``Q``, ``R``, ``horizon``).
     solver
-        ``"proxsuite"`` (ProxSuite dense API, default) or a `qpsolvers` backend name
+        ``"auto"`` (default: DAQP on the condensed form, PIQP on the sparse one, the two
+        fastest exact-enough backends measured in ``results/bench_mpc.md``), ``"proxsuite"``
+        (ProxSuite's dense API on the condensed form, its sparse API on the sparse form),
+        ``"daqp"``, ``"piqp"`` (their own APIs, workspaces kept) or a `qpsolvers` backend
         (``MPC.SOLVERS``), called cold each step.
     horizon
         ``N``; defaults to ``problem.horizon``.
     shrinking
         ``N_k = min(N, M - k)`` (default); else ``N_k = N`` with the reference held at ``r_M``.
-    eps_abs
-        ProxSuite absolute tolerance, with ``eps_rel = 0``. ``1e-9`` (default) gives the
-        closed-loop optimum to ~1e-15 relative on the paper's runs at the same speed as
-        ``1e-8``; ``1e-10`` is below what double precision reaches on this ill-conditioned
-        QP (``H`` has entries up to ~1e5, condition number ~3e6): it hits ``max_iter``.
+    formulation
+        ``"condensed"`` (the inputs only: a dense QP in ``N m`` variables whose Hessian holds the
+        powers ``A^l B``), ``"sparse"`` (inputs and states, the dynamics as equalities: banded,
+        linear cost in ``N``, conditioning independent of ``N``), or ``"auto"`` (default):
+        condensed while ``N m <= CONDENSED_MAX_VARIABLES`` and ``cond(H) <=
+        CONDENSED_MAX_CONDITION`` at the full horizon, else sparse. ``self.formulation`` and
+        ``self.choice`` say what was chosen and why.
+    tol
+        Relative tolerance of the QP solves (default ``1e-9``): each backend stops when its
+        primal and dual residuals are below ``tol`` times the scale of the terms they are made
+        of (its own relative criterion; absolute floor ``tol * 1e-3``); the active-set
+        backends (DAQP, quadprog) are exact up to their feasibility tolerances. Measured: the
+        closed-loop J is within 1e-9 relative of quadprog's exact solve on every plant of the
+        tests (``tests/test_mpc_formulations.py``).
     warm_start
-        ProxSuite initial guess. ``"shift"`` (default, fastest): the previous solution
-        shifted by one step, ``(u_1..u_{N-1}, u_{N-1})``, and its inequality multipliers shifted
-        the same way. With a shrinking horizon the shifted pair is the exact optimum of the
-        next nominal QP (Bellman), so ProxSuite stops at its initial KKT check; with a fixed
-        horizon it is a close guess. ``"shift_primal"``: the shifted inputs only (ProxSuite
-        then starts from an empty active set). ``"none"``: a cold start every step. The first
-        step always starts cold. ``WARM_START_WITH_PREVIOUS_RESULT`` is deliberately not
-        offered: it restarts from the unshifted previous iterate, ~20x slower here.
+        ``"shift"`` (default): the previous solution shifted by one stage, ``(u_1..u_{N-1},
+        u_{N-1})`` (and the states, for the sparse form), with its multipliers shifted the same
+        way (ProxSuite: its primal-dual initial guess; DAQP: the active set). With a shrinking
+        horizon and no disturbance the shifted pair is the exact optimum of the next QP
+        (Bellman). ``"shift_primal"``: the shifted primal only. ``"none"``: a cold start every
+        step. The first step always starts cold; PIQP (an interior point method) and the
+        qpsolvers backends always start cold.
     max_iter
-        ProxSuite iteration limit; a step that reaches it counts as failed. Feasible
-        QPs of the paper's example need at most ~17 outer iterations from a cold start; 100
-        bounds the time an infeasible QP (not always detected as such) can take to ~0.5 s
-        at ``N = 150`` (ProxSuite's default 10000 took over a minute).
+        Iteration limit (ProxSuite outer iterations; PIQP at least 200; DAQP 100x); a step that
+        reaches it counts as failed.
     on_failure
         ``"fallback"`` (default): a failed QP sets `Status.QP_FAILED` and applies the
         first input of the shifted previous solution (zero at the first step; ``0 in U``),
         projected onto ``U``; later steps keep shifting that plan until a QP succeeds.
         ``"raise"``: raise `MPCSolveError`.
     solver_options
-        keyword arguments for ``qpsolvers.solve_problem`` merged over
-        ``QPSOLVERS_DEFAULT_OPTIONS``; ignored for ``"proxsuite"``.
+        keyword arguments for ``qpsolvers.solve_problem`` merged over its defaults at ``tol``;
+        only for the `qpsolvers` backends.
     u_tol
         a solver input outside ``U`` by more than this is projected onto ``U`` and the step
         is flagged `Status.SATURATED`.
     dense_backend
         ProxSuite dense factorisation, ``"PrimalDualLDLT"`` (default) or
         ``"PrimalLDLT"``/``"Automatic"``. Chosen explicitly because ``Automatic`` picks
-        PrimalLDLT for this shape (3 constraint rows per variable), which needed 55-5388
+        PrimalLDLT for the paper's shape (3 constraint rows per variable), which needed 55-5388
         iterations, varying run to run, where PrimalDualLDLT needs 4-30.
+    tighten
+        Constraint tightening under ``problem.W`` (robust, see the module's docstring).
     """
 
-    #: the accepted ``solver=`` names: ProxSuite's own API, then the `qpsolvers` backends
-    SOLVERS = ("proxsuite",) + QPSOLVERS_BACKENDS
+    #: the accepted ``solver=`` names
+    SOLVERS = ("auto",) + BACKENDS
 
     def __init__(
         self,
         problem: TrackingProblem,
-        solver: str = "proxsuite",
+        solver: str = "auto",
         horizon: Optional[int] = None,
         shrinking: bool = True,
-        eps_abs: float = 1e-9,
+        formulation: str = "auto",
+        tol: float = 1e-9,
         warm_start: str = "shift",
         max_iter: int = 100,
         on_failure: str = "fallback",
@@ -133,6 +161,8 @@ class MPC(HostController):
             raise ValueError(f"problem must be an icjax.TrackingProblem, got {type(problem).__name__}")
         if solver not in self.SOLVERS:
             raise ValueError(f"solver must be one of {self.SOLVERS}, got {solver!r}")
+        if formulation not in _FORMULATIONS:
+            raise ValueError(f"formulation must be one of {_FORMULATIONS}, got {formulation!r}")
         if warm_start not in _WARM_STARTS:
             raise ValueError(f"warm_start must be one of {_WARM_STARTS}, got {warm_start!r}")
         if on_failure not in ("fallback", "raise"):
@@ -142,50 +172,69 @@ class MPC(HostController):
         N = problem.horizon if horizon is None else horizon
         if isinstance(N, bool) or int(N) != N or N < 1:
             raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
-        if not (eps_abs > 0):
-            raise ValueError(f"eps_abs must be positive, got {eps_abs!r}")
-        self.problem, self.solver, self.horizon, self.shrinking = problem, solver, int(N), bool(shrinking)
-        self.warm_start, self.on_failure, self.u_tol = warm_start, on_failure, float(u_tol)
-        self._x_rows, self._u_rows = two_sided(problem.X), two_sided(problem.U)
-        # Per-input bounds when U is a coordinate box: projection is a clip, qpsolvers get lb/ub.
-        self._u_box = box_bounds(*self._u_rows)
-        if solver == "proxsuite":
-            self.backend = ProxSuiteBackend(float(eps_abs), int(max_iter), dense_backend)
-        else:
-            options = {**QPSOLVERS_DEFAULT_OPTIONS.get(solver, {}), **(solver_options or {})}
-            self.backend = QpsolversBackend(solver, options, self._u_box)
-        self._qps: dict[int, CondensedQP] = {}
+        if not (0 < tol < 1):
+            raise ValueError(f"tol must be in (0, 1) (a relative tolerance), got {tol!r}")
+        if isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 1:
+            raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+        self.problem, self.horizon, self.shrinking = problem, int(N), bool(shrinking)
+        self.warm_start, self.on_failure, self.u_tol, self.tol = warm_start, on_failure, float(u_tol), float(tol)
+        self.tighten = bool(tighten)
+        self._xc, self._uc = self._constraints(problem, self.horizon, self.tighten)
+        self._qps: dict = {}
         self._pred: Optional[Prediction] = None
-        self.tighten, self._tight = bool(tighten), None
-        if tighten:
-            if problem.W is None:
-                raise ValueError("tighten=True needs a disturbance set: problem.W is None")
-            if not shrinking:
-                raise ValueError("tighten=True needs shrinking=True (recursive feasibility without a terminal set)")
-            K = design_gain(problem.A, problem.B, problem.Q, problem.R)
-            Ac, WV = problem.A + problem.B @ K, disturbance_vertices(problem.W)
-            (Dx, lox, hix), (Du, lou, hiu) = self._x_rows, self._u_rows
-            self._tight = (tightening(-Dx, Ac, WV, self.horizon), tightening(Dx, Ac, WV, self.horizon),
-                           tightening(-Du @ K, Ac, WV, self.horizon), tightening(Du @ K, Ac, WV, self.horizon))
-            gap = min(np.min((hix - lox) - self._tight[0] - self._tight[1]), np.min((hiu - lou) - self._tight[2] - self._tight[3]))
-            if gap <= 0:
-                raise ValueError(f"tighten=True: W is too large, the tightened constraints are empty (by {-gap:.3g})")
+        self.formulation, self.choice = self._choose_formulation(formulation)
+        self.solver = AUTO_SOLVER[self.formulation] if solver == "auto" else solver
+        self.backend = make_backend(self.solver, self.tol, int(max_iter), dense_backend, solver_options)
+
+    @staticmethod
+    def _constraints(problem, stages: int, tighten: bool):
+        """`Constraints` of ``X`` and ``U``, tightened under ``W`` (Chisci et al.) when asked."""
+        xc, uc = Constraints.of(problem.X, stages), Constraints.of(problem.U, stages)
+        if not tighten:
+            return xc, uc
+        if problem.W is None:
+            raise ValueError("tighten=True needs a disturbance set: problem.W is None")
+        K = design_gain(problem.A, problem.B, problem.Q, problem.R)
+        Ac, WV = problem.A + problem.B @ K, disturbance_vertices(problem.W)
+        xt = (tightening(-xc.D, Ac, WV, stages), tightening(xc.D, Ac, WV, stages))
+        ut = (tightening(-uc.D @ K, Ac, WV, stages), tightening(uc.D @ K, Ac, WV, stages))
+        gap = min(np.min((xc.hi - xc.lo) - xt[0] - xt[1]), np.min((uc.hi - uc.lo) - ut[0] - ut[1]))
+        if gap <= 0:
+            raise ValueError(f"tighten=True: W is too large, the tightened constraints are empty (by {-gap:.3g})")
+        return Constraints.of(problem.X, stages, xt), Constraints.of(problem.U, stages, ut)
+
+    def _choose_formulation(self, formulation: str) -> tuple[str, str]:
+        """The formulation and a sentence on why (the rule of ``formulation="auto"``)."""
+        if formulation != "auto":
+            return formulation, "asked for"
+        nv = self.horizon * self.problem.m
+        if nv > CONDENSED_MAX_VARIABLES:
+            return "sparse", f"N m = {nv} > {CONDENSED_MAX_VARIABLES} variables"
+        cond = self._condensed(self.horizon).hessian_condition()
+        if cond > CONDENSED_MAX_CONDITION:
+            return "sparse", f"cond(H) = {cond:.2g} > {CONDENSED_MAX_CONDITION:.0g} for the condensed form"
+        return "condensed", f"N m = {nv} <= {CONDENSED_MAX_VARIABLES} and cond(H) = {cond:.2g} <= {CONDENSED_MAX_CONDITION:.0g}"
 
     # ------------------------------------------------------------------ offline data
     def horizon_at(self, k: int, M: int) -> int:
         """``N_k``: ``min(N, M - k)`` when shrinking, else ``N``."""
         return min(self.horizon, M - k) if self.shrinking else self.horizon
 
-    def _qp(self, N: int) -> CondensedQP:
+    def _condensed(self, N: int) -> CondensedQP:
+        p = self.problem
+        if self._pred is None or self._pred.N < N:
+            self._pred = Prediction(p.A, p.B, p.Q, self._xc.D, max(N, self.horizon))
+        return CondensedQP(self._pred, N, p.R, self._xc, self._uc)
+
+    def _qp(self, N: int):
         qp = self._qps.get(N)
         if qp is None:
             p = self.problem
-            if self._pred is None or self._pred.N < N:
-                self._pred = Prediction(p.A, p.B, p.Q, self._x_rows[0], max(N, self.horizon))
-            qp = self._qps[N] = CondensedQP(self._pred, N, p.R, self._x_rows, self._u_rows, self._tight)
+            qp = self._condensed(N) if self.formulation == "condensed" else SparseQP(p.A, p.B, p.Q, p.R, N, self._xc, self._uc)
+            self._qps[N] = qp
         return qp
 
-    def _workspace(self, qp: CondensedQP, thread: int = 0):
+    def _workspace(self, qp, thread: int = 0):
         key = (self.backend.name, thread if self.backend.parallel else 0)
         if key not in qp.cache:
             qp.cache[key] = self.backend.workspace(qp)
@@ -194,8 +243,8 @@ class MPC(HostController):
     def prepare(self, M: int) -> float:
         """Build offline every QP (and solver workspace) a run of ``M`` steps needs; returns the
         seconds it took. Optional: a run builds them lazily (that step's ``solve_time`` then
-        includes ProxSuite's ``init``). About 200 MB for ``N = M = 150`` with shrinking (150
-        ProxSuite workspaces); `clear_cache` frees it."""
+        includes the backend's setup). With shrinking, one QP per horizon length (about 200 MB
+        of ProxSuite dense workspaces for ``N = M = 150``); `clear_cache` frees them."""
         t0 = time.perf_counter()
         for N in sorted({self.horizon_at(k, M) for k in range(M)}):
             self._workspace(self._qp(N))
@@ -206,38 +255,41 @@ class MPC(HostController):
         self._qps.clear()
 
     # ------------------------------------------------------------------ inspection
-    def _window(self, r: np.ndarray, k: int, N: int) -> np.ndarray:
-        """``(r_{k+1}, ..., r_{k+N})`` flattened, samples past ``r_M`` held at ``r_M``."""
-        return r[np.minimum(np.arange(k + 1, k + N + 1), r.shape[0] - 1)].ravel()
+    def qp_data(self, x, reference, k: int = 0) -> QPData:
+        """The QP of step ``k`` at state ``x`` in the standard form (`QPData`, dense arrays).
 
-    def qp_data(self, x, reference, k: int = 0):
-        """The condensed QP of step ``k`` at state ``x``: ``(H, g, C, lo, hi)``.
-
-        Minimise ``1/2 U'HU + g'U`` s.t. ``lo <= C U <= hi`` over ``U = (u_k..u_{k+N_k-1})``;
-        the cost of eq. (14) is ``2 (1/2 U'HU + g'U) + const``. For tests and inspection.
+        The cost of eq. (14) is ``2 (1/2 z'Hz + g'z) + const``; ``z`` starts with
+        ``u_k .. u_{k+N_k-1}`` (condensed) or is ``(u_k, x_{k+1}, ..., x_{k+N_k})`` (sparse).
+        For tests and inspection.
         """
         r = self._check_reference(reference)
         qp = self._qp(self.horizon_at(k, r.shape[0] - 1))
-        x = np.asarray(x, dtype=float)[None]
-        lo, hi = qp.bounds(x)
-        return qp.H, qp.linear_terms(x, self._window(r, k, qp.N)[None])[0], qp.C, lo[0], hi[0]
+        v = self._vectors(qp, np.asarray(x, dtype=float)[None], r[None], k)
+        dense = lambda M: M.toarray() if hasattr(M, "toarray") else np.asarray(M)
+        return QPData(dense(qp.H), v.g[0], dense(qp.A), v.b[0], dense(qp.C), v.lo[0], v.hi[0], v.lb, v.ub)
 
     def solve_qp(self, x, reference, k: int = 0):
-        """Solve the QP of step ``k`` at state ``x`` once, cold: ``(U (N_k, m), z, ok)``."""
-        H, g, C, lo, hi = self.qp_data(x, reference, k)
-        qp = self._qp(H.shape[0] // self.problem.m)
-        sol = self.backend.solve(self._workspace(qp), qp, g, lo, hi)
-        U = None if sol.primal is None else sol.primal.reshape(qp.N, self.problem.m)
-        return U, sol.dual, sol.ok
+        """Solve the QP of step ``k`` at state ``x`` once, cold: ``(inputs (N_k, m), QPSolution)``
+        (inputs None on failure)."""
+        r = self._check_reference(reference)
+        qp = self._qp(self.horizon_at(k, r.shape[0] - 1))
+        v = self._vectors(qp, np.asarray(x, dtype=float)[None], r[None], k)
+        sol = self.backend.solve(self._workspace(qp), qp, _row(v, 0), WarmStart())
+        return (None if sol.primal is None else self._inputs(qp, sol.primal)), sol
+
+    def _inputs(self, qp, z) -> np.ndarray:
+        """The planned inputs ``(N, m)`` of a solution ``z`` of either form."""
+        m = self.problem.m
+        return z.reshape(qp.N, -1)[:, :m]
 
     def project_u(self, v) -> np.ndarray:
         """Euclidean projection onto ``U`` (a clip when ``U`` is a box, else a small QP)."""
         v = np.asarray(v, dtype=float)
-        if self._u_box is not None:
-            return np.clip(v, *self._u_box)
+        if self._uc.box is not None:
+            return np.clip(v, *self._uc.box)
         import proxsuite
 
-        D, lo, hi = self._u_rows
+        D, lo, hi = self._uc.D, self._uc.lo, self._uc.hi
         return np.asarray(proxsuite.proxqp.dense.solve(np.eye(v.size), -v, None, None, D, lo, hi, eps_abs=1e-12, eps_rel=0.0).x)
 
     # ------------------------------------------------------------------ closed loops
@@ -263,11 +315,11 @@ class MPC(HostController):
         return x0
 
     def simulate(self, x0, reference, w=None) -> Trajectory:
-        """Closed loop ``x_{k+1} = A x_k + B u_k``, ``k = 0..M-1``: a batch of one.
+        """Closed loop ``x_{k+1} = A x_k + B u_k (+ w_k)``, ``k = 0..M-1``: a batch of one.
 
         Returns a `Trajectory` of NumPy arrays with ``c`` zeros and ``solve_time[k]`` the
-        seconds of step ``k``'s solver call (ProxSuite ``update`` + ``solve``, plus ``init`` on a
-        horizon's first use unless `prepare` ran; ``qpsolvers.solve_problem`` otherwise).
+        seconds of step ``k``'s solver call (the backend's update and solve, plus its setup on a
+        horizon's first use unless `prepare` ran).
         """
         x0 = self._check_x0(x0, "x0")
         r = self._check_reference(reference)
@@ -280,9 +332,9 @@ class MPC(HostController):
 
         ``x0s (B, n)``; ``references (B, M+1, n)``, or one ``(M+1, n)`` shared by all loops. Loop
         ``b`` equals ``simulate(x0s[b], references[b])`` (same QPs, same shifted warm starts).
-        With ProxSuite the loops are split over ``n_threads`` (default ``os.cpu_count()``, at
-        most ``B``) Python threads, each with its own workspace per horizon; ProxSuite's solve
-        runs without the GIL. ``solve_time[b, k]`` is step ``k``'s parallel solve time over ``B``.
+        With a backend that releases the GIL (ProxSuite, PIQP) the loops are split over
+        ``n_threads`` (default ``os.cpu_count()``, at most ``B``) Python threads, each with its
+        own workspace per horizon. ``solve_time[b, k]`` is step ``k``'s parallel solve time over ``B``.
         """
         n = self.problem.n
         x0s = np.asarray(x0s, dtype=float)
@@ -310,18 +362,41 @@ class MPC(HostController):
             raise ValueError("w contains NaN or inf")
         return w
 
-    def _apply(self, k, U, ok, guess):
+    def _apply(self, k, u, ok, fallback):
         """The input to apply and its status bits. Failure: the documented fallback."""
-        m = self.problem.m
         if not ok:
             if self.on_failure == "raise":
-                raise MPCSolveError(f"MPC QP failed at step k = {k} (solver {self.solver!r})")
-            return self.project_u(np.zeros(m) if guess is None else guess[:m]), int(Status.QP_FAILED)
-        u = U[:m]
-        D, lo, hi = self._u_rows
-        if max(np.max(D @ u - hi), np.max(lo - D @ u)) > self.u_tol:
+                raise MPCSolveError(f"MPC QP failed at step k = {k} (solver {self.solver!r}, {self.formulation} form)")
+            return self.project_u(np.zeros(self.problem.m) if fallback is None else fallback), int(Status.QP_FAILED)
+        uc = self._uc
+        if max(np.max(uc.D @ u - uc.hi), np.max(uc.lo - uc.D @ u)) > self.u_tol:
             return self.project_u(u), int(Status.SATURATED)
         return u, 0
+
+    def _vectors(self, qp, X, refs, k: int) -> QPVectors:
+        """The step vectors of every loop: states ``X (B, n)``, references ``refs (B, M+1, n)``;
+        the window ``(r_{k+1} .. r_{k+N})``, samples past ``r_M`` held at ``r_M``."""
+        idx = np.minimum(np.arange(k + 1, k + qp.N + 1), refs.shape[1] - 1)
+        return qp.vectors(X, refs[:, idx].reshape(len(X), -1))
+
+    def _guesses(self, qp, prev, prev_qp, has_plan, has_dual):
+        """The shifted warm start of every loop (`WarmStart`), from the previous step's solutions."""
+        Bn = len(has_plan)
+        if prev is None or self.warm_start == "none":
+            return [WarmStart()] * Bn
+        lay, N0, N = qp.layout, prev_qp.N, qp.N
+        P = shift(prev["primal"], lay.primal, N0, N)
+        if self.warm_start == "shift":
+            Y, Z, ZB = (shift(prev[key], groups, N0, N) for key, groups in (("y", lay.eq), ("z", lay.ineq), ("zb", lay.primal)))
+        out = []
+        for b in range(Bn):
+            if not has_plan[b]:
+                out.append(WarmStart())
+            elif self.warm_start == "shift" and has_dual[b]:
+                out.append(WarmStart(P[b], Y[b], Z[b], ZB[b]))
+            else:
+                out.append(WarmStart(P[b]))
+        return out
 
     def _run(self, x0s, refs, n_threads, w=None) -> Trajectory:
         """The batched loop over validated ``x0s (B, n)``, ``refs (B, M+1, n)``."""
@@ -329,59 +404,51 @@ class MPC(HostController):
         Bn, M, m = len(x0s), refs.shape[1] - 1, p.m
         n_threads = max(1, min(int(n_threads or os.cpu_count() or 1), Bn)) if backend.parallel else 1
         chunks = [c for c in np.array_split(np.arange(Bn), n_threads) if c.size]
+        order = np.concatenate(chunks)
         xs = np.zeros((Bn, M + 1, p.n))
         us = np.zeros((Bn, M, m))
         status = np.zeros((Bn, M), np.int8)
         times = np.zeros((Bn, M))
         xs[:, 0] = x0s
         # Per loop: the last good plan (shifted through failures) and its multipliers.
-        plans = duals = None
-        plan_N = 0
+        prev, prev_qp = None, None
         has_plan = np.zeros(Bn, dtype=bool)
         has_dual = np.zeros(Bn, dtype=bool)
-        order = np.concatenate(chunks)
-        # the reference windows (r_{k+1} .. r_{k+N}), samples past r_M held at r_M
-        padded = np.concatenate([refs, np.repeat(refs[:, -1:], self.horizon, axis=1)], axis=1)
 
-        def solve(i, idx, qp, G, LO, HI, guess, zguess):
+        def solve(i, idx, qp, V, guesses):
             ws = self._workspace(qp, i)
-            return [backend.solve(ws, qp, G[b], LO[b], HI[b], guess[b], zguess[b]) for b in idx]
+            return [backend.solve(ws, qp, _row(V, b), guesses[b]) for b in idx]
 
         pool = ThreadPoolExecutor(len(chunks)) if len(chunks) > 1 else None
         try:
             for k in range(M):
                 qp = self._qp(self.horizon_at(k, M))
                 X = xs[:, k]
-                G = qp.linear_terms(X, padded[:, k + 1 : k + 1 + qp.N].reshape(Bn, -1))
-                LO, HI = qp.bounds(X)
-                guess = zguess = [None] * Bn
-                if plans is not None:
-                    GU = shift(plans, qp.N, m)
-                    guess = [GU[b] if has_plan[b] else None for b in range(Bn)]
-                    if self.warm_start == "shift":  # state rows come first, stage-major; then input rows
-                        ns = plan_N * qp.px
-                        ZG = np.hstack([shift(duals[:, :ns], qp.N, qp.px), shift(duals[:, ns:], qp.N, qp.pu)])
-                        zguess = [ZG[b] if has_dual[b] else None for b in range(Bn)]
-                use = guess if self.warm_start != "none" else [None] * Bn
+                V = self._vectors(qp, X, refs, k)
+                guesses = self._guesses(qp, prev, prev_qp, has_plan, has_dual)
                 t0 = time.perf_counter()
                 if pool is None:
-                    results = solve(0, order, qp, G, LO, HI, use, zguess)
+                    results = solve(0, order, qp, V, guesses)
                 else:
-                    jobs = pool.map(solve, range(len(chunks)), chunks, *([x] * len(chunks) for x in (qp, G, LO, HI, use, zguess)))
+                    jobs = pool.map(solve, range(len(chunks)), chunks, *([a] * len(chunks) for a in (qp, V, guesses)))
                     results = [sol for part in jobs for sol in part]
                 times[:, k] = (time.perf_counter() - t0) / Bn
-                new_plans, new_duals = np.zeros((Bn, qp.nv)), np.zeros((Bn, qp.C.shape[0]))
+                new = {"primal": np.zeros((Bn, qp.nv)), "y": np.zeros((Bn, qp.A.shape[0])),
+                       "z": np.zeros((Bn, qp.C.shape[0])), "zb": np.zeros((Bn, qp.nv))}
                 for b, sol in zip(order, results):
-                    us[b, k], status[b, k] = self._apply(k, sol.primal, sol.ok, guess[b])
+                    plan = guesses[b].primal
+                    us[b, k], status[b, k] = self._apply(k, None if sol.primal is None else sol.primal[:m], sol.ok,
+                                                         None if plan is None else plan[:m])
                     if sol.ok:
-                        new_plans[b] = sol.primal
-                        if sol.dual is not None:
-                            new_duals[b] = sol.dual
-                    elif guess[b] is not None:
-                        new_plans[b] = guess[b]
-                    has_dual[b] = sol.ok and sol.dual is not None
-                    has_plan[b] = sol.ok or guess[b] is not None
-                plans, duals, plan_N = new_plans, new_duals, qp.N
+                        new["primal"][b] = sol.primal
+                        for key in ("y", "z", "zb"):
+                            if getattr(sol, key) is not None:
+                                new[key][b] = getattr(sol, key)
+                    elif plan is not None:
+                        new["primal"][b] = plan
+                    has_dual[b] = sol.ok and sol.z is not None
+                    has_plan[b] = sol.ok or plan is not None
+                prev, prev_qp = new, qp
                 xs[:, k + 1] = X @ p.A.T + us[:, k] @ p.B.T + (0.0 if w is None else w[:, k])
         finally:
             if pool is not None:
@@ -389,5 +456,10 @@ class MPC(HostController):
         return Trajectory(x=xs, u=us, c=np.zeros((Bn, M)), status=status, solve_time=times)
 
     def __repr__(self) -> str:
-        return (f"MPC(solver={self.solver!r}, horizon={self.horizon}, shrinking={self.shrinking}, "
-                f"warm_start={self.warm_start!r}, tighten={self.tighten})")
+        return (f"MPC(solver={self.solver!r}, formulation={self.formulation!r}, horizon={self.horizon}, "
+                f"shrinking={self.shrinking}, tol={self.tol:g}, warm_start={self.warm_start!r}, tighten={self.tighten})")
+
+
+def _row(V: QPVectors, b: int) -> QPVectors:
+    """Loop ``b``'s vectors (the variable bounds are shared)."""
+    return QPVectors(V.g[b], V.b[b], V.lo[b], V.hi[b], V.lb, V.ub)

@@ -1,134 +1,316 @@
-"""QP solver adapters for the MPC: ProxSuite's own dense API, and any `qpsolvers` backend.
+"""QP solver adapters for the MPC: ProxSuite (dense and sparse), DAQP and PIQP through their own
+APIs, and any `qpsolvers` backend.
 
-Each adapter makes a *workspace* for one `CondensedQP` (a ProxSuite ``QP`` object, or the
-one-sided matrices qpsolvers takes) and solves ``min 1/2 U'HU + g'U, lo <= C U <= hi`` from
-it, returning one `QPSolution` type. A workspace is used by one thread at a time.
+Each adapter makes a *workspace* for one QP of the standard form of `icjax._qp` (a ProxSuite
+``QP``, a DAQP ``Model``, a PIQP solver, or the one-sided matrices qpsolvers takes), then solves
+it for the step vectors of one loop, returning one `QPSolution` type with the multipliers in
+one sign convention. A workspace is used by one thread at a time.
+
+Tolerances are relative to the data (``tol``): a backend stops when its primal and dual
+residuals are below ``tol`` times the largest of the norms of the terms they are made of
+(``||Hz||, ||g||, ||C'z||, ||Cz||, ||lo||, ||hi||, ...``; each solver's own relative
+criterion), with an absolute floor of ``tol * 1e-3`` for data that are all zero. An absolute
+tolerance alone is not scale-free: the condensed Hessian of the paper's example has entries
+~1e5, where the former ``eps_abs = 1e-9`` meant ~1e-14 relative, slower and no more exact.
 """
 
 from __future__ import annotations
 
 import warnings
+from ctypes import c_int
 from typing import NamedTuple, Optional
 
 import numpy as np
+import scipy.sparse as sp
 
-__all__ = ["QPSolution", "ProxSuiteBackend", "QpsolversBackend", "QPSOLVERS_BACKENDS", "QPSOLVERS_DEFAULT_OPTIONS"]
+from ._qp import QPVectors
 
-#: `qpsolvers` backends the MPC accepts as ``solver=`` (besides ``"proxsuite"``).
-QPSOLVERS_BACKENDS = ("osqp", "clarabel", "highs", "daqp", "piqp", "quadprog", "proxqp")
+__all__ = ["QPSolution", "WarmStart", "make_backend", "BACKENDS", "QPSOLVERS_BACKENDS", "QPSOLVERS_DEFAULT_OPTIONS"]
 
-#: Per-backend options passed to ``qpsolvers.solve_problem``, tightened so that the closed-loop
-#: cost is within 1e-9 (relative) of the optimum on the paper's sine run (required: 0.1%).
-#: The QP's Hessian has entries up to ~1e5 (position error summed over 150 steps of a double
-#: integrator), so absolute tolerances are not as tight as they read.
-QPSOLVERS_DEFAULT_OPTIONS = {
-    # ADMM: 1e-7 absolute is already ~1e-11 relative on J here; polishing is not needed (and
-    # prints "Polishing not needed" from C whenever no constraint is active).
-    "osqp": dict(eps_abs=1e-7, eps_rel=0.0, polishing=False, max_iter=200_000, raise_error=False),
-    "clarabel": dict(tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10),
-    "highs": {},  # active-set QP: exact up to its (1e-7) feasibility tolerances
-    "daqp": {},  # active-set: exact
-    "piqp": dict(eps_abs=1e-9, eps_rel=0.0, backend="dense"),
-    "quadprog": {},  # Goldfarb-Idnani active set: exact
-    "proxqp": dict(eps_abs=1e-9, eps_rel=0.0, backend="dense"),
-}
+#: backends with an adapter of their own (workspace kept between steps)
+NATIVE_BACKENDS = ("proxsuite", "daqp", "piqp")
+#: `qpsolvers` backends the MPC accepts as ``solver=`` (called cold each step)
+QPSOLVERS_BACKENDS = ("osqp", "clarabel", "highs", "quadprog", "proxqp")
+BACKENDS = NATIVE_BACKENDS + QPSOLVERS_BACKENDS
+#: backends that take sparse matrices (the others get the sparse form densified)
+SPARSE_CAPABLE = ("proxsuite", "piqp", "osqp", "clarabel", "highs", "proxqp")
 
-# Backends that take (and otherwise convert, with a warning) scipy sparse matrices.
-_SPARSE_BACKENDS = ("osqp", "clarabel", "highs")
+
+def _qpsolvers_options(name: str, tol: float) -> dict:
+    """Per-backend options for ``qpsolvers.solve_problem`` at relative tolerance ``tol``."""
+    return {
+        # ADMM: polishing is off (it prints "Polishing not needed" from C whenever no
+        # constraint is active); its relative criterion at tol reaches the optimum's J to ~1e-9.
+        "osqp": dict(eps_abs=tol * 1e-3, eps_rel=tol, polishing=False, max_iter=200_000, raise_error=False),
+        "clarabel": dict(tol_gap_abs=tol * 1e-3, tol_gap_rel=tol, tol_feas=tol),
+        "highs": {},  # active-set QP: exact up to its (1e-7) feasibility tolerances
+        "quadprog": {},  # Goldfarb-Idnani active set: exact
+        "proxqp": dict(eps_abs=tol * 1e-3, eps_rel=tol),
+    }[name]
+
+
+#: the options of each qpsolvers backend at the default tolerance (for inspection)
+QPSOLVERS_DEFAULT_OPTIONS = {name: _qpsolvers_options(name, 1e-9) for name in QPSOLVERS_BACKENDS}
 
 
 class QPSolution(NamedTuple):
-    """``primal`` ``U`` (None on failure), ``dual`` multipliers of ``lo <= C U <= hi`` (ProxSuite:
-    positive on an active upper bound, negative on a lower one; None for qpsolvers), ``ok``."""
+    """``primal`` ``z`` (None on failure) and the multipliers of ``A z = b`` (``y``), of
+    ``lo <= C z <= hi`` (``z``) and of ``lb <= z <= ub`` (``zb``): positive on an active upper
+    bound, negative on a lower one; None where a backend gives none. ``iterations`` as the
+    backend counts them (0 when unknown)."""
 
     primal: Optional[np.ndarray]
-    dual: Optional[np.ndarray]
+    y: Optional[np.ndarray]
+    z: Optional[np.ndarray]
+    zb: Optional[np.ndarray]
     ok: bool
+    iterations: int = 0
 
 
+class WarmStart(NamedTuple):
+    """A guess for one loop's QP in the layout of its `QPSolution` (any part may be None)."""
+
+    primal: Optional[np.ndarray] = None
+    y: Optional[np.ndarray] = None
+    z: Optional[np.ndarray] = None
+    zb: Optional[np.ndarray] = None
+
+
+def _dense(M):
+    return M.toarray() if sp.issparse(M) else np.asarray(M)
+
+
+def _finite(v) -> np.ndarray:
+    return np.isfinite(v)
+
+
+def _failed() -> QPSolution:
+    return QPSolution(None, None, None, None, False)
+
+
+def _checked(x, y, z, zb, ok, iterations=0) -> QPSolution:
+    ok = bool(ok) and x is not None and bool(np.all(np.isfinite(x)))
+    return QPSolution(np.array(x, dtype=float), y, z, zb, True, int(iterations)) if ok else _failed()
+
+
+# ---------------------------------------------------------------------------- ProxSuite
 class ProxSuiteBackend:
-    """ProxSuite dense ProxQP: one ``QP`` per horizon and thread, ``init`` once, then
-    ``update(g, l, u)`` + ``solve`` with an optional primal(-dual) warm start.
+    """ProxSuite's ProxQP: the dense API for the condensed form, the sparse API for the sparse
+    form; ``init`` once per horizon, then ``update`` of the step vectors and ``solve`` from the
+    shifted primal-dual guess. Variable bounds become rows of ``C`` in both: the sparse API has
+    no box constraints, and the dense API's (ProxSuite 0.8) returned multipliers of the wrong
+    size after a warm start and then failed 65 of 150 steps of the paper's sine run.
 
-    ``eps_primal_inf = eps_dual_inf = 1e-6``: ProxSuite's default 1e-4 declared 17 of 90
-    feasible full-length QPs (random x0 in X) primal infeasible; 1e-6 declared none, and still
-    flags the infeasible ones (or they stop at ``max_iter``).
+    ``eps_primal_inf = eps_dual_inf = 1e-6``: ProxSuite's default 1e-4 declared 17 of 90 feasible
+    full-length QPs (random x0 in X) primal infeasible; 1e-6 declared none, and still flags the
+    infeasible ones (or they stop at ``max_iter``). Measured here: the sparse API's time per
+    iteration grows like ``N^2`` on these banded problems (0.1, 0.7, 2.5 ms at N = 100, 400,
+    800 on a double integrator, equalities only), so `MPC`'s default does not use it.
     """
 
     name = "proxsuite"
     parallel = True  # ProxSuite's solve releases the GIL
+    warm = True
 
-    def __init__(self, eps_abs: float, max_iter: int, dense_backend: str):
-        self.eps_abs, self.max_iter, self.dense_backend = eps_abs, max_iter, dense_backend
+    def __init__(self, tol: float, max_iter: int, dense_backend: str):
+        self.tol, self.max_iter, self.dense_backend = tol, max_iter, dense_backend
 
     def workspace(self, qp):
         import proxsuite
 
-        dense = proxsuite.proxqp.dense
-        ws = dense.QP(qp.nv, 0, qp.C.shape[0], False, dense.HessianType.Dense, getattr(dense.DenseBackend, self.dense_backend))
+        neq = qp.A.shape[0]
+        bounded = np.flatnonzero(_finite(qp.lb) | _finite(qp.ub))
+        E = sp.csc_matrix((np.ones(len(bounded)), (np.arange(len(bounded)), bounded)), shape=(len(bounded), qp.nv))
+        C = sp.vstack([sp.csc_matrix(qp.C), E], format="csc")
+        lo, hi = np.concatenate([qp.lo0, qp.lb[bounded]]), np.concatenate([qp.hi0, qp.ub[bounded]])
+        if qp.formulation == "condensed":
+            dense = proxsuite.proxqp.dense
+            ws = dense.QP(qp.nv, neq, C.shape[0], False, dense.HessianType.Dense, getattr(dense.DenseBackend, self.dense_backend))
+            H, A, C = _dense(qp.H), (_dense(qp.A) if neq else None), C.toarray()
+        else:
+            ws = proxsuite.proxqp.sparse.QP(qp.nv, neq, C.shape[0])
+            H, A = sp.csc_matrix(qp.H), sp.csc_matrix(qp.A)
         s = ws.settings
-        s.eps_abs, s.eps_rel, s.max_iter = self.eps_abs, 0.0, self.max_iter  # absolute: ||HU|| ~ 1e5 here
+        s.eps_abs, s.eps_rel, s.max_iter = self.tol * 1e-3, self.tol, self.max_iter
         s.eps_primal_inf = s.eps_dual_inf = 1e-6
         s.verbose = False
-        # ProxSuite's Ruiz equilibration depends on H and C only (not on g or the bounds), so
-        # init with g = 0 and the bounds at x = 0 serves every later update(g, l, u).
-        ws.init(qp.H, np.zeros(qp.nv), None, None, qp.C, qp.lo0, qp.hi0)
-        return ws
+        # ProxSuite's Ruiz equilibration depends on H, A and C only (not on g or the bounds), so
+        # init with g = 0 and the bounds at x = 0 serves every later update(g, b, l, u).
+        ws.init(H, np.zeros(qp.nv), A, np.zeros(neq) if neq else None, C, lo, hi)
+        return dict(ws=ws, bounded=bounded)
 
-    def solve(self, ws, qp, g, lo, hi, guess=None, zguess=None) -> QPSolution:
+    def solve(self, work, qp, v: QPVectors, guess: WarmStart) -> QPSolution:
         import proxsuite
 
-        IG = proxsuite.proxqp.InitialGuess
-        ws.update(g=g, l=lo, u=hi)
-        if guess is None:
+        ws, bd, IG = work["ws"], work["bounded"], proxsuite.proxqp.InitialGuess
+        nin = qp.C.shape[0]
+        ws.update(g=v.g, b=v.b if v.b.size else None, l=np.concatenate([v.lo, v.lb[bd]]), u=np.concatenate([v.hi, v.ub[bd]]))
+        if guess.primal is None:
             ws.settings.initial_guess = IG.EQUALITY_CONSTRAINED_INITIAL_GUESS
             ws.solve()
         else:
             ws.settings.initial_guess = IG.WARM_START
-            ws.solve(guess, None, zguess)
+            zg = None if guess.z is None else np.concatenate([guess.z, guess.zb[bd]])
+            ws.solve(guess.primal, guess.y if guess.y is not None and guess.y.size else None, zg)
         res = ws.results
-        ok = res.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED and bool(np.all(np.isfinite(res.x)))
-        return QPSolution(res.x.copy(), res.z.copy(), ok)
+        zb = np.zeros(qp.nv)
+        zb[bd] = res.z[nin:]
+        ok = res.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+        return _checked(res.x, res.y.copy(), res.z[:nin].copy(), zb, ok, res.info.iter)
 
 
-class QpsolversBackend:
-    """A `qpsolvers` backend, called cold each step on the one-sided form ``G U <= h``.
+# ---------------------------------------------------------------------------- DAQP
+class DaqpBackend:
+    """DAQP (dual active set, exact) through its own ``Model``: ``H`` factorised once per horizon,
+    the step's vectors updated, and the active set of the shifted previous multipliers given as
+    the warm start (``sense``). Dense: the sparse form is densified."""
 
-    When ``U`` is a coordinate box (``u_box = (lb, ub)`` per input) the input rows become
-    variable bounds: every backend handles bounds natively, and HiGHS's active-set QP failed
-    on a degenerate step of the sine run with the input bounds written as rows.
-    """
+    name = "daqp"
+    parallel = False  # its Python binding holds the GIL
+    warm = True
+    _ACTIVE, _LOWER, _EQ = 1, 2, 5
 
-    parallel = False
-
-    def __init__(self, name: str, options: dict, u_box):
-        self.name, self.options, self.u_box = name, options, u_box
+    def __init__(self, tol: float, max_iter: int):
+        self.tol, self.max_iter = tol, max_iter
 
     def workspace(self, qp):
-        rows = np.ones(len(qp.lo0), dtype=bool)
-        bounds = (None, None)
-        if self.u_box is not None:
-            rows[qp.n_state_rows :] = False
-            bounds = (np.tile(self.u_box[0], qp.N), np.tile(self.u_box[1], qp.N))
-        fin_hi, fin_lo = rows & np.isfinite(qp.hi0), rows & np.isfinite(qp.lo0)
-        G, H = np.vstack([qp.C[fin_hi], -qp.C[fin_lo]]), qp.H
-        if self.name in _SPARSE_BACKENDS:
-            import scipy.sparse as sp
+        import daqp
 
-            G, H = sp.csc_matrix(G), sp.csc_matrix(H)
-        return dict(H=H, G=G, bounds=bounds, fin_hi=fin_hi, fin_lo=fin_lo)
+        # every variable gets a simple bound (DAQP's first nv entries; +-1e30 is its infinity),
+        # then the rows of C, then the equalities (sense 5)
+        rows = [M for M in (_dense(qp.C), _dense(qp.A)) if M.shape[0]]
+        Atot = np.ascontiguousarray(np.vstack(rows) if rows else np.zeros((0, qp.nv)))
+        neq = qp.A.shape[0]
+        sense = np.zeros(qp.nv + Atot.shape[0], dtype=c_int)
+        if neq:
+            sense[-neq:] = self._EQ
+        model = daqp.Model()
+        # DAQP's own tolerances (primal 1e-6 absolute on the rows, dual 1e-12): an active-set
+        # method ends on the exact optimum of its final active set, so tol does not apply
+        model.settings = dict(iter_limit=self.max_iter * 100)
+        work = dict(model=model, sense0=sense, neq=neq)
+        # factorise H now (what `MPC.prepare` times), with the vectors of x = 0 and r = 0
+        bu, bl = self._bounds(qp.ub, qp.hi0, np.zeros(neq), qp.lb, qp.lo0)
+        model.setup(np.ascontiguousarray(_dense(qp.H)), np.zeros(qp.nv), Atot, bu, bl, sense)
+        return work
 
-    def solve(self, ws, qp, g, lo, hi, guess=None, zguess=None) -> QPSolution:
+    @staticmethod
+    def _bounds(ub, hi, b, lb, lo):
+        cap = lambda a, s: np.where(np.isfinite(a), a, s * 1e30)  # DAQP's infinity is 1e30
+        return cap(np.concatenate([ub, hi, b]), 1), cap(np.concatenate([lb, lo, b]), -1)
+
+    def solve(self, work, qp, v: QPVectors, guess: WarmStart) -> QPSolution:
+        bu, bl = self._bounds(v.ub, v.hi, v.b, v.lb, v.lo)
+        sense = work["sense0"].copy()
+        nv, nin = qp.nv, qp.C.shape[0]
+        if guess.z is not None and guess.zb is not None:  # the shifted active set
+            lam = np.concatenate([guess.zb, guess.z])
+            sense[: nv + nin] = np.where(np.abs(lam) > 1e-9, self._ACTIVE | np.where(lam < 0, self._LOWER, 0), 0)
+        model = work["model"]
+        model.update(f=v.g, bupper=bu, blower=bl, sense=sense)
+        x, _, flag, info = model.solve()
+        if flag < 1:
+            return _failed()
+        lam = np.asarray(info["lam"])
+        return _checked(x, lam[nv + nin :].copy(), lam[nv : nv + nin].copy(), lam[:nv].copy(), True, info.get("iterations", 0))
+
+
+# ---------------------------------------------------------------------------- PIQP
+class PiqpBackend:
+    """PIQP (proximal interior point) through its own sparse or dense solver: ``setup`` once per
+    horizon, ``update`` of the step's vectors, then ``solve``. The sparse form uses PIQP's
+    ``sparse_multistage`` KKT solver, which factorises the banded KKT system stage by stage
+    (linear in ``N``: 1.0, 2.7, 4.3 ms cold at N = 100, 400, 800 on a double integrator, measured).
+    An interior point method does not warm start; it needs no guess."""
+
+    name = "piqp"
+    parallel = True  # releases the GIL during solve
+    warm = False
+
+    def __init__(self, tol: float, max_iter: int):
+        self.tol, self.max_iter = tol, max_iter
+
+    def workspace(self, qp):
+        import piqp
+
+        sparse = qp.formulation == "sparse"
+        solver = piqp.SparseSolver() if sparse else piqp.DenseSolver()
+        s = solver.settings
+        s.eps_abs, s.eps_rel, s.max_iter, s.verbose = self.tol * 1e-3, self.tol, self.max_iter, False
+        if sparse:
+            s.kkt_solver = piqp.KKTSolver.sparse_multistage
+        conv = (lambda M: sp.csc_matrix(M)) if sparse else (lambda M: np.asfortranarray(_dense(M)))
+        neq, nin = qp.A.shape[0], qp.C.shape[0]
+        solver.setup(conv(qp.H), np.zeros(qp.nv), conv(qp.A) if neq else None, np.zeros(neq) if neq else None,
+                     conv(qp.C) if nin else None, qp.lo0 if nin else None, qp.hi0 if nin else None, qp.lb, qp.ub)
+        return dict(solver=solver, neq=neq, nin=nin)
+
+    def solve(self, work, qp, v: QPVectors, guess: WarmStart) -> QPSolution:
+        import piqp
+
+        solver = work["solver"]
+        kw = dict(c=v.g)
+        if work["neq"]:
+            kw["b"] = v.b
+        if work["nin"]:
+            kw["h_l"], kw["h_u"] = np.ascontiguousarray(v.lo), np.ascontiguousarray(v.hi)
+        solver.update(**kw)
+        status = solver.solve()
+        res = solver.result
+        z = (res.z_u - res.z_l) if work["nin"] else np.zeros(0)
+        return _checked(res.x, np.array(res.y) if work["neq"] else np.zeros(0), np.array(z), np.array(res.z_bu - res.z_bl),
+                        status == piqp.PIQP_SOLVED, res.info.iter)
+
+
+# ---------------------------------------------------------------------------- qpsolvers
+class QpsolversBackend:
+    """A `qpsolvers` backend, called cold each step on the one-sided form ``G z <= h``,
+    ``A z = b``, ``lb <= z <= ub`` (scipy sparse matrices for the backends that take them).
+
+    Variable bounds stay bounds (every backend handles them natively; HiGHS's active-set QP
+    failed on a degenerate step of the sine run with the input bounds written as rows)."""
+
+    parallel = False
+    warm = False
+
+    def __init__(self, name: str, options: dict):
+        self.name, self.options = name, options
+
+    def workspace(self, qp):
+        fin_hi, fin_lo = _finite(qp.hi0), _finite(qp.lo0)
+        C = qp.C
+        sparse = self.name in SPARSE_CAPABLE and qp.formulation == "sparse"
+        conv = (lambda M: sp.csc_matrix(M)) if sparse or self.name in ("osqp", "clarabel", "highs") else _dense
+        G = sp.vstack([sp.csr_matrix(C)[fin_hi], -sp.csr_matrix(C)[fin_lo]]) if sp.issparse(C) else np.vstack([C[fin_hi], -C[fin_lo]])
+        has_lb, has_ub = bool(np.any(_finite(qp.lb))), bool(np.any(_finite(qp.ub)))
+        return dict(H=conv(qp.H), G=conv(G) if G.shape[0] else None, A=conv(qp.A) if qp.A.shape[0] else None,
+                    fin_hi=fin_hi, fin_lo=fin_lo, has_lb=has_lb, has_ub=has_ub)
+
+    def solve(self, work, qp, v: QPVectors, guess: WarmStart) -> QPSolution:
         import qpsolvers
 
-        h = np.concatenate([hi[ws["fin_hi"]], -lo[ws["fin_lo"]]])
-        prob = qpsolvers.Problem(ws["H"], g, ws["G"], h, lb=ws["bounds"][0], ub=ws["bounds"][1])
+        h = np.concatenate([v.hi[work["fin_hi"]], -v.lo[work["fin_lo"]]])
+        prob = qpsolvers.Problem(work["H"], v.g, work["G"], h if work["G"] is not None else None, work["A"],
+                                 v.b if work["A"] is not None else None,
+                                 lb=v.lb if work["has_lb"] else None, ub=v.ub if work["has_ub"] else None)
         with warnings.catch_warnings():
             # a failed solve is reported through `found` and flagged as a QP failure
             warnings.simplefilter("ignore")
             try:
                 sol = qpsolvers.solve_problem(prob, solver=self.name, **self.options)
             except qpsolvers.SolverError:  # some backends raise instead of reporting
-                return QPSolution(None, None, False)
-        ok = bool(sol.found) and sol.x is not None and bool(np.all(np.isfinite(sol.x)))
-        return QPSolution(np.asarray(sol.x, dtype=float) if ok else None, None, ok)
+                return _failed()
+        if not sol.found or sol.x is None:
+            return _failed()
+        return _checked(sol.x, None, None, None, True)
+
+
+def make_backend(name: str, tol: float, max_iter: int, dense_backend: str, options: Optional[dict]):
+    """The adapter for ``solver=name``."""
+    if name == "proxsuite":
+        return ProxSuiteBackend(tol, max_iter, dense_backend)
+    if name == "daqp":
+        return DaqpBackend(tol, max_iter)
+    if name == "piqp":
+        return PiqpBackend(tol, max(max_iter, 200))
+    return QpsolversBackend(name, {**_qpsolvers_options(name, tol), **(options or {})})

@@ -18,7 +18,6 @@ import quadprog
 import icjax
 from icjax import references
 from icjax import MPC, MPCSolveError
-from icjax._qp_backends import QPSOLVERS_BACKENDS
 
 PAPER_OPTIMA = {"step": 118.0, "triangle": 291.3, "sine": 280.9}  # quoted in the issue (x0 = 0)
 
@@ -121,7 +120,7 @@ def test_proxsuite_full_horizon_equals_ocp(problem, mpc150, name):
     assert traj.solve_time.shape == (150,) and np.all(traj.solve_time > 0)
 
 
-@pytest.mark.parametrize("solver", ("proxsuite",) + QPSOLVERS_BACKENDS)
+@pytest.mark.parametrize("solver", MPC.SOLVERS)
 def test_every_backend_full_horizon_equals_ocp(problem, solver):
     """Short runs (M = N = 30) on two paper references: input constraints active."""
     x0 = np.zeros(2)
@@ -133,7 +132,7 @@ def test_every_backend_full_horizon_equals_ocp(problem, solver):
         assert_constraints(traj, problem, tol=1e-7)
 
 
-@pytest.mark.parametrize("solver", ("proxsuite",) + QPSOLVERS_BACKENDS)
+@pytest.mark.parametrize("solver", MPC.SOLVERS)
 def test_every_backend_with_active_state_constraints(problem, solver):
     """Reference outside X: the position bound is active and the active sets are degenerate
     (30 active rows of rank 29 at k = 7). quadprog (Goldfarb-Idnani needs independent active
@@ -161,38 +160,47 @@ def test_warm_start_modes_same_cost(problem, warm_start):
     assert abs(J_of(traj, r, problem) - J_opt) <= 1e-8 * J_opt
 
 
-def test_condensed_qp_is_the_ocp(problem):
-    """The condensed (H, g, C, lo, hi) describes the oracle's QP (states as variables) for a
-    fixed horizon with the reference held at r_M: the same cost up to a constant (compared on
-    differences between random input sequences) and the same feasibility test."""
+@pytest.mark.parametrize("formulation", ["condensed", "sparse"])
+def test_step_qp_is_the_ocp(problem, formulation):
+    """The step QP (standard form) describes the oracle's QP (states as variables, its own
+    ordering) for a fixed horizon with the reference held at r_M: the same cost up to a constant
+    (compared on differences between random input sequences) and the same feasibility test."""
     rng = np.random.default_rng(0)
     r = references.sine(20)
-    mpc = MPC(problem, horizon=8, shrinking=False)
+    mpc = MPC(problem, horizon=8, shrinking=False, formulation=formulation)
 
-    def lifted(x, U):  # z = (U, x_1..x_N) along the dynamics
+    def rollout(x, U):  # x_1..x_N along the dynamics
         xs, xk = [], x
         for u in U:
             xk = problem.A @ xk + problem.B @ np.atleast_1d(u)
             xs.append(xk)
-        return np.concatenate([U, np.concatenate(xs)])
+        return np.array(xs)
+
+    def ours(x, U):  # the variables of the formulation
+        if formulation == "condensed":
+            return U
+        return np.concatenate([np.concatenate([np.atleast_1d(u), xn]) for u, xn in zip(U, rollout(x, U))])
 
     n_feasible = 0
     for k in (0, 7, 15):  # k = 15: the window runs past r_M = r_20
         x = rng.uniform([-8, -4], [8, 4])
-        H, g, C, lo, hi = mpc.qp_data(x, r, k)
+        qp = mpc.qp_data(x, r, k)
         P, q, Aeq, beq, G, h, _ = ocp_qp(problem, x, r, 8, k)
         U0 = np.zeros(8)
-        z0 = lifted(x, U0)
+        z0, w0 = np.concatenate([U0, rollout(x, U0).ravel()]), ours(x, U0)
         for _ in range(10):
             U = rng.uniform(-1.2, 1.2, size=8) * rng.uniform(0, 1)
-            z = lifted(x, U)
+            z, v = np.concatenate([U, rollout(x, U).ravel()]), ours(x, U)
             assert abs(Aeq @ z - beq).max() < 1e-12
+            assert qp.A.shape[0] == 0 or abs(qp.A @ v - qp.b).max() < 1e-12  # the dynamics hold
             dJ_oracle = (0.5 * z @ P @ z + q @ z) - (0.5 * z0 @ P @ z0 + q @ z0)
-            dJ_cond = 2.0 * ((0.5 * U @ H @ U + g @ U) - (0.5 * U0 @ H @ U0 + g @ U0))  # H, g: halved
-            assert dJ_cond == pytest.approx(dJ_oracle, rel=1e-10, abs=1e-8)
+            dJ_ours = 2.0 * ((0.5 * v @ qp.H @ v + qp.g @ v) - (0.5 * w0 @ qp.H @ w0 + qp.g @ w0))  # halved cost
+            assert dJ_ours == pytest.approx(dJ_oracle, rel=1e-10, abs=1e-8)
             feas_oracle = bool(np.all(G @ z <= h + 1e-12))
-            feas_cond = bool(np.all(C @ U <= hi + 1e-12) and np.all(C @ U >= lo - 1e-12))
-            assert feas_cond == feas_oracle
+            Cv = qp.C @ v
+            feas_ours = bool(np.all(Cv <= qp.hi + 1e-12) and np.all(Cv >= qp.lo - 1e-12)
+                             and np.all(v <= qp.ub + 1e-12) and np.all(v >= qp.lb - 1e-12))
+            assert feas_ours == feas_oracle
             n_feasible += feas_oracle
     assert 0 < n_feasible < 30  # both outcomes were exercised
 
@@ -207,33 +215,44 @@ def test_step_qp_agrees_with_direct_dense_solve(problem, solver):
     assert not traj.qp_failed.any()
     for k in (0, 5, 17, 33, 39):
         U_opt, _ = solve_ocp(problem, traj.x[k], r, N=10, k=k)
-        U, _, ok = mpc.solve_qp(traj.x[k], r, k)
-        assert ok
-        np.testing.assert_allclose(U, U_opt, atol=1e-6)
+        U, sol = mpc.solve_qp(traj.x[k], r, k)
+        assert sol.ok
+        # 1e-5 of the input bound: ProxSuite stops at a relative residual of 1e-9 of data ~1e5
+        np.testing.assert_allclose(U, U_opt, atol=1e-5)
         # the closed loop (warm-started) applied the same first input
-        np.testing.assert_allclose(traj.u[k], U_opt[0], atol=1e-6)
+        np.testing.assert_allclose(traj.u[k], U_opt[0], atol=1e-5)
 
 
-def test_kkt_residuals(problem):
-    """ProxSuite's primal-dual solutions satisfy the KKT conditions of the condensed QP:
-    ``H U + g + C'z = 0``, ``lo <= C U <= hi``, ``z_i > 0`` only on an active upper bound and
-    ``z_i < 0`` only on an active lower bound (complementarity)."""
+@pytest.mark.parametrize("solver, formulation", [("proxsuite", "condensed"), ("proxsuite", "sparse"), ("daqp", "condensed"),
+                                                  ("piqp", "sparse"), ("piqp", "condensed")])
+def test_kkt_residuals(problem, solver, formulation):
+    """The primal-dual solutions satisfy the KKT conditions of the step QP in the standard form:
+    ``H z + g + A'y + C'z_C + z_b = 0``, feasibility, and complementarity (``z_i > 0`` only on an
+    active upper bound, ``z_i < 0`` only on an active lower bound), rows and bounds alike."""
     r = hard_reference()
-    mpc = MPC(problem, horizon=40)
+    mpc = MPC(problem, horizon=40, solver=solver, formulation=formulation)
     traj = mpc.simulate(np.zeros(2), r)
     n_active = 0
     for k in (0, 4, 7, 12, 25, 38):
-        H, g, C, lo, hi = mpc.qp_data(traj.x[k], r, k)
-        U, z, ok = mpc.solve_qp(traj.x[k], r, k)
-        assert ok
-        U = U.ravel()
-        CU = C @ U
-        scale = max(1.0, np.abs(g).max())
-        assert np.abs(H @ U + g + C.T @ z).max() <= 1e-8 * scale
-        assert (CU - hi).max() <= 1e-8 and (lo - CU).max() <= 1e-8
-        up, low = np.maximum(z, 0), np.maximum(-z, 0)
-        assert np.max(up * (hi - CU)) <= 1e-7 and np.max(low * (CU - lo)) <= 1e-7
-        n_active += int((np.abs(z) > 1e-6).sum())
+        qp = mpc.qp_data(traj.x[k], r, k)
+        _, sol = mpc.solve_qp(traj.x[k], r, k)
+        assert sol.ok
+        z = sol.primal
+        Cz = qp.C @ z
+        # tolerances relative to the data, as the solvers' own criteria are (the condensed H has
+        # entries ~1e5, its multipliers reach ~1e4)
+        scale = max(1.0, np.abs(qp.g).max(), np.abs(qp.H @ z).max())
+        size = max(1.0, np.abs(np.concatenate([qp.lo, qp.hi, qp.lb, qp.ub, qp.b])[np.isfinite(np.concatenate([qp.lo, qp.hi, qp.lb, qp.ub, qp.b]))]).max())
+        stat = qp.H @ z + qp.g + qp.A.T @ sol.y + qp.C.T @ sol.z + sol.zb
+        assert np.abs(stat).max() <= 1e-7 * scale
+        assert qp.A.shape[0] == 0 or np.abs(qp.A @ z - qp.b).max() <= 1e-9 * size
+        for val, lo, hi, mult in ((Cz, qp.lo, qp.hi, sol.z), (z, qp.lb, qp.ub, sol.zb)):
+            assert (val - hi).max(initial=0) <= 1e-9 * size and (lo - val).max(initial=0) <= 1e-9 * size
+            up, low = np.maximum(mult, 0), np.maximum(-mult, 0)
+            gap_hi, gap_lo = np.where(np.isfinite(hi), hi - val, 0), np.where(np.isfinite(lo), val - lo, 0)
+            assert np.max(up * gap_hi, initial=0) <= 1e-9 * scale * size and np.max(low * gap_lo, initial=0) <= 1e-9 * scale * size
+            assert np.all(up[~np.isfinite(hi)] == 0) and np.all(low[~np.isfinite(lo)] == 0)
+            n_active += int((np.abs(mult) > 1e-6).sum())
     assert n_active > 0  # the check is not vacuous
 
 
@@ -287,8 +306,8 @@ def test_infeasible_qp_is_flagged(problem, solver):
     )
     x0 = np.array([9.5, 4.0])
     r = np.zeros((6, 2))
-    U, _, ok = MPC(tight, solver=solver).solve_qp(x0, r, 0)
-    assert not ok
+    U, sol = MPC(tight, solver=solver).solve_qp(x0, r, 0)
+    assert not sol.ok and U is None
     traj = MPC(tight, solver=solver).simulate(x0, r)
     assert traj.qp_failed[0]
     np.testing.assert_array_equal(traj.u[0], [0.0])
