@@ -4,17 +4,22 @@ Design (offline, NumPy/SciPy discovery + JAX assembly): `design_ic`, `design_eic
 `design_lqr`, `redesign`, `stack`. Online (pure JAX, ``jit``/``vmap``/``grad``): `init`,
 `step`, `simulate`, `simulate_batch`, `sweep`, `interpolate`. Host controllers with the same
 `Trajectory`: `MPC` (ProxSuite, qpsolvers), `LPController` (HiGHS per step). Summaries:
-`tracking_cost` (eq. (1)), `summarize`. Tuning by gradient: `icjax.tuning`.
+`tracking_cost` (eq. (1)), `summarize`. Tuning by gradient: `icjax.tuning`. Plant models of
+your own in every closed loop (``plant=``, ``output=``), one controller per axis
+(`decoupled`), the Crazyflie cascade (`icjax.quadrotor`), C code (`export_c`) and its
+footprint on a Cortex-M (`icjax.embedded`).
 """
 
-from . import disturbances, references
+# quadrotor and embedded cost ~4 ms and ~3 ms of import (measured; `import icjax` ~2 s, JAX)
+from . import disturbances, embedded, quadrotor, references
 from ._controllers import Controller, EICController, HostController, ICController, JaxController, SaturatedLQR
+from ._decoupled import DecoupledController, decoupled
 from ._design import design_eic, design_ic, design_lqr, redesign, stack
 from ._export_c import export_c
 from ._interpolation import ClosedFormError
 from ._lp_loop import LPController
 from ._lqr import TrackingLQR, dlqr, feedforward, tracking_lqr
-from ._monte_carlo import MonteCarloResult, monte_carlo
+from ._monte_carlo import CheckpointWarning, MonteCarloResult, monte_carlo
 from ._mpc import MPC, MPCSolveError
 from ._online import ControllerState, StepInfo, init, interpolate, simulate, simulate_batch, step
 from ._polytope import Polytope
@@ -53,6 +58,8 @@ __all__ = [
     "ICController",
     "EICController",
     "SaturatedLQR",
+    "decoupled",
+    "DecoupledController",
     "MPC",
     "MPCSolveError",
     "LPController",
@@ -66,6 +73,7 @@ __all__ = [
     "sweep",
     "monte_carlo",
     "MonteCarloResult",
+    "CheckpointWarning",
     "interpolate",
     # deployment
     "export_c",
@@ -77,4 +85,6 @@ __all__ = [
     "RunSummary",
     "references",
     "disturbances",
+    "quadrotor",
+    "embedded",
 ]

@@ -5,11 +5,19 @@ generation) reads a controller through this protocol, never through ``isinstance
 
 * `HostController`: runs its own closed loop on the host (``icjax.MPC``, ``icjax.LPController``)
   and returns a `Trajectory`.
-* `JaxController`: an immutable pytree with a pure-JAX online law. A kind declares
-  ``LAW_NAMES`` (the tracking laws of its online law, whose feedforwards ``simulate`` computes
-  once per reference), ``SET_NAMES`` (the weights whose invariant sets it uses, outer to
-  inner; the first is its domain ``Omega_v``), and `law_input` (the input before saturation).
-  Design (discover, then assemble) is generic over these declarations (``_design``).
+* `JaxController`: an immutable pytree with a pure-JAX online law. What the online code,
+  the summaries and the Monte Carlo driver read: the model ``A, B`` (the default plant), the
+  constraints ``X, U`` and the box of ``U``, the cost ``(Q, R)``, the domain ``Omega_v``, the
+  preview ``horizon``, the ``laws`` whose feedforwards are computed once per reference
+  (`JaxController.feedforwards`), and one step, `JaxController.control` (the input after
+  saturation and the filter, with its `StepInfo`).
+* `DesignedController`: the three designed kinds (IC, eIC, LQR) hold these as fields. A kind
+  declares ``LAW_NAMES`` (the tracking laws of its online law), ``SET_NAMES`` (the weights
+  whose invariant sets it uses, outer to inner; the first is its domain ``Omega_v``), and
+  `law_input` (the input before saturation); `control` saturates and filters it. Design
+  (discover, then assemble) is generic over these declarations (``_design``).
+* `icjax.decoupled` (``_decoupled``) combines controllers that act on separate blocks of the
+  state (one per axis) into one `JaxController` by the same protocol.
 
 The interpolating kinds are one law over a chain of nested sets ``S_0 > S_1 > ... > S_L``
 (``S_0 = Omega_v`` unshifted, the others shifted by ``r``), with pair ``i`` interpolating
@@ -39,15 +47,19 @@ import numpy as np
 from ._active_set import ActiveSetPair, cold_memory, solve_pair_active_set
 from ._interpolation import InterpolationPair, solve_pair
 from ._linalg import matvec
-from ._lqr import TrackingLQR
+from ._lqr import TrackingLQR, feedforwards
 from ._polytope import Polytope
-from ._safety import SafetyFilter
+from ._safety import SafetyFilter, apply_filter
 from ._structure import Structure
+from ._trajectory import STATUS_DTYPE, Status
+from ._validate import tolerance
 
 __all__ = [
     "Controller",
     "HostController",
     "JaxController",
+    "DesignedController",
+    "StepInfo",
     "InputBox",
     "ICController",
     "EICController",
@@ -71,11 +83,15 @@ class HostController(Controller):
 
     @abc.abstractmethod
     def simulate(self, x0, reference, w=None):
-        """Closed loop from ``x0 (n,)`` along ``reference (M+1, n)``, disturbances ``w (M, n)``."""
+        """Closed loop from ``x0 (n,)`` along ``reference (M+1, n)``, disturbances ``w (M, n)``.
+
+        ``icjax.simulate(..., plant=, output=)`` passes ``plant`` and ``output`` on as keywords
+        (only when given): ``x0`` is then the plant's state (see ``icjax._plant``)."""
 
     @abc.abstractmethod
     def simulate_batch(self, x0s, references, w=None):
-        """Closed loops of a batch ``x0s (B, n)``, ``references (B, M+1, n)``, ``w (B, M, n)``."""
+        """Closed loops of a batch ``x0s (B, n)``, ``references (B, M+1, n)``, ``w (B, M, n)``
+        (``plant``, ``output`` as in `simulate`)."""
 
 
 @jax.tree_util.register_dataclass
@@ -85,6 +101,15 @@ class InputBox:
 
     lower: jax.Array
     upper: jax.Array
+
+
+class StepInfo(NamedTuple):
+    """What one step did: ``c`` the interpolation coefficient(s), ``status`` the `Status` bits,
+    ``pivots`` of the active-set solves (0 for the closed form)."""
+
+    c: jax.Array
+    status: jax.Array
+    pivots: jax.Array
 
 
 class LawOutput(NamedTuple):
@@ -99,9 +124,61 @@ class LawOutput(NamedTuple):
     pivots: jax.Array
 
 
-@dataclasses.dataclass(frozen=True)
 class JaxController(Controller):
-    """The fields every JAX controller has (see the module docstring for the protocol).
+    """A controller with a pure-JAX online law: the protocol every consumer reads.
+
+    An immutable pytree (``jit``, ``vmap``, ``grad``, `icjax._linalg.cast`) that provides
+
+    ``A, B``
+        the linear model ``x+ = A x + B u``: the closed loops' plant unless one is given.
+    ``X, U``, ``box``
+        the constraint polytopes, and ``U`` as bounds (`InputBox`, what saturation clips onto).
+    ``cost``
+        ``(Q, R)`` of the tracking cost (1) (`icjax.summarize`, `icjax.monte_carlo`).
+    ``laws``
+        the `TrackingLQR` laws whose feedforwards `feedforwards` computes once per reference.
+    ``domain``, ``horizon``, ``safe``, ``robust``
+        ``Omega_v`` (references outside it are flagged), the preview ``N``, and whether the
+        safety filter (robust to ``W``) acts.
+    `feedforwards`, `initial_memory`, `control`
+        the per-reference precomputation and the step.
+
+    The designed kinds (`DesignedController`) hold these as fields; `icjax.decoupled`
+    derives them from its parts.
+    """
+
+    @property
+    def Q(self):
+        """The state weight of the cost (1)."""
+        return self.cost[0]
+
+    @property
+    def R(self):
+        """The input weight of the cost (1)."""
+        return self.cost[1]
+
+    def feedforwards(self, reference) -> tuple:
+        """The feedforward sequences of ``laws`` for ``reference (M+1, ..., n)`` (batch axes
+        after time): one ``(M, ..., m_law)`` per law, in the order `control` reads them."""
+        return feedforwards(self.laws, reference)
+
+    @abc.abstractmethod
+    def initial_memory(self) -> tuple:
+        """The law's memory at ``k = 0`` (warm-start bases of active-set solves)."""
+
+    @abc.abstractmethod
+    def control(self, x, r, ff, memory):
+        """One step on a controller already cast to ``x.dtype``: ``(u, StepInfo, memory)``.
+
+        ``x (n,)`` the state, ``r = r_k (n,)``, ``ff`` this step's feedforward of every law
+        (one row of each `feedforwards` sequence), ``memory`` what the previous step returned
+        (`initial_memory` at ``k = 0``). ``u`` is the input applied (after saturation and
+        the safety filter)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DesignedController(JaxController):
+    """The fields of the designed kinds (IC, eIC, saturated LQR; see the module docstring).
 
     Attributes
     ----------
@@ -155,6 +232,22 @@ class JaxController(Controller):
         ``memory`` is what the previous step returned (`initial_memory` at ``k = 0``): the
         warm-start bases of active-set pairs."""
 
+    def control(self, x, r, ff, memory):
+        """The kind's law, saturation onto the box ``U`` (`Status.SATURATED`), and for safe
+        variants the projection onto ``S(x)`` (`Status.FILTERED`, `Status.EMPTY`)."""
+        law = self.law_input(x, r, ff, memory)
+        lower, upper = self.box.lower, self.box.upper
+        u = jnp.clip(law.u, lower, upper)
+        tol = tolerance(x.dtype, 1.0 + jnp.max(jnp.abs(upper - lower)))
+        status = jnp.where(jnp.any(jnp.abs(u - law.u) > tol), int(Status.SATURATED), 0)
+        status = status | jnp.where(law.infeasible, int(Status.INFEASIBLE), 0) | jnp.where(law.maxed, int(Status.MAX_PIVOTS), 0)
+        if self.safety is not None:
+            res = apply_filter(self.safety, x, u)
+            u = res.u
+            status = status | jnp.where(res.changed, int(Status.FILTERED), 0) | jnp.where(res.empty, int(Status.EMPTY), 0)
+        info = StepInfo(c=law.c, status=status.astype(STATUS_DTYPE), pivots=law.pivots.astype(jnp.int16))
+        return u, info, law.memory
+
     def initial_memory(self) -> tuple:
         """The law's memory at ``k = 0``: per pair, the cold basis of an active-set solve (None
         for the closed form)."""
@@ -182,16 +275,6 @@ class JaxController(Controller):
     def robust(self) -> bool:
         """Designed for a disturbance set ``W`` (robust sets and filter)."""
         return self.w_vertices is not None
-
-    @property
-    def Q(self):
-        """The state weight of the cost (1)."""
-        return self.cost[0]
-
-    @property
-    def R(self):
-        """The input weight of the cost (1)."""
-        return self.cost[1]
 
     def _set(self, name: str) -> Polytope:
         return self.sets[self.SET_NAMES.index(name)]
@@ -251,7 +334,7 @@ def _chain(ctrl: "_Interpolating", x, r, memory):
     return chosen, cs, zs, feasible, maxed, tuple(s.memory for s in sols), pivots
 
 
-class _Interpolating(JaxController):
+class _Interpolating(DesignedController):
     """IC and eIC: the chain law of the module docstring over ``SET_NAMES`` (= ``LAW_NAMES``)."""
 
     def law_input(self, x, r, ff, memory) -> LawOutput:
@@ -321,7 +404,7 @@ class EICController(_Interpolating):
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class SaturatedLQR(JaxController):
+class SaturatedLQR(DesignedController):
     """The tracking LQR ``u = clip(K x + l_k)`` (eq. (8)) alone: the baseline without interpolation.
 
     ``omega_low`` (the invariant set of the low-gain weights) is the safe variant's set and the

@@ -35,7 +35,8 @@ import numpy as np
 from scipy.spatial import QhullError
 
 from ._active_set import MAX_PIVOTS, ActiveSetPair, independent_rows
-from ._controllers import EICController, ICController, InputBox, JaxController, SaturatedLQR
+from ._controllers import DesignedController, EICController, ICController, InputBox, JaxController, SaturatedLQR
+from ._decoupled import DecoupledController
 from ._interpolation import ClosedFormError, assemble_pair, discover_pair, step_flops
 from ._lqr import design_gain, tracking_lqr
 from ._polytope import Polytope
@@ -484,7 +485,7 @@ def design_lqr(problem: TrackingProblem, law=None, low=None, safe: bool = False,
 
 
 # ---------------------------------------------------------------------------- redesign, stack
-def redesign(controller: JaxController, **weights) -> JaxController:
+def redesign(controller: JaxController, parts=None, **weights) -> JaxController:
     """Re-assemble ``controller`` for new weights with its combinatorial structure kept.
 
     Pure JAX: weights, controller and structure may be traced (``jit``, ``grad``, ``vmap``),
@@ -495,6 +496,10 @@ def redesign(controller: JaxController, **weights) -> JaxController:
     Parameters
     ----------
     controller : JaxController
+    parts : sequence of (dict or None), optional
+        `icjax.decoupled` controllers only, which take no ``**weights``: one entry per part,
+        in order, the keyword weights of that part's redesign (e.g. ``[dict(high=(Q, R)),
+        None]``); None keeps the part as it is.
     **weights : tuple (Q, R)
         By the controller's weight names (IC: ``high``, ``low``; eIC: also ``mid``; saturated
         LQR: ``law``, ``low``). A name left out or None keeps its weights, as constants.
@@ -504,7 +509,12 @@ def redesign(controller: JaxController, **weights) -> JaxController:
     JaxController
         Of the same kind, arrays in the dtype of the weights.
     """
-    if not isinstance(controller, JaxController):
+    if isinstance(controller, DecoupledController):
+        return _redesign_parts(controller, parts, weights)
+    if parts is not None:
+        raise ValueError(f"redesign: parts= is for icjax.decoupled controllers; a {type(controller).__name__} takes "
+                         f"its weights by name ({', '.join(f'{k}=' for k in getattr(controller, 'weights', {}))})")
+    if not isinstance(controller, DesignedController):
         raise TypeError(f"redesign: expected a JAX controller (IC, eIC, saturated LQR), got {type(controller).__name__}")
     unknown = [k for k, v in weights.items() if v is not None and k not in controller.weights]
     if unknown:
@@ -513,6 +523,26 @@ def redesign(controller: JaxController, **weights) -> JaxController:
     new = dict(controller.weights)
     new.update({k: _weight_pair(v, k) for k, v in weights.items() if v is not None})
     return assemble(type(controller), controller.structure, _plant_of(controller), new, controller.horizon)
+
+
+def _redesign_parts(controller: DecoupledController, parts, weights: dict) -> DecoupledController:
+    """`redesign` of a decoupled controller: part by part, as ``parts`` says."""
+    count = len(controller.parts)
+    if weights:
+        raise ValueError(f"redesign: a DecoupledController takes parts=[...] (one dict of weights or None per part, "
+                         f"{count} here), got {', '.join(f'{k}=' for k in weights)}")
+    if parts is None:
+        return controller
+    if isinstance(parts, dict) or not hasattr(parts, "__len__") or len(parts) != count:
+        got = f"{len(parts)} entries" if hasattr(parts, "__len__") and not isinstance(parts, dict) else type(parts).__name__
+        raise ValueError(f"redesign: parts must be a sequence of {count} entries (a dict of weights or None per part), got {got}")
+    new = []
+    for i, (part, w) in enumerate(zip(controller.parts, parts)):
+        if w is not None and not isinstance(w, dict):
+            raise ValueError(f"redesign: parts[{i}] must be a dict of weights (e.g. dict(high=(Q, R))) or None, "
+                             f"got {type(w).__name__}")
+        new.append(part if w is None else redesign(part, **w))
+    return DecoupledController(parts=tuple(new))
 
 
 def stack(controllers) -> JaxController:
@@ -525,7 +555,8 @@ def stack(controllers) -> JaxController:
     Parameters
     ----------
     controllers : sequence of JaxController
-        One kind, one plant size, one horizon, all safe or none.
+        One kind, one plant size, one horizon, all safe or none. `icjax.decoupled`
+        controllers stack part by part (the same number of parts, each part as above).
 
     Returns
     -------
@@ -537,6 +568,12 @@ def stack(controllers) -> JaxController:
         raise ValueError("stack: no controllers given")
     kind = type(controllers[0])
     first = controllers[0]
+    if kind is DecoupledController:
+        for i, c in enumerate(controllers):
+            if type(c) is not kind or len(c.parts) != len(first.parts):
+                raise ValueError(f"stack: controllers[{i}] is not a DecoupledController of {len(first.parts)} parts "
+                                 f"like controllers[0]")
+        return DecoupledController(parts=tuple(stack([c.parts[j] for c in controllers]) for j in range(len(first.parts))))
     for i, c in enumerate(controllers):
         if type(c) is not kind:
             raise ValueError(f"stack: controllers[{i}] is a {type(c).__name__}, controllers[0] a {kind.__name__}")

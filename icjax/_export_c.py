@@ -22,11 +22,19 @@ the controller protocol (laws, chain of sets and pairs, box, filter):
 
 Every loop runs over a fixed size of the design (no data-dependent trip count); the header
 states the worst-case operation count. Only ``<math.h>`` is used (``HUGE_VAL``).
+
+An `icjax.decoupled` controller exports as one ``NAME_step`` over the concatenated state,
+input and reference: each part is the code above with its identifiers prefixed (``p0_``,
+``p1_``, ...) and a ``static`` step ``NAME_part<i>_step`` that reads its block in place (the
+state and input at their offsets, the preview rows with the stride of the full state, its
+first ``N_i + 1`` rows when the horizons differ); ``NAME_step`` calls them in order and ORs
+their status bits. Its operation count and data size are the sums of the parts'.
 """
 
 from __future__ import annotations
 
 import datetime
+import re
 from pathlib import Path
 
 import jax
@@ -34,6 +42,7 @@ import numpy as np
 
 from ._active_set import ActiveSetPair
 from ._controllers import JaxController
+from ._decoupled import DecoupledController
 from ._lqr import gains_of
 
 __all__ = ["export_c", "operation_count"]
@@ -424,7 +433,10 @@ def _padded_pairs(ctrl: JaxController):
 
 
 def operation_count(ctrl: JaxController) -> int:
-    """Worst-case floating-point operations (adds, multiplies, divides, compares) of one C step."""
+    """Worst-case floating-point operations (adds, multiplies, divides, compares) of one C step
+    (a decoupled controller: the sum over its parts)."""
+    if isinstance(ctrl, DecoupledController):
+        return sum(operation_count(p) for p in ctrl.parts)
     n, m = np.shape(ctrl.B)
     N, L = ctrl.horizon, len(ctrl.laws)
     ops = 2 * L * N * m * n  # feedforward
@@ -495,6 +507,177 @@ int main(void)
 """
 
 
+class _Code:
+    """The C of one designed controller: its ``#define``s, its data, the template, and what
+    the header's comment reports."""
+
+    def __init__(self, ctrl, name: str, precision: str):
+        n, m = np.shape(ctrl.B)
+        N = ctrl.horizon
+        lbar = np.stack([np.asarray(gains_of(law))[1:] for law in ctrl.laws])  # (L, N, m, n)
+        data = {"LBAR": lbar, "K": np.stack([np.asarray(law.K) for law in ctrl.laws]),
+                "LOWER": np.asarray(ctrl.box.lower), "UPPER": np.asarray(ctrl.box.upper)}
+        J = C = 0
+        active_set = bool(ctrl.pairs) and isinstance(ctrl.pairs[0], ActiveSetPair)
+        NS = max(np.shape(S.g)[0] for S in ctrl.sets)
+        if active_set:
+            def pad_rows(S):
+                F, g = np.asarray(S.F), np.asarray(S.g)
+                return np.vstack([F, np.zeros((NS - len(g), n))]), np.concatenate([g, np.ones(NS - len(g))])
+            padded = [pad_rows(S) for S in ctrl.sets]
+            data.update(SETF=np.stack([F for F, _ in padded]), SETG=np.stack([g for _, g in padded]),
+                        INIT=np.stack([np.asarray(p.init_rows, np.int32) for p in ctrl.pairs]),
+                        INITINV=np.stack([np.asarray(p.init_inv) for p in ctrl.pairs]))
+        elif ctrl.pairs:
+            pairs, J, C = _padded_pairs(ctrl)
+            if C == 1:  # one cell per facet: no selection, no weights needed
+                del pairs["CELL_PINV"], pairs["CELL_VALID"]
+            data.update(pairs)
+        Tc = 0
+        if ctrl.safety is not None:
+            f = ctrl.safety
+            Tc = np.shape(f.cand_rows)[0]
+            data.update(FG=f.G, FH=f.H, FH0=f.h0)
+            if m > 1:  # the candidates of the enumeration (m = 1 is an interval)
+                data.update(CAND_ROWS=np.asarray(f.cand_rows, np.int32), CAND_MASK=np.asarray(f.cand_mask, float),
+                            CAND_PINV=f.cand_pinv, CAND_PROJ=f.cand_proj)
+        arrays, size = [], 0
+        for key, value in data.items():
+            ctype = "unsigned char" if key == "CELL_VALID" else ("int" if key in ("CAND_ROWS", "INIT") else "T")
+            text, nbytes = _array(key, value, ctype, precision)
+            arrays.append(text)
+            size += nbytes
+        self.n, self.m, self.N, self.size, self.ops = n, m, N, size, operation_count(ctrl)
+        self.data_names = tuple(data)
+        weights = "; ".join(f"{k}: Q = {np.asarray(q).tolist()}, R = {np.asarray(r).tolist()}" for k, (q, r) in ctrl.weights.items())
+        facets = ", ".join(f"{s}: {P.n_facets}" for s, P in zip(ctrl.SET_NAMES, ctrl.sets))
+        pair_facets = ", ".join(("active set" if isinstance(p, ActiveSetPair) else str(p.n_facets)) for p in ctrl.pairs) or "none"
+        flt = f"rows {np.shape(ctrl.safety.G)[0]}, candidates {Tc}" if ctrl.safe else "none"
+        self.kind = f"{type(ctrl).__name__}{' (safe)' if ctrl.safe else ''}"
+        self.details = (
+            f"Weights: {weights}.\n"
+            f"Invariant sets (facets): {facets}; interpolation pairs (Minkowski facets): {pair_facets};\n"
+            f"  cells per facet: {C or '-'}; safety filter: {flt}.\n"
+        )
+        self.defines = (
+            f"#define NX {n}\n#define NU {m}\n#define NP {N}\n#define NLAWS {len(ctrl.laws)}\n"
+            f"#define NPAIRS {len(ctrl.pairs)}\n#define NJ {J or 1}\n#define NC {C or 1}\n#define SAFE {int(ctrl.safe)}\n"
+            f"#define ACTIVE_SET {int(active_set)}\n#define NS {NS}\n"
+            + (f"#define MAXPIV {ctrl.pairs[0].max_pivots}\n" if active_set else "")
+            + (f"#define NF {np.shape(ctrl.safety.G)[0]}\n#define NT {Tc}\n" if ctrl.safe else "")
+        )
+        eps = "DBL_EPSILON" if precision == "double" else "FLT_EPSILON"
+        self.body = "\n".join(arrays) + _TEMPLATE.replace("@NAME@", name).replace("@EPS@", eps).replace("@HUGE@", "HUGE_VAL")
+
+
+# the template's own macros and functions: prefixed per part of a decoupled controller
+_PART_NAMES = ("NX", "NU", "NP", "NLAWS", "NPAIRS", "NJ", "NC", "SAFE", "ACTIVE_SET", "NS", "MAXPIV", "NF", "NT", "NR",
+               "TOLF", "BIG", "feedforward", "solve_pair", "blend", "project")
+_COMMENT = re.compile(r"/\*.*?\*/", re.S)
+
+
+def _prefixed(text: str, names, prefix: str) -> str:
+    """``text`` with every identifier of ``names`` prefixed, outside comments."""
+    word = re.compile(r"\b(" + "|".join(map(re.escape, names)) + r")\b")
+    pieces, last = [], 0
+    for c in _COMMENT.finditer(text):
+        pieces += [word.sub(prefix + r"\1", text[last:c.start()]), c.group(0)]
+        last = c.end()
+    return "".join(pieces + [word.sub(prefix + r"\1", text[last:])])
+
+
+def _in_place(body: str, name: str, stride: str) -> str:
+    """A part's template reading its blocks in place: a ``static`` step on pointers (the state
+    and input at their offsets), the preview rows with the full state's ``stride``."""
+    swaps = (
+        (f"int {name}_step(const T x[NX], const T preview[(NP + 1) * NX], T u[NU])",
+         f"static int {name}_step(const T *x, const T *preview, T *u)"),
+        ("static void feedforward(const T preview[(NP + 1) * NX], T ff[NLAWS][NU])",
+         "static void feedforward(const T *preview, T ff[NLAWS][NU])"),
+        ("preview[l * NX + j]", f"preview[l * {stride} + j]"),
+    )
+    for old, new in swaps:
+        if body.count(old) != 1:  # the template changed: the in-place reading must follow it
+            raise AssertionError(f"export_c: the template no longer has {old!r} once")
+        body = body.replace(old, new)
+    return body
+
+
+def _header(name: str, up: str, comment: str, n: int, m: int, N: int, precision: str) -> str:
+    return (
+        comment + f"#ifndef {up}_H\n#define {up}_H\n\n"
+        f"#define {up}_NX {n}\n#define {up}_NU {m}\n#define {up}_NP {N}\n"
+        f"#define {up}_SATURATED 1\n#define {up}_INFEASIBLE 2\n#define {up}_FILTERED 4\n#define {up}_EMPTY 8\n"
+        f"#define {up}_MAX_PIVOTS 32\n"
+        f"typedef {precision} {name}_real;\n\n"
+        f"/* u = the input at state x; preview = r_k, r_(k+1), ..., r_(k+N), zero past the end of the\n"
+        f" * reference. Returns the status bits above. */\n"
+        f"int {name}_step(const {name}_real x[{up}_NX], const {name}_real preview[({up}_NP + 1) * {up}_NX], "
+        f"{name}_real u[{up}_NU]);\n\n#endif\n"
+    )
+
+
+def _footer(name: str, size: int, ops: int, precision: str) -> str:
+    return (
+        f" * Data: {size} bytes of static const {precision} (and int) arrays.\n"
+        f" * Worst-case cost of {name}_step: {ops} floating-point operations, no allocation, no\n"
+        f" *   data-dependent loop bounds, no global mutable state.\n"
+        " */\n"
+    )
+
+
+def _single(ctrl, name: str, precision: str):
+    """``(header, source, size, ops)`` of one designed controller."""
+    code = _Code(ctrl, name, precision)
+    details = "".join(f" * {line}\n" for line in code.details.splitlines())
+    comment = (
+        f"/* {name}: {code.kind}, generated by icjax on {datetime.date.today().isoformat()}.\n"
+        f" * Plant: n = {code.n} states, m = {code.m} inputs; preview N = {code.N} (the feedforward window).\n"
+        + details + _footer(name, code.size, code.ops, precision)
+    )
+    header = _header(name, name.upper(), comment, code.n, code.m, code.N, precision)
+    source = (comment + f'#include <float.h>\n#include <math.h>\n#include "{name}.h"\n\n'
+              + f"#define T {name}_real\n" + code.defines + "\n" + code.body)
+    return header, source, code.size, code.ops
+
+
+def _decoupled(ctrl: DecoupledController, name: str, precision: str):
+    """``(header, source, size, ops)`` of a decoupled controller: the parts' code, prefixed,
+    and one ``NAME_step`` over the concatenated blocks."""
+    up = name.upper()
+    n, m, N = np.shape(ctrl.B)[0], np.shape(ctrl.B)[1], ctrl.horizon
+    parts, calls, lines, size = [], [], [], 0
+    for i, (part, xs, us) in enumerate(zip(ctrl.parts, ctrl.state_slices, ctrl.input_slices)):
+        code = _Code(part, f"{name}_part{i}", precision)
+        size += code.size
+        text = code.defines + "\n" + _in_place(code.body, f"{name}_part{i}", f"{up}_NX")
+        parts.append(f"/* ================================================ part {i}: {code.kind} */\n"
+                     + _prefixed(text, _PART_NAMES + code.data_names, f"p{i}_"))
+        offset = lambda a, k: a if k == 0 else f"{a} + {k}"
+        calls.append(f"    status |= {name}_part{i}_step({offset('x', xs.start)}, {offset('preview', xs.start)}, "
+                     f"{offset('u', us.start)});  /* x[{xs.start}..{xs.stop - 1}], u[{us.start}..{us.stop - 1}] */\n")
+        lines.append(f"Part {i}: {code.kind}, states {xs.start}..{xs.stop - 1}, inputs {us.start}..{us.stop - 1}, "
+                     f"preview N = {code.N}, {code.ops} operations, {code.size} bytes.\n"
+                     + "".join(f"  {line}\n" for line in code.details.splitlines()))
+    ops = operation_count(ctrl)
+    comment = (
+        f"/* {name}: DecoupledController of {len(ctrl.parts)} parts, generated by icjax on "
+        f"{datetime.date.today().isoformat()}.\n"
+        f" * Plant: n = {n} states, m = {m} inputs; preview N = {N} (the longest part's window). Each part\n"
+        f" *   acts on its block of x, of the preview rows and of u; the status is the OR of the parts'.\n"
+        + "".join(f" * {line}\n" for line in "".join(lines).splitlines())
+        + _footer(name, size, ops, precision)
+    )
+    header = _header(name, up, comment, n, m, N, precision)
+    step = (
+        f"int {name}_step(const T x[{up}_NX], const T preview[({up}_NP + 1) * {up}_NX], T u[{up}_NU])\n{{\n"
+        "    int status = 0;\n" + "".join(calls) + "    return status;\n}\n"
+    )
+    source = (comment + f'#include <float.h>\n#include <math.h>\n#include "{name}.h"\n\n#define T {name}_real\n\n'
+              + "\n".join(parts) + "\n" + step)
+    return header, source, size, ops
+
+
 def export_c(
     controller: JaxController, directory, name: str = "icjax_ctrl", precision: str = "double", reference=None, x0=None
 ) -> dict:
@@ -503,7 +686,9 @@ def export_c(
     Parameters
     ----------
     controller : JaxController
-        IC, eIC or saturated LQR, safe or not (one design, not a stack).
+        IC, eIC or saturated LQR, safe or not (one design, not a stack), or an
+        `icjax.decoupled` controller of them: one ``NAME_step`` over the concatenated state,
+        preview rows and input (module docstring).
     directory : str or Path
         Created if missing.
     name : str
@@ -530,81 +715,9 @@ def export_c(
         raise ValueError("export_c: a stack of controllers cannot be exported; export each design")
     ctrl = jax.device_get(controller)
     n, m = np.shape(ctrl.B)
-    N = ctrl.horizon
-    lbar = np.stack([np.asarray(gains_of(law))[1:] for law in ctrl.laws])  # (L, N, m, n)
-    data = {"LBAR": lbar, "K": np.stack([np.asarray(law.K) for law in ctrl.laws]),
-            "LOWER": np.asarray(ctrl.box.lower), "UPPER": np.asarray(ctrl.box.upper)}
-    J = C = 0
-    active_set = bool(ctrl.pairs) and isinstance(ctrl.pairs[0], ActiveSetPair)
-    NS = max(np.shape(S.g)[0] for S in ctrl.sets)
-    if active_set:
-        def pad_rows(S):
-            F, g = np.asarray(S.F), np.asarray(S.g)
-            return np.vstack([F, np.zeros((NS - len(g), n))]), np.concatenate([g, np.ones(NS - len(g))])
-        padded = [pad_rows(S) for S in ctrl.sets]
-        data.update(SETF=np.stack([F for F, _ in padded]), SETG=np.stack([g for _, g in padded]),
-                    INIT=np.stack([np.asarray(p.init_rows, np.int32) for p in ctrl.pairs]),
-                    INITINV=np.stack([np.asarray(p.init_inv) for p in ctrl.pairs]))
-    elif ctrl.pairs:
-        pairs, J, C = _padded_pairs(ctrl)
-        if C == 1:  # one cell per facet: no selection, no weights needed
-            del pairs["CELL_PINV"], pairs["CELL_VALID"]
-        data.update(pairs)
-    Tc = 0
-    if ctrl.safety is not None:
-        f = ctrl.safety
-        Tc = np.shape(f.cand_rows)[0]
-        data.update(FG=f.G, FH=f.H, FH0=f.h0)
-        if m > 1:  # the candidates of the enumeration (m = 1 is an interval)
-            data.update(CAND_ROWS=np.asarray(f.cand_rows, np.int32), CAND_MASK=np.asarray(f.cand_mask, float),
-                        CAND_PINV=f.cand_pinv, CAND_PROJ=f.cand_proj)
-    arrays, size = [], 0
-    for key, value in data.items():
-        ctype = "unsigned char" if key == "CELL_VALID" else ("int" if key in ("CAND_ROWS", "INIT") else "T")
-        text, nbytes = _array(key, value, ctype, precision)
-        arrays.append(text)
-        size += nbytes
-    ops = operation_count(ctrl)
+    emit = _decoupled if isinstance(ctrl, DecoupledController) else _single
+    header, source, size, ops = emit(ctrl, name, precision)
     up = name.upper()
-    weights = "; ".join(f"{k}: Q = {np.asarray(q).tolist()}, R = {np.asarray(r).tolist()}" for k, (q, r) in ctrl.weights.items())
-    facets = ", ".join(f"{s}: {P.n_facets}" for s, P in zip(ctrl.SET_NAMES, ctrl.sets))
-    pair_facets = ", ".join(("active set" if isinstance(p, ActiveSetPair) else str(p.n_facets)) for p in ctrl.pairs) or "none"
-    comment = (
-        f"/* {name}: {type(ctrl).__name__}{' (safe)' if ctrl.safe else ''}, generated by icjax on "
-        f"{datetime.date.today().isoformat()}.\n"
-        f" * Plant: n = {n} states, m = {m} inputs; preview N = {N} (the feedforward window).\n"
-        f" * Weights: {weights}.\n"
-        f" * Invariant sets (facets): {facets}; interpolation pairs (Minkowski facets): {pair_facets};\n"
-        f" *   cells per facet: {C or '-'}; safety filter: {'rows ' + str(np.shape(ctrl.safety.G)[0]) + ', candidates ' + str(Tc) if ctrl.safe else 'none'}.\n"
-        f" * Data: {size} bytes of static const {precision} (and int) arrays.\n"
-        f" * Worst-case cost of {name}_step: {ops} floating-point operations, no allocation, no\n"
-        f" *   data-dependent loop bounds, no global mutable state.\n"
-        " */\n"
-    )
-    header = (
-        comment + f"#ifndef {up}_H\n#define {up}_H\n\n"
-        f"#define {up}_NX {n}\n#define {up}_NU {m}\n#define {up}_NP {N}\n"
-        f"#define {up}_SATURATED 1\n#define {up}_INFEASIBLE 2\n#define {up}_FILTERED 4\n#define {up}_EMPTY 8\n"
-        f"#define {up}_MAX_PIVOTS 32\n"
-        f"typedef {precision} {name}_real;\n\n"
-        f"/* u = the input at state x; preview = r_k, r_(k+1), ..., r_(k+N), zero past the end of the\n"
-        f" * reference. Returns the status bits above. */\n"
-        f"int {name}_step(const {name}_real x[{up}_NX], const {name}_real preview[({up}_NP + 1) * {up}_NX], "
-        f"{name}_real u[{up}_NU]);\n\n#endif\n"
-    )
-    defines = (
-        f"#define T {name}_real\n#define NX {n}\n#define NU {m}\n#define NP {N}\n#define NLAWS {len(ctrl.laws)}\n"
-        f"#define NPAIRS {len(ctrl.pairs)}\n#define NJ {J or 1}\n#define NC {C or 1}\n#define SAFE {int(ctrl.safe)}\n"
-        f"#define ACTIVE_SET {int(active_set)}\n#define NS {NS}\n"
-        + (f"#define MAXPIV {ctrl.pairs[0].max_pivots}\n" if active_set else "")
-        + (f"#define NF {np.shape(ctrl.safety.G)[0]}\n#define NT {Tc}\n" if ctrl.safe else "")
-    )
-    eps = "DBL_EPSILON" if precision == "double" else "FLT_EPSILON"
-    source = (
-        comment + f'#include <float.h>\n#include <math.h>\n#include "{name}.h"\n\n' + defines + "\n"
-        + "\n".join(arrays)
-        + _TEMPLATE.replace("@NAME@", name).replace("@EPS@", eps).replace("@HUGE@", "HUGE_VAL")
-    )
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     (directory / f"{name}.h").write_text(header)

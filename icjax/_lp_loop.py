@@ -18,6 +18,7 @@ import numpy as np
 from scipy.optimize import linprog
 
 from ._controllers import HostController, JaxController
+from ._plant import check_plant, identity
 from ._trajectory import Status, Trajectory
 
 __all__ = ["LPController", "solve_pair_lp"]
@@ -75,7 +76,9 @@ class LPController(HostController):
     """An IC or eIC controller (not safe) whose LPs are solved by HiGHS every step.
 
     ``simulate`` returns a `Trajectory` of NumPy arrays; ``solve_time[k]`` is the time of
-    step ``k``'s law (LPs included).
+    step ``k``'s law (LPs included). With ``plant=`` (``icjax._plant``) the loop is, per step,
+    ``y = output(x)``, the law at ``y``, ``x = plant(x, u, w_k)`` (the JAX functions called once
+    per step, on one run), ``Trajectory.x`` the outputs and ``plant_x`` the plant's states.
     """
 
     def __init__(self, controller: JaxController):
@@ -105,28 +108,36 @@ class LPController(HostController):
         u = np.asarray(outer.K) @ z + ci * ff[level][k] + np.asarray(inner.K) @ (x - z) + (1 - ci) * ff[level + 1][k]
         return u, c, sol is None
 
-    def simulate(self, x0, reference, w=None) -> Trajectory:
+    def simulate(self, x0, reference, w=None, plant=None, output=None) -> Trajectory:
         ctrl = self.controller
         r = np.asarray(reference, dtype=float)
-        w = np.zeros((len(r) - 1, len(r[0]))) if w is None else np.asarray(w, dtype=float)
+        n, m = np.shape(ctrl.B)
+        x = np.asarray(x0, dtype=float)
+        check_plant(plant, output, x.shape, x.dtype, n, m, None if w is None else np.shape(w)[1:])
+        w = np.zeros((len(r) - 1, n)) if w is None else np.asarray(w, dtype=float)
         A, B = np.asarray(ctrl.A), np.asarray(ctrl.B)
+        observe = identity if output is None else output
         ff = [_window_feedforward(law, r) for law in ctrl.laws]
         M = len(r) - 1
-        x = np.asarray(x0, dtype=float)
-        xs, us, cs, status, times = [x], [], [], np.zeros(M, np.int8), np.zeros(M)
+        xs, ys, us, cs, status, times = [x], [], [], [], np.zeros(M, np.int8), np.zeros(M)
         for k in range(M):
+            y = np.asarray(observe(x), dtype=float)
             t0 = time.perf_counter()
-            u_raw, c, infeasible = self._law(x, r[k], ff, k)
+            u_raw, c, infeasible = self._law(y, r[k], ff, k)
             u = np.clip(u_raw, ctrl.box.lower, ctrl.box.upper)
             times[k] = time.perf_counter() - t0
             status[k] = (Status.SATURATED if np.any(np.abs(u - u_raw) > 1e-12) else 0) | (Status.INFEASIBLE if infeasible else 0)
-            x = A @ x + B @ u + w[k]
+            x = A @ x + B @ u + w[k] if plant is None else np.asarray(plant(x, u, w[k]), dtype=float)
             xs.append(x)
+            ys.append(y)
             us.append(u)
             cs.append(c[0] if len(c) == 1 else c)
-        return Trajectory(x=np.array(xs), u=np.array(us), c=np.array(cs), status=status, solve_time=times)
+        if plant is None:
+            return Trajectory(x=np.array(xs), u=np.array(us), c=np.array(cs), status=status, solve_time=times)
+        ys.append(np.asarray(observe(x), dtype=float))
+        return Trajectory(x=np.array(ys), u=np.array(us), c=np.array(cs), status=status, solve_time=times, plant_x=np.array(xs))
 
-    def simulate_batch(self, x0s, references, w=None) -> Trajectory:
+    def simulate_batch(self, x0s, references, w=None, plant=None, output=None) -> Trajectory:
         ws = [None] * len(x0s) if w is None else w
-        runs = [self.simulate(x0, r, wk) for x0, r, wk in zip(x0s, references, ws)]
+        runs = [self.simulate(x0, r, wk, plant=plant, output=output) for x0, r, wk in zip(x0s, references, ws)]
         return jax.tree_util.tree_map(lambda *a: np.stack(a), *runs)

@@ -42,6 +42,7 @@ from ._controllers import HostController, JaxController
 from ._linalg import cast
 from ._online import _CHUNK as BLOCK
 from ._online import rollout
+from ._plant import check_plant
 from ._summary import RunSummary, summarize
 
 try:
@@ -117,20 +118,33 @@ def _count(name: str, value) -> int:
     return int(value)
 
 
-def _check_family(family, key, n: int):
+def _check_family(family, key, n: int, m: int = 1, plant=None, output=None):
+    """The family's shapes by ``jax.eval_shape``: ``x0 (n,)``, a reference ``(M+1, n)`` and
+    optionally ``w (M, n)``; with a ``plant``, ``x0`` is the plant's state and ``w`` has one
+    sample per step of any shape, both checked against ``plant`` and ``output``
+    (`check_plant`). Returns ``(x0's ShapeDtypeStruct, whether it returns w)``."""
     try:
         out = jax.eval_shape(family, key)
     except Exception as err:  # noqa: BLE001  (report any failure of the user's function)
         raise ValueError(f"family(key) failed: {err}") from err
     shapes = tuple(getattr(a, "shape", None) for a in out) if isinstance(out, tuple) else (None,)
-    ok = len(shapes) in (2, 3) and shapes[0] == (n,) and len(shapes[1]) == 2 and shapes[1][1] == n and shapes[1][0] >= 2
-    if ok and len(shapes) == 3:
-        ok = shapes[2] == (shapes[1][0] - 1, n)
+    ok = (len(shapes) in (2, 3) and None not in shapes and len(shapes[1]) == 2 and shapes[1][1] == n
+          and shapes[1][0] >= 2)
+    if plant is None and output is None:
+        ok = ok and shapes[0] == (n,) and (len(shapes) == 2 or shapes[2] == (shapes[1][0] - 1, n))
+        if not ok:
+            raise ValueError(
+                f"family(key) must return x0 of shape ({n},) and a reference (M+1, {n}), M >= 1 (and optionally "
+                f"disturbances (M, {n})); got shapes {shapes}"
+            )
+        return out[0], len(shapes) == 3
+    ok = ok and (len(shapes) == 2 or shapes[2][:1] == (shapes[1][0] - 1,))
     if not ok:
         raise ValueError(
-            f"family(key) must return x0 of shape ({n},) and a reference (M+1, {n}), M >= 1 (and optionally "
-            f"disturbances (M, {n})); got shapes {shapes}"
+            f"family(key) must return x0 (the plant's state), a reference (M+1, {n}), M >= 1 (and optionally "
+            f"disturbances (M, ...), one sample per step of the plant's shape); got shapes {shapes}"
         )
+    check_plant(plant, output, shapes[0], out[0].dtype, n, m, shapes[2][1:] if len(shapes) == 3 else None, "the family's x0")
     return out[0], len(shapes) == 3
 
 
@@ -152,15 +166,17 @@ def _family_block(family, key):
 _COMPILED: dict = {}  # a few compiled studies, so that a repeated or resumed study does not recompile
 
 
-def _cached_device_chunk(controller, family, key, chunk: int, mesh: Mesh, hooks: dict, dtype):
-    """`_device_chunk`, kept for the last few (controller, family, ...) by identity. The entry
-    holds the objects themselves, so their ids cannot be reused while it exists."""
+def _cached_device_chunk(controller, family, key, chunk: int, mesh: Mesh, hooks: dict, dtype, plant=None, output=None):
+    """`_device_chunk`, kept for the last few (controller, family, plant, ...) by identity. The
+    entry holds the objects themselves, so their ids cannot be reused while it exists."""
     ident = (id(controller), id(family), np.asarray(jax.random.key_data(key)).tobytes(), chunk,
-             tuple(d.id for d in mesh.devices.flat), tuple((k, id(f)) for k, f in hooks.items()), str(dtype))
+             tuple(d.id for d in mesh.devices.flat), tuple((k, id(f)) for k, f in hooks.items()), str(dtype),
+             id(plant), id(output))
     if ident not in _COMPILED:
         if len(_COMPILED) >= 4:
             _COMPILED.pop(next(iter(_COMPILED)))
-        _COMPILED[ident] = (controller, family, hooks, _device_chunk(controller, family, key, chunk, mesh, hooks, dtype))
+        _COMPILED[ident] = (controller, family, hooks, plant, output,
+                            _device_chunk(controller, family, key, chunk, mesh, hooks, dtype, plant, output))
     return _COMPILED[ident][-1]
 
 
@@ -177,14 +193,14 @@ def _probe(family):
     return _PROBES[id(family)][1]
 
 
-def _device_chunk(controller, family, key, chunk: int, mesh: Mesh, hooks: dict, dtype):
+def _device_chunk(controller, family, key, chunk: int, mesh: Mesh, hooks: dict, dtype, plant=None, output=None):
     """A jitted ``start -> {summary, extra, finite}`` for the runs ``start .. start + chunk - 1``."""
     ctrl = cast(controller, dtype)  # compiled in: its numbers become constants of the loop
     draw = _family_block(family, key)
 
     def block(idx):
         x0, refs, w, finite = draw(idx)
-        traj, summary = rollout(ctrl, x0, refs, w, trajectory=bool(hooks), summary=True)
+        traj, summary = rollout(ctrl, x0, refs, w, trajectory=bool(hooks), summary=True, plant=plant, output=output)
         extra = {name: jax.vmap(fn)(traj, refs) for name, fn in hooks.items()}
         return {"summary": summary._asdict(), "extra": extra, "finite": finite}
 
@@ -210,21 +226,35 @@ def _device_chunk(controller, family, key, chunk: int, mesh: Mesh, hooks: dict, 
     return compute
 
 
-def _host_chunk(controller: HostController, family, key):
+def _host_chunk(controller: HostController, family, key, plant=None, output=None):
     """The same runs for a host controller (MPC): families drawn in blocks of the same shape
     (the same references as the device path), only the runs asked for simulated."""
     draw = jax.jit(lambda idx: jax.lax.map(_family_block(family, key), idx.reshape(-1, BLOCK)))
+    options = {} if plant is None and output is None else dict(plant=plant, output=output)
 
     def compute(start: int, stop: int) -> dict:
         idx = start + jnp.arange(-(-(stop - start) // BLOCK) * BLOCK, dtype=jnp.int32)
         x0, refs, w, finite = (None if a is None else np.asarray(a).reshape((-1,) + a.shape[2:])[: stop - start] for a in draw(idx))
-        summary = jax.device_get(summarize(controller.simulate_batch(x0, refs, w=w), refs, controller.problem))
+        summary = jax.device_get(summarize(controller.simulate_batch(x0, refs, w=w, **options), refs, controller.problem))
         return {"summary": summary._asdict(), "extra": {}, "finite": finite}
 
     return compute
 
 
 # ---------------------------------------------------------------------------- checkpoints
+def _plant_digest(plant, output, probe, m: int) -> str:
+    """A fingerprint of ``plant`` and ``output`` for a checkpoint: their values at the probe's
+    starts (and first disturbance samples) for a fixed input pattern. Functions cannot be
+    hashed across processes; their outputs can, and a changed model changes them."""
+    x0s, w = probe[0], (probe[2][:, 0] if len(probe) == 3 else None)
+    u = jnp.broadcast_to(jnp.linspace(-0.5, 0.5, m, dtype=x0s.dtype), (x0s.shape[0], m))
+    if w is None:
+        w = jnp.zeros((x0s.shape[0], probe[1].shape[-1]), x0s.dtype)
+    nxt = jax.vmap(plant)(x0s, u, w)
+    y = x0s if output is None else jax.vmap(output)(x0s)
+    return _digest((nxt, y))
+
+
 def _digest(tree) -> str:
     h = hashlib.sha256(str(jax.tree_util.tree_structure(tree)).encode())
     for leaf in jax.tree_util.tree_leaves(tree):
@@ -413,6 +443,8 @@ def monte_carlo(
     checkpoint=None,
     progress: bool = True,
     summaries: Optional[dict] = None,
+    plant: Optional[Callable] = None,
+    output: Optional[Callable] = None,
 ) -> MonteCarloResult:
     """Closed loops of ``runs`` random draws of ``family``, summarised per run, in bounded memory.
 
@@ -424,7 +456,9 @@ def monte_carlo(
     family : callable
         Pure JAX ``family(key) -> (x0 (n,), reference (M+1, n))``, or ``(x0, reference, w
         (M, n))`` with additive disturbances, e.g. `icjax.references.paper_family`. Run ``i``
-        is ``family(jax.random.fold_in(k, i))`` with ``k = jax.random.key(key)``.
+        is ``family(jax.random.fold_in(k, i))`` with ``k = jax.random.key(key)``. With
+        ``plant``: ``x0`` is the plant's state and ``w (M, ...)`` one sample per step of the
+        shape the plant takes (e.g. `icjax.references.waypoint_family` with ``x0="plant"``).
     runs : int
         Number of closed loops, ``>= 1``.
     key : int or jax.random.key
@@ -446,6 +480,12 @@ def monte_carlo(
         A tqdm bar with runs/s (process 0 only).
     summaries : dict, optional
         ``name -> fn(trajectory, reference)`` of one run (JAX), computed inside the loop.
+    plant, output : callable, optional
+        A plant model of your own, as in `icjax.simulate`: ``plant(x, u, w) -> x_next`` and
+        ``output(x) -> (n,)`` of one run, pure JAX, called inside the loop. The summaries are
+        computed on the outputs (the controller's coordinates), as `summarize` does on
+        ``Trajectory.x``. With a checkpoint, the fingerprint holds the plant's and the
+        output's values at a few probe points, so a changed model is not resumed.
 
     Returns
     -------
@@ -454,8 +494,9 @@ def monte_carlo(
     Raises
     ------
     ValueError
-        ``runs`` or ``chunk`` not an integer ``>= 1``, a family of the wrong shape, a family
-        that returns NaN or inf (naming the run), or a checkpoint of another study or format.
+        ``runs`` or ``chunk`` not an integer ``>= 1``, a family of the wrong shape (or not
+        fitting ``plant``/``output``), a family that returns NaN or inf (naming the run), or a
+        checkpoint of another study or format.
 
     Warns
     -----
@@ -468,13 +509,14 @@ def monte_carlo(
     k = _as_key(key)
     host = isinstance(controller, HostController)
     n = controller.problem.n if host else np.shape(controller.A)[-1]
-    x0_spec, _ = _check_family(family, k, n)  # (with disturbances when it returns three arrays)
+    m = controller.problem.m if host else np.shape(controller.B)[-1]
+    x0_spec, _ = _check_family(family, k, n, m, plant, output)  # (with disturbances when it returns three arrays)
     hooks = dict(summaries or {})
     if host:
         if hooks:
             raise ValueError("summaries: user statistics need a JAX controller")
         chunk = int(chunk or 16)
-        compute = _host_chunk(controller, family, k)
+        compute = _host_chunk(controller, family, k, plant, output)
     else:
         if not isinstance(controller, JaxController):
             raise TypeError(f"monte_carlo: expected a controller, got {type(controller).__name__}")
@@ -482,16 +524,19 @@ def monte_carlo(
         quantum = BLOCK * len(devices)
         chunk = quantum * max(1, -(-(chunk or 8 * quantum) // quantum))
         mesh = Mesh(np.array(devices), ("runs",))
-        compute = _cached_device_chunk(controller, family, k, chunk, mesh, hooks, x0_spec.dtype)
+        compute = _cached_device_chunk(controller, family, k, chunk, mesh, hooks, x0_spec.dtype, plant, output)
     n_chunks = -(-runs // chunk)
     store = None
     if checkpoint is not None:
         probe = _probe(family)(k, jnp.asarray([0, 1, runs - 1], jnp.int32))
-        store = _Checkpoint(checkpoint, {
+        fingerprint = {
             "runs": runs, "chunk": chunk, "key": np.asarray(jax.random.key_data(k)).tolist(),
             "controller": type(controller).__name__ + ":" + (_digest(controller) if not host else repr(controller)),
             "family": _digest(probe), "summaries": sorted(hooks), "dtype": str(x0_spec.dtype),
-        })
+        }
+        if plant is not None:  # only then: checkpoints of studies without a plant keep their fingerprint
+            fingerprint["plant"] = _plant_digest(plant, output, probe, m)
+        store = _Checkpoint(checkpoint, fingerprint)
     loaded = {}  # verified chunks from the checkpoint, read once
     for c in range(n_chunks if store is not None else 0):
         out = store.load(c, _chunk_keys(hooks), min(runs, (c + 1) * chunk) - c * chunk)

@@ -1,11 +1,12 @@
 """The online law of every JAX controller: a step API, and the closed loop as that step in a scan.
 
-Per step ``k`` (DESIGN conventions):
-1. the kind's law gives ``u`` (`JaxController.law_input`: IC/eIC the convex combination of
-   tracking laws at the optimal decomposition, LQR ``K x + l_k``);
+Per step ``k`` (DESIGN conventions), `JaxController.control`:
+1. the kind's law gives ``u`` (`DesignedController.law_input`: IC/eIC the convex combination
+   of tracking laws at the optimal decomposition, LQR ``K x + l_k``);
 2. the plant saturates: ``u`` is clipped onto the box ``U`` (`Status.SATURATED`);
 3. safe variants project the input onto ``S(x)`` (`Status.FILTERED`, `Status.EMPTY`);
-4. ``x_{k+1} = A x_k + B u_k``.
+then ``x_{k+1} = A x_k + B u_k (+ w_k)``, or a plant model of your own,
+``x_{k+1} = plant(x_k, u_k, w_k)`` with the controller at ``output(x_k)`` (``icjax._plant``).
 The feedforward sequences ``l_k`` of every law depend on the reference only and are computed
 once (``init``; the backward recursion, ``O(M n^2)``), so a step costs the coefficient solve.
 Everything computes in the dtype of the state it is given (the controller is cast once).
@@ -16,59 +17,36 @@ Everything computes in the dtype of the state it is given (the controller is cas
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._controllers import Decomposition, HostController, JaxController, decompose
+from ._controllers import Decomposition, HostController, JaxController, StepInfo, decompose
 from ._linalg import cast, matvec
-from ._lqr import feedforwards
-from ._safety import apply_filter
+from ._plant import check_plant, identity
 from ._summary import summary_end, summary_init, summary_step
-from ._trajectory import STATUS_DTYPE, Status, Trajectory
+from ._trajectory import Trajectory
 from ._validate import tolerance
 
 __all__ = ["ControllerState", "StepInfo", "init", "step", "simulate", "simulate_batch", "interpolate"]
-
-
-class StepInfo(NamedTuple):
-    """What one step did: ``c`` the interpolation coefficient(s), ``status`` the `Status` bits,
-    ``pivots`` of the active-set solves (0 for the closed form)."""
-
-    c: jax.Array
-    status: jax.Array
-    pivots: jax.Array
 
 
 class ControllerState(NamedTuple):
     """State of `step`: the step index, the reference, the precomputed feedforwards, and the
     law's memory (the warm-start bases of active-set solves).
 
-    ``feedforward[i]`` is ``(M+1, m)`` for law ``i``: ``l_0 .. l_{M-1}`` and a zero row, which
-    `step` uses (with ``r_M``) once the reference has ended.
+    ``feedforward[i]`` is ``(M+1, m_i)`` for law ``i`` of `JaxController.feedforwards` (``m_i =
+    m`` for a designed controller, a part's inputs for `icjax.decoupled`): ``l_0 .. l_{M-1}``
+    and a zero row, which `step` uses (with ``r_M``) once the reference has ended.
     """
 
     k: jax.Array
     reference: jax.Array
     feedforward: tuple
     memory: tuple = ()
-
-
-def _control(ctrl: JaxController, x, r, ff, memory):
-    """One step of the law on a controller already cast to ``x.dtype``: ``(u, StepInfo, memory)``."""
-    law = ctrl.law_input(x, r, ff, memory)
-    lower, upper = ctrl.box.lower, ctrl.box.upper
-    u = jnp.clip(law.u, lower, upper)
-    tol = tolerance(x.dtype, 1.0 + jnp.max(jnp.abs(upper - lower)))
-    status = jnp.where(jnp.any(jnp.abs(u - law.u) > tol), int(Status.SATURATED), 0)
-    status = status | jnp.where(law.infeasible, int(Status.INFEASIBLE), 0) | jnp.where(law.maxed, int(Status.MAX_PIVOTS), 0)
-    if ctrl.safety is not None:
-        res = apply_filter(ctrl.safety, x, u)
-        u = res.u
-        status = status | jnp.where(res.changed, int(Status.FILTERED), 0) | jnp.where(res.empty, int(Status.EMPTY), 0)
-    return u, StepInfo(c=law.c, status=status.astype(STATUS_DTYPE), pivots=law.pivots.astype(jnp.int16)), law.memory
 
 
 def _float(x):
@@ -103,10 +81,9 @@ def init(controller: JaxController, reference, dtype=None) -> ControllerState:
     _check_inputs(controller, reference=reference, finite=False)
     reference = _float(reference) if dtype is None else jnp.asarray(reference, dtype)
     ctrl = cast(controller, reference.dtype)
-    ff = feedforwards(ctrl.laws, reference)
-    zero = jnp.zeros((1, ctrl.B.shape[1]), reference.dtype)
+    ff = ctrl.feedforwards(reference)
     return ControllerState(
-        k=jnp.zeros((), jnp.int32), reference=reference, feedforward=tuple(jnp.concatenate([l, zero]) for l in ff),
+        k=jnp.zeros((), jnp.int32), reference=reference, feedforward=tuple(jnp.concatenate([l, jnp.zeros_like(l[:1])]) for l in ff),
         memory=ctrl.initial_memory(),
     )
 
@@ -147,7 +124,7 @@ def step(controller: JaxController, state: ControllerState, x):
     ctrl = cast(controller, x.dtype)
     k = jnp.minimum(state.k, state.reference.shape[0] - 1)
     ff = tuple(l[k].astype(x.dtype) for l in state.feedforward)
-    u, info, memory = _control(ctrl, x, state.reference[k].astype(x.dtype), ff, state.memory)
+    u, info, memory = ctrl.control(x, state.reference[k].astype(x.dtype), ff, state.memory)
     return u, state._replace(k=state.k + 1, memory=memory), info
 
 
@@ -166,7 +143,7 @@ def interpolate(controller: JaxController, x, r) -> Decomposition:
     -------
     Decomposition
     """
-    if not controller.pairs:
+    if not getattr(controller, "pairs", ()):
         raise TypeError(f"interpolate: a {type(controller).__name__} does not interpolate")
     x = _float(x)
     return decompose(cast(controller, x.dtype), x, jnp.asarray(r, x.dtype))
@@ -174,14 +151,15 @@ def interpolate(controller: JaxController, x, r) -> Decomposition:
 
 # ---------------------------------------------------------------------------- the closed loop
 def _check_inputs(controller, x0=None, reference=None, batched: bool = False, w=None, names=("x0", "reference"),
-                  finite: bool = True):
+                  finite: bool = True, plant=None):
     """Check the arguments of `init`, `step`, `simulate` and `simulate_batch` before tracing.
 
     Shapes are read with ``np.shape`` only, so the checks hold under ``jit`` and ``vmap`` (where
     they see the per-example shapes); finiteness is checked only for concrete values and only
     with ``finite`` (`init` and `step` skip it: a step in a hardware loop must not wait on the
     device). ``x0`` or ``reference`` None is not checked. ``names`` are the caller's argument
-    names, used in the messages.
+    names, used in the messages. With a ``plant``, ``x0`` is the plant's state (any shape, the
+    plant's check is `check_plant`) and ``w`` holds one sample of any shape per step.
 
     Raises
     ------
@@ -192,20 +170,29 @@ def _check_inputs(controller, x0=None, reference=None, batched: bool = False, w=
     x_name, r_name = names
     lead = ()
     if batched:
-        if np.ndim(x0) != 2 or np.shape(x0)[-1] != n:
+        if plant is not None:
+            if np.ndim(x0) < 1:
+                raise ValueError(f"{x_name} must have shape (B, ...) (the plant's states), got {np.shape(x0)}")
+        elif np.ndim(x0) != 2 or np.shape(x0)[-1] != n:
             raise ValueError(f"{x_name} must have shape (B, {n}), got {np.shape(x0)}")
         lead = np.shape(x0)[:1]
-    elif x0 is not None and np.shape(x0) != (n,):
+    elif x0 is not None and plant is None and np.shape(x0) != (n,):
         raise ValueError(f"{x_name} must have shape ({n},), got {np.shape(x0)}")
     if reference is not None:
         shape_r = np.shape(reference)
         if len(shape_r) != len(lead) + 2 or shape_r[-1] != n or shape_r[-2] < 2 or shape_r[: len(lead)] != lead:
             want = "(" + "".join(f"{b}, " for b in lead) + f"M+1, {n})"
             raise ValueError(f"{r_name} must have shape {want} with M >= 1, got {shape_r}")
-        if w is not None:
+        if w is not None and plant is None:
             want_w = lead + (shape_r[-2] - 1, n)
             if np.shape(w) != want_w:
                 raise ValueError(f"w must have shape {want_w} (one disturbance per step), got {np.shape(w)}")
+        elif w is not None:
+            want_w = lead + (shape_r[-2] - 1,)
+            if np.shape(w)[: len(want_w)] != want_w:
+                want = "(" + "".join(f"{a}, " for a in want_w) + "...)"
+                raise ValueError(f"w must have shape {want} (one sample per step, of the shape the plant takes), "
+                                 f"got {np.shape(w)}")
     if not finite:
         return
     for name, value in ((r_name, reference), (x_name, x0), ("w", w)):
@@ -216,69 +203,98 @@ def _check_inputs(controller, x0=None, reference=None, batched: bool = False, w=
 _CHUNK = 256  # closed loops advanced together: their per-step working set stays in cache
 
 
-@jax.jit
-def _closed_loop(controller, x0, reference, w=None):
+@partial(jax.jit, static_argnames=("plant", "output"))
+def _closed_loop(controller, x0, reference, w=None, plant=None, output=None):
     """Batched closed loop in chunks of ``_CHUNK`` runs, one chunk after the other.
 
     A chunk's per-step arrays (``(256, J)`` for the coefficient solve) stay in the CPU
     caches; one batch of 8192 did not, and ran 3x slower (measured, paper example).
+    ``plant`` and ``output`` are static (compiled in; the same function objects reuse the
+    compiled loop).
     """
     controller = cast(controller, x0.dtype)
     B = x0.shape[0]
     if B <= _CHUNK:
-        return rollout(controller, x0, reference, w)[0]
+        return rollout(controller, x0, reference, w, plant=plant, output=output)[0]
     n_chunks = -(-B // _CHUNK)
     pad = n_chunks * _CHUNK - B
     runs = (x0, reference) if w is None else (x0, reference, w)
     if pad:  # repeat the last run; the copies are dropped below
         runs = tuple(jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) for a in runs)
     chunks = tuple(a.reshape((n_chunks, _CHUNK) + a.shape[1:]) for a in runs)
-    out = jax.lax.map(lambda a: rollout(controller, *a)[0], chunks)
+    out = jax.lax.map(lambda a: rollout(controller, *a, plant=plant, output=output)[0], chunks)
     return jax.tree_util.tree_map(lambda a: a.reshape((n_chunks * _CHUNK,) + a.shape[2:])[:B], out)
 
 
-def rollout(controller, x0, reference, w=None, trajectory: bool = True, summary: bool = False):
-    """``_control`` in a ``lax.scan`` over time, batched: ``x0 (B, n)``, ``reference (B, M+1, n)``,
-    disturbances ``w (B, M, n)`` (None: nominal), ``x_{k+1} = A x_k + B u_k + w_k``.
+def rollout(controller, x0, reference, w=None, trajectory: bool = True, summary: bool = False, plant=None, output=None):
+    """`JaxController.control` in a ``lax.scan`` over time, batched: ``x0 (B, n)``, ``reference
+    (B, M+1, n)``, disturbances ``w (B, M, n)`` (None: nominal), ``x_{k+1} = A x_k + B u_k + w_k``.
+
+    With ``plant`` (``icjax._plant``): ``x0 (B, ...)`` the plant's states, ``w (B, M, ...)``
+    (None: zeros ``(n,)`` per step), and per step ``y_k = output(x_k)``, the control at ``y_k``,
+    ``x_{k+1} = plant(x_k, u_k, w_k)``, both functions ``vmap``-ed over the batch inside the
+    same scan.
 
     Returns ``(Trajectory or None, RunSummary or None)``: the stored closed loop, and/or its
-    summary folded in as it runs (`summary_step`; the cost of the controller's problem), which
-    stores nothing of size ``B x M``. Time-major inside (``(M+1, B, n)``): one transposition in,
-    one out, and the feedforward scan feeds the closed-loop scan without re-layout (``vmap`` of
-    a per-sample scan spent 40% of its time in such transposes, measured). The scan's inputs
-    ``r_k``, ``l_k`` are what `step` reads from its state at index ``k``.
+    summary folded in as it runs (`summary_step`; the cost of the controller's problem on
+    ``y``), which stores nothing of size ``B x M``. Time-major inside (``(M+1, B, n)``): one
+    transposition in, one out, and the feedforward scan feeds the closed-loop scan without
+    re-layout (``vmap`` of a per-sample scan spent 40% of its time in such transposes,
+    measured). The scan's inputs ``r_k``, ``l_k`` are what `step` reads from its state at
+    index ``k``.
     """
     A, B = controller.A, controller.B
     R = jnp.swapaxes(reference, 0, 1)  # (M+1, B, n)
-    ffs = feedforwards(controller.laws, R)  # each (M, B, m)
+    ffs = controller.feedforwards(R)  # each (M, B, m_law)
 
-    W = None if w is None else jnp.swapaxes(w, 0, 1)  # (M, B, n)
+    W = None if w is None else jnp.swapaxes(w, 0, 1)  # (M, B, ...)
+    if plant is not None:
+        # The user's functions run between optimisation barriers: XLA on CPU contracts
+        # multiply-adds into FMAs within a fusion, and without the barriers how their
+        # arithmetic fuses with the controller's depends on whether the program is partitioned
+        # (one device or several), which changed the last bits of a monte_carlo study
+        # between 1 and 2 devices (measured on the Crazyflie cascade; with them: bitwise equal).
+        barrier = jax.lax.optimization_barrier
+        observe = lambda x: barrier(jax.vmap(identity if output is None else output)(barrier(x)))
+        move = lambda *args: barrier(jax.vmap(plant)(*barrier(args)))
+        w_zero = jnp.zeros(x0.shape[:1] + R.shape[-1:], x0.dtype) if W is None else None
 
     def step_one(x, r, ff, memory):
-        u, info, memory = _control(controller, x, r, ff, memory)
+        u, info, memory = controller.control(x, r, ff, memory)
         return matvec(A, x) + matvec(B, u), (u, info), memory
 
     def advance(carry, inputs):
         x, acc, memory = carry
         r, ff, wk = inputs
-        x_next, (u, info), memory = jax.vmap(step_one)(x, r, ff, memory)
-        if wk is not None:
-            x_next = x_next + wk
+        if plant is None:  # the controller's own model: the step and the update fuse
+            y = x
+            x_next, (u, info), memory = jax.vmap(step_one)(x, r, ff, memory)
+            if wk is not None:
+                x_next = x_next + wk
+        else:
+            y = observe(x)
+            u, info, memory = jax.vmap(controller.control)(y, r, ff, memory)
+            x_next = move(x, u, w_zero if wk is None else wk)
         if summary:
-            acc = summary_step(acc, x, u, r, info.status, controller)
-        return (x_next, acc, memory), ((x_next, u, info) if trajectory else None)
+            acc = summary_step(acc, y, u, r, info.status, controller)
+        stored = (x_next, u, info) if plant is None else (x_next, u, info, y)
+        return (x_next, acc, memory), (stored if trajectory else None)
 
     acc0 = summary_init(x0.shape[:1], x0.dtype) if summary else None
     memory0 = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, x0.shape[:1] + a.shape), controller.initial_memory())
     (x_M, acc, _), out = jax.lax.scan(advance, (x0, acc0, memory0), (R[:-1], ffs, W))
+    y_M = x_M if plant is None else observe(x_M)
     traj = None
     if trajectory:
-        states, (u, info) = out[0], out[1:]
-        x = jnp.concatenate([x0[:, None], jnp.swapaxes(states, 0, 1)], axis=1)
+        states, (u, info) = out[0], out[1:3]
+        path = jnp.concatenate([x0[:, None], jnp.swapaxes(states, 0, 1)], axis=1)
+        # with a plant, x holds the outputs the controller saw (and y_M): its coordinates
+        x = path if plant is None else jnp.concatenate([jnp.swapaxes(out[3], 0, 1), y_M[:, None]], axis=1)
         u, c, status, pivots = (jnp.swapaxes(a, 0, 1) for a in (u, info.c, info.status, info.pivots))
         outside = ~controller.domain.contains(reference[:, :-1], tol=tolerance(x0.dtype, 10.0))
-        traj = Trajectory(x=x, u=u, c=c, status=status, reference_outside=outside, pivots=pivots)
-    return traj, (summary_end(acc, x_M, R[-1], controller) if summary else None)
+        traj = Trajectory(x=x, u=u, c=c, status=status, reference_outside=outside, pivots=pivots,
+                          plant_x=None if plant is None else path)
+    return traj, (summary_end(acc, y_M, R[-1], controller) if summary else None)
 
 
 def _as_float(x0, reference):
@@ -286,50 +302,83 @@ def _as_float(x0, reference):
     return x0, jnp.asarray(reference, x0.dtype)
 
 
-def simulate(controller, x0, reference, w=None) -> Trajectory:
-    """Closed loop ``x_{k+1} = A x_k + B u_k``, ``k = 0 .. M-1``, of any controller.
+def _host_options(plant, output) -> dict:
+    """``plant``/``output`` for a host controller's own loop, passed only when given."""
+    return {} if plant is None and output is None else dict(plant=plant, output=output)
 
-    JAX controllers (IC, eIC, saturated LQR, safe or not) run `step`'s law in one
-    ``lax.scan`` and work under ``jit``, ``vmap`` (over stacked controllers, ``x0`` and
+
+def _check_plant_of(controller, plant, output, x0, w, batched: bool, x_name: str):
+    """`check_plant` for the per-run shapes of ``x0`` and ``w`` (dtype: ``x0``'s, as the loop)."""
+    if plant is None and output is None:
+        return
+    skip = 1 if batched else 0
+    w_shape = None if w is None else np.shape(w)[skip + 1:]
+    check_plant(plant, output, np.shape(x0)[skip:], x0.dtype, np.shape(controller.A)[-1], np.shape(controller.B)[-1],
+                w_shape, x_name)
+
+
+def simulate(controller, x0, reference, w=None, plant=None, output=None) -> Trajectory:
+    """Closed loop ``x_{k+1} = A x_k + B u_k``, ``k = 0 .. M-1``, of any controller, or around
+    a plant model of your own, ``x_{k+1} = plant(x_k, u_k, w_k)``.
+
+    JAX controllers (IC, eIC, saturated LQR, safe or not, `icjax.decoupled`) run `step`'s law
+    in one ``lax.scan`` and work under ``jit``, ``vmap`` (over stacked controllers, ``x0`` and
     references) and ``grad``, in the dtype of ``x0``. Host controllers (`MPC`,
     `LPController`) run their own loop and return the same `Trajectory`.
 
     Parameters
     ----------
     controller : Controller
-    x0 : array (n,)
+    x0 : array (n,), or the plant's state (any shape) with ``plant``
     reference : array (M+1, n)
+        In the controller's coordinates.
     w : array (M, n), optional
         Additive disturbances, ``x_{k+1} = A x_k + B u_k + w_k`` (e.g. `icjax.disturbances`).
+        With ``plant``: one sample per step of the shape the plant takes, ``(M, ...)``
+        (default: zeros ``(n,)`` per step).
+    plant : callable, optional
+        ``plant(x, u, w) -> x_next``, pure JAX, of one run: the plant's state, the applied
+        input ``(m,)`` (after saturation and the safety filter) and that step's ``w``; it
+        must return ``x``'s shape and dtype. Compiled into the loop: pass the same function
+        object to reuse it.
+    output : callable, optional
+        ``output(x) -> (n,)``, the controller's state of a plant state (default: the
+        identity). Needs ``plant``.
 
     Returns
     -------
     Trajectory
+        ``x`` in the controller's coordinates (with a plant: ``output(x_k)``, ``x_0 .. x_M``),
+        and with a plant ``plant_x`` the plant's states ``(M+1, ...)``.
 
     Raises
     ------
     ValueError
-        Wrong shapes, or NaN/inf in ``x0``, the reference or ``w`` (checked unless traced).
+        Wrong shapes, NaN/inf in ``x0``, the reference or ``w`` (checked unless traced), or a
+        ``plant``/``output`` that does not return the shapes above (`jax.eval_shape`).
     """
     if isinstance(controller, HostController):
-        return controller.simulate(x0, reference, w=w)
-    _check_inputs(controller, x0, reference, batched=False, w=w)
+        return controller.simulate(x0, reference, w=w, **_host_options(plant, output))
+    _check_inputs(controller, x0, reference, batched=False, w=w, plant=plant)
     x0, reference = _as_float(x0, reference)
+    _check_plant_of(controller, plant, output, x0, w, False, "x0")
     w = None if w is None else jnp.asarray(w, x0.dtype)[None]
-    batch = _closed_loop(controller, x0[None], reference[None], w)
+    batch = _closed_loop(controller, x0[None], reference[None], w, plant=plant, output=output)
     return jax.tree_util.tree_map(lambda a: a[0], batch)
 
 
-def simulate_batch(controller, x0s, references, w=None) -> Trajectory:
+def simulate_batch(controller, x0s, references, w=None, plant=None, output=None) -> Trajectory:
     """Closed loops of a batch; equal to ``vmap(simulate)``, laid out time-major inside (faster).
 
     Parameters
     ----------
     controller : Controller
-    x0s : array (B, n)
+    x0s : array (B, n), or the plant's states (B, ...) with ``plant``
     references : array (B, M+1, n)
     w : array (B, M, n), optional
-        Additive disturbances of every run.
+        Additive disturbances of every run; with ``plant``, ``(B, M, ...)``.
+    plant, output : callable, optional
+        As in `simulate` (one run's functions; the loop ``vmap``-s them).
 
     Returns
     -------
@@ -339,10 +388,13 @@ def simulate_batch(controller, x0s, references, w=None) -> Trajectory:
     Raises
     ------
     ValueError
-        Wrong shapes, or NaN/inf in ``x0s``, the references or ``w`` (checked unless traced).
+        Wrong shapes, NaN/inf in ``x0s``, the references or ``w`` (checked unless traced), or
+        a ``plant``/``output`` of the wrong shapes.
     """
     if isinstance(controller, HostController):
-        return controller.simulate_batch(x0s, references, w=w)
-    _check_inputs(controller, x0s, references, batched=True, w=w, names=("x0s", "references"))
+        return controller.simulate_batch(x0s, references, w=w, **_host_options(plant, output))
+    _check_inputs(controller, x0s, references, batched=True, w=w, names=("x0s", "references"), plant=plant)
     x0s, references = _as_float(x0s, references)
-    return _closed_loop(controller, x0s, references, None if w is None else jnp.asarray(w, x0s.dtype))
+    _check_plant_of(controller, plant, output, x0s, w, True, "x0s")
+    return _closed_loop(controller, x0s, references, None if w is None else jnp.asarray(w, x0s.dtype), plant=plant,
+                        output=output)

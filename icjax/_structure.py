@@ -155,8 +155,11 @@ class Structure:
 def structure_changed(old, new) -> bool:
     """True if controller ``new`` (typically a fresh design at new weights) has a different
     combinatorial structure than ``old`` (order and padding aside): ``redesign(old, ...)`` at
-    ``new``'s weights would then not reproduce ``new``. Cheap (no LP, no Qhull)."""
+    ``new``'s weights would then not reproduce ``new``. Cheap (no LP, no Qhull).
+    `icjax.decoupled` controllers compare part by part."""
     if type(old) is not type(new):
         return True
+    if hasattr(old, "parts"):  # a DecoupledController (not imported here: it imports this module)
+        return len(old.parts) != len(new.parts) or any(structure_changed(a, b) for a, b in zip(old.parts, new.parts))
     rows = np.shape(old.U.F)[0]
     return old.structure.key(rows) != new.structure.key(rows)

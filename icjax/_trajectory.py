@@ -45,12 +45,14 @@ class Trajectory:
     Attributes
     ----------
     x : array (M+1, n)
-        States ``x_0 .. x_M``.
+        States ``x_0 .. x_M`` in the controller's coordinates (with a plant model: the
+        outputs ``output(x_k)`` the controller saw, see ``plant_x``).
     u : array (M, m)
         Inputs actually applied (after saturation and the safety filter).
     c : array (M,) or (M, 2)
         Interpolation coefficient (IC), ``(c1, c2)`` for eIC, zeros for controllers that do
-        not interpolate.
+        not interpolate; for `icjax.decoupled` the parts' concatenated, ``(M, sum_i size(c_i))``
+        (`DecoupledController.split_c`).
     status : int8 array (M,)
         `Status` bits per step; ``saturated``, ``infeasible``, ``filtered``, ``empty`` and
         ``qp_failed`` are boolean views of them.
@@ -62,6 +64,11 @@ class Trajectory:
     pivots : int16 array (M,) or None
         Pivots of the active-set LP solves per step (0 with the closed form); None for host
         controllers.
+    plant_x : array (M+1, ...) or None
+        With a plant model (``plant=``): the plant's states ``x_0 .. x_M`` (``x_0`` the given
+        start, ``x_{k+1} = plant(x_k, u_k, w_k)``); ``x`` then holds their outputs
+        ``output(x_k)``, the controller's coordinates, so that costs and violations keep their
+        meaning. None without a plant (``x`` is then the state itself).
     """
 
     x: jax.Array
@@ -71,6 +78,7 @@ class Trajectory:
     solve_time: Optional[jax.Array] = None
     reference_outside: Optional[jax.Array] = None
     pivots: Optional[jax.Array] = None
+    plant_x: Optional[jax.Array] = None
 
     @property
     def saturated(self):

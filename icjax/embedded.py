@@ -6,7 +6,7 @@ Crazyflie 2.x by default) and reads its sections with ``arm-none-eabi-size -A`` 
 format: ``.rodata`` apart from ``.text``; the Berkeley format counts read-only data as text).
 `section_sizes` does the same for any object or linked ELF.
 
-    import icjax.embedded  # not imported by ``import icjax``
+    import icjax  # icjax.embedded is imported with it (~3 ms)
 
     out = icjax.export_c(ctrl, "build", name="ctrl", precision="float")
     fp = icjax.embedded.arm_build("build", "ctrl")

@@ -150,3 +150,66 @@ def test_bad_arguments(tmp_path):
         icjax.export_c(ctrl, tmp_path, name="my-ctrl")
     with pytest.raises(ValueError, match="stack"):
         icjax.export_c(icjax.stack([ctrl, ctrl]), tmp_path)
+
+
+def _ops_of_header(path):
+    text = path.read_text()
+    return int(text.split("floating-point operations")[0].split()[-1])
+
+
+@pytest.fixture(scope="module")
+def decoupled_parts():
+    """Parts of every kind and size, and of different horizons (150, 30, 150): the paper's safe
+    IC, the two-input plant's safe LQR (the filter's enumeration), the paper's eIC."""
+    p = icjax.paper_problem()
+    q = random_plant(3, 2, 1)
+    hi, lo = weights(q)
+    return [icjax.design_ic(p, safe=True), icjax.design_lqr(q, law=hi, low=lo, safe=True), icjax.design_eic(p)]
+
+
+def test_c_decoupled_step_equals_the_jax_step(decoupled_parts, tmp_path):
+    """One NAME_step for all parts on the concatenated x, preview and u (float64): the JAX
+    step's input and status bits on random states (a third outside each part's Omega_v) and
+    previews of the longest horizon; the header's operation count and data size are the
+    parts' sums."""
+    dec = icjax.decoupled(decoupled_parts)
+    call, out = build(dec, tmp_path, name="axes")
+    rng = np.random.default_rng(0)
+    count, N = 200, dec.horizon
+    xs, refs = [], []
+    for part in decoupled_parts:
+        V = part.domain.vertices()
+        inside = rng.dirichlet(np.ones(len(V)), count) @ V * rng.uniform(0.2, 1.0, (count, 1))
+        beyond = V[rng.integers(0, len(V), count)] * rng.uniform(1.02, 1.5, (count, 1))
+        xs.append(np.where((rng.integers(0, 3, count) == 0)[:, None], beyond, inside))
+        refs.append((rng.dirichlet(np.ones(len(V)), count) @ V)[:, None, :] * rng.uniform(0, 0.9, (count, N + 1, 1)))
+    x, refs = np.concatenate(xs, axis=1), np.concatenate(refs, axis=2)
+    u_jax, _, info = jax.jit(jax.vmap(lambda x, r: icjax.step(dec, icjax.init(dec, r), x)))(jnp.asarray(x), jnp.asarray(refs))
+    for i in range(count):
+        u, status = call(x[i], refs[i].ravel())
+        np.testing.assert_allclose(u, np.asarray(u_jax[i]), atol=1e-9, err_msg=f"sample {i}")
+        assert status == int(info.status[i]), (i, status, int(info.status[i]))
+    bits = np.bitwise_or.reduce(np.asarray(info.status))
+    assert bits & icjax.Status.INFEASIBLE and bits & icjax.Status.FILTERED and bits & icjax.Status.SATURATED
+    parts = [icjax.export_c(p, tmp_path / f"part{j}", name=f"part{j}") for j, p in enumerate(decoupled_parts)]
+    assert out["operations"] == sum(p["operations"] for p in parts) == _ops_of_header(out["header"])
+    assert out["data_bytes"] == sum(p["data_bytes"] for p in parts)
+    header = out["header"].read_text()
+    assert "#define AXES_NX 7" in header and "#define AXES_NU 4" in header and "#define AXES_NP 150" in header
+    source = out["source"].read_text()
+    assert source.count("static int axes_part") == 3 and source.count("\nint axes_step(") == 1  # one public step
+
+
+def test_c_decoupled_closed_loop_equals_simulate(decoupled_parts, tmp_path):
+    """The C step of the decoupled controller in a closed loop on its block-diagonal model."""
+    dec = icjax.decoupled(decoupled_parts[1:])  # the LQR (N = 30) and eIC (N = 150)
+    call, _ = build(dec, tmp_path, name="two")
+    x0 = np.concatenate([0.98 * p.domain.vertices()[0] for p in dec.parts])
+    t = np.arange(61) / 60
+    r = np.concatenate([np.outer(np.sin(2 * np.pi * t), 0.8 * p.domain.vertices()[1]) for p in dec.parts], axis=1)
+    xs, us, status = closed_loop(call, dec, x0, r)
+    tr = icjax.simulate(dec, x0, r)
+    np.testing.assert_allclose(us, np.asarray(tr.u), atol=1e-9)
+    np.testing.assert_allclose(xs, np.asarray(tr.x), atol=1e-9)
+    np.testing.assert_array_equal(status, np.asarray(tr.status))
+    assert status.any()

@@ -1,6 +1,7 @@
 """icjax.monte_carlo: per-run summaries equal regenerated runs, and do not depend on the chunk
 size, the device count or the process count; checkpoints resume after kill -9, verify their
-chunks and recompute damaged ones; bad input."""
+chunks and recompute damaged ones; bad input; studies around a nonlinear plant (the Crazyflie
+cascade with one controller per axis)."""
 
 import json
 import os
@@ -20,6 +21,8 @@ import numpy as np
 import pytest
 
 import icjax
+from axes import axis_controllers
+from icjax import quadrotor
 from icjax._monte_carlo import CheckpointWarning, _Checkpoint
 
 P = icjax.paper_problem()
@@ -348,3 +351,123 @@ np.save({out!r}, np.stack([np.asarray(a, float) for a in res.summary]))
         resumed = icjax.monte_carlo(safe_ic, family, RUNS, key=7, chunk=512, checkpoint=ck, progress=False)
     assert resumed.resumed_chunks == 2
     assert_same_summaries(resumed, study)
+
+
+# ---------------------------------------------------------------------------- around a plant
+PLANT_RUNS = 300
+CRAZYFLIE = """
+from icjax import quadrotor as q
+lateral, vertical = q.axis_problems(N=50)
+Q, R = q.AXIS_WEIGHTS
+ctrl = icjax.decoupled([icjax.design_ic(lateral, low=(Q, 10 * R)), icjax.design_lqr(vertical, low=(Q, 10 * R), safe=True)])
+family = icjax.references.waypoint_family(M=60, x0="plant", gusts=True)
+plant = q.cascade_plant()
+"""
+
+
+@pytest.fixture(scope="module")
+def crazyflie():
+    """One controller per axis (IC lateral, safe LQR vertical) around the 7-state cascade, from
+    hover at the first waypoint, with gusts w (M, 2): the study of CRAZYFLIE."""
+    axes = axis_controllers()
+    ctrl = icjax.decoupled([axes["lateral-ic"], axes["vertical-lqr-safe"]])
+    return ctrl, icjax.references.waypoint_family(M=60, x0="plant", gusts=True), quadrotor.cascade_plant()
+
+
+def max_roll(tr, r):
+    return jnp.max(jnp.abs(tr.plant_x[:, 2]))
+
+
+@pytest.fixture(scope="module")
+def crazyflie_study(crazyflie):
+    ctrl, family, plant = crazyflie
+    return icjax.monte_carlo(ctrl, family, PLANT_RUNS, key=3, chunk=256, progress=False, plant=plant,
+                             output=quadrotor.output, summaries={"max_roll": max_roll})
+
+
+def test_a_plant_study_equals_regenerated_runs(crazyflie, crazyflie_study):
+    """Run i re-simulated alone around the plant gives the study's numbers; the summaries are
+    those of the outputs (summarize on Trajectory.x), the user's statistic sees plant_x."""
+    ctrl, family, plant = crazyflie
+    k = jax.random.key(3)
+    for i in (0, 1, 255, 256, PLANT_RUNS - 1):
+        x0, r, w = family(jax.random.fold_in(k, i))
+        tr = icjax.simulate(ctrl, x0, r, w=w, plant=plant, output=quadrotor.output)
+        s = icjax.summarize(tr, r, ctrl)
+        assert float(crazyflie_study.summary.cost[i]) == pytest.approx(float(s.cost), rel=1e-12)
+        for field in ("saturated", "infeasible", "filtered", "empty"):
+            assert int(getattr(crazyflie_study.summary, field)[i]) == int(getattr(s, field)), field
+        np.testing.assert_allclose(crazyflie_study.summary.final_error[i], float(s.final_error), rtol=1e-10)
+        np.testing.assert_allclose(crazyflie_study.summary.violation_x[i], float(s.violation_x), rtol=1e-10, atol=1e-14)
+        np.testing.assert_allclose(crazyflie_study.extra["max_roll"][i], float(max_roll(tr, r)), rtol=1e-12)
+    assert crazyflie_study.table()["runs with saturated steps"] > 0 and np.all(crazyflie_study.extra["max_roll"] > 1e-3)
+
+
+def test_a_plant_study_does_not_depend_on_the_chunk_size(crazyflie, crazyflie_study):
+    ctrl, family, plant = crazyflie
+    other = icjax.monte_carlo(ctrl, family, PLANT_RUNS, key=3, chunk=1024, progress=False, plant=plant, output=quadrotor.output)
+    np.testing.assert_array_equal(as_array(other), as_array(crazyflie_study))
+
+
+def test_a_plant_study_checkpoint_fingerprints_the_plant(crazyflie, tmp_path):
+    """Resumed with an equal plant (a new function object of the same model), refused with
+    another model (the PD roll loop)."""
+    ctrl, family, plant = crazyflie
+    ck = tmp_path / "ck"
+    first = icjax.monte_carlo(ctrl, family, 256, key=3, checkpoint=ck, progress=False, plant=plant, output=quadrotor.output)
+    again = icjax.monte_carlo(ctrl, family, 256, key=3, checkpoint=ck, progress=False, plant=quadrotor.cascade_plant(),
+                              output=quadrotor.output)
+    assert again.resumed_chunks == 1
+    np.testing.assert_array_equal(as_array(again), as_array(first))
+    with pytest.raises(ValueError, match="belongs to another study .*plant"):
+        icjax.monte_carlo(ctrl, family, 256, key=3, checkpoint=ck, progress=False, plant=quadrotor.cascade_plant(attitude="pd"),
+                          output=quadrotor.output)
+
+
+def test_a_family_is_checked_against_the_plant(crazyflie):
+    ctrl, family, plant = crazyflie
+    on_output = icjax.references.waypoint_family(M=60)  # x0 in the controller's coordinates (4,)
+    with pytest.raises(ValueError, match=r"plant\(x, u, w\) failed for x of shape \(4,\) \(the family's x0\)"):
+        icjax.monte_carlo(ctrl, on_output, 10, plant=plant, output=quadrotor.output, progress=False)
+    with pytest.raises(ValueError, match=r"output\(x\) must return the controller's state, shape \(4,\)"):
+        icjax.monte_carlo(ctrl, family, 10, plant=plant, output=lambda x: x[:3], progress=False)
+    short_w = lambda key: family(key)[:2] + (jnp.zeros((59, 2)),)
+    with pytest.raises(ValueError, match=r"family\(key\) must return x0 \(the plant's state\), a reference \(M\+1, 4\)"):
+        icjax.monte_carlo(ctrl, short_w, 10, plant=plant, output=quadrotor.output, progress=False)
+    with pytest.raises(ValueError, match="output= needs plant="):
+        icjax.monte_carlo(ctrl, on_output, 10, output=quadrotor.output, progress=False)
+    # without a plant, a plant-state family is refused as before
+    with pytest.raises(ValueError, match=r"x0 of shape \(4,\) and a reference"):
+        icjax.monte_carlo(ctrl, family, 10, progress=False)
+
+
+@pytest.mark.slow
+def test_a_plant_study_is_identical_on_two_devices_and_on_two_processes(crazyflie_study, tmp_path):
+    """The CRAZYFLIE study on two host devices of one process, and on two processes (gloo):
+    every process gets the full result, equal to the single-device one."""
+    code = """
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np, icjax
+assert len(jax.devices()) == 2
+""" + CRAZYFLIE + f"""
+res = icjax.monte_carlo(ctrl, family, {PLANT_RUNS}, key=3, chunk=256, progress=False, plant=plant, output=q.output)
+np.save(OUT, np.stack([np.asarray(a, float) for a in res.summary]))
+"""
+    devices = _run_python(code.replace("OUT", repr(str(tmp_path / "devices.npy"))),
+                          env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    _, err = devices.communicate(timeout=600)
+    assert devices.returncode == 0, err[-3000:]
+    np.testing.assert_array_equal(np.load(tmp_path / "devices.npy"), as_array(crazyflie_study))
+    port = _free_port()
+    head = """
+import jax
+jax.config.update("jax_cpu_collectives_implementation", "gloo")
+jax.distributed.initialize("127.0.0.1:{port}", num_processes=2, process_id={pid})
+"""
+    procs = [_run_python(head.format(port=port, pid=i) + code.replace("OUT", repr(str(tmp_path / f"p{i}.npy")))) for i in range(2)]
+    for p in procs:
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err[-3000:]
+    for i in range(2):
+        np.testing.assert_array_equal(np.load(tmp_path / f"p{i}.npy"), as_array(crazyflie_study))
