@@ -1,18 +1,24 @@
-"""Benchmark of the trajectory-tracking MPC (eq. (14)): per-step solve time and J per QP backend.
+"""Benchmark of the trajectory-tracking MPC (eq. (14)): per-step solve time against the horizon,
+for both formulations and the fastest backends, in disturbed closed loops.
 
-Sine reference of eq. (47), ``M = N = 150``, shrinking horizon, ``x0 = 0``: the closed loop is the
-optimum of eq. (1), so every backend should reach the same J. Measured in one run:
+Measured in one run, on the same closed loops (same ``x0``, reference and disturbance sequence for
+every configuration; their states agree to the solvers' tolerance, reported):
 
-* per backend (ProxSuite through its own API, and the qpsolvers backends called cold each
-  step): median / max per-step solve time and J (relative to the optimum);
-* ProxSuite configurations (warm start, tolerance, dense backend) and the speed-up of the best
-  over a cold ``qpsolvers`` ProxQP call per step;
-* throughput (closed loops / s) of ``MPC.simulate_batch`` versus a sequential loop of ``simulate``.
+* **horizon sweep**: a double integrator sampled at 0.01 s (position +-2, speed +-5, acceleration
+  +-5; the Crazyflie's axis, ``icjax.quadrotor.axis_problems``), a 0.25 Hz sine on the position,
+  vertex-switching acceleration gusts of +-1 m/s^2, a receding horizon of ``N`` steps
+  (``shrinking=False``, the reference held past its end) for ``N`` in {50, 100, 200, 400, 800}:
+  per-step solve time (median, p95, max) of the default ``icjax.MPC(problem)``, ProxSuite on the
+  condensed and on the sparse form, DAQP (condensed), quadprog (condensed, through qpsolvers)
+  and PIQP (sparse); J relative to quadprog's;
+* **paper example**: eq. (44)-(45), ``N = 150`` receding, the sine of eq. (47) over 150 steps,
+  vertex-switching ``w`` of +-0.05, the same configurations;
+* **batch throughput** of ``MPC.simulate_batch`` against a loop of ``simulate`` (paper example).
 
-    python experiments/bench_mpc.py --out results            # full (a few minutes)
+    python experiments/bench_mpc.py --out results            # full (several minutes)
     python experiments/bench_mpc.py --out results --quick    # smoke run
 
-Writes ``bench_mpc.md`` and ``bench_mpc.json`` into ``--out``.
+Writes ``bench_mpc.md``, ``bench_mpc.json`` and ``bench_mpc.png`` into ``--out``.
 """
 
 from __future__ import annotations
@@ -26,12 +32,26 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
+import matplotlib
 
-import icjax
-from icjax import MPC, references
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
 
-QPSOLVERS_BACKENDS = MPC.SOLVERS[1:]
+import icjax  # noqa: E402
+import icjax.quadrotor  # noqa: E402,F401
+from icjax import MPC, references  # noqa: E402
+
+#: name -> MPC keyword arguments; the reference of J is quadprog's exact condensed solve
+CONFIGS = {
+    "default (auto)": {},
+    "ProxSuite condensed": dict(solver="proxsuite", formulation="condensed"),
+    "ProxSuite sparse": dict(solver="proxsuite", formulation="sparse"),
+    "DAQP condensed": dict(solver="daqp", formulation="condensed"),
+    "quadprog condensed": dict(solver="quadprog", formulation="condensed"),
+    "PIQP sparse": dict(solver="piqp", formulation="sparse"),
+}
+REFERENCE = "quadprog condensed"
 
 
 def cost(problem, traj, r) -> float:
@@ -40,101 +60,100 @@ def cost(problem, traj, r) -> float:
     return float(np.einsum("ki,ij,kj->", e, problem.Q, e) + np.einsum("ki,ij,kj->", traj.u, problem.R, traj.u))
 
 
-def optimum(problem, r) -> float:
-    """The optimum of eq. (1): the whole run as ONE QP over the 150 inputs (quadprog, exact)."""
-    M = r.shape[0] - 1
-    x0 = np.zeros(problem.n)
-    U, _, ok = MPC(problem, solver="quadprog", horizon=M).solve_qp(x0, r, 0)
-    assert ok
-    xs = [x0]
-    for u in U:
-        xs.append(problem.A @ xs[-1] + problem.B @ u)
-    e = np.array(xs) - r
-    return float(np.einsum("ki,ij,kj->", e, problem.Q, e) + np.einsum("ki,ij,kj->", U, problem.R, U))
+def vertex_switching(rng, M: int, corner) -> np.ndarray:
+    """``w_k`` at a random vertex of the box ``[-corner, corner]`` each step."""
+    return rng.choice([-1.0, 1.0], size=(M, len(corner))) * np.asarray(corner)
 
 
-def run_configs(problem, r, configs):
-    """``configs``: name -> (MPC keyword arguments, repeats). QPs are prepared offline; the
-    closed loops then run round-robin over the configurations (so that drifting load on a
-    shared machine hits all of them alike), and each step's time is the fastest of its repeats
-    (the least disturbed estimate; pooled statistics are kept as well)."""
+def axis_problem(N: int) -> icjax.TrackingProblem:
+    """The lateral Crazyflie axis at 100 Hz with the weights of the MPC issue, horizon ``N``."""
+    A, B = icjax.quadrotor.double_integrator(0.01)
+    return icjax.TrackingProblem(A, B, icjax.Polytope.box([-2.0, -5.0], [2.0, 5.0]), icjax.Polytope.box([-5.0], [5.0]),
+                                 np.diag([1.0, 0.05]), np.array([[2e-3]]), horizon=N)
+
+
+def axis_loop(M: int, rng):
+    """``(x0, reference, w)``: a 1.6 m, 0.25 Hz sine (position and speed), gusts of +-1 m/s^2."""
+    t = np.arange(M + 1) * 0.01
+    om = 2 * np.pi * 0.25
+    r = np.stack([1.6 * np.sin(om * t), 1.6 * om * np.cos(om * t)], axis=1)
+    dt = 0.01
+    return np.zeros(2), r, vertex_switching(rng, M, [0.5 * dt * dt * 1.0, dt * 1.0])
+
+
+def run_configs(problem, x0, r, w, configs, repeats: int):
+    """Each configuration's disturbed closed loop with a receding horizon: QPs prepared offline, the
+    loops run round-robin (drifting load hits all alike), each step's time the fastest of its
+    repeats. Returns name -> statistics (and the trajectory, for J and the state deviation)."""
     M = r.shape[0] - 1
     mpcs, setup, times, trajs = {}, {}, {}, {}
-    for name, (kw, _) in configs.items():
-        mpcs[name] = MPC(problem, horizon=M, **kw)
+    for name, kw in configs.items():
+        mpcs[name] = MPC(problem, shrinking=False, **kw)
         setup[name] = mpcs[name].prepare(M)
         times[name] = []
-    for rep in range(max(reps for _, reps in configs.values())):
-        for name, (_, reps) in configs.items():
-            if rep < reps:
-                trajs[name] = mpcs[name].simulate(np.zeros(problem.n), r)
-                times[name].append(trajs[name].solve_time)
+    for _ in range(repeats):
+        for name in configs:
+            trajs[name] = mpcs[name].simulate(x0, r, w=w)
+            times[name].append(trajs[name].solve_time)
     out = {}
+    ref = trajs.get(REFERENCE)
     for name in configs:
         t = np.min(times[name], axis=0)
-        pooled = np.concatenate(times[name])
         traj = trajs[name]
+        J = cost(problem, traj, r)
         out[name] = {
-            "J": cost(problem, traj, r),
-            "median_ms": float(np.median(t) * 1e3),
-            "max_ms": float(t.max() * 1e3),
-            "mean_ms": float(t.mean() * 1e3),
-            "pooled_median_ms": float(np.median(pooled) * 1e3),
-            "pooled_max_ms": float(pooled.max() * 1e3),
-            "repeats": len(times[name]),
-            "setup_s": float(setup[name]),
-            "failed_steps": int(traj.qp_failed.sum()),
-            "saturated_steps": int(traj.saturated.sum()),
+            "solver": mpcs[name].solver, "formulation": mpcs[name].formulation, "choice": mpcs[name].choice,
+            "J": J, "median_ms": float(np.median(t) * 1e3), "p95_ms": float(np.percentile(t, 95) * 1e3),
+            "max_ms": float(t.max() * 1e3), "mean_ms": float(t.mean() * 1e3), "setup_s": float(setup[name]),
+            "failed_steps": int(traj.qp_failed.sum()), "steps": M, "repeats": repeats,
+            "max_dx_vs_reference": None if ref is None else float(np.abs(traj.x - ref.x).max()),
         }
-        print(f"{name}: {out[name]['median_ms']:.3f} ms median", file=sys.stderr)
+        print(f"  {name}: {out[name]['median_ms']:.3f} ms median, J {J:.8g}", file=sys.stderr, flush=True)
+    if ref is not None:
+        J0 = cost(problem, ref, r)
+        for v in out.values():
+            v["J_rel_vs_reference"] = (v["J"] - J0) / J0
     return out
 
 
-def first_run(problem, r, **kw):
-    """A fresh controller without `prepare`: the steps include ProxSuite's ``init`` (lazy)."""
-    mpc = MPC(problem, horizon=r.shape[0] - 1, **kw)
-    t0 = time.perf_counter()
-    traj = mpc.simulate(np.zeros(problem.n), r)
-    return {"run_s": time.perf_counter() - t0, "median_ms": float(np.median(traj.solve_time) * 1e3),
-            "max_ms": float(traj.solve_time.max() * 1e3), "J": cost(problem, traj, r)}
+def horizon_sweep(horizons, M: int, repeats: int):
+    rng = np.random.default_rng(0)
+    x0, r, w = axis_loop(M, rng)
+    rows = {}
+    for N in horizons:
+        print(f"N = {N}", file=sys.stderr, flush=True)
+        rows[N] = run_configs(axis_problem(N), x0, r, w, CONFIGS, repeats)
+    return rows
 
 
-def batch_bench(problem, B, repeats, n_threads_list):
-    """Closed loops per second: sequential `simulate` vs `simulate_batch` (same cached QPs)."""
+def paper_disturbed(repeats: int):
+    p = icjax.paper_problem()
+    rng = np.random.default_rng(1)
+    r = references.sine(150)
+    w = vertex_switching(rng, 150, [0.05, 0.05])
+    print("paper example", file=sys.stderr, flush=True)
+    return run_configs(p, np.zeros(2), r, w, CONFIGS, repeats)
+
+
+def batch_bench(B: int, repeats: int):
+    """Closed loops per second: sequential `simulate` vs `simulate_batch` (default MPC, cached QPs)."""
+    problem = icjax.paper_problem()
     rng = np.random.default_rng(0)
     x0s = rng.uniform([-3.0, -1.0], [3.0, 1.0], size=(B, 2))
     refs = np.stack([references.sine(150, amplitude=a) for a in rng.uniform(4.0, 9.0, B)])
-    mpc = MPC(problem, horizon=150)
+    mpc = MPC(problem)
     mpc.prepare(150)
-    out = {"B": B, "rows": []}
-
-    def seq_run():
-        return [mpc.simulate(x0s[b], refs[b]) for b in range(B)]
-
-    runs = {"seq": seq_run}
-    for nt in n_threads_list:
-        runs[nt] = lambda nt=nt: mpc.simulate_batch(x0s, refs, n_threads=nt)
-    best = {key: (np.inf, None) for key in runs}
-    for _ in range(repeats):  # round-robin, best of the repeats
-        for key, fn in runs.items():
-            t0 = time.perf_counter()
-            res = fn()
-            dt = time.perf_counter() - t0
-            if dt < best[key][0]:
-                best[key] = (dt, res)
-    t_seq, seq = best["seq"]
-    solve_seq = float(sum(t.solve_time.sum() for t in seq))
-    out["rows"].append({"method": "sequential simulate", "threads": 1, "B": B, "s": t_seq, "loops_per_s": B / t_seq,
-                        "speedup": 1.0, "solve_phase_s": solve_seq, "solve_speedup": 1.0, "max_dx": 0.0,
-                        "failed_steps": int(sum(t.qp_failed.sum() for t in seq))})
-    for nt in n_threads_list:
-        t_b, tb = best[nt]
-        dx = max(float(np.abs(tb.x[b] - seq[b].x).max()) for b in range(B))
-        solve_b = float(tb.solve_time.sum())  # wall time of the parallel solve phases
-        out["rows"].append({"method": "simulate_batch (threads)", "threads": nt, "B": B, "s": t_b,
-                            "loops_per_s": B / t_b, "speedup": t_seq / t_b, "solve_phase_s": solve_b,
-                            "solve_speedup": solve_seq / solve_b, "max_dx": dx, "failed_steps": int(tb.qp_failed.sum())})
-    return out
+    best = {"sequential simulate": np.inf, "simulate_batch": np.inf}
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        seq = [mpc.simulate(x0s[b], refs[b]) for b in range(B)]
+        best["sequential simulate"] = min(best["sequential simulate"], time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        bat = mpc.simulate_batch(x0s, refs)
+        best["simulate_batch"] = min(best["simulate_batch"], time.perf_counter() - t0)
+    dx = max(float(np.abs(bat.x[b] - seq[b].x).max()) for b in range(B))
+    return {"B": B, "solver": mpc.solver, "formulation": mpc.formulation, "max_dx": dx,
+            "rows": [{"method": k, "s": v, "loops_per_s": B / v} for k, v in best.items()]}
 
 
 def fmt_table(header, rows):
@@ -143,151 +162,119 @@ def fmt_table(header, rows):
     return "\n".join(lines)
 
 
+def config_rows(stats: dict, lead=()):
+    fastest = min(v["median_ms"] for v in stats.values() if v["failed_steps"] == 0)
+    rows = []
+    for name, v in stats.items():
+        rel = v.get("J_rel_vs_reference")
+        rows.append([*lead, name, f"{v['solver']}, {v['formulation']}", f"{v['median_ms']:.3f}", f"{v['p95_ms']:.3f}",
+                     f"{v['max_ms']:.2f}", f"{v['median_ms'] / fastest:.2f}", "-" if rel is None else f"{rel:+.1e}",
+                     f"{v['max_dx_vs_reference']:.1e}" if v["max_dx_vs_reference"] is not None else "-", v["failed_steps"]])
+    return rows
+
+
+def figure(sweep: dict, path: Path):
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    horizons = sorted(sweep)
+    for name in CONFIGS:
+        med = np.array([sweep[N][name]["median_ms"] for N in horizons])
+        p95 = np.array([sweep[N][name]["p95_ms"] for N in horizons])
+        mx = np.array([sweep[N][name]["max_ms"] for N in horizons])
+        line = ax.plot(horizons, med, "o-", label=name, lw=2.5 if name.startswith("default") else 1.2)[0]
+        ax.fill_between(horizons, med, p95, color=line.get_color(), alpha=0.15)
+        ax.plot(horizons, mx, ":", color=line.get_color(), lw=0.8)
+    ax.axhline(10.0, color="k", lw=0.8, ls="--")
+    ax.text(horizons[0], 11.5, "10 ms: the period at 100 Hz", fontsize=8)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xticks(horizons, [str(N) for N in horizons])
+    ax.set_xlabel("horizon N (steps of 0.01 s)")
+    ax.set_ylabel("solve time per step [ms]")
+    ax.set_title("MPC per step, disturbed closed loop (double integrator): median (line), p95 (band), max (dotted)",
+                 fontsize=9)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="results", help="folder for bench_mpc.md / bench_mpc.json")
-    ap.add_argument("--quick", action="store_true", help="one repeat, small batch (smoke run)")
+    ap.add_argument("--out", default="results", help="folder for bench_mpc.md/.json/.png")
+    ap.add_argument("--quick", action="store_true", help="two horizons, short loops, one repeat (smoke run)")
+    ap.add_argument("--steps", type=int, default=None, help="closed-loop steps of the sweep (default 200)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-
-    problem = icjax.paper_problem()
-    r = references.sine(150)
-    J_opt = optimum(problem, r)
-    rep_fast = 1 if args.quick else 5  # ProxSuite configurations and the fast backends
-    rep_slow = 1 if args.quick else 2  # backends taking seconds per closed loop
+    horizons = (50, 100) if args.quick else (50, 100, 200, 400, 800)
+    steps = args.steps or (20 if args.quick else 200)
+    repeats = 1 if args.quick else 2
     load_before = os.getloadavg()
-
-    # ---------------------------------------------------------------- ProxSuite configurations
-    configs = {
-        "shift (default)": dict(),
-        "shift_primal": dict(warm_start="shift_primal"),
-        "none (cold, equality-constrained guess)": dict(warm_start="none"),
-        "shift, eps_abs=1e-8": dict(eps_abs=1e-8),
-        "shift, PrimalLDLT": dict(dense_backend="PrimalLDLT"),
-    }
-    prox = run_configs(problem, r, {name: (kw, rep_fast) for name, kw in configs.items()})
-    first = first_run(problem, r)
-
-    # ---------------------------------------------------------------- every backend
-    slow = ("osqp", "clarabel", "highs", "piqp")  # seconds per closed loop
-    backends = {"proxsuite": prox["shift (default)"]}
-    backends.update(run_configs(problem, r, {b: (dict(solver=b), rep_slow if b in slow else rep_fast)
-                                             for b in QPSOLVERS_BACKENDS}))
-
-    # Best ProxSuite configuration: the fastest median among those with J unchanged (1e-9
-    # relative) and no failed step; within 5% of the default counts as a tie, won by the default.
-    ok = {k: v for k, v in prox.items() if abs(v["J"] - J_opt) <= 1e-9 * J_opt and v["failed_steps"] == 0}
-    best = min(ok, key=lambda k: ok[k]["median_ms"])
-    if "shift (default)" in ok and ok["shift (default)"]["median_ms"] <= 1.05 * ok[best]["median_ms"]:
-        best = "shift (default)"
-    cold = backends["proxqp"]
-    speedup = {"best_config": best, "median": cold["median_ms"] / prox[best]["median_ms"],
-               "total": cold["mean_ms"] / prox[best]["mean_ms"]}
-
-    # ---------------------------------------------------------------- batch throughput
-    ncpu = os.cpu_count() or 1
-    threads = sorted({1, ncpu})
-    batch = batch_bench(problem, B=4 if args.quick else 32, repeats=1 if args.quick else 3,
-                        n_threads_list=threads)
+    sweep = horizon_sweep(horizons, steps, repeats)
+    paper = paper_disturbed(1 if args.quick else 3)
+    batch = batch_bench(4 if args.quick else 16, 1 if args.quick else 3)
     load_after = os.getloadavg()
 
-    # ---------------------------------------------------------------- report
     cmd = "python " + " ".join([sys.argv[0]] + (argv if argv is not None else sys.argv[1:]))
     meta = {
-        "command": cmd,
-        "date": datetime.datetime.now().isoformat(timespec="seconds"),
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "python": platform.python_version(),
-        "cpu_count": ncpu,
-        "loadavg_before": load_before,
-        "loadavg_after": load_after,
-        "versions": _versions(),
-        "setting": "sine reference eq. (47), M = N = 150, shrinking horizon, x0 = 0, float64",
-        "J_optimum": J_opt,
-        "quick": bool(args.quick),
+        "command": cmd, "date": datetime.datetime.now().isoformat(timespec="seconds"), "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(), "python": platform.python_version(),
+        "cpu_count": os.cpu_count(), "loadavg_before": load_before, "loadavg_after": load_after, "versions": _versions(),
+        "quick": bool(args.quick), "sweep_steps": steps, "repeats": repeats,
     }
-    rows_b = [
-        [b, f"{v['median_ms']:.3f}", f"{v['max_ms']:.2f}", f"{v['mean_ms']:.3f}", f"{v['J']:.6f}",
-         f"{(v['J'] - J_opt) / J_opt:+.1e}", v["failed_steps"]]
-        for b, v in backends.items()
-    ]
-    rows_p = [
-        [k, f"{v['median_ms']:.3f}", f"{v['max_ms']:.2f}", f"{v['mean_ms']:.3f}", f"{(v['J'] - J_opt) / J_opt:+.1e}",
-         v["failed_steps"], f"{v['setup_s']:.2f}"]
-        for k, v in prox.items()
-    ]
-    rows_batch = [
-        [row["method"], row["threads"], row["B"], f"{row['s']:.2f}", f"{row['loops_per_s']:.1f}",
-         f"{row['speedup']:.2f}x", f"{row['solve_phase_s']:.2f}", f"{row['solve_speedup']:.2f}x",
-         f"{row['max_dx']:.1e}", row["failed_steps"]]
-        for row in batch["rows"]
-    ]
+    header = ["N", "configuration", "solver, form", "median [ms]", "p95 [ms]", "max [ms]", "median / fastest",
+              "J vs quadprog", "max |x - x_quadprog|", "failed steps"]
+    sweep_rows = [row for N in horizons for row in config_rows(sweep[N], (N,))]
+    ratio = {N: sweep[N]["default (auto)"]["median_ms"] / min(v["median_ms"] for v in sweep[N].values() if v["failed_steps"] == 0)
+             for N in horizons}
     md = [
-        "# MPC benchmark (eq. (14), condensed dense QP)",
+        "# MPC benchmark: per-step solve time against the horizon (eq. (14))",
         "",
-        f"`{cmd}` on {meta['platform']}, {ncpu} CPUs ({meta['processor']}), {meta['date']}; "
-        f"load average {load_before[0]:.2f} before, {load_after[0]:.2f} after (other jobs shared the machine).",
-        f"Setting: {meta['setting']}. Optimum of eq. (1) (one QP over all 150 inputs, quadprog): "
-        f"J* = {J_opt:.6f}.",
-        "Per-step time = the solver call only (`time.perf_counter`): ProxSuite `update` + `solve`, "
-        "qpsolvers `solve_problem` (cold: set-up + solve). QPs built offline by `MPC.prepare`. "
-        f"Each step's time is the fastest of {rep_fast} closed loops ({rep_slow} for OSQP, Clarabel, HiGHS, "
-        "PIQP); median / max / mean are over the 150 steps (pooled statistics in the JSON).",
+        f"`{cmd}` on {meta['platform']}, {meta['cpu_count']} CPUs ({meta['processor']}), {meta['date']}; load average "
+        f"{load_before[0]:.2f} before, {load_after[0]:.2f} after (a shared machine: compare rows of one run, as ratios).",
         "",
-        "## Per backend",
+        "Per-step time = the solver call only (`time.perf_counter` around the backend's update + solve), QPs and "
+        f"workspaces built offline by `MPC.prepare`; each step's time is the fastest of {repeats} closed loops run "
+        "round-robin. Every configuration runs the same closed loop (same x0, reference, disturbances); "
+        "`max |x - x_quadprog|` shows the states agree to the solvers' tolerance. J relative to quadprog's exact "
+        "solve on the condensed form.",
         "",
-        fmt_table(["solver", "median [ms]", "max [ms]", "mean [ms]", "J", "J / J* - 1", "failed steps"], rows_b),
+        f"## Horizon sweep: double integrator at 0.01 s, receding horizon, {steps} steps, gusts of +-1 m/s^2",
         "",
-        "## ProxSuite configurations",
+        fmt_table(header, sweep_rows),
         "",
-        fmt_table(["configuration", "median [ms]", "max [ms]", "mean [ms]", "J / J* - 1", "failed steps", "prepare [s]"],
-                  rows_p),
+        "Default against the fastest configuration without failures (median): "
+        + ", ".join(f"N = {N}: {ratio[N]:.2f}x" for N in horizons) + ".",
         "",
-        f"First run of a fresh controller without `prepare` (each of the 150 horizon lengths is "
-        f"`init`-ed on first use, inside the step): median {first['median_ms']:.3f} ms, max {first['max_ms']:.2f} ms, "
-        f"{first['run_s']:.2f} s in all.",
+        "![per-step time against N](bench_mpc.png)",
         "",
-        f"**Speed-up of the best ProxSuite configuration (`{best}`) over a cold qpsolvers ProxQP call per step:** "
-        f"{speedup['median']:.1f}x on the median step, {speedup['total']:.1f}x on the mean.",
+        "## Paper example, N = 150 receding, vertex-switching w of +-0.05, 150 steps",
         "",
-        "## Batch throughput",
+        fmt_table(header[1:], config_rows(paper)),
         "",
-        fmt_table(["method", "threads", "B", "time [s]", "closed loops / s", "speed-up", "solve phase [s]",
-                   "solve speed-up", "max |x - x_seq|", "failed steps"], rows_batch),
+        f"## Batch throughput (paper example, default MPC = {batch['solver']} on the {batch['formulation']} form, "
+        f"B = {batch['B']})",
         "",
-        "Time: best of the repeats, run round-robin. Solve phase: the summed wall time of the solver "
-        "calls (for simulate_batch, of each step's parallel solve of all B QPs); the rest is the "
-        "host loop (NumPy set-up of the QP vectors, shifting, applying the inputs).",
+        fmt_table(["method", "time [s]", "closed loops / s"],
+                  [[row["method"], f"{row['s']:.2f}", f"{row['loops_per_s']:.1f}"] for row in batch["rows"]]),
         "",
-        "## Notes",
-        "",
-        "* With a shrinking horizon the shifted primal-dual warm start is the exact optimum of the next "
-        "QP (Bellman), so after step 0 ProxSuite only verifies it (0 iterations): a step costs its "
-        "`update` + factorisation set-up, ~0.36 ms at N = 150 down to ~0.02 ms at N = 10. The max is "
-        "step 0 (N = 150, cold start). `eps_abs` 1e-8 and 1e-9 differ only in step 0, so their rows "
-        "differ by timing noise; the default 1e-9 is kept.",
-        "* `shift_primal` is slower than no warm start: without multipliers ProxSuite starts from an "
-        "empty active set, so the good primal guess is not used well.",
-        "* `simulate` is `simulate_batch` of one loop. A batch with one thread beats a sequential loop of "
-        "`simulate` because each step reuses one QP object for all B loops (it stays in cache), where "
-        "the sequential loop sweeps all 150 per-horizon QP objects (~200 MB) once per loop. More threads "
-        "can only help on idle cores: here the machine has few cores and other jobs kept it loaded.",
+        f"max |x_batch - x_sequential| = {batch['max_dx']:.1e}.",
     ]
     text = "\n".join(md) + "\n"
     print(text)
     (out / "bench_mpc.md").write_text(text)
-    (out / "bench_mpc.json").write_text(json.dumps(
-        {"meta": meta, "backends": backends, "proxsuite_configs": prox, "first_run": first,
-         "speedup_vs_cold_qpsolvers_proxqp": speedup, "batch": batch}, indent=2) + "\n")
+    (out / "bench_mpc.json").write_text(json.dumps({"meta": meta, "sweep": {str(N): v for N, v in sweep.items()},
+                                                    "paper": paper, "batch": batch, "default_over_fastest": ratio},
+                                                   indent=2, default=float) + "\n")
+    figure(sweep, out / "bench_mpc.png")
 
 
 def _versions():
     import importlib.metadata as md
 
     out = {}
-    for pkg in ("proxsuite", "qpsolvers", "osqp", "clarabel", "highspy", "daqp", "piqp", "quadprog", "numpy"):
+    for pkg in ("proxsuite", "qpsolvers", "daqp", "piqp", "quadprog", "numpy", "scipy"):
         try:
             out[pkg] = md.version(pkg)
         except md.PackageNotFoundError:

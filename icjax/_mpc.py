@@ -31,10 +31,12 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple, Optional
 
+import jax
 import numpy as np
 
 from ._controllers import HostController
 from ._lqr import design_gain
+from ._plant import check_plant, identity
 from ._problem import TrackingProblem, disturbance_vertices
 from ._qp import Constraints, QPVectors, shift, tightening
 from ._qp_backends import BACKENDS, WarmStart, make_backend
@@ -44,16 +46,23 @@ from ._trajectory import Status, Trajectory
 
 __all__ = ["MPC", "MPCSolveError", "QPData"]
 
-_WARM_STARTS = ("shift", "shift_primal", "none")
+_WARM_STARTS = ("auto", "shift", "shift_primal", "none")
 _FORMULATIONS = ("auto", "condensed", "sparse")
 
 #: ``formulation="auto"`` condenses only while the condensed QP is small and well conditioned:
-#: at most this many variables ``N m`` ...
+#: at most this many variables ``N m`` with a shrinking horizon (one dense QP per horizon length
+#: is built and factorised, so memory and set-up grow like ``N^3``: several GB at N = 800) ...
 CONDENSED_MAX_VARIABLES = 200
+#: ... or this many with a fixed (receding) horizon, where one dense QP serves every step ...
+CONDENSED_MAX_VARIABLES_FIXED = 1000
 #: ... and a condensed Hessian with ``cond(H) <=`` this (2-norm; the powers ``A^l B`` in
-#: ``Gamma`` make it grow with the horizon on plants with slow modes).
-CONDENSED_MAX_CONDITION = 1e8
-#: the backend ``solver="auto"`` takes for each formulation
+#: ``Gamma`` make it grow with the horizon on plants with slow modes). Measured on integrator
+#: chains: DAQP on the condensed form is exact up to cond(H) = 6e10 and fails most steps from
+#: 7e12 (order 5, N = 60); the sparse form does not depend on it.
+CONDENSED_MAX_CONDITION = 1e10
+#: the memory the per-horizon QPs of one `MPC` may hold (least recently used ones are dropped)
+CACHE_BYTES = 2 * 2**30
+#: the backend ``solver="auto"`` takes for each formulation (the fastest exact ones measured)
 AUTO_SOLVER = {"condensed": "daqp", "sparse": "piqp"}
 
 
@@ -97,24 +106,29 @@ class MPC(HostController):
         ``"condensed"`` (the inputs only: a dense QP in ``N m`` variables whose Hessian holds the
         powers ``A^l B``), ``"sparse"`` (inputs and states, the dynamics as equalities: banded,
         linear cost in ``N``, conditioning independent of ``N``), or ``"auto"`` (default):
-        condensed while ``N m <= CONDENSED_MAX_VARIABLES`` and ``cond(H) <=
-        CONDENSED_MAX_CONDITION`` at the full horizon, else sparse. ``self.formulation`` and
-        ``self.choice`` say what was chosen and why.
+        condensed while ``N m <= CONDENSED_MAX_VARIABLES`` (200; ``CONDENSED_MAX_VARIABLES_FIXED
+        = 1000`` with ``shrinking=False``) and ``cond(H) <= CONDENSED_MAX_CONDITION`` (1e10) at the
+        full horizon, else sparse (the measurements behind the rule: ``results/bench_mpc.md``).
+        ``self.formulation`` and ``self.choice`` say what was chosen and why.
     tol
-        Relative tolerance of the QP solves (default ``1e-9``): each backend stops when its
-        primal and dual residuals are below ``tol`` times the scale of the terms they are made
-        of (its own relative criterion; absolute floor ``tol * 1e-3``); the active-set
-        backends (DAQP, quadprog) are exact up to their feasibility tolerances. Measured: the
-        closed-loop J is within 1e-9 relative of quadprog's exact solve on every plant of the
-        tests (``tests/test_mpc_formulations.py``).
+        Tolerance of the QP solves relative to the data's scale (default ``1e-9``): the iterative
+        backends (ProxSuite, PIQP, the qpsolvers ones) stop when their primal and dual residuals
+        are below ``eps_abs = tol * lambda_min(R) * (range of U)``, the stationarity residual an
+        input error of ``tol`` times the input range makes (so the planned inputs are accurate to
+        about ``tol`` of their range; OSQP and Clarabel also get ``eps_rel = tol``); the
+        active-set backends (DAQP, quadprog, HiGHS) are exact up to their own feasibility
+        tolerances. Measured: the closed-loop J of the default is within 1e-9 (relative) of
+        quadprog's exact solve on every plant of ``tests/test_mpc_formulations.py``.
     warm_start
-        ``"shift"`` (default): the previous solution shifted by one stage, ``(u_1..u_{N-1},
-        u_{N-1})`` (and the states, for the sparse form), with its multipliers shifted the same
-        way (ProxSuite: its primal-dual initial guess; DAQP: the active set). With a shrinking
-        horizon and no disturbance the shifted pair is the exact optimum of the next QP
-        (Bellman). ``"shift_primal"``: the shifted primal only. ``"none"``: a cold start every
-        step. The first step always starts cold; PIQP (an interior point method) and the
-        qpsolvers backends always start cold.
+        ``"auto"`` (default): ``"shift"`` for DAQP, ``"none"`` for ProxSuite (measured under
+        disturbances: a cold start was 4x faster than the shift; ``results/bench_mpc.md``).
+        ``"shift"``: the previous solution shifted by one stage, ``(u_1..u_{N-1}, u_{N-1})`` (and
+        the states, for the sparse form), with its multipliers shifted the same way (ProxSuite:
+        its primal-dual initial guess; DAQP: the active set). With a shrinking horizon and no
+        disturbance the shifted pair is the exact optimum of the next QP (Bellman).
+        ``"shift_primal"``: the shifted primal only. ``"none"``: a cold start every step. The
+        first step always starts cold; PIQP (an interior point method) and the qpsolvers
+        backends always start cold.
     max_iter
         Iteration limit (ProxSuite outer iterations; PIQP at least 200; DAQP 100x); a step that
         reaches it counts as failed.
@@ -124,8 +138,9 @@ class MPC(HostController):
         projected onto ``U``; later steps keep shifting that plan until a QP succeeds.
         ``"raise"``: raise `MPCSolveError`.
     solver_options
-        keyword arguments for ``qpsolvers.solve_problem`` merged over its defaults at ``tol``;
-        only for the `qpsolvers` backends.
+        the backend's own settings, over those set from ``tol``: attributes of ProxSuite's or
+        PIQP's ``settings`` (e.g. ``dict(eps_abs=1e-9, eps_rel=0.0)``), entries of DAQP's settings,
+        or keyword arguments of ``qpsolvers.solve_problem``.
     u_tol
         a solver input outside ``U`` by more than this is projected onto ``U`` and the step
         is flagged `Status.SATURATED`.
@@ -149,7 +164,7 @@ class MPC(HostController):
         shrinking: bool = True,
         formulation: str = "auto",
         tol: float = 1e-9,
-        warm_start: str = "shift",
+        warm_start: str = "auto",
         max_iter: int = 100,
         on_failure: str = "fallback",
         solver_options: Optional[dict] = None,
@@ -177,14 +192,17 @@ class MPC(HostController):
         if isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 1:
             raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
         self.problem, self.horizon, self.shrinking = problem, int(N), bool(shrinking)
-        self.warm_start, self.on_failure, self.u_tol, self.tol = warm_start, on_failure, float(u_tol), float(tol)
+        self.on_failure, self.u_tol, self.tol = on_failure, float(u_tol), float(tol)
         self.tighten = bool(tighten)
         self._xc, self._uc = self._constraints(problem, self.horizon, self.tighten)
         self._qps: dict = {}
+        self._plants: dict = {}  # (plant, output) -> their compiled batch functions
         self._pred: Optional[Prediction] = None
         self.formulation, self.choice = self._choose_formulation(formulation)
         self.solver = AUTO_SOLVER[self.formulation] if solver == "auto" else solver
-        self.backend = make_backend(self.solver, self.tol, int(max_iter), dense_backend, solver_options)
+        self.warm_start = self._choose_warm_start(warm_start)
+        self.eps_abs = self.tol * self._input_scale()
+        self.backend = make_backend(self.solver, self.eps_abs, self.tol, int(max_iter), dense_backend, solver_options)
 
     @staticmethod
     def _constraints(problem, stages: int, tighten: bool):
@@ -203,17 +221,33 @@ class MPC(HostController):
             raise ValueError(f"tighten=True: W is too large, the tightened constraints are empty (by {-gap:.3g})")
         return Constraints.of(problem.X, stages, xt), Constraints.of(problem.U, stages, ut)
 
+    def _input_scale(self) -> float:
+        """``lambda_min(R)`` times the widest range of a row of ``U``: the stationarity residual
+        an input error of that range makes (the backends stop at ``tol`` times it)."""
+        width = self._uc.hi - self._uc.lo
+        width = float(np.max(width[np.isfinite(width)], initial=1.0))
+        return float(np.linalg.eigvalsh(self.problem.R)[0]) * width
+
+    def _choose_warm_start(self, warm_start: str) -> str:
+        """``"auto"``: the shifted solution for DAQP (its active set), a cold start for ProxSuite
+        (measured under disturbances on the paper example: 1.2 ms cold against 5.2 ms shifted per
+        step; nominally the shift is exact and faster, 0.5 ms), none for the others."""
+        if warm_start != "auto":
+            return warm_start
+        return {"daqp": "shift", "proxsuite": "none"}.get(self.solver, "none")
+
     def _choose_formulation(self, formulation: str) -> tuple[str, str]:
         """The formulation and a sentence on why (the rule of ``formulation="auto"``)."""
         if formulation != "auto":
             return formulation, "asked for"
         nv = self.horizon * self.problem.m
-        if nv > CONDENSED_MAX_VARIABLES:
-            return "sparse", f"N m = {nv} > {CONDENSED_MAX_VARIABLES} variables"
+        cap = CONDENSED_MAX_VARIABLES if self.shrinking else CONDENSED_MAX_VARIABLES_FIXED
+        if nv > cap:
+            return "sparse", f"N m = {nv} > {cap} variables ({'shrinking' if self.shrinking else 'fixed'} horizon)"
         cond = self._condensed(self.horizon).hessian_condition()
         if cond > CONDENSED_MAX_CONDITION:
             return "sparse", f"cond(H) = {cond:.2g} > {CONDENSED_MAX_CONDITION:.0g} for the condensed form"
-        return "condensed", f"N m = {nv} <= {CONDENSED_MAX_VARIABLES} and cond(H) = {cond:.2g} <= {CONDENSED_MAX_CONDITION:.0g}"
+        return "condensed", f"N m = {nv} <= {cap} and cond(H) = {cond:.2g} <= {CONDENSED_MAX_CONDITION:.0g}"
 
     # ------------------------------------------------------------------ offline data
     def horizon_at(self, k: int, M: int) -> int:
@@ -227,11 +261,17 @@ class MPC(HostController):
         return CondensedQP(self._pred, N, p.R, self._xc, self._uc)
 
     def _qp(self, N: int):
-        qp = self._qps.get(N)
+        """The QP of horizon ``N``, from a cache of the most recently used ones that holds at most
+        ``CACHE_BYTES`` (a shrinking horizon needs one QP per length; at N = 800 condensed they
+        would not all fit in memory)."""
+        qp = self._qps.pop(N, None)
         if qp is None:
             p = self.problem
             qp = self._condensed(N) if self.formulation == "condensed" else SparseQP(p.A, p.B, p.Q, p.R, N, self._xc, self._uc)
-            self._qps[N] = qp
+            qp.nbytes = _nbytes(qp)
+            while self._qps and sum(q.nbytes for q in self._qps.values()) + qp.nbytes > CACHE_BYTES:
+                self._qps.pop(next(iter(self._qps)))
+        self._qps[N] = qp  # most recently used last
         return qp
 
     def _workspace(self, qp, thread: int = 0):
@@ -302,43 +342,37 @@ class MPC(HostController):
             raise ValueError("reference contains NaN or inf")
         return r
 
-    def _check_x0(self, x0, name: str) -> np.ndarray:
-        n = self.problem.n
-        x0 = np.asarray(x0, dtype=float)
-        if x0.shape != (n,):
-            raise ValueError(f"{name} must have shape ({n},), got {x0.shape}")
-        if not np.all(np.isfinite(x0)):
-            raise ValueError(f"{name} contains NaN or inf")
-        viol = float(np.max(self.problem.X.F @ x0 - self.problem.X.g))
-        if viol > 1e-9:
-            raise ValueError(f"{name} = {x0} is outside the state constraint set X (violation {viol:.3g})")
-        return x0
-
-    def simulate(self, x0, reference, w=None) -> Trajectory:
+    def simulate(self, x0, reference, w=None, plant=None, output=None) -> Trajectory:
         """Closed loop ``x_{k+1} = A x_k + B u_k (+ w_k)``, ``k = 0..M-1``: a batch of one.
 
-        Returns a `Trajectory` of NumPy arrays with ``c`` zeros and ``solve_time[k]`` the
-        seconds of step ``k``'s solver call (the backend's update and solve, plus its setup on a
-        horizon's first use unless `prepare` ran).
+        With ``plant=`` (the contract of `icjax._plant`: ``plant(x, u, w) -> x_next`` and
+        ``output(x)``, pure JAX functions of one run) the loop is ``y_k = output(x_k)``, the QP at
+        ``y_k``, ``x_{k+1} = plant(x_k, u_k, w_k)``; ``x0`` is the plant's state, ``Trajectory.x``
+        the outputs and ``Trajectory.plant_x`` the plant's states. Returns a `Trajectory` of NumPy
+        arrays with ``c`` zeros and ``solve_time[k]`` the seconds of step ``k``'s solver call (the
+        backend's update and solve, plus its setup on a horizon's first use unless `prepare` ran).
         """
-        x0 = self._check_x0(x0, "x0")
         r = self._check_reference(reference)
-        w = None if w is None else self._check_w(w, r.shape[0] - 1)[None]
-        batch = self._run(x0[None], r[None], n_threads=1, w=w)
-        return Trajectory(**{f: getattr(batch, f)[0] for f in ("x", "u", "c", "status", "solve_time")})
+        M = r.shape[0] - 1
+        x0 = np.asarray(x0, dtype=float)
+        w = None if w is None else self._check_w(np.asarray(w, dtype=float)[None], M, plant, "w")
+        x0 = self._check_x0s(x0[None], plant, output, w, "x0")
+        batch = self._run(x0, r[None], n_threads=1, w=w, plant=plant, output=output)
+        return jax.tree_util.tree_map(lambda a: a[0], batch)
 
-    def simulate_batch(self, x0s, references, n_threads: Optional[int] = None, w=None) -> Trajectory:
+    def simulate_batch(self, x0s, references, n_threads: Optional[int] = None, w=None, plant=None, output=None) -> Trajectory:
         """``B`` closed loops in lock-step, the ``B`` QPs of each step solved in parallel.
 
-        ``x0s (B, n)``; ``references (B, M+1, n)``, or one ``(M+1, n)`` shared by all loops. Loop
-        ``b`` equals ``simulate(x0s[b], references[b])`` (same QPs, same shifted warm starts).
-        With a backend that releases the GIL (ProxSuite, PIQP) the loops are split over
-        ``n_threads`` (default ``os.cpu_count()``, at most ``B``) Python threads, each with its
-        own workspace per horizon. ``solve_time[b, k]`` is step ``k``'s parallel solve time over ``B``.
+        ``x0s (B, n)`` (with ``plant=``: the plant's states ``(B, ...)``); ``references (B, M+1,
+        n)``, or one ``(M+1, n)`` shared by all loops; ``w (B, M, ...)``. Loop ``b`` equals
+        ``simulate(x0s[b], references[b])`` (same QPs, same shifted warm starts). With a backend
+        that releases the GIL (ProxSuite, PIQP) the loops are split over ``n_threads`` (default
+        ``os.cpu_count()``, at most ``B``) Python threads, each with its own workspace per
+        horizon. ``solve_time[b, k]`` is step ``k``'s parallel solve time over ``B``.
         """
         n = self.problem.n
         x0s = np.asarray(x0s, dtype=float)
-        if x0s.ndim != 2 or x0s.shape[1] != n:
+        if x0s.ndim < 1 or (plant is None and (x0s.ndim != 2 or x0s.shape[1] != n)):
             raise ValueError(f"x0s must have shape (B, {n}), got {x0s.shape}")
         refs = np.asarray(references, dtype=float)
         if refs.ndim == 2:
@@ -346,21 +380,67 @@ class MPC(HostController):
         if refs.ndim != 3 or refs.shape[0] != len(x0s):
             raise ValueError(f"reference batch must have shape ({len(x0s)}, M+1, {n}) or (M+1, {n}), got {np.shape(references)}")
         refs = np.stack([self._check_reference(r) for r in refs])
-        x0s = np.stack([self._check_x0(x, f"x0s[{b}]") for b, x in enumerate(x0s)])
         if w is not None:
-            w = np.asarray(w, dtype=float)
-            if w.shape[0] != len(x0s):
-                raise ValueError(f"w must have shape ({len(x0s)}, M, {n}), got {w.shape}")
-            w = np.stack([self._check_w(wb, refs.shape[1] - 1) for wb in w])
-        return self._run(x0s, refs, n_threads, w)
+            w = self._check_w(np.asarray(w, dtype=float), refs.shape[1] - 1, plant, "w", batch=len(x0s))
+        x0s = self._check_x0s(x0s, plant, output, w, "x0s")
+        return self._run(x0s, refs, n_threads, w, plant=plant, output=output)
 
-    def _check_w(self, w, M: int) -> np.ndarray:
-        w = np.asarray(w, dtype=float)
-        if w.shape != (M, self.problem.n):
-            raise ValueError(f"w must have shape ({M}, {self.problem.n}) (one disturbance per step), got {w.shape}")
+    def _check_w(self, w, M: int, plant, name: str, batch: Optional[int] = None) -> np.ndarray:
+        """``w (B, M, ...)``: one sample per step; of the controller's state size without a plant."""
+        B = w.shape[0] if batch is None else batch
+        per_step = (self.problem.n,) if plant is None else w.shape[2:]
+        if w.ndim < 2 or w.shape[:2] != (B, M) or w.shape[2:] != per_step:
+            want = f"({B}, {M}, {self.problem.n})" if plant is None else f"({B}, {M}, ...)"
+            shown = want if batch is not None else want.replace(f"({B}, ", "(", 1)
+            raise ValueError(f"{name} must have shape {shown} (one disturbance per step), got {w.shape[1:] if batch is None else w.shape}")
         if not np.all(np.isfinite(w)):
-            raise ValueError("w contains NaN or inf")
+            raise ValueError(f"{name} contains NaN or inf")
         return w
+
+    def _check_x0s(self, x0s, plant, output, w, name: str) -> np.ndarray:
+        """Starts ``(B, ...)``: finite, and (their outputs) inside ``X``."""
+        n = self.problem.n
+        if plant is None:
+            if output is not None:
+                raise ValueError("output= needs plant=: without a plant model the loop runs on the controller's own state")
+            if x0s.shape[1:] != (n,):
+                raise ValueError(f"{name} must have shape ({n},), got {x0s.shape[1:]}")
+            ys = x0s
+        else:
+            check_plant(plant, output, x0s.shape[1:], np.float64, n, self.problem.m,
+                        None if w is None else w.shape[2:], x_name=name)
+            ys = self._compiled(plant, output)[1](x0s)
+        for b, (x0, y0) in enumerate(zip(x0s, ys)):
+            label = name if len(x0s) == 1 and name == "x0" else f"{name}[{b}]"
+            if not np.all(np.isfinite(x0)):
+                raise ValueError(f"{label} contains NaN or inf")
+            viol = float(np.max(self.problem.X.F @ y0 - self.problem.X.g))
+            if viol > 1e-9:
+                what = "" if plant is None else " (its output)"
+                raise ValueError(f"{label} = {x0}{what} is outside the state constraint set X (violation {viol:.3g})")
+        return x0s
+
+    def _compiled(self, plant, output):
+        """``(advance, observe)``: the plant and the output over a batch, jitted once per pair of
+        functions and called in float64 (the host loop's precision)."""
+        key = (plant, output)
+        if key not in self._plants:
+            with jax.enable_x64(True):
+                step = jax.jit(jax.vmap(plant))
+                observe = jax.jit(jax.vmap(identity if output is None else output))
+
+            def advance(x, u, w):
+                with jax.enable_x64(True):
+                    return np.asarray(step(x, u, w), dtype=float)
+
+            def outputs(x):
+                with jax.enable_x64(True):
+                    return np.asarray(observe(x), dtype=float)
+
+            if len(self._plants) >= 4:
+                self._plants.pop(next(iter(self._plants)))
+            self._plants[key] = (advance, outputs)
+        return self._plants[key]
 
     def _apply(self, k, u, ok, fallback):
         """The input to apply and its status bits. Failure: the documented fallback."""
@@ -379,27 +459,32 @@ class MPC(HostController):
         idx = np.minimum(np.arange(k + 1, k + qp.N + 1), refs.shape[1] - 1)
         return qp.vectors(X, refs[:, idx].reshape(len(X), -1))
 
-    def _guesses(self, qp, prev, prev_qp, has_plan, has_dual):
-        """The shifted warm start of every loop (`WarmStart`), from the previous step's solutions."""
+    def _shifted(self, qp, prev, prev_qp, has_plan, has_dual):
+        """Per loop, the previous step's plan shifted by one stage (None without a plan: the
+        fallback of a failed step) and the warm start (`WarmStart`) the ``warm_start`` mode
+        asks for."""
         Bn = len(has_plan)
-        if prev is None or self.warm_start == "none":
-            return [WarmStart()] * Bn
+        if prev is None:
+            return [None] * Bn, [WarmStart()] * Bn
         lay, N0, N = qp.layout, prev_qp.N, qp.N
         P = shift(prev["primal"], lay.primal, N0, N)
+        plans = [P[b] if has_plan[b] else None for b in range(Bn)]
+        if self.warm_start == "none":
+            return plans, [WarmStart()] * Bn
         if self.warm_start == "shift":
             Y, Z, ZB = (shift(prev[key], groups, N0, N) for key, groups in (("y", lay.eq), ("z", lay.ineq), ("zb", lay.primal)))
-        out = []
+        guesses = []
         for b in range(Bn):
-            if not has_plan[b]:
-                out.append(WarmStart())
+            if plans[b] is None:
+                guesses.append(WarmStart())
             elif self.warm_start == "shift" and has_dual[b]:
-                out.append(WarmStart(P[b], Y[b], Z[b], ZB[b]))
+                guesses.append(WarmStart(P[b], Y[b], Z[b], ZB[b]))
             else:
-                out.append(WarmStart(P[b]))
-        return out
+                guesses.append(WarmStart(P[b]))
+        return plans, guesses
 
-    def _run(self, x0s, refs, n_threads, w=None) -> Trajectory:
-        """The batched loop over validated ``x0s (B, n)``, ``refs (B, M+1, n)``."""
+    def _run(self, x0s, refs, n_threads, w=None, plant=None, output=None) -> Trajectory:
+        """The batched loop over validated ``x0s (B, ...)``, ``refs (B, M+1, n)``, ``w (B, M, ...)``."""
         p, backend = self.problem, self.backend
         Bn, M, m = len(x0s), refs.shape[1] - 1, p.m
         n_threads = max(1, min(int(n_threads or os.cpu_count() or 1), Bn)) if backend.parallel else 1
@@ -409,7 +494,14 @@ class MPC(HostController):
         us = np.zeros((Bn, M, m))
         status = np.zeros((Bn, M), np.int8)
         times = np.zeros((Bn, M))
-        xs[:, 0] = x0s
+        if plant is None:
+            xs[:, 0] = x0s
+        else:
+            advance, observe = self._compiled(plant, output)
+            plant_x = np.zeros((Bn, M + 1) + x0s.shape[1:])
+            plant_x[:, 0] = x0s
+            xs[:, 0] = observe(x0s)
+            w_plant = np.zeros((Bn, M, p.n)) if w is None else w
         # Per loop: the last good plan (shifted through failures) and its multipliers.
         prev, prev_qp = None, None
         has_plan = np.zeros(Bn, dtype=bool)
@@ -425,7 +517,7 @@ class MPC(HostController):
                 qp = self._qp(self.horizon_at(k, M))
                 X = xs[:, k]
                 V = self._vectors(qp, X, refs, k)
-                guesses = self._guesses(qp, prev, prev_qp, has_plan, has_dual)
+                plans, guesses = self._shifted(qp, prev, prev_qp, has_plan, has_dual)
                 t0 = time.perf_counter()
                 if pool is None:
                     results = solve(0, order, qp, V, guesses)
@@ -436,7 +528,7 @@ class MPC(HostController):
                 new = {"primal": np.zeros((Bn, qp.nv)), "y": np.zeros((Bn, qp.A.shape[0])),
                        "z": np.zeros((Bn, qp.C.shape[0])), "zb": np.zeros((Bn, qp.nv))}
                 for b, sol in zip(order, results):
-                    plan = guesses[b].primal
+                    plan = plans[b]
                     us[b, k], status[b, k] = self._apply(k, None if sol.primal is None else sol.primal[:m], sol.ok,
                                                          None if plan is None else plan[:m])
                     if sol.ok:
@@ -449,15 +541,28 @@ class MPC(HostController):
                     has_dual[b] = sol.ok and sol.z is not None
                     has_plan[b] = sol.ok or plan is not None
                 prev, prev_qp = new, qp
-                xs[:, k + 1] = X @ p.A.T + us[:, k] @ p.B.T + (0.0 if w is None else w[:, k])
+                if plant is None:
+                    xs[:, k + 1] = X @ p.A.T + us[:, k] @ p.B.T + (0.0 if w is None else w[:, k])
+                else:
+                    plant_x[:, k + 1] = advance(plant_x[:, k], us[:, k], w_plant[:, k])
+                    xs[:, k + 1] = observe(plant_x[:, k + 1])
         finally:
             if pool is not None:
                 pool.shutdown()
-        return Trajectory(x=xs, u=us, c=np.zeros((Bn, M)), status=status, solve_time=times)
+        return Trajectory(x=xs, u=us, c=np.zeros((Bn, M)), status=status, solve_time=times,
+                          plant_x=None if plant is None else plant_x)
 
     def __repr__(self) -> str:
         return (f"MPC(solver={self.solver!r}, formulation={self.formulation!r}, horizon={self.horizon}, "
                 f"shrinking={self.shrinking}, tol={self.tol:g}, warm_start={self.warm_start!r}, tighten={self.tighten})")
+
+
+def _nbytes(qp) -> int:
+    """An estimate of a QP's memory with its solver workspaces: its arrays, three times (the
+    backends copy and factorise ``H`` and ``C``)."""
+    arrays = [a for a in vars(qp).values() if isinstance(a, np.ndarray) or hasattr(a, "data")]
+    size = sum(a.nbytes if isinstance(a, np.ndarray) else a.data.nbytes for a in arrays)
+    return 3 * int(size)
 
 
 def _row(V: QPVectors, b: int) -> QPVectors:

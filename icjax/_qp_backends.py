@@ -6,12 +6,14 @@ Each adapter makes a *workspace* for one QP of the standard form of `icjax._qp` 
 it for the step vectors of one loop, returning one `QPSolution` type with the multipliers in
 one sign convention. A workspace is used by one thread at a time.
 
-Tolerances are relative to the data (``tol``): a backend stops when its primal and dual
-residuals are below ``tol`` times the largest of the norms of the terms they are made of
-(``||Hz||, ||g||, ||C'z||, ||Cz||, ||lo||, ||hi||, ...``; each solver's own relative
-criterion), with an absolute floor of ``tol * 1e-3`` for data that are all zero. An absolute
-tolerance alone is not scale-free: the condensed Hessian of the paper's example has entries
-~1e5, where the former ``eps_abs = 1e-9`` meant ~1e-14 relative, slower and no more exact.
+Tolerances are set from the data: the MPC passes an absolute tolerance ``eps_abs = tol * s``
+with ``s = lambda_min(R) * (range of U)``, the stationarity residual that an error of ``tol``
+times the input range in one input makes (so the solution's inputs are accurate to about
+``tol`` of their range), and ``eps_rel = tol`` where a backend needs a relative criterion too
+(OSQP, Clarabel). A relative criterion alone is not enough on the condensed form: there the
+residual's terms reach ``||C'z|| ~ 1e5`` (paper example), and ProxSuite at ``eps_rel = 1e-9``
+ended 2e-6 (relative) off the optimal closed-loop J under disturbances, against 3e-11 with
+``eps_abs = 1e-9`` (measured, ``experiments/bench_mpc.py``).
 """
 
 from __future__ import annotations
@@ -36,21 +38,21 @@ BACKENDS = NATIVE_BACKENDS + QPSOLVERS_BACKENDS
 SPARSE_CAPABLE = ("proxsuite", "piqp", "osqp", "clarabel", "highs", "proxqp")
 
 
-def _qpsolvers_options(name: str, tol: float) -> dict:
-    """Per-backend options for ``qpsolvers.solve_problem`` at relative tolerance ``tol``."""
+def _qpsolvers_options(name: str, eps_abs: float, eps_rel: float) -> dict:
+    """Per-backend options for ``qpsolvers.solve_problem`` at the given tolerances."""
     return {
         # ADMM: polishing is off (it prints "Polishing not needed" from C whenever no
-        # constraint is active); its relative criterion at tol reaches the optimum's J to ~1e-9.
-        "osqp": dict(eps_abs=tol * 1e-3, eps_rel=tol, polishing=False, max_iter=200_000, raise_error=False),
-        "clarabel": dict(tol_gap_abs=tol * 1e-3, tol_gap_rel=tol, tol_feas=tol),
+        # constraint is active); it needs the relative criterion to stop.
+        "osqp": dict(eps_abs=eps_abs, eps_rel=eps_rel, polishing=False, max_iter=200_000, raise_error=False),
+        "clarabel": dict(tol_gap_abs=eps_abs, tol_gap_rel=eps_rel, tol_feas=eps_rel),
         "highs": {},  # active-set QP: exact up to its (1e-7) feasibility tolerances
         "quadprog": {},  # Goldfarb-Idnani active set: exact
-        "proxqp": dict(eps_abs=tol * 1e-3, eps_rel=tol),
+        "proxqp": dict(eps_abs=eps_abs, eps_rel=0.0),
     }[name]
 
 
-#: the options of each qpsolvers backend at the default tolerance (for inspection)
-QPSOLVERS_DEFAULT_OPTIONS = {name: _qpsolvers_options(name, 1e-9) for name in QPSOLVERS_BACKENDS}
+#: the options of each qpsolvers backend at ``eps_abs = 1e-9``, ``eps_rel = 1e-9`` (for inspection)
+QPSOLVERS_DEFAULT_OPTIONS = {name: _qpsolvers_options(name, 1e-9, 1e-9) for name in QPSOLVERS_BACKENDS}
 
 
 class QPSolution(NamedTuple):
@@ -112,8 +114,8 @@ class ProxSuiteBackend:
     parallel = True  # ProxSuite's solve releases the GIL
     warm = True
 
-    def __init__(self, tol: float, max_iter: int, dense_backend: str):
-        self.tol, self.max_iter, self.dense_backend = tol, max_iter, dense_backend
+    def __init__(self, eps_abs: float, max_iter: int, dense_backend: str, options: Optional[dict] = None):
+        self.eps_abs, self.max_iter, self.dense_backend, self.options = eps_abs, max_iter, dense_backend, dict(options or {})
 
     def workspace(self, qp):
         import proxsuite
@@ -131,9 +133,10 @@ class ProxSuiteBackend:
             ws = proxsuite.proxqp.sparse.QP(qp.nv, neq, C.shape[0])
             H, A = sp.csc_matrix(qp.H), sp.csc_matrix(qp.A)
         s = ws.settings
-        s.eps_abs, s.eps_rel, s.max_iter = self.tol * 1e-3, self.tol, self.max_iter
+        s.eps_abs, s.eps_rel, s.max_iter = self.eps_abs, 0.0, self.max_iter
         s.eps_primal_inf = s.eps_dual_inf = 1e-6
         s.verbose = False
+        _override(s, self.options)
         # ProxSuite's Ruiz equilibration depends on H, A and C only (not on g or the bounds), so
         # init with g = 0 and the bounds at x = 0 serves every later update(g, b, l, u).
         ws.init(H, np.zeros(qp.nv), A, np.zeros(neq) if neq else None, C, lo, hi)
@@ -170,8 +173,8 @@ class DaqpBackend:
     warm = True
     _ACTIVE, _LOWER, _EQ = 1, 2, 5
 
-    def __init__(self, tol: float, max_iter: int):
-        self.tol, self.max_iter = tol, max_iter
+    def __init__(self, max_iter: int, options: Optional[dict] = None):
+        self.max_iter, self.options = max_iter, dict(options or {})
 
     def workspace(self, qp):
         import daqp
@@ -187,7 +190,7 @@ class DaqpBackend:
         model = daqp.Model()
         # DAQP's own tolerances (primal 1e-6 absolute on the rows, dual 1e-12): an active-set
         # method ends on the exact optimum of its final active set, so tol does not apply
-        model.settings = dict(iter_limit=self.max_iter * 100)
+        model.settings = dict(iter_limit=self.max_iter * 100, **self.options)
         work = dict(model=model, sense0=sense, neq=neq)
         # factorise H now (what `MPC.prepare` times), with the vectors of x = 0 and r = 0
         bu, bl = self._bounds(qp.ub, qp.hi0, np.zeros(neq), qp.lb, qp.lo0)
@@ -227,8 +230,8 @@ class PiqpBackend:
     parallel = True  # releases the GIL during solve
     warm = False
 
-    def __init__(self, tol: float, max_iter: int):
-        self.tol, self.max_iter = tol, max_iter
+    def __init__(self, eps_abs: float, max_iter: int, options: Optional[dict] = None):
+        self.eps_abs, self.max_iter, self.options = eps_abs, max_iter, dict(options or {})
 
     def workspace(self, qp):
         import piqp
@@ -236,9 +239,10 @@ class PiqpBackend:
         sparse = qp.formulation == "sparse"
         solver = piqp.SparseSolver() if sparse else piqp.DenseSolver()
         s = solver.settings
-        s.eps_abs, s.eps_rel, s.max_iter, s.verbose = self.tol * 1e-3, self.tol, self.max_iter, False
+        s.eps_abs, s.eps_rel, s.max_iter, s.verbose = self.eps_abs, 0.0, self.max_iter, False
         if sparse:
             s.kkt_solver = piqp.KKTSolver.sparse_multistage
+        _override(s, self.options)
         conv = (lambda M: sp.csc_matrix(M)) if sparse else (lambda M: np.asfortranarray(_dense(M)))
         neq, nin = qp.A.shape[0], qp.C.shape[0]
         solver.setup(conv(qp.H), np.zeros(qp.nv), conv(qp.A) if neq else None, np.zeros(neq) if neq else None,
@@ -298,19 +302,50 @@ class QpsolversBackend:
             warnings.simplefilter("ignore")
             try:
                 sol = qpsolvers.solve_problem(prob, solver=self.name, **self.options)
-            except qpsolvers.SolverError:  # some backends raise instead of reporting
-                return _failed()
+            except (qpsolvers.SolverError, qpsolvers.ProblemError):  # some backends raise instead of
+                return _failed()  # reporting (quadprog: "P is not positive definite" in floating point)
         if not sol.found or sol.x is None:
             return _failed()
         return _checked(sol.x, None, None, None, True)
 
 
-def make_backend(name: str, tol: float, max_iter: int, dense_backend: str, options: Optional[dict]):
-    """The adapter for ``solver=name``."""
+def _override(settings, options: dict):
+    """Set a native solver's settings by name (``solver_options``), refusing unknown names."""
+    for key, value in options.items():
+        if not hasattr(settings, key):
+            raise ValueError(f"solver_options: the solver has no setting {key!r}")
+        setattr(settings, key, value)
+
+
+def _check_options(name: str, options: Optional[dict]):
+    """Refuse settings a native backend does not have, at construction (not at the first solve)."""
+    if not options or name not in NATIVE_BACKENDS:
+        return
     if name == "proxsuite":
-        return ProxSuiteBackend(tol, max_iter, dense_backend)
+        import proxsuite
+
+        known = set(dir(proxsuite.proxqp.dense.QP(1, 0, 0).settings))
+    elif name == "piqp":
+        import piqp
+
+        known = set(dir(piqp.SparseSolver().settings))
+    else:
+        import daqp
+
+        known = set(daqp.Model().settings)
+    bad = sorted(set(options) - known)
+    if bad:
+        raise ValueError(f"solver_options: the solver {name!r} has no setting {bad[0]!r}")
+
+
+def make_backend(name: str, eps_abs: float, eps_rel: float, max_iter: int, dense_backend: str, options: Optional[dict]):
+    """The adapter for ``solver=name``; ``options`` set the solver's own settings (ProxSuite,
+    PIQP: attributes of its ``settings``; DAQP: its settings dict) or are passed to qpsolvers."""
+    _check_options(name, options)
+    if name == "proxsuite":
+        return ProxSuiteBackend(eps_abs, max_iter, dense_backend, options)
     if name == "daqp":
-        return DaqpBackend(tol, max_iter)
+        return DaqpBackend(max_iter, options)
     if name == "piqp":
-        return PiqpBackend(tol, max(max_iter, 200))
-    return QpsolversBackend(name, {**_qpsolvers_options(name, tol), **(options or {})})
+        return PiqpBackend(eps_abs, max(max_iter, 200), options)
+    return QpsolversBackend(name, {**_qpsolvers_options(name, eps_abs, eps_rel), **(options or {})})

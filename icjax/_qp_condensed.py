@@ -51,10 +51,22 @@ class Prediction:
         self.DxG = np.einsum("ij,ljk->lik", Dx, G3).reshape(-1, N * m)
         self.DxPhi = np.einsum("ij,ljk->lik", Dx, self.Phi.reshape(N, n, n)).reshape(-1, n)
 
+        self._GQG = None
+
     def blocks(self, N: int):
         n, m, px = self.n, self.m, self.px
         return (self.Phi[: N * n], self.Gamma[: N * n, : N * m], self.QG[: N * n, : N * m],
                 self.DxG[: N * px, : N * m], self.DxPhi[: N * px])
+
+    def gamma_q_gamma(self, N: int) -> np.ndarray:
+        """``Gamma' Qbar Gamma`` of horizon ``N``: the trailing ``(N m, N m)`` block of the longest
+        horizon's (block Toeplitz structure: the cost of ``u_{j}..u_{N-1}`` over the states after
+        them does not depend on where the window starts), so one product serves every ``N``."""
+        if self._GQG is None:
+            GQG = self.Gamma.T @ self.QG
+            self._GQG = 0.5 * (GQG + GQG.T)  # exactly symmetric for the solvers' checks
+        k = N * self.m
+        return self._GQG[-k:, -k:]
 
 
 class CondensedQP:
@@ -71,8 +83,7 @@ class CondensedQP:
         self.N, self.m, self.n = N, R.shape[0], pred.n
         self.Wr = QG.T  # Gamma' Qbar (Qbar symmetric)
         self.Wx = self.Wr @ Phi
-        H = Gamma.T @ QG + np.kron(np.eye(N), R)
-        self.H = 0.5 * (H + H.T)  # exactly symmetric for the solvers' checks
+        self.H = pred.gamma_q_gamma(N) + np.kron(np.eye(N), 0.5 * (R + R.T))
         self.A = np.zeros((0, N * self.m))
         self.DxPhi = DxPhi
         lox, hix = xc.rows(range(1, N + 1))

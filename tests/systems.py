@@ -28,11 +28,35 @@ def weights(problem: icjax.TrackingProblem):
     return (np.eye(n), 0.1 * np.eye(m)), (0.1 * np.eye(n), 10.0 * np.eye(m))
 
 
-def integrator_chain(order: int) -> icjax.TrackingProblem:
-    """``x+ = (I + N) x + e_n u``: a chain of ``order`` discrete integrators, ``|x_i| <= 5``,
-    ``|u| <= 1``, ``Q = I``, ``R = 1`` (natural low-gain weights ``(I, 10)`` do not nest)."""
-    A = np.eye(order) + np.eye(order, k=1)
+def integrator_chain(order: int, dt: float = 1.0) -> icjax.TrackingProblem:
+    """``x_i+ = x_i + dt x_{i+1}``, ``x_n+ = x_n + dt u``: a chain of ``order`` discrete integrators
+    (``dt = 1``: ``x+ = (I + N) x + e_n u``), ``|x_i| <= 5``, ``|u| <= 1``, ``Q = I``, ``R = 1``
+    (natural low-gain weights ``(I, 10)`` do not nest)."""
+    A = np.eye(order) + dt * np.eye(order, k=1)
     B = np.zeros((order, 1))
-    B[-1] = 1.0
+    B[-1] = dt
     box = icjax.Polytope.box(-5.0 * np.ones(order), 5.0 * np.ones(order))
     return icjax.TrackingProblem(A, B, box, icjax.Polytope.box([-1.0], [1.0]), np.eye(order), np.eye(1), horizon=30)
+
+
+def mpc_runs(problem: icjax.TrackingProblem, count: int, M: int, seed: int = 0, mpc=None, max_tries: int = 20):
+    """``count`` closed-loop set-ups ``(x0s (count, n), references (count, M+1, n))`` for MPC tests:
+    references along the first state (the paper's shapes, scaled into ``0.7 X``), starts with
+    ``|x_i| <= 2 (0.3)^i`` (position, then smaller higher derivatives), kept only where the first
+    QP of ``mpc`` (default: quadprog on the condensed form) is feasible."""
+    rng = np.random.default_rng(seed)
+    mpc = mpc or icjax.MPC(problem, solver="quadprog", formulation="condensed")
+    n = problem.n
+    inner = icjax.Polytope(problem.X.F, 0.7 * problem.X.g)
+    x0s, refs = [], []
+    for _ in range(max_tries):
+        cand, _ = icjax.references.random_references(rng, 2 * count, N=M, domain=inner, direction=np.eye(n)[0],
+                                                     amplitude=(0.5, 4.0), level=(-2.0, 2.0))
+        for r in cand:
+            x0 = rng.uniform(-1.0, 1.0, n) * 2.0 * 0.3 ** np.arange(n)
+            if mpc.solve_qp(x0, r, 0)[1].ok:
+                x0s.append(x0)
+                refs.append(r)
+            if len(x0s) == count:
+                return np.array(x0s), np.array(refs)
+    raise RuntimeError(f"only {len(x0s)} of {count} feasible starts found")

@@ -1,0 +1,153 @@
+"""The MPC's two formulations and its default on plants where the condensed QP is ill-conditioned.
+
+The reference is quadprog's exact (Goldfarb-Idnani) solve of the condensed QP, as the issue asks;
+where quadprog's condensed solve is out of reach (N = 800 with a shrinking horizon: one dense QP
+per horizon length) it is DAQP's exact solve of the condensed form. Every comparison runs the
+same closed loops (same starts, references and disturbances).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import icjax
+import icjax.quadrotor
+from icjax import MPC
+from systems import integrator_chain, mpc_runs, random_plant
+
+
+def costs(traj, refs, problem) -> np.ndarray:
+    e = traj.x - refs
+    return np.einsum("bki,ij,bkj->b", e, problem.Q, e) + np.einsum("bki,ij,bkj->b", traj.u, problem.R, traj.u)
+
+
+def chain(order: int, N: int) -> icjax.TrackingProblem:
+    p = integrator_chain(order, dt=0.3)
+    return icjax.TrackingProblem(p.A, p.B, p.X, p.U, p.Q, p.R, horizon=N)
+
+
+def vertex_w(problem, runs: int, M: int, seed: int) -> np.ndarray:
+    corner = problem.W.g[: problem.n]  # a symmetric box: [I; -I] w <= [c; c]
+    return np.random.default_rng(seed).choice([-1.0, 1.0], size=(runs, M, problem.n)) * corner
+
+
+def compare(problem, x0s, refs, w=None, tighten=False, **configs):
+    """Closed loops of quadprog (condensed) and of each configuration: their costs and failures."""
+    ref = MPC(problem, solver="quadprog", formulation="condensed", tighten=tighten).simulate_batch(x0s, refs, w=w)
+    assert not ref.qp_failed.any()
+    J0 = costs(ref, refs, problem)
+    out = {}
+    for name, kw in configs.items():
+        tr = MPC(problem, tighten=tighten, **kw).simulate_batch(x0s, refs, w=w)
+        out[name] = (np.max(np.abs(costs(tr, refs, problem) - J0) / J0), int(tr.qp_failed.sum()), tr)
+    return out
+
+
+FORMS = dict(default={}, condensed=dict(formulation="condensed"), sparse=dict(formulation="sparse"),
+             proxsuite_sparse=dict(solver="proxsuite", formulation="sparse"))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("order, N", [(4, 150), (5, 120), (6, 90), (8, 60)])
+def test_default_never_fails_on_integrator_chains(order, N):
+    """dt = 0.3 chains (cond(H) of the condensed form 8e9 .. 6e10): the default (DAQP on the
+    condensed form where cond(H) <= 1e10, else PIQP on the sparse form) has no failed step and
+    the cost of quadprog's exact condensed solve to 1e-6; the other exact backends on both forms
+    agree. (`experiments/mpc_formulations.py` runs 50 loops of each.)"""
+    problem = chain(order, N)
+    x0s, refs = mpc_runs(problem, 3, 150, seed=order)
+    res = compare(problem, x0s, refs, **FORMS)
+    for name, (rel, failed, _) in res.items():
+        assert failed == 0, name
+        assert rel <= 1e-6, (name, rel)
+
+
+@pytest.mark.parametrize("order, N", [(5, 120), (8, 60)])
+def test_proxsuite_condensed_fails_where_the_default_does_not(order, N):
+    """The contrast: ProxSuite on the condensed form (the former default) fails every step of the
+    full-horizon QPs of the chains, where the default solves them all."""
+    problem = chain(order, N)
+    x0s, refs = mpc_runs(problem, 1, N, seed=order)
+    refs = refs[:, :11]  # 10 steps, each the full horizon N (receding)
+    bad = MPC(problem, solver="proxsuite", formulation="condensed", shrinking=False).simulate_batch(x0s, refs)
+    good = MPC(problem, shrinking=False).simulate_batch(x0s, refs)
+    assert bad.qp_failed.sum() >= 5 and not good.qp_failed.any()
+
+
+@pytest.mark.parametrize("plant", ["paper", "3-D"])
+@pytest.mark.parametrize("tighten", [False, True])
+def test_formulations_agree(plant, tighten):
+    """Paper example and the 3-D plant, nominal and constraint-tightened under W with vertex
+    disturbances: sparse = condensed = quadprog to 1e-6 in J, no failed step."""
+    if plant == "paper":
+        problem, W, N = icjax.paper_problem(), 0.05, 60
+    else:
+        problem, W, N = random_plant(3, 1, 1), 0.02, 30
+    problem = icjax.TrackingProblem(problem.A, problem.B, problem.X, problem.U, problem.Q, problem.R, horizon=N)
+    w = None
+    if tighten:
+        problem = problem.with_disturbance(icjax.Polytope.box(-W * np.ones(problem.n), W * np.ones(problem.n)))
+    probe = MPC(problem, solver="quadprog", formulation="condensed", tighten=tighten)
+    x0s, refs = mpc_runs(problem, 3, N, seed=7, mpc=probe)
+    if tighten:
+        w = vertex_w(problem, len(x0s), N, seed=3)
+    res = compare(problem, x0s, refs, w=w, tighten=tighten, **FORMS)
+    for name, (rel, failed, tr) in res.items():
+        assert failed == 0, name
+        assert rel <= 1e-6, (name, rel)
+        if tighten:  # the robust MPC holds X under every disturbance sequence in W
+            assert np.max(problem.X.F @ tr.x.reshape(-1, problem.n).T - problem.X.g[:, None]) <= 1e-7
+
+
+@pytest.mark.slow
+def test_horizon_800_disturbed():
+    """N = 800 on the Crazyflie axis (double integrator at 0.01 s, |p| <= 2, |v| <= 5, |a| <= 5),
+    1000 steps of a disturbed closed loop (vertex-switching gusts of +-1 m/s^2), shrinking: the
+    default (sparse form, by size) solves every step, and its J is DAQP's exact condensed one to
+    1e-6."""
+    A, B = icjax.quadrotor.double_integrator(0.01)
+    problem = icjax.TrackingProblem(A, B, icjax.Polytope.box([-2.0, -5.0], [2.0, 5.0]), icjax.Polytope.box([-5.0], [5.0]),
+                                    np.diag([1.0, 0.05]), np.array([[2e-3]]), horizon=800)
+    M = 1000
+    t = np.arange(M + 1) * 0.01
+    om = 2 * np.pi * 0.25
+    r = np.stack([1.6 * np.sin(om * t), 1.6 * om * np.cos(om * t)], axis=1)
+    w = np.random.default_rng(0).choice([-1.0, 1.0], size=(M, 2)) * [0.5e-4, 1e-2]
+    default = MPC(problem)
+    assert default.formulation == "sparse" and "N m = 800" in default.choice
+    tr = default.simulate(np.zeros(2), r, w=w)
+    assert not tr.qp_failed.any()
+    exact = MPC(problem, solver="daqp", formulation="condensed").simulate(np.zeros(2), r, w=w)
+    assert not exact.qp_failed.any()
+    J, J0 = (float(icjax.tracking_cost(a.x, a.u, r, problem.Q, problem.R)) for a in (tr, exact))
+    assert abs(J - J0) <= 1e-6 * J0, (J, J0)
+    # the constraints hold (the gusts are small enough for this loop; MPC is nominal here)
+    assert np.all(np.abs(tr.u) <= 5 + 1e-7)
+
+
+def test_auto_rule():
+    """The documented rule: condensed while small and well conditioned, else sparse."""
+    paper = icjax.paper_problem()
+    assert MPC(paper).formulation == "condensed" and MPC(paper).solver == "daqp"
+    assert MPC(chain(5, 120)).formulation == "sparse"
+    A, B = icjax.quadrotor.double_integrator(0.01)
+    axis = icjax.TrackingProblem(A, B, icjax.Polytope.box([-2.0, -5.0], [2.0, 5.0]), icjax.Polytope.box([-5.0], [5.0]),
+                                 np.diag([1.0, 0.05]), np.array([[2e-3]]), horizon=400)
+    assert MPC(axis).formulation == "sparse" and MPC(axis).solver == "piqp"  # shrinking: one QP per length
+    assert MPC(axis, shrinking=False).formulation == "condensed"  # fixed horizon: one dense QP
+    assert MPC(paper, solver="proxsuite").warm_start == "none" and MPC(paper).warm_start == "shift"
+
+
+def test_bad_arguments():
+    p = icjax.paper_problem()
+    with pytest.raises(ValueError, match="formulation"):
+        MPC(p, formulation="banded")
+    with pytest.raises(ValueError, match="tol"):
+        MPC(p, tol=0.0)
+    with pytest.raises(ValueError, match="max_iter"):
+        MPC(p, max_iter=0)
+    with pytest.raises(ValueError, match="has no setting 'eps_nope'"):
+        MPC(p, solver="proxsuite", solver_options=dict(eps_nope=1.0))
+    with pytest.raises(ValueError, match="has no setting 'eps_nope'"):
+        MPC(p, solver="daqp", solver_options=dict(eps_nope=1.0))
