@@ -210,13 +210,15 @@ def decoupled(controllers) -> DecoupledController:
 
     Parameters
     ----------
-    controllers : sequence of JaxController
+    controllers : sequence of JaxController, or of MPC
         IC, eIC or saturated LQR designs, safe or not, of any sizes and horizons (one design
-        each, not stacks). A `DecoupledController` among them contributes its parts.
+        each, not stacks). A `DecoupledController` among them contributes its parts. Or only
+        `icjax.MPC` controllers with the same options and horizon: then the result is one `MPC`
+        on ``TrackingProblem.decoupled`` of their problems (its QP is theirs side by side).
 
     Returns
     -------
-    DecoupledController
+    DecoupledController (or MPC)
         Per step: ``u = (u_1, ..., u_P)``, status the OR of the parts' bits, ``c`` the parts'
         coefficients concatenated (``sum_i size(c_i)``: IC and LQR 1, eIC 2; see `split_c`).
 
@@ -225,13 +227,18 @@ def decoupled(controllers) -> DecoupledController:
     ValueError
         No controllers, or a stack of designs among them.
     TypeError
-        Something that is not a JAX controller (a host controller such as `icjax.MPC`).
+        Something that is not a JAX controller (a host controller other than `icjax.MPC`, or
+        MPCs mixed with JAX controllers).
     """
-    if isinstance(controllers, JaxController):
-        raise ValueError("controllers must be a sequence of JAX controllers, got a single controller")
+    if isinstance(controllers, (JaxController, HostController)):
+        raise ValueError("controllers must be a sequence of controllers, got a single controller")
     controllers = list(controllers)
     if not controllers:
         raise ValueError("decoupled: controllers must hold at least one controller, got none")
+    from ._mpc import MPC, decoupled_mpc
+
+    if all(isinstance(c, MPC) for c in controllers):  # one MPC on the block-diagonal problem
+        return decoupled_mpc(controllers)
     parts = []
     for i, c in enumerate(controllers):
         if isinstance(c, HostController) or not isinstance(c, JaxController):

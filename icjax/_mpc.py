@@ -44,7 +44,7 @@ from ._qp_condensed import CondensedQP, Prediction
 from ._qp_sparse import SparseQP
 from ._trajectory import Status, Trajectory
 
-__all__ = ["MPC", "MPCSolveError", "QPData"]
+__all__ = ["MPC", "MPCSolveError", "QPData", "decoupled_mpc"]
 
 _WARM_STARTS = ("auto", "shift", "shift_primal", "none")
 _FORMULATIONS = ("auto", "condensed", "sparse")
@@ -174,6 +174,9 @@ class MPC(HostController):
     ):
         if not isinstance(problem, TrackingProblem):
             raise ValueError(f"problem must be an icjax.TrackingProblem, got {type(problem).__name__}")
+        self._options = dict(solver=solver, horizon=horizon, shrinking=shrinking, formulation=formulation, tol=tol,
+                             warm_start=warm_start, max_iter=max_iter, on_failure=on_failure, solver_options=solver_options,
+                             u_tol=u_tol, dense_backend=dense_backend, tighten=tighten)
         if solver not in self.SOLVERS:
             raise ValueError(f"solver must be one of {self.SOLVERS}, got {solver!r}")
         if formulation not in _FORMULATIONS:
@@ -555,6 +558,23 @@ class MPC(HostController):
     def __repr__(self) -> str:
         return (f"MPC(solver={self.solver!r}, formulation={self.formulation!r}, horizon={self.horizon}, "
                 f"shrinking={self.shrinking}, tol={self.tol:g}, warm_start={self.warm_start!r}, tighten={self.tighten})")
+
+
+def decoupled_mpc(mpcs) -> MPC:
+    """Per-axis MPCs as one host controller: the MPC of ``TrackingProblem.decoupled`` of their
+    problems with their (equal) options. Its QP is the axes' QPs side by side (costs add,
+    constraints are per axis), so its optimum is theirs; on a coupled plant (``plant=``) every
+    axis then sees the same measured state at every step, as one loop must."""
+    mpcs = list(mpcs)
+    options = [m._options for m in mpcs]
+    if any(o != options[0] for o in options[1:]):
+        differ = sorted(k for k in options[0] if any(o[k] != options[0][k] for o in options[1:]))
+        raise ValueError(f"decoupled MPCs must share their options; they differ in {', '.join(differ)}")
+    horizons = {m.horizon for m in mpcs}
+    if len(horizons) != 1:
+        raise ValueError(f"decoupled MPCs need one horizon, got {sorted(horizons)}")
+    problem = TrackingProblem.decoupled([m.problem.with_horizon(m.horizon) for m in mpcs])
+    return MPC(problem, **{**options[0], "horizon": None})
 
 
 def _nbytes(qp) -> int:

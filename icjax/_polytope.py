@@ -76,6 +76,14 @@ class Polytope:
         eye = np.eye(lower.size)
         return cls(np.vstack([eye, -eye]), np.concatenate([upper, -lower]))
 
+    @classmethod
+    def product(cls, polytopes) -> "Polytope":
+        """``P_1 x ... x P_k`` (offline, NumPy): block-diagonal rows, stacked offsets."""
+        import scipy.linalg
+
+        polytopes = [cls.from_arrays(P.F, P.g) for P in polytopes]
+        return cls(scipy.linalg.block_diag(*[P.F for P in polytopes]), np.concatenate([P.g for P in polytopes]))
+
     # ------------------------------------------------------------------ basic queries
     @property
     def dim(self) -> int:

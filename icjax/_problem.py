@@ -83,6 +83,29 @@ class TrackingProblem:
     def m(self) -> int:
         return self.B.shape[1]
 
+    @classmethod
+    def decoupled(cls, problems) -> "TrackingProblem":
+        """The problems of independent axes as one, block by block (in the order given):
+        ``A = diag(A_i)``, ``B = diag(B_i)``, ``Q = diag(Q_i)``, ``R = diag(R_i)``, ``X``, ``U``
+        (and ``W``, where every part has one) the products; the horizons must be equal. Cost (1)
+        and the constraints separate by axis, so its MPC optimum is the per-axis optima side by
+        side."""
+        import scipy.linalg
+
+        problems = list(problems)
+        if not problems or not all(isinstance(p, cls) for p in problems):
+            raise ValueError("problems must be a non-empty sequence of icjax.TrackingProblem")
+        horizons = {p.horizon for p in problems}
+        if len(horizons) != 1:
+            raise ValueError(f"decoupled problems need one horizon, got {sorted(horizons)}")
+        Ws = [p.W for p in problems]
+        if any(W is None for W in Ws) and not all(W is None for W in Ws):
+            raise ValueError("decoupled problems: either every part has a disturbance set W or none has")
+        diag = lambda name: scipy.linalg.block_diag(*[getattr(p, name) for p in problems])
+        return cls(diag("A"), diag("B"), Polytope.product([p.X for p in problems]), Polytope.product([p.U for p in problems]),
+                   diag("Q"), diag("R"), horizon=horizons.pop(),
+                   W=None if Ws[0] is None else Polytope.product(Ws))
+
     def with_horizon(self, horizon: int) -> "TrackingProblem":
         return dataclasses.replace(self, horizon=horizon)
 
