@@ -182,7 +182,7 @@ def test_nested_parts_are_flattened_and_errors_are_named(combos):
         icjax.decoupled([a, icjax.MPC(P)])
     with pytest.raises(ValueError, match=r"controllers\[0\] is a stack of designs"):
         icjax.decoupled([icjax.stack([a, a]), b])
-    with pytest.raises(ValueError, match="a sequence of JAX controllers"):
+    with pytest.raises(ValueError, match="a sequence of controllers, got a single controller"):
         icjax.decoupled(a)
     with pytest.raises(TypeError, match="does not interpolate"):
         icjax.interpolate(icjax.decoupled([a, b]), np.zeros(4), np.zeros(4))
