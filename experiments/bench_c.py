@@ -1,4 +1,4 @@
-"""Nanoseconds per step of the generated C code, beside a jitted JAX step and ProxSuite MPC.
+"""Nanoseconds per step of the generated C code, beside a jitted JAX step and the default MPC.
 
     python experiments/bench_c.py --out results [--quick]
 
@@ -7,7 +7,7 @@ and float: ``icjax.export_c``, then a C timing harness (compiled with ``cc -std=
 sine closed loop of eq. (47) repeatedly and reports the median over repeats of the time per
 ``NAME_step`` call (``clock_gettime``, the plant update excluded). In the same run: the latency of
 one jitted ``icjax.step`` called from Python (dispatch included) and the median per-step solve
-time of the MPC (ProxSuite, horizon 150, shrinking). Also the generated data sizes and the
+time of the MPC (`icjax.MPC(problem)`, horizon 150, shrinking). Also the generated data sizes and the
 worst-case operation counts. Writes ``bench_c.md`` and ``bench_c.json``.
 """
 
@@ -118,7 +118,7 @@ def main(argv=None):
     meta = {"command": " ".join(["python", *sys.argv]), "machine": machine(), "repeats": repeats,
             "cc": subprocess.run(["cc", "--version"], capture_output=True, text=True).stdout.splitlines()[0]}
     lines = [
-        "# bench_c: the generated C step against a jitted JAX step and ProxSuite MPC",
+        "# bench_c: the generated C step against a jitted JAX step and the default MPC",
         "",
         f"Command: `{meta['command']}`  ",
         f"Machine: {meta['machine']['platform']}, {meta['machine']['cpus']} CPUs; {meta['cc']}; `cc -std=c99 -O2`  ",
@@ -126,7 +126,7 @@ def main(argv=None):
         "",
         f"Paper example, sine reference (47), 150 steps; C: median over {repeats} closed loops of the mean time "
         "per `NAME_step` call (the preview copy and the plant update not timed). JAX: one jitted `icjax.step` "
-        f"called from Python (dispatch included), median over a run. MPC: ProxSuite, horizon 150 shrinking, "
+        f"called from Python (dispatch included), median over a run. MPC: `icjax.MPC(problem)` (DAQP, condensed), horizon 150 shrinking, "
         f"median solver time per step over the runs: **{mpc_us:.1f} us**.",
         "",
         "| controller | C double [ns/step] | C float [ns/step] | data double / float [bytes] | worst-case ops | JAX jit step [us] | MPC / C double |",

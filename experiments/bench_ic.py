@@ -11,7 +11,7 @@ from Python). Writes ``bench_ic.md`` and ``bench_ic.json`` into ``--out``.
 First, the scaling table (``--scaling-only`` for just that, into ``bench_scaling.{md,json}``):
 IC with the closed form and with the warm-started active set for n = 2 .. 8 (the paper's example,
 integrator chains with ``nest="shrink"``, a random 5-D plant), facets/cells, design time,
-steps/s at batch 8192, one step's latency, pivots per step, and ProxSuite MPC's time per step.
+steps/s at batch 8192, one step's latency, pivots per step, and the default MPC's time per step.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 import icjax  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from reproduce_paper import machine, reliable_mpc, step_latency  # noqa: E402
+from reproduce_paper import machine, step_latency  # noqa: E402
 
 BATCHES = (1, 64, 1024, 8192)
 
@@ -158,22 +158,22 @@ def scaling(quick: bool) -> list:
             print(json.dumps(rows[-1]), flush=True)
         if any(r["plant"] == plant and "error" not in r for r in rows):  # MPC on the same runs
             t_mpc = time.perf_counter()
-            mpc = reliable_mpc(problem, x0[0], refs[0])
+            mpc = icjax.MPC(problem)
             mpc.prepare(M)
             st = np.concatenate([mpc.simulate(np.asarray(x0[i]), np.asarray(refs[i])).solve_time for i in range(1 if quick else 5)])
             print(f"  MPC on {plant}: {time.perf_counter() - t_mpc:.1f} s", file=sys.stderr, flush=True)
             for r in rows:
                 if r["plant"] == plant:
                     r["mpc_step_us"] = float(np.median(st) * 1e6)
-                    r["mpc_solver"] = mpc.solver
+                    r["mpc_solver"] = f"{mpc.solver}, {mpc.formulation}"
     return rows
 
 
 def scaling_markdown(rows) -> str:
     head = ("\n## Scaling with the state size: closed form against active set (IC)\n\n"
             f"Batch {max(r.get('batch', 0) for r in rows)} of random references and starts inside Omega_v (`paper_family`), the controller compiled "
-            "in; latency: one jitted `icjax.step` from Python; MPC: ProxSuite, the plant's horizon (shrinking), "
-            "on 5 of the runs, quadprog where ProxSuite fails on the first run (`reliable_mpc`), "
+            "in; latency: one jitted `icjax.step` from Python; MPC: `icjax.MPC(problem)` (its default solver and "
+            "formulation), the plant's horizon (shrinking), on 5 of the runs, "
             "median solver time per step. Chains: `tests/systems.py`, natural low gain (I, 10) with nest=\"shrink\" "
             "(lambda); the random plant: `random_plant(5, 1, 5)` with high (I, 0.1), low (0.1 I, 10).\n\n")
     header = ["plant", "n", "solver", "sets v / o", "Minkowski facets / cells", "lambda", "design [s]", "M steps/s",

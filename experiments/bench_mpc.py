@@ -33,6 +33,7 @@ import time
 from pathlib import Path
 
 import matplotlib
+import matplotlib.ticker
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -180,7 +181,8 @@ def figure(sweep: dict, path: Path):
         med = np.array([sweep[N][name]["median_ms"] for N in horizons])
         p95 = np.array([sweep[N][name]["p95_ms"] for N in horizons])
         mx = np.array([sweep[N][name]["max_ms"] for N in horizons])
-        line = ax.plot(horizons, med, "o-", label=name, lw=2.5 if name.startswith("default") else 1.2)[0]
+        default = name.startswith("default")
+        line = ax.plot(horizons, med, "k--" if default else "o-", label=name, lw=2.0 if default else 1.2, zorder=3 if default else 2)[0]
         ax.fill_between(horizons, med, p95, color=line.get_color(), alpha=0.15)
         ax.plot(horizons, mx, ":", color=line.get_color(), lw=0.8)
     ax.axhline(10.0, color="k", lw=0.8, ls="--")
@@ -188,6 +190,7 @@ def figure(sweep: dict, path: Path):
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xticks(horizons, [str(N) for N in horizons])
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax.set_xlabel("horizon N (steps of 0.01 s)")
     ax.set_ylabel("solve time per step [ms]")
     ax.set_title("MPC per step, disturbed closed loop (double integrator): median (line), p95 (band), max (dotted)",
@@ -204,9 +207,14 @@ def main(argv=None):
     ap.add_argument("--out", default="results", help="folder for bench_mpc.md/.json/.png")
     ap.add_argument("--quick", action="store_true", help="two horizons, short loops, one repeat (smoke run)")
     ap.add_argument("--steps", type=int, default=None, help="closed-loop steps of the sweep (default 200)")
+    ap.add_argument("--figure-only", action="store_true", help="redraw bench_mpc.png from bench_mpc.json")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.figure_only:
+        saved = json.loads((out / "bench_mpc.json").read_text())["sweep"]
+        figure({int(N): v for N, v in saved.items()}, out / "bench_mpc.png")
+        return
     horizons = (50, 100) if args.quick else (50, 100, 200, 400, 800)
     steps = args.steps or (20 if args.quick else 200)
     repeats = 1 if args.quick else 2

@@ -8,7 +8,7 @@ tests (IC, LQR, each safe and not). Runs: ``icjax.references.paper_family`` of t
 family's ``Omega_v``: random sine/step/triangle references scaled into 0.98 Omega_v, starts
 random in 0.98 Omega_v with a third at 0.98 x a vertex (``starts="mixed"``), and a boundary
 study (``starts="vertex"``, a tenth of the runs). Run ``i`` is ``family(fold_in(key(seed), i))``
-for every controller, so they face the same runs; MPC (ProxSuite, shrinking horizon) takes the
+for every controller, so they face the same runs; MPC (`icjax.MPC(problem)`, shrinking horizon) takes the
 first ``--mpc`` of them for the J / J_MPC column. Writes ``monte_carlo.md``/``.json``, the
 boundary table, histograms, and the first 10^4 per-run summaries (``runs_sample.npz``); the
 full per-run arrays stay in the checkpoints (``--checkpoint``, default ``OUT/checkpoints``), so

@@ -28,7 +28,7 @@ import icjax  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from reproduce_paper import machine, reliable_mpc  # noqa: E402
+from reproduce_paper import machine  # noqa: E402
 from systems import integrator_chain, random_plant, weights  # noqa: E402
 
 
@@ -74,10 +74,9 @@ def main(argv=None):
         family = icjax.references.paper_family(both, N=2 * problem.horizon, starts="inside", amplitude=(0.5, 4.0),
                                                level=(-2.0, 2.0))
         res = {k: icjax.monte_carlo(c, family, runs, key=11, progress=False) for k, c in designs.items()}
-        probe = family(jax.random.fold_in(jax.random.key(11), 0))
-        mpc = reliable_mpc(problem, *probe)
+        mpc = icjax.MPC(problem)
         res["MPC"] = icjax.monte_carlo(mpc, family, n_mpc, key=11, progress=False)
-        entry_solver = mpc.solver
+        entry_solver = f"{mpc.solver}, {mpc.formulation}"
         base = res["MPC"].summary.cost
         entry = {"lambda*": lam, "auto low": [np.asarray(a).tolist() for a in auto_low], "MPC solver": entry_solver}
         for name, r in res.items():
@@ -95,8 +94,8 @@ def main(argv=None):
     md += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
     md += ["", "shrink: the natural low-gain weights (I, 10 R) with Omega_o scaled by lambda* to fit into Omega_v; "
            "auto: the low-gain weights of the grid (sigma Q, rho R) with the largest nested Omega_v. Runs: "
-           "references along the first state scaled into both domains, starts inside them. MPC: ProxSuite, or quadprog where "
-           "ProxSuite fails on a probe run (the condensed QPs of the 4- and 5-chains; `reliable_mpc`)."]
+           "references along the first state scaled into both domains, starts inside them. MPC: `icjax.MPC(problem)` "
+           "(its default solver and formulation, named in the table)."]
     (args.out / "nesting.md").write_text("\n".join(md) + "\n")
     (args.out / "nesting.json").write_text(json.dumps(report, indent=1, default=float))
     print("\n".join(md))

@@ -46,7 +46,8 @@ PAPER_TABLE2 = {  # Table II (GUROBI block): total [s] of 100 simulations, longe
     "IC (GUROBI LP)": (31.0, 5.0),
     "eIC (GUROBI LP)": (104.0, 15.0),
 }
-MPC_BACKENDS = ["proxsuite", "osqp", "clarabel", "highs", "daqp", "piqp", "quadprog"]
+#: MPC solvers of Table II: the default first (its percentages are the base), then each backend
+MPC_BACKENDS = ["auto", "proxsuite", "daqp", "piqp", "quadprog", "osqp", "clarabel", "highs"]
 
 
 def machine() -> dict:
@@ -58,19 +59,6 @@ def machine() -> dict:
         "jax": jax.__version__,
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
-
-
-def reliable_mpc(problem, x0, reference):
-    """ProxSuite MPC, unless it fails on a probe run (``x0``, ``reference``): then quadprog.
-
-    ProxSuite at its absolute tolerance 1e-9 fails every step on the condensed QPs of the
-    4- and 5-integrator chains (entries ~1e4), and the documented fallback (the shifted plan, zero
-    at first) then lets the chain diverge; quadprog solves them exactly."""
-    mpc = icjax.MPC(problem)
-    probe = mpc.simulate(np.asarray(x0), np.asarray(reference))
-    if np.any(np.asarray(probe.qp_failed)):
-        return icjax.MPC(problem, solver="quadprog")
-    return mpc
 
 
 class Results:
@@ -159,7 +147,7 @@ def table1(problem, ctrls, mpc, refs, out, results):
             header,
             rows,
             "Table I: tracking cost J of eq. (1), x0 = 0, M = N = 150",
-            "MPC: ProxSuite, horizon 150, shrinking (the full OCP optimum). Max violation: the largest "
+            "MPC: `icjax.MPC(problem)` (DAQP on the condensed QP), horizon 150, shrinking (the full OCP optimum). Max violation: the largest "
             "violation of X or U over the run (0: none above 1e-12). Infeasible: steps where the interpolation LP "
             "had no solution and the low-gain fallback was used (or S(x) was empty, or a QP failed). "
             "Saturated: steps where the law's input was clipped onto U. Filtered: steps where the "
@@ -234,6 +222,12 @@ def step_latency(ctrl, r, dtype=np.float64) -> np.ndarray:
     return np.asarray(times)
 
 
+def _solver_label(problem, solver: str) -> str:
+    """``"daqp, condensed (default)"`` for ``solver="auto"``, else the solver and its formulation."""
+    mpc = icjax.MPC(problem, solver=solver)
+    return f"{mpc.solver}, {mpc.formulation}" + (" (default)" if solver == "auto" else "")
+
+
 def table2(problem, ctrls, refs, out, results, repeats: int, backends: list, budget_s: float):
     r = refs["sine"]
     x0 = np.zeros(problem.n)
@@ -243,10 +237,10 @@ def table2(problem, ctrls, refs, out, results, repeats: int, backends: list, bud
         "runs timed",
         f"t for {repeats} runs [s]",
         "t_max [ms]",
-        "% t vs MPC (ProxSuite)",
+        "% t vs MPC (default)",
         "% t_max",
     ]
-    jobs = [("MPC", b, b) for b in backends]
+    jobs = [("MPC", _solver_label(problem, b), b) for b in backends]
     for name in ("IC", "eIC"):
         jobs.append((name, "closed form (JAX)", name))
         jobs.append((name, "HiGHS LP per step", name))
@@ -272,7 +266,7 @@ def table2(problem, ctrls, refs, out, results, repeats: int, backends: list, bud
             done, total = repeats, time.perf_counter() - t0
             longest = float(step_latency(c, r).max())
         raw.append((ctrl_name, solver, done, total * repeats / done, longest))
-        ref = next((t for t in raw if t[:2] == ("MPC", "proxsuite")), None)
+        ref = next((t for t in raw if t[0] == "MPC" and t[1].endswith("(default)")), None)
 
         def pct(value, base):
             return f"{(value / base - 1) * 100:+.1f}%"
@@ -301,14 +295,14 @@ def table2(problem, ctrls, refs, out, results, repeats: int, backends: list, bud
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("results/paper"))
-    ap.add_argument("--quick", action="store_true", help="a short run for CI: few repeats, ProxSuite only")
+    ap.add_argument("--quick", action="store_true", help="a short run for CI: few repeats, the default MPC only")
     ap.add_argument("--repeats", type=int, default=None, help="simulations per Table II entry (default 100, quick 3)")
     ap.add_argument("--budget", type=float, default=None, help="seconds per Table II entry before it stops early (default 20)")
     args = ap.parse_args(argv)
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     repeats = args.repeats or (3 if args.quick else 100)
-    backends = ["proxsuite"] if args.quick else MPC_BACKENDS
+    backends = ["auto"] if args.quick else MPC_BACKENDS
     results = Results(out, {"command": " ".join(["python", *sys.argv]), "machine": machine(), "quick": args.quick})
     t_start = time.perf_counter()
 

@@ -8,7 +8,7 @@ also of ``(Q, R)``; the cost (1) keeps the problem's ``Q = I, R = 1``). Training
 sets are random references of the paper's families (scaled into the initial ``Omega_v``,
 ``x0 = 0``). ``icjax.tuning.tune`` runs Adam on the normalised mean J plus admissibility
 penalties, designing afresh between steps (see its docstring). Held-out evaluation: J before
-and after (mean and per family) beside the saturated LQR and MPC (ProxSuite, by default on
+and after (mean and per family) beside the saturated LQR and MPC (`icjax.MPC(problem)`, by default on
 every held-out reference, else ``--mpc`` per family), with violating and infeasible runs.
 Writes ``results.json``, ``results.md`` and ``loss.png`` into ``--out``.
 """
