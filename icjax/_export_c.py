@@ -12,7 +12,12 @@ the controller protocol (laws, chain of sets and pairs, box, filter):
 
 1. feedforward of every law over the preview window, ``l_k = sum_{i=1}^N Lbar_i r_{k+i}``
    (eq. (12) with the truncation of the DESIGN conventions; the JAX code runs the equivalent
-   backward recursion over the whole reference);
+   backward recursion over the whole reference), each sample's ``n`` products summed directly
+   and the ``N`` samples' partial sums with Kahan's compensation: the sum's rounding error is a
+   few units of ``sum |Lbar_i r_{k+i}|`` at any ``N`` (on the Crazyflie's two axes at N = 800
+   in float, where neither the clip nor the filter acts, 5e-7 of the input bound from the
+   float64 law, the plain running sum 9e-6; ISO C without -ffast-math keeps the compensation:
+   no reassociation);
 2. IC/eIC: the closed-form coefficient of every pair (LP (24)-(27), (32)-(35), (38)-(41)), its
    cells, the innermost feasible pair's convex combination of tracking laws, the low-gain
    fallback; the saturated LQR: ``K x + l_k``;
@@ -21,7 +26,10 @@ the controller protocol (laws, chain of sets and pairs, box, filter):
    candidate active sets for ``m = 2, 3``).
 
 Every loop runs over a fixed size of the design (no data-dependent trip count); the header
-states the worst-case operation count. Only ``<math.h>`` is used (``HUGE_VAL``).
+states the worst-case operation count, by kind (`operation_counts`: multiplications,
+additions, divisions, comparisons). The closed form keeps no per-facet array: it passes over
+the facets twice (the coefficient, then the feasibility at it), so the stack of a step is a
+few hundred bytes whatever the facet count. Only ``<math.h>`` is used (``HUGE_VAL``).
 
 An `icjax.decoupled` controller exports as one ``NAME_step`` over the concatenated state,
 input and reference: each part is the code above with its identifiers prefixed (``p0_``,
@@ -45,47 +53,69 @@ from ._controllers import JaxController
 from ._decoupled import DecoupledController
 from ._lqr import gains_of
 
-__all__ = ["export_c", "operation_count"]
+__all__ = ["export_c", "operation_count", "operation_counts", "OPERATION_KINDS"]
 
 _TEMPLATE = r"""
 /* ---------------------------------------------------------------- the online law (fixed cost) */
 #define TOLF ((T)1e3 * @EPS@)
 #define BIG ((T)@HUGE@)
 
-/* l_k of every law: sum_{i=1}^{NP} Lbar_i r_{k+i} (zero samples past the end of the reference). */
+/* l_k of every law: sum_{i=1}^{NP} Lbar_i r_{k+i} (zero samples past the end of the reference).
+ * Each sample's NX products are summed directly; the NP partial sums are accumulated with
+ * Kahan's compensation (fixed cost, no branch): the error of the sum is a few roundings of
+ * sum |Lbar_i r_{k+i}|, independent of NP, where the plain running sum loses up to NP of them.
+ * ISO C99 without -ffast-math keeps the order of these operations (no reassociation). */
 static void feedforward(const T preview[(NP + 1) * NX], T ff[NLAWS][NU])
 {
     int a, i, j, l;
     for (a = 0; a < NLAWS; ++a)
         for (i = 0; i < NU; ++i) {
-            T s = 0;
-            for (l = 1; l <= NP; ++l)
-                for (j = 0; j < NX; ++j)
-                    s += LBAR[a][l - 1][i][j] * preview[l * NX + j];
+            T s = 0, comp = 0;  /* the sum and the low part it has lost */
+            for (l = 1; l <= NP; ++l) {
+                const T *r = preview + l * NX;  /* r_{k+l} */
+                T p = LBAR[a][l - 1][i][0] * r[0], y, t;
+                for (j = 1; j < NX; ++j) p += LBAR[a][l - 1][i][j] * r[j];
+                y = p - comp;
+                t = s + y;
+                comp = (t - s) - y;
+                s = t;
+            }
             ff[a][i] = s;
         }
 }
 
 #if NPAIRS > 0 && !ACTIVE_SET
-/* The closed-form optimum of min c s.t. x in c (P + po) + (1 - c)(O + io) for pair p. */
+/* Facet j of pair p's Minkowski sum at x: c den_j >= num_j is its half of the LP. */
+static void facet(int p, int j, const T x[NX], const T po[NX], const T io[NX], T *num, T *den)
+{
+    T an = 0, ad = 0;
+    int i;
+    for (i = 0; i < NX; ++i) {
+        an += NORMALS[p][j][i] * (x[i] - io[i]);
+        ad += NORMALS[p][j][i] * (po[i] - io[i]);
+    }
+    *num = an - H_INNER[p][j];
+    *den = H_OUTER[p][j] - H_INNER[p][j] + ad;
+}
+
+/* The closed-form optimum of min c s.t. x in c (P + po) + (1 - c)(O + io) for pair p: the
+ * coefficient from the facets, then their feasibility at it (a second pass over the facets,
+ * recomputing num_j and den_j rather than keeping 2 NJ reals on the stack). */
 static int solve_pair(int p, const T x[NX], const T po[NX], const T io[NX], T *c_out, T z[NX])
 {
-    T num[NJ], den[NJ], rhs[NX + 2], best = 0, c, tol = TOLF * TOL_SCALE[p];
+    T rhs[NX + 2], best = 0, c, num, den, tol = TOLF * TOL_SCALE[p];
     int j, i, k, jstar = 0, cell = 0, feasible = 1;
     for (j = 0; j < NJ; ++j) {
-        T an = 0, ad = 0, ratio;
-        for (i = 0; i < NX; ++i) {
-            an += NORMALS[p][j][i] * (x[i] - io[i]);
-            ad += NORMALS[p][j][i] * (po[i] - io[i]);
-        }
-        num[j] = an - H_INNER[p][j];
-        den[j] = H_OUTER[p][j] - H_INNER[p][j] + ad;
-        ratio = den[j] > tol ? num[j] / den[j] : -BIG;
+        T ratio;
+        facet(p, j, x, po, io, &num, &den);
+        ratio = den > tol ? num / den : -BIG;
         if (j == 0 || ratio > best) { best = ratio; jstar = j; }  /* the first maximum */
     }
     c = best < 0 ? 0 : (best > 1 ? 1 : best);
-    for (j = 0; j < NJ; ++j)
-        if (!(num[j] <= c * den[j] + tol)) feasible = 0;
+    for (j = 0; j < NJ; ++j) {  /* the same num_j, den_j again: no per-facet array on the stack */
+        facet(p, j, x, po, io, &num, &den);
+        if (!(num <= c * den + tol)) feasible = 0;
+    }
     for (i = 0; i < NX; ++i) rhs[i] = x[i] - c * po[i] - (1 - c) * io[i];
     rhs[NX] = c;
     rhs[NX + 1] = 1 - c;
@@ -432,35 +462,99 @@ def _padded_pairs(ctrl: JaxController):
     return out, J, C
 
 
-def operation_count(ctrl: JaxController) -> int:
-    """Worst-case floating-point operations (adds, multiplies, divides, compares) of one C step
-    (a decoupled controller: the sum over its parts)."""
-    if isinstance(ctrl, DecoupledController):
-        return sum(operation_count(p) for p in ctrl.parts)
+OPERATION_KINDS = ("mul", "add", "div", "cmp")
+"""The kinds `operation_counts` counts: multiplications, additions and subtractions,
+divisions, comparisons (of reals: ``<``, ``>``, the tests of ``|a|``, min and max)."""
+
+
+def _ops(mul=0, add=0, div=0, cmp=0) -> np.ndarray:
+    return np.array([mul, add, div, cmp], dtype=np.int64)
+
+
+def _closed_form_pair(n: int, J: int, C: int) -> np.ndarray:
+    """One ``solve_pair`` of the closed form: J facets, C cells per facet."""
+    facet = _ops(mul=2 * n, add=4 * n + 3)
+    ops = _ops(mul=1)  # tol
+    ops = ops + J * (facet + _ops(div=1, cmp=2))  # the coefficient: ratios and their maximum
+    ops = ops + _ops(cmp=2)  # the clip to [0, 1]
+    ops = ops + J * (facet + _ops(mul=1, add=1, cmp=1))  # feasibility, facets recomputed
+    ops = ops + n * _ops(mul=2, add=3) + _ops(add=1)  # the right-hand side
+    if C > 1:  # the cell of the active facet: weights, their minimum, the best cell
+        ops = ops + C * ((n + 1) * _ops(mul=n + 2, add=n + 2, cmp=1) + _ops(cmp=1))
+    return ops + n * _ops(mul=n + 3, add=n + 3, cmp=1)  # the decomposition z
+
+
+def _active_set_pair(n: int, NS: int, max_pivots: int) -> np.ndarray:
+    """One ``solve_pair`` of the dual simplex: NS rows per set, at most ``max_pivots`` pivots
+    (every pass counted with its Sherman-Morrison update, the costlier of its two ends)."""
+    n1, NR = n + 1, 2 * NS + 2
+    ops = NS * _ops(mul=3 * n, add=3 * n + 4)  # the rows of the LP
+    ops = ops + _ops(cmp=2 * NR) + _ops(cmp=2 * NR * n1) + _ops(mul=1, add=2)  # scales, tol
+    ops = ops + n * _ops(mul=1, add=n) + n * n * _ops(mul=1, add=1)  # the cost, the cold inverse
+    per_pass = (n1 * n1 * _ops(mul=1, add=1)  # the vertex
+                + NR * _ops(mul=n1, add=n1 + 1, cmp=2)  # slacks, the most violated row
+                + n1 * (n1 * _ops(mul=2, add=2) + _ops(cmp=1))  # direction, reduced costs
+                + n1 * _ops(div=1, cmp=2)  # the ratio test
+                + n1 * _ops(mul=1, add=2, div=1, cmp=3)  # its ties
+                + n1 * (n1 * _ops(mul=1, add=1) + _ops(add=1))  # Sherman-Morrison: w
+                + n1 * n1 * _ops(mul=1, add=1, div=1))  # and the rank-one update
+    ops = ops + (max_pivots + 1) * per_pass
+    return ops + 2 * n1 * (n1 * _ops(mul=1, add=1) + _ops(add=1)) + _ops(cmp=2 + n)  # refinement, clip
+
+
+def _counts(ctrl) -> np.ndarray:
     n, m = np.shape(ctrl.B)
     N, L = ctrl.horizon, len(ctrl.laws)
-    ops = 2 * L * N * m * n  # feedforward
-    if ctrl.pairs and isinstance(ctrl.pairs[0], ActiveSetPair):
-        NR, n1 = 2 * max(np.shape(S.g)[0] for S in ctrl.sets) + 2, n + 1
-        per_pass = 2 * NR * n1 + 9 * n1 * n1 + 8 * n1  # vertex, slacks, direction, ratios, update
-        per_pair = NR * (4 * n + 4) + 2 * n * n + (ctrl.pairs[0].max_pivots + 1) * per_pass + 4 * n1 * n1
-        ops += len(ctrl.pairs) * (per_pair + m * (4 * n + 6))
-    elif ctrl.pairs:
-        _, J, C = _padded_pairs(ctrl)
-        per_pair = J * (6 * n + 6) + 2 * J + 4 * n + 4  # facets, feasibility, right-hand side
-        per_pair += (C * (n + 1) * (2 * (n + 2) + 1) + 2 * C) if C > 1 else 0  # cells
-        per_pair += n * (2 * (n + 2) + 3)  # the decomposition
-        ops += len(ctrl.pairs) * (per_pair + m * (4 * n + 6))  # and one blend per pair
+    ops = L * m * N * _ops(mul=n, add=n + 3)  # the feedforward: n products per sample, Kahan's sum
+    if ctrl.pairs:
+        blend = m * (n * _ops(mul=2, add=3) + _ops(mul=2, add=4))
+        if isinstance(ctrl.pairs[0], ActiveSetPair):
+            NS = max(np.shape(S.g)[0] for S in ctrl.sets)
+            pair = _active_set_pair(n, NS, ctrl.pairs[0].max_pivots)
+        else:
+            _, J, C = _padded_pairs(ctrl)
+            pair = _closed_form_pair(n, J, C)
+        ops = ops + len(ctrl.pairs) * (pair + blend)  # every pair is solved, and blended
     else:
-        ops += m * 2 * n
-    ops += 10 * m  # saturation
+        ops = ops + m * _ops(mul=n, add=n + 1)  # K x + l
+    ops = ops + m * _ops(mul=1, add=3, cmp=6)  # the clip onto U and its flag
     if ctrl.safety is not None:
         p = np.shape(ctrl.safety.G)[0]
         T = np.shape(ctrl.safety.cand_rows)[0]
-        ops += p * (2 * n + 3)
-        ops += p * 6 + 4 if m == 1 else (T + 1) * (m * (5 * m + 1) + p * (2 * m + 1) + 3 * m + 2)
-        ops += 4 * m
-    return int(ops)
+        ops = ops + p * _ops(mul=n, add=n + 1, cmp=2) + _ops(mul=1, add=1)  # h = h0 - H x, tol
+        if m == 1:  # the interval
+            ops = ops + p * _ops(div=1, cmp=3) + _ops(add=1, cmp=4)
+        else:  # u itself and every candidate active set
+            cand = (m * m * _ops(mul=3, add=2) + p * _ops(mul=m, add=m + 1, cmp=1)
+                    + _ops(mul=m, add=2 * m, cmp=1))
+            ops = ops + (T + 1) * cand
+        ops = ops + m * _ops(add=1, cmp=2)  # the change flag
+    return ops
+
+
+def operation_counts(ctrl: JaxController) -> dict:
+    """Worst-case floating-point operations of one C step, by kind (`OPERATION_KINDS`):
+    ``{"mul": .., "add": .., "div": .., "cmp": ..}`` (a decoupled controller: the sums over
+    its parts). Counted from the generated code, every loop at its fixed trip count and every
+    branch at its costlier side; the integer work (indices, the status bits) is not counted."""
+    ctrl = jax.device_get(ctrl)
+    if isinstance(ctrl, DecoupledController):
+        total = sum(_counts(p) for p in ctrl.parts)
+    else:
+        total = _counts(ctrl)
+    return {k: int(v) for k, v in zip(OPERATION_KINDS, total)}
+
+
+def operation_count(ctrl: JaxController) -> int:
+    """Worst-case floating-point operations (multiplications, additions, divisions,
+    comparisons) of one C step: the sum of `operation_counts` (a decoupled controller: the
+    sum over its parts)."""
+    return sum(operation_counts(ctrl).values())
+
+
+def _describe(counts: dict) -> str:
+    return (f"{counts['mul']} multiplications, {counts['add']} additions/subtractions, {counts['div']} divisions, "
+            f"{counts['cmp']} comparisons")
 
 
 _EXAMPLE = r"""/* {name}_example.c: the closed loop x+ = A x + B u of {name}_step along a reference, and J of
@@ -547,7 +641,8 @@ class _Code:
             text, nbytes = _array(key, value, ctype, precision)
             arrays.append(text)
             size += nbytes
-        self.n, self.m, self.N, self.size, self.ops = n, m, N, size, operation_count(ctrl)
+        self.n, self.m, self.N, self.size, self.counts = n, m, N, size, operation_counts(ctrl)
+        self.ops = sum(self.counts.values())
         self.data_names = tuple(data)
         weights = "; ".join(f"{k}: Q = {np.asarray(q).tolist()}, R = {np.asarray(r).tolist()}" for k, (q, r) in ctrl.weights.items())
         facets = ", ".join(f"{s}: {P.n_facets}" for s, P in zip(ctrl.SET_NAMES, ctrl.sets))
@@ -572,7 +667,7 @@ class _Code:
 
 # the template's own macros and functions: prefixed per part of a decoupled controller
 _PART_NAMES = ("NX", "NU", "NP", "NLAWS", "NPAIRS", "NJ", "NC", "SAFE", "ACTIVE_SET", "NS", "MAXPIV", "NF", "NT", "NR",
-               "TOLF", "BIG", "feedforward", "solve_pair", "blend", "project")
+               "TOLF", "BIG", "feedforward", "facet", "solve_pair", "blend", "project")
 _COMMENT = re.compile(r"/\*.*?\*/", re.S)
 
 
@@ -594,7 +689,7 @@ def _in_place(body: str, name: str, stride: str) -> str:
          f"static int {name}_step(const T *x, const T *preview, T *u)"),
         ("static void feedforward(const T preview[(NP + 1) * NX], T ff[NLAWS][NU])",
          "static void feedforward(const T *preview, T ff[NLAWS][NU])"),
-        ("preview[l * NX + j]", f"preview[l * {stride} + j]"),
+        ("preview + l * NX;", f"preview + l * {stride};"),
     )
     for old, new in swaps:
         if body.count(old) != 1:  # the template changed: the in-place reading must follow it
@@ -617,32 +712,33 @@ def _header(name: str, up: str, comment: str, n: int, m: int, N: int, precision:
     )
 
 
-def _footer(name: str, size: int, ops: int, precision: str) -> str:
+def _footer(name: str, size: int, counts: dict, precision: str) -> str:
     return (
         f" * Data: {size} bytes of static const {precision} (and int) arrays.\n"
-        f" * Worst-case cost of {name}_step: {ops} floating-point operations, no allocation, no\n"
-        f" *   data-dependent loop bounds, no global mutable state.\n"
+        f" * Worst-case cost of {name}_step: {sum(counts.values())} floating-point operations ({_describe(counts)}),\n"
+        f" *   no allocation, no data-dependent loop bounds, no global mutable state. The feedforward\n"
+        f" *   sums are compensated (Kahan): their error does not grow with the preview length.\n"
         " */\n"
     )
 
 
 def _single(ctrl, name: str, precision: str):
-    """``(header, source, size, ops)`` of one designed controller."""
+    """``(header, source, size, counts)`` of one designed controller."""
     code = _Code(ctrl, name, precision)
     details = "".join(f" * {line}\n" for line in code.details.splitlines())
     comment = (
         f"/* {name}: {code.kind}, generated by icjax on {datetime.date.today().isoformat()}.\n"
         f" * Plant: n = {code.n} states, m = {code.m} inputs; preview N = {code.N} (the feedforward window).\n"
-        + details + _footer(name, code.size, code.ops, precision)
+        + details + _footer(name, code.size, code.counts, precision)
     )
     header = _header(name, name.upper(), comment, code.n, code.m, code.N, precision)
     source = (comment + f'#include <float.h>\n#include <math.h>\n#include "{name}.h"\n\n'
               + f"#define T {name}_real\n" + code.defines + "\n" + code.body)
-    return header, source, code.size, code.ops
+    return header, source, code.size, code.counts
 
 
 def _decoupled(ctrl: DecoupledController, name: str, precision: str):
-    """``(header, source, size, ops)`` of a decoupled controller: the parts' code, prefixed,
+    """``(header, source, size, counts)`` of a decoupled controller: the parts' code, prefixed,
     and one ``NAME_step`` over the concatenated blocks."""
     up = name.upper()
     n, m, N = np.shape(ctrl.B)[0], np.shape(ctrl.B)[1], ctrl.horizon
@@ -659,14 +755,14 @@ def _decoupled(ctrl: DecoupledController, name: str, precision: str):
         lines.append(f"Part {i}: {code.kind}, states {xs.start}..{xs.stop - 1}, inputs {us.start}..{us.stop - 1}, "
                      f"preview N = {code.N}, {code.ops} operations, {code.size} bytes.\n"
                      + "".join(f"  {line}\n" for line in code.details.splitlines()))
-    ops = operation_count(ctrl)
+    counts = operation_counts(ctrl)
     comment = (
         f"/* {name}: DecoupledController of {len(ctrl.parts)} parts, generated by icjax on "
         f"{datetime.date.today().isoformat()}.\n"
         f" * Plant: n = {n} states, m = {m} inputs; preview N = {N} (the longest part's window). Each part\n"
         f" *   acts on its block of x, of the preview rows and of u; the status is the OR of the parts'.\n"
         + "".join(f" * {line}\n" for line in "".join(lines).splitlines())
-        + _footer(name, size, ops, precision)
+        + _footer(name, size, counts, precision)
     )
     header = _header(name, up, comment, n, m, N, precision)
     step = (
@@ -675,7 +771,7 @@ def _decoupled(ctrl: DecoupledController, name: str, precision: str):
     )
     source = (comment + f'#include <float.h>\n#include <math.h>\n#include "{name}.h"\n\n#define T {name}_real\n\n'
               + "\n".join(parts) + "\n" + step)
-    return header, source, size, ops
+    return header, source, size, counts
 
 
 def export_c(
@@ -703,7 +799,7 @@ def export_c(
     -------
     dict
         ``header``, ``source`` (and ``example``) paths, ``data_bytes``, ``operations`` (the
-        worst case per step).
+        worst case per step) and ``operation_counts`` (the same by kind, `operation_counts`).
     """
     if not isinstance(controller, JaxController):
         raise TypeError(f"export_c: expected a JAX controller, got {type(controller).__name__}")
@@ -716,13 +812,14 @@ def export_c(
     ctrl = jax.device_get(controller)
     n, m = np.shape(ctrl.B)
     emit = _decoupled if isinstance(ctrl, DecoupledController) else _single
-    header, source, size, ops = emit(ctrl, name, precision)
+    header, source, size, counts = emit(ctrl, name, precision)
     up = name.upper()
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     (directory / f"{name}.h").write_text(header)
     (directory / f"{name}.c").write_text(source)
-    out = {"header": directory / f"{name}.h", "source": directory / f"{name}.c", "data_bytes": size, "operations": ops}
+    out = {"header": directory / f"{name}.h", "source": directory / f"{name}.c", "data_bytes": size,
+           "operations": sum(counts.values()), "operation_counts": counts}
     if reference is not None:
         r = np.asarray(reference, dtype=float)
         if r.ndim != 2 or r.shape[1] != n or len(r) < 2:

@@ -14,8 +14,20 @@ runs and parses. Claims:
 2. QEMU's output equals the host's bit for bit (-std=c99 keeps -ffp-contract=off: no fused
    multiply-add on either side);
 3. in float the inputs are within 1e-5 of the input bound of icjax.step in float32 on the
-   same vectors (read back from the host's dump), and the status bits are equal (no
-   exceptions needed for these designs: max_status_mismatch = 0).
+   same vectors (read back from the host's dump; the feedforward by the window sum of eq.
+   (12), as the C computes it), and the status bits are equal (no exceptions needed for these
+   designs: max_status_mismatch = 0); the Crazyflie's two axes at N = 800 also within 1e-5 of
+   the float64 law (the exact law of the same vectors: 5e-6 measured, 5e-7 where neither the
+   clip nor the filter acts, thanks to the compensated feedforward sum);
+4. the step's stack, painted and scanned on the device, is within GCC's static bound
+   (`icjax.embedded.footprint`, -fcallgraph-info): 216 B for the stand-in two axes, of the 1800 B the
+   Crazyflie firmware gives its whole stabilizer task.
+
+The two-axis case generates per-axis references on the device (`harness.Kinematic`): smooth
+minimum-jerk trajectories through random waypoints and sines inside the workspace, within the
+speed and acceleration limits of `icjax.references.waypoint_family`, holds, and the
+experiment's steps; states near them (tracking errors) or anywhere in and around each axis's
+domain.
 
 QEMU does not emulate the DWT cycle counter (CYCCNT reads 0 in QEMU 7.2); the harness reports
 instruction counts from SysTick under ``-icount`` instead, which are not cycles.
@@ -50,15 +62,19 @@ def paper_ic():
     return icjax.design_ic(icjax.paper_problem(), safe=True)
 
 
-def check_run(run, ctrl, tol=1e-5):
+def check_run(run, ctrl, tol=1e-5, tol64=None):
     """The claims common to every design: fits, ARM == host, C == JAX; the vectors' coverage."""
     print("\n" + run.summary())
     assert run.controller.flash > 0 and run.controller.ram == 0  # static const data only, no mutable state
     assert run.elf.flash <= harness.FLASH_BYTES, run.elf
     assert run.elf.ram + run.stack_bytes <= harness.RAM_BYTES, (run.elf, run.stack_bytes)
     assert run.stack_bytes < run.arm_only["STACK"][1], "the step's stack reached the bottom of the probe"
-    report = harness.compare(run, ctrl, tol=tol)
-    print(f"  C vs JAX: max |u_C - u_JAX| / bound = {report['max_rel_error']:.3g}")
+    if run.precision == "float":  # no soft-float calls: the compiler's bound covers the whole step
+        assert run.controller.external_calls == () and run.stack_bytes <= run.controller.stack, run.controller
+    report = harness.compare(run, ctrl, tol=tol, tol64=tol64)
+    print(f"  C vs JAX: max |u_C - u_JAX| / bound = {report['max_rel_error']:.3g}"
+          + "".join(f", {k} {report[k]:.3g}" for k in ("max_rel_error_64", "jax32_rel_error_64",
+                                                       "jax32_recursion_rel_error_64") if k in report))
     # the vectors: states inside and outside the domain, every shape of preview, flagged steps
     inside = np.asarray(ctrl.domain.contains(run.x.astype(float)))
     assert 0.2 < inside.mean() < 0.95, inside.mean()
@@ -95,3 +111,48 @@ def test_other_designs_on_stm32f405(case, tmp_path):
         ctrl = icjax.design_ic(q, high=hi, low=lo, safe=True)
     run = harness.run_embedded(ctrl, tmp_path, name="ctrl", count=1000)
     check_run(run, ctrl)
+
+
+@pytest.mark.slow
+def test_crazyflie_two_axes_on_stm32f405(tmp_path):
+    """The paper's application on its own processor: both axes (one crazyflie_step, N = 800,
+    float) over 1000 on-device vectors, the references smooth per axis within the workspace
+    and the speed and acceleration limits of icjax.references.waypoint_family (and a sixth of
+    them its step), states near them or anywhere in and around each axis's domain. ARM == host
+    bit for bit; within 1e-5 of the bound of the float32 JAX law and of the float64 one; the
+    status bits equal; the step's stack a few hundred bytes (the firmware's stabilizer task has
+    1800 B in all)."""
+    ctrl, source = harness.crazyflie_controller(N=800)
+    print(f"\n  design: {source}")
+    axes = harness.crazyflie_axes()
+    run = harness.run_embedded(ctrl, tmp_path, name="crazyflie", count=1000, kinematic=axes)
+    report = check_run(run, ctrl, tol64=1e-5)
+    assert (run.count, run.n, run.m, run.N) == (1000, 4, 2, 800)
+    # the references: per axis inside its workspace less the margin, within the limits (until
+    # the end of the reference: zero rows after it), the velocity's steps within the acceleration
+    live = ~np.all(run.preview == 0, axis=2)  # (count, N + 1)
+    for (sl, part), axis in zip(harness.blocks_of(ctrl), axes):
+        p, v = (run.preview[:, :, sl.start + i].astype(float) for i in (0, 1))
+        assert np.all(np.abs(p) <= axis.half_width * (1 + 1e-6)) and np.all(np.abs(v) <= axis.speed * (1 + 1e-6))
+        both = live[:, 1:] & live[:, :-1]
+        assert np.all(np.abs(np.diff(v, axis=1))[both] <= axis.accel * axis.dt * (1 + 1e-3))
+        moving = np.mean(np.any(np.abs(v) > 0.1, axis=1))
+        assert 0.3 < moving < 0.9, moving  # trajectories, holds and steps
+        inside = np.asarray(part.domain.contains(run.x[:, sl].astype(float)))
+        assert 0.5 < inside.mean() < 0.95, inside.mean()
+    assert run.stack_bytes <= 512, run.stack_bytes
+    assert report["max_rel_error_64"] <= 1e-5 and report["max_rel_error"] <= 1e-5
+    # the costs the export states: the operation count by kind (the parts' sums) and the budget
+    budget = icjax.embedded.operation_budget(ctrl, instructions=run.instructions["max"])
+    assert budget.operations == run.operations and budget.fraction < 0.1 and budget.upper_s < 0.01
+    print("  " + str(budget))
+
+
+def test_footprint_of_a_controller(paper_ic, tmp_path):
+    """icjax.embedded.footprint: export + cross-compile in one call; the stack bound of the
+    float step (no soft-float calls), the double one's soft-float routines named."""
+    fp = icjax.embedded.footprint(paper_ic, name="ic")
+    assert fp.flash > fp.rodata > 0 and fp.ram == 0 and 0 < fp.stack < 1024 and fp.external_calls == ()
+    assert fp.frames["ic_step"] <= fp.stack
+    fd = icjax.embedded.footprint(paper_ic, name="icd", precision="double", workdir=tmp_path)
+    assert (tmp_path / "icd.o").is_file() and fd.rodata > fp.rodata and "__aeabi_dmul" in fd.external_calls

@@ -99,7 +99,7 @@ def test_c_randomised_states_equal_the_jax_step(name, tmp_path):
     call, _ = build(ctrl, tmp_path)
     rng = np.random.default_rng(0)
     V = ctrl.domain.vertices()
-    n, N = V.shape[1], ctrl.horizon
+    N = ctrl.horizon
     count = 300
     inside = rng.dirichlet(np.ones(len(V)), count) @ V * rng.uniform(0.2, 1.0, (count, 1))
     beyond = V[rng.integers(0, len(V), count)] * rng.uniform(1.02, 1.5, (count, 1))  # outside: Omega_v is convex, 0 inside
@@ -213,3 +213,65 @@ def test_c_decoupled_closed_loop_equals_simulate(decoupled_parts, tmp_path):
     np.testing.assert_allclose(xs, np.asarray(tr.x), atol=1e-9)
     np.testing.assert_array_equal(status, np.asarray(tr.status))
     assert status.any()
+
+
+def test_operation_counts_by_kind(decoupled_parts, tmp_path):
+    """The header states the worst-case count by kind; the kinds sum to the total, the parts'
+    kinds to the decoupled controller's; the budget at 168 MHz is its cycle model."""
+    from icjax._export_c import operation_counts
+
+    dec = icjax.decoupled(decoupled_parts)
+    out = icjax.export_c(dec, tmp_path, name="axes", precision="float")
+    counts = out["operation_counts"]
+    assert set(counts) == {"mul", "add", "div", "cmp"} and all(v > 0 for v in counts.values())
+    assert sum(counts.values()) == out["operations"] == _ops_of_header(out["header"])
+    parts = [operation_counts(p) for p in decoupled_parts]
+    assert counts == {k: sum(p[k] for p in parts) for k in counts}
+    header = out["header"].read_text()
+    assert f"{counts['mul']} multiplications, {counts['add']} additions/subtractions, {counts['div']} divisions" in header
+    b = icjax.embedded.operation_budget(dec, clock_hz=168e6, period_s=0.01)
+    cycles = counts["mul"] * (1 + 2 * 2 + 5 / 4) + counts["add"] + 14 * counts["div"] + 2 * counts["cmp"]
+    assert b.cycles == pytest.approx(cycles) and b.fraction == pytest.approx(cycles / 168e6 / 0.01)
+    assert b.lower_s is None and "% of the 10 ms period" in str(b)
+    with pytest.raises(ValueError, match="clock_hz"):
+        icjax.embedded.operation_budget(dec, clock_hz=0)
+
+
+def test_c_float_feedforward_is_compensated(tmp_path):
+    """float at N = 800 (the Crazyflie's lateral axis, the saturated LQR): where the input is
+    not clipped, the C input is within 2e-6 of the bound of the float64 law of the same float32
+    vectors (Kahan's sum: 2.4e-7 measured); the plain running sum (tests/embedded/harness.py's
+    plain_feedforward, the export before the compensation) is off by several times that (7.6e-6)."""
+    from embedded.harness import plain_feedforward
+    from icjax import quadrotor as q
+
+    lateral, _ = q.axis_problems(N=800)
+    Q, R = q.AXIS_WEIGHTS
+    ctrl = icjax.design_lqr(lateral, low=(Q, 10 * R))
+    rng = np.random.default_rng(3)
+    count, N = 200, ctrl.horizon
+    t = 0.01 * np.arange(N + 1)
+    A, w, ph = rng.uniform(0.5, 1.7, count), rng.uniform(0.3, 1.5, count), rng.uniform(-np.pi, np.pi, count)
+    p = A[:, None] * np.sin(w[:, None] * t + ph[:, None])
+    refs = np.stack([p, A[:, None] * w[:, None] * np.cos(w[:, None] * t + ph[:, None])], axis=2).astype(np.float32)
+    x = (refs[:, 0] + rng.uniform(-0.05, 0.05, (count, 2))).astype(np.float32)
+    u64, _, info = jax.jit(jax.vmap(lambda x, r: icjax.step(ctrl, icjax.init(ctrl, r), x)))(
+        jnp.asarray(x, float), jnp.asarray(refs, float))
+    free = np.asarray(info.status) == 0
+    assert free.sum() > 100
+    errors = {}
+    for variant in ("kahan", "plain"):
+        out = icjax.export_c(ctrl, tmp_path / variant, name="lat", precision="float")
+        if variant == "plain":
+            out["source"].write_text(plain_feedforward(out["source"].read_text()))
+        lib = tmp_path / variant / "liblat.so"
+        subprocess.run([CC, *FLAGS, "-shared", "-fPIC", str(out["source"]), "-o", str(lib), "-lm"], check=True)
+        step = ctypes.CDLL(str(lib)).lat_step
+        P = ctypes.POINTER(ctypes.c_float)
+        step.argtypes, step.restype = [P] * 3, ctypes.c_int
+        u = np.zeros((count, 1), np.float32)
+        for i in range(count):
+            xi, ri = np.ascontiguousarray(x[i]), np.ascontiguousarray(refs[i].ravel())
+            step(xi.ctypes.data_as(P), ri.ctypes.data_as(P), u[i].ctypes.data_as(P))
+        errors[variant] = float(np.abs(u[free, 0] - np.asarray(u64)[free, 0]).max() / 5.0)
+    assert errors["kahan"] <= 2e-6 and errors["plain"] > 3 * errors["kahan"], errors

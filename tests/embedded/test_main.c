@@ -3,18 +3,25 @@
  *
  * Generic over the controller: "embedded_config.h" (written by tests/embedded/harness.py)
  * includes the generated NAME.h and defines EMB_STEP (NAME_step), EMB_NX, EMB_NU, EMB_NP, the
- * real type emb_real, EMB_COUNT vectors, EMB_SEED, and three float tables: EMB_X_RANGE and
- * EMB_R_RANGE (half-widths of the states' and the references' boxes) and EMB_POINTS (EMB_NV
- * points of the domain, e.g. vertices of Omega_v; EMB_NV = 0: boxes only).
+ * real type emb_real, EMB_COUNT vectors, EMB_SEED, the EMB_NB blocks of the state (one, or one
+ * per part of an icjax.decoupled controller: EMB_BLOCK_OFF, EMB_BLOCK_DIM) and float tables:
+ * EMB_X_RANGE and EMB_R_RANGE (half-widths of the states' and the references' boxes),
+ * EMB_POINTS (points of each block's domain, e.g. vertices of its Omega_v, rows EMB_PT_START[b]
+ * .. + EMB_PT_COUNT[b]; none: boxes only) and EMB_KIN (per block: dt > 0 for a kinematic block
+ * (p, v) of a double integrator, its half-width, speed, acceleration and shortest segment).
  *
  * The (x, preview) vectors are generated here, on the device (a preview of 801 samples of 4
  * floats is 12.8 kB: none is stored), from an integer PRNG (xorshift32, one seed per vector)
- * and +, -, *, / only: with -std=c99 (no contraction) the host and the Cortex-M4F compute the
- * same bits. States: convex combinations of 1-3 points scaled into the domain, near its
- * boundary, a bit outside (a point times 1.02..1.5), uniform in the box, near the reference.
- * References over the window: constant, step, ramp, minimum-jerk 10t^3 - 15t^4 + 6t^5, rough
- * (per-sample convex combinations) and zero, between levels drawn inside the domain, a quarter
- * of them ending inside the window (zero past the end, the convention of export_c).
+ * and +, -, *, / only (square roots by Newton's method, sines by their series): with -std=c99
+ * (no contraction) the host and the Cortex-M4F compute the same bits. Per block, states:
+ * convex combinations of 1-3 points scaled into the domain, near its boundary, a bit outside
+ * (a point times 1.02..1.5), uniform in the box, near the reference. References over the
+ * window, per generic block: constant, step, ramp, minimum-jerk 10t^3 - 15t^4 + 6t^5, rough
+ * (per-sample convex combinations) and zero, between levels drawn inside the domain; per
+ * kinematic block: minimum-jerk segments through random waypoints (with holds) and sines
+ * inside the workspace within the speed and acceleration limits (v the derivative of p),
+ * hover, and the experiment's position step. A quarter of the references end inside the
+ * window (zero past the end, the convention of export_c), one end for all blocks.
  *
  * Output (floats as the hex of their bits, exactly):
  *   V i input_hash status u_0 .. u_(m-1)     per vector (input_hash: FNV-1a of x and preview)
@@ -29,12 +36,6 @@
 #include <string.h>
 
 #include "embedded_config.h"
-
-#if EMB_NV > 0
-#define EMB_HAVE_POINTS 1
-#else
-#define EMB_HAVE_POINTS 0
-#endif
 
 static emb_real x[EMB_NX], preview[(EMB_NP + 1) * EMB_NX], u[EMB_NU];
 
@@ -62,78 +63,84 @@ static float unif(void) { return (float)(next_u32() >> 8) * (1.0f / 16777216.0f)
 static float between(float a, float b) { return a + (b - a) * unif(); }
 static uint32_t below(uint32_t n) { return next_u32() % n; }
 
-/* A convex combination of 1-3 of the points times scale (without points: uniform in the box
- * of half-widths range, times scale). */
-static void draw_point(float scale, const float range[EMB_NX], float p[EMB_NX])
+/* A convex combination of 1-3 of block b's points times scale (without points: uniform in
+ * the block's box of half-widths range, times scale); only the block's coordinates of p. */
+static void draw_point(int b, float scale, const float range[EMB_NX], float p[EMB_NX])
 {
-    int j;
-#if EMB_HAVE_POINTS
-    int k, count = 1 + (int)below(3);
-    float w[3], sum = 0;
-    uint32_t idx[3];
-    (void)range;
-    for (k = 0; k < count; ++k) {
-        w[k] = 0.05f + unif();
-        sum += w[k];
-        idx[k] = below(EMB_NV);
+    int j, off = EMB_BLOCK_OFF[b], dim = EMB_BLOCK_DIM[b];
+    if (EMB_PT_COUNT[b] > 0) {
+        int k, count = 1 + (int)below(3);
+        float w[3], sum = 0;
+        uint32_t idx[3];
+        for (k = 0; k < count; ++k) {
+            w[k] = 0.05f + unif();
+            sum += w[k];
+            idx[k] = (uint32_t)EMB_PT_START[b] + below((uint32_t)EMB_PT_COUNT[b]);
+        }
+        for (j = off; j < off + dim; ++j) {
+            float s = 0;
+            for (k = 0; k < count; ++k) s += w[k] / sum * EMB_POINTS[idx[k]][j];
+            p[j] = scale * s;
+        }
+    } else {
+        for (j = off; j < off + dim; ++j) p[j] = scale * between(-1.0f, 1.0f) * range[j];
     }
-    for (j = 0; j < EMB_NX; ++j) {
-        float s = 0;
-        for (k = 0; k < count; ++k) s += w[k] / sum * EMB_POINTS[idx[k]][j];
-        p[j] = scale * s;
-    }
-#else
-    for (j = 0; j < EMB_NX; ++j) p[j] = scale * between(-1.0f, 1.0f) * range[j];
-#endif
 }
 
 /* ------------------------------------------------------------------ the test vectors */
-static void make_state(int kind, const float r0[EMB_NX])
+/* Block b of the state; kinds 0-4 for every block, 5 and 6 (tracking with larger errors) for
+ * the kinematic blocks too. */
+static void make_state(int b, int kind, const float r0[EMB_NX])
 {
     float p[EMB_NX];
-    int j;
+    int j, off = EMB_BLOCK_OFF[b], dim = EMB_BLOCK_DIM[b];
     switch (kind) {
     case 0:  /* inside */
-        draw_point(between(0.2f, 1.0f), EMB_X_RANGE, p);
+        draw_point(b, between(0.2f, 1.0f), EMB_X_RANGE, p);
         break;
     case 1:  /* near the boundary */
-        draw_point(between(0.9f, 1.0f), EMB_X_RANGE, p);
+        draw_point(b, between(0.9f, 1.0f), EMB_X_RANGE, p);
         break;
     case 2:  /* a bit outside: Omega_v is convex and holds 0, so a point (vertex) times > 1 */
-#if EMB_HAVE_POINTS
-        {
-            uint32_t k = below(EMB_NV);
+        if (EMB_PT_COUNT[b] > 0) {
+            uint32_t k = (uint32_t)EMB_PT_START[b] + below((uint32_t)EMB_PT_COUNT[b]);
             float s = between(1.02f, 1.5f);
-            for (j = 0; j < EMB_NX; ++j) p[j] = s * EMB_POINTS[k][j];
+            for (j = off; j < off + dim; ++j) p[j] = s * EMB_POINTS[k][j];
+        } else {
+            for (j = off; j < off + dim; ++j) p[j] = between(1.0f, 1.5f) * (below(2) ? 1.0f : -1.0f) * EMB_X_RANGE[j];
         }
-#else
-        for (j = 0; j < EMB_NX; ++j) p[j] = between(1.0f, 1.5f) * (below(2) ? 1.0f : -1.0f) * EMB_X_RANGE[j];
-#endif
         break;
     case 3:  /* uniform in the box, up to 1.2 times its half-widths */
         {
             float s = between(0.0f, 1.2f);
-            for (j = 0; j < EMB_NX; ++j) p[j] = s * between(-1.0f, 1.0f) * EMB_X_RANGE[j];
+            for (j = off; j < off + dim; ++j) p[j] = s * between(-1.0f, 1.0f) * EMB_X_RANGE[j];
         }
         break;
-    default:  /* tracking: near the reference */
-        for (j = 0; j < EMB_NX; ++j) p[j] = r0[j] + 0.05f * between(-1.0f, 1.0f) * EMB_X_RANGE[j];
+    default:  /* tracking: near the reference, errors up to 5 % (kinematic: 2, 10, 30 %) of the box */
+        {
+            float e = kind == 4 ? (EMB_KIN[b][0] > 0 ? 0.02f : 0.05f) : (kind == 5 ? 0.1f : 0.3f);
+            for (j = off; j < off + dim; ++j) p[j] = r0[j] + e * between(-1.0f, 1.0f) * EMB_X_RANGE[j];
+        }
         break;
     }
-    for (j = 0; j < EMB_NX; ++j) x[j] = (emb_real)p[j];
+    for (j = off; j < off + dim; ++j) x[j] = (emb_real)p[j];
 }
 
-static void make_preview(int shape)
+static int preview_last;  /* the reference ends at r_last (zero after it): one for every block */
+
+/* Generic block b: constant, step, ramp, minimum jerk, rough (per-sample convex combinations)
+ * or zero, between two levels drawn inside the block's domain. Block 0 draws preview_last. */
+static void generic_preview(int b, int shape)
 {
-    float a[EMB_NX], b[EMB_NX], row[EMB_NX];
-    int l, j, t0, len, last;
-    draw_point(between(0.0f, 0.9f), EMB_R_RANGE, a);
-    draw_point(between(0.0f, 0.9f), EMB_R_RANGE, b);
+    float a[EMB_NX], c[EMB_NX], row;
+    int l, j, t0, len, off = EMB_BLOCK_OFF[b], dim = EMB_BLOCK_DIM[b];
+    draw_point(b, between(0.0f, 0.9f), EMB_R_RANGE, a);
+    draw_point(b, between(0.0f, 0.9f), EMB_R_RANGE, c);
     t0 = (int)below(EMB_NP + 1);
     len = 1 + (int)below(EMB_NP > 0 ? EMB_NP : 1);
-    last = below(4) == 0 ? (int)below(EMB_NP + 1) : EMB_NP;  /* the reference ends at r_last */
+    if (b == 0) preview_last = below(4) == 0 ? (int)below(EMB_NP + 1) : EMB_NP;
     for (l = 0; l <= EMB_NP; ++l) {
-        float t = (float)(l - t0) / (float)len, s;
+        float t = (float)(l - t0) / (float)len, s, u1 = 0, u2 = 0;
         t = t < 0 ? 0 : (t > 1 ? 1 : t);
         switch (shape) {
         case 0: s = 0; break;                                              /* constant */
@@ -142,16 +149,118 @@ static void make_preview(int shape)
         case 3: s = t * t * t * (10.0f + t * (-15.0f + 6.0f * t)); break;  /* minimum jerk */
         default: s = 0; break;
         }
-        if (shape == 4) {  /* rough: u1 a + u2 (1 - u1) b, a convex combination of a, b and 0 */
-            float u1 = unif(), u2 = unif();
-            for (j = 0; j < EMB_NX; ++j) row[j] = u1 * a[j] + u2 * (1.0f - u1) * b[j];
-        } else if (shape == 5) {  /* regulation to 0 */
-            for (j = 0; j < EMB_NX; ++j) row[j] = 0;
-        } else {
-            for (j = 0; j < EMB_NX; ++j) row[j] = a[j] + (b[j] - a[j]) * s;
+        if (shape == 4) {  /* rough: u1 a + u2 (1 - u1) c, a convex combination of a, c and 0 */
+            u1 = unif();
+            u2 = unif();
         }
-        for (j = 0; j < EMB_NX; ++j) preview[l * EMB_NX + j] = l <= last ? (emb_real)row[j] : (emb_real)0;
+        for (j = off; j < off + dim; ++j) {
+            if (shape == 4) row = u1 * a[j] + u2 * (1.0f - u1) * c[j];
+            else if (shape == 5) row = 0;  /* regulation to 0 */
+            else row = a[j] + (c[j] - a[j]) * s;
+            preview[l * EMB_NX + j] = (emb_real)row;
+        }
     }
+}
+
+/* ---------------------------------------------- kinematic blocks: (p, v) of a double integrator */
+static float root(float a)  /* sqrt(a), a >= 0, by Newton's method from above: + * / only */
+{
+    float y = a > 1.0f ? a : 1.0f;
+    int k;
+    if (!(a > 0)) return 0;
+    for (k = 0; k < 40; ++k) y = 0.5f * (y + a / y);
+    return y;
+}
+
+static void sin_cos(float th, float *s, float *c)  /* Taylor series after the reduction to [-pi, pi] */
+{
+    const float two_pi = 6.28318530718f;
+    float t, t2, ps = 0, pc = 0;
+    int k = (int)(th / two_pi + (th >= 0 ? 0.5f : -0.5f)), i;
+    t = th - (float)k * two_pi;
+    t2 = t * t;
+    for (i = 19; i >= 1; i -= 2) ps = 1.0f - t2 / (float)((i + 1) * (i + 2)) * ps;   /* Horner of sin t / t */
+    for (i = 18; i >= 0; i -= 2) pc = 1.0f - t2 / (float)((i + 1) * (i + 2)) * pc;   /* and of cos t */
+    *s = t * ps;
+    *c = pc;
+}
+
+/* The shortest duration of a quintic rest-to-rest segment of length d within the speed and
+ * acceleration limits (peaks 1.875 d / T and 5.774 d / T^2), times 1..2, at least min_T. */
+static float duration(float d, const float kin[5])
+{
+    float T = 1.875f * d / kin[2], Ta = root(5.7735f * d / kin[3]);
+    T = (T > Ta ? T : Ta) * between(1.0f, 2.0f);
+    return T > kin[4] ? T : kin[4];
+}
+
+static float waypoint(float w, float half)  /* the next waypoint: a quarter of them hold (hover) */
+{
+    return below(4) == 0 ? w : between(-half, half);
+}
+
+/* Block b = (p, v), kin = (dt, half-width, speed, acceleration, min_T): smooth references
+ * inside |p| <= half-width within the speed and acceleration limits, v the derivative of p:
+ * 0-2 minimum-jerk segments through random waypoints (the window starts inside a segment),
+ * 3 a sine, 4 hover (constant p, v = 0); 5 the experiment's step (p jumps at a random sample,
+ * v = 0: not within the limits, the scenario of icjax.references.crazyflie_step). */
+static void kinematic_preview(int b, int shape)
+{
+    const float *kin = EMB_KIN[b];
+    float dt = kin[0], half = kin[1], p = 0, v = 0;
+    int l, off = EMB_BLOCK_OFF[b];
+    if (b == 0) preview_last = below(4) == 0 ? (int)below(EMB_NP + 1) : EMB_NP;
+    if (shape <= 2) {
+        float w0 = between(-half, half), w1 = waypoint(w0, half), d = w1 > w0 ? w1 - w0 : w0 - w1;
+        float T = duration(d, kin), t = between(0.0f, T);
+        for (l = 0; l <= EMB_NP; ++l) {
+            float tau, s, ds;
+            while (t >= T) {
+                t -= T;
+                w0 = w1;
+                w1 = waypoint(w0, half);
+                d = w1 > w0 ? w1 - w0 : w0 - w1;
+                T = duration(d, kin);
+            }
+            tau = t / T;
+            s = tau * tau * tau * (10.0f + tau * (-15.0f + 6.0f * tau));
+            ds = 30.0f * tau * tau * (1.0f - tau) * (1.0f - tau) / T;
+            p = w0 + s * (w1 - w0);
+            v = ds * (w1 - w0);
+            preview[l * EMB_NX + off] = (emb_real)p;
+            preview[l * EMB_NX + off + 1] = (emb_real)v;
+            t += dt;
+        }
+    } else if (shape == 3) {  /* A sin(phi + w t) about a centre, A w <= speed, A w^2 <= acceleration */
+        float A = between(0.05f, 1.0f) * half, centre = between(-1.0f, 1.0f) * (half - A);
+        float w_max = kin[2] / A, w_acc = root(kin[3] / A), w, phase = between(-3.14159265f, 3.14159265f);
+        w = between(0.1f, 1.0f) * (w_max < w_acc ? w_max : w_acc);
+        for (l = 0; l <= EMB_NP; ++l) {
+            float s, c;
+            sin_cos(phase + w * dt * (float)l, &s, &c);
+            preview[l * EMB_NX + off] = (emb_real)(centre + A * s);
+            preview[l * EMB_NX + off + 1] = (emb_real)(A * w * c);
+        }
+    } else {  /* hover at p0; the step: p0 then p1 from sample t0 on */
+        float p0 = between(-half, half), p1 = shape == 5 ? between(-half, half) : p0;
+        int t0 = (int)below(EMB_NP + 1);
+        for (l = 0; l <= EMB_NP; ++l) {
+            preview[l * EMB_NX + off] = (emb_real)(l >= t0 ? p1 : p0);
+            preview[l * EMB_NX + off + 1] = 0;
+        }
+    }
+}
+
+static void make_preview(void)
+{
+    int b, l, j;
+    for (b = 0; b < EMB_NB; ++b) {
+        int shape = (int)below(6);
+        if (EMB_KIN[b][0] > 0) kinematic_preview(b, shape);
+        else generic_preview(b, shape);
+    }
+    for (l = preview_last + 1; l <= EMB_NP; ++l)  /* zero past the end of the reference */
+        for (j = 0; j < EMB_NX; ++j) preview[l * EMB_NX + j] = 0;
 }
 
 /* ------------------------------------------------------------------ exact output */
@@ -220,9 +329,9 @@ int main(void)
         float r0[EMB_NX];
         int status;
         rng_state = mix32(EMB_SEED + 0x632be5abu * (uint32_t)i) | 1u;
-        make_preview((int)below(6));
+        make_preview();
         for (j = 0; j < EMB_NX; ++j) r0[j] = (float)preview[j];
-        make_state((int)below(5), r0);
+        for (j = 0; j < EMB_NB; ++j) make_state(j, (int)below(EMB_KIN[j][0] > 0 ? 7 : 5), r0);
         h = fnv(h, x, sizeof x);
         h = fnv(h, preview, sizeof preview);
 #if defined(EMB_DUMP)
