@@ -11,6 +11,13 @@ over keys) and the families of `icjax.monte_carlo` (`icjax.references.paper_fami
   the worst-case-like sequence for robust sets);
 * `gaussian`: ``N(centre, (sigma * half-width)^2)`` per coordinate, pulled back radially onto
   ``W`` when it falls outside (a clipped Gaussian).
+
+Sizing ``W`` for a plant that is not the design model (a nonlinear simulator, a cascade): the
+design model ``x+ = A x + B u`` is wrong by ``e_k = y_{k+1} - A y_k - B u_k`` along the closed
+loops of the real plant (`prediction_errors`); `fit_box` returns the symmetric box that covers
+measured errors with a margin (plus any known bounded part, such as a clipped gust), and
+`outside` measures, run by run, how far errors leave a given ``W`` (the premise of every robust
+guarantee: it holds for the runs whose errors stay in ``W``).
 """
 
 from __future__ import annotations
@@ -23,7 +30,7 @@ from scipy.spatial import Delaunay
 from ._polytope import Polytope
 from ._problem import disturbance_vertices
 
-__all__ = ["uniform", "vertex", "gaussian"]
+__all__ = ["uniform", "vertex", "gaussian", "prediction_errors", "fit_box", "outside"]
 
 
 def uniform(W: Polytope):
@@ -70,3 +77,59 @@ def gaussian(W: Polytope, sigma: float = 0.5):
         return c + jnp.minimum(1.0, t)[:, None] * d
 
     return draw
+
+
+def prediction_errors(x, u, A, B):
+    """One-step errors of the model ``x+ = A x + B u`` along closed loops.
+
+    ``x (..., M+1, n)`` the states the controller saw (`Trajectory.x`), ``u (..., M, m)`` the
+    inputs applied; returns ``e (..., M, n)``, ``e_k = x_{k+1} - A x_k - B u_k``: exactly the
+    disturbance sequence under which the model reproduces those states. NumPy in, NumPy out;
+    JAX arrays in (inside ``jit``, a `icjax.monte_carlo` summary), JAX out.
+    """
+    xp = np if isinstance(x, np.ndarray) and isinstance(u, np.ndarray) else jnp
+    x, u, A, B = xp.asarray(x), xp.asarray(u), xp.asarray(A), xp.asarray(B)
+    if x.ndim < 2 or u.ndim != x.ndim or x.shape[-2] != u.shape[-2] + 1:
+        raise ValueError(f"x (..., M+1, n) and u (..., M, m) must be one run or batch of runs, got {x.shape} and {u.shape}")
+    return x[..., 1:, :] - x[..., :-1, :] @ A.T - u @ B.T
+
+
+def fit_box(errors, margin: float = 1.5, extra=None) -> Polytope:
+    """The symmetric box ``W = {w : |w_i| <= h_i}`` that covers measured errors with a margin.
+
+    ``h = margin * max |e|`` per coordinate over every leading axis of ``errors (..., n)``, plus
+    ``extra`` (half-widths ``(n,)`` of a known bounded part that the errors did not sample, e.g.
+    a clipped gust's ``B * bound``: the box of the Minkowski sum of the two boxes). Symmetric
+    about 0 so that the robust sets stay centred; a coordinate with no error and no ``extra``
+    gets a flat bound of 0.
+
+    Raises
+    ------
+    ValueError
+        ``margin < 1`` (the box would not cover the errors), non-finite errors, or ``extra`` of
+        the wrong shape or negative.
+    """
+    e = np.asarray(errors, dtype=float)
+    if e.ndim < 1 or e.size == 0:
+        raise ValueError(f"errors must be an array (..., n) with at least one sample, got shape {e.shape}")
+    if not np.all(np.isfinite(e)):
+        raise ValueError("errors contain NaN or inf")
+    if not margin >= 1.0:
+        raise ValueError(f"margin must be >= 1 (a box that covers the errors), got {margin!r}")
+    h = margin * np.max(np.abs(e.reshape(-1, e.shape[-1])), axis=0)
+    if extra is not None:
+        extra = np.broadcast_to(np.asarray(extra, dtype=float), h.shape)
+        if not np.all(np.isfinite(extra)) or np.any(extra < 0):
+            raise ValueError(f"extra must be finite half-widths >= 0 of shape {h.shape}, got {extra!r}")
+        h = h + extra
+    return Polytope.box(-h, h)
+
+
+def outside(errors, W: Polytope):
+    """How far errors ``(..., M, n)`` leave ``W``, per run: ``(largest violation (...), steps
+    outside (...))`` with the violation ``max_i (F e - g)_i`` (``<= 0``: inside). Pure JAX
+    (usable as a `icjax.monte_carlo` summary)."""
+    F, g = (jnp.asarray(a) for a in W._np())
+    errors = jnp.asarray(errors)
+    v = jnp.max(errors @ F.T.astype(errors.dtype) - g.astype(errors.dtype), axis=-1)
+    return jnp.max(v, axis=-1), jnp.sum(v > 0, axis=-1)

@@ -25,10 +25,18 @@ held over the millisecond.
 
 Plant state, ``x = (y, z, phi, v_y, v_z, omega, i_phi)`` (7,): positions [m], roll [rad],
 velocities [m/s], roll rate [rad/s] and the roll PID's integral of the error [rad s].
+
+The designs of the vehicle (`designs`, `vehicle_problems`, `mpc`): per axis a double
+integrator at 0.01 s with the workspace ``|y| <= 2``, ``|z| <= 1.25`` m, ``|v| <= 5`` m/s, the
+cost `VEHICLE_COST` and acceleration boxes that the roll clip can realise on both axes at
+once (`ACCELERATION`, `realizable_lateral`); robust designs take the disturbance sets
+`disturbance_sets` (`DISTURBANCE_HALF_WIDTHS`: the measured one-step mismatch of the cascade
+against the double integrator, `mismatch_box`, plus the gusts' bound, `gust_half_widths`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -55,6 +63,19 @@ __all__ = [
     "double_integrator",
     "axis_problems",
     "AXIS_WEIGHTS",
+    "VEHICLE_COST",
+    "ACCELERATION",
+    "DESIGN_WEIGHTS",
+    "DISTURBANCE_HALF_WIDTHS",
+    "realizable_lateral",
+    "gust_half_widths",
+    "disturbance_sets",
+    "vehicle_problems",
+    "AxisDesigns",
+    "designs",
+    "mpc",
+    "mismatch",
+    "mismatch_box",
 ]
 
 #: Order of the plant state ``x``.
@@ -317,3 +338,248 @@ def axis_problems(N: int = 800, dt: float = 0.01, Q=None, R=None, lateral=(2.0, 
         U = Polytope.box([-a], [a])
         problems.append(TrackingProblem(A, B, X, U, Q, R, horizon=N))
     return tuple(problems)
+
+
+# ---------------------------------------------------------------------------------------------
+# The vehicle's designs: the outer loop of the cascade, one controller per axis
+# ---------------------------------------------------------------------------------------------
+AXES = ("lateral", "vertical")
+
+#: The cost (1) of each axis, on ``(p, v)`` and the commanded acceleration: ``Q = diag(1, 0.05)``,
+#: ``R = 2e-3`` (the high gain's weights too: a continuous LQR of ``p'' = a`` with poles at
+#: ``(q1/r)^(1/4) = 4.7`` rad/s, damping 0.71, 24 times slower than the roll loop).
+VEHICLE_COST = (np.diag([1.0, 0.05]), np.array([[2e-3]]))
+
+#: The commanded accelerations ``(lower, upper)`` [m/s^2] of the designs. Vertical ``[-3, 5]``;
+#: lateral ``+-3.9``, just under ``realizable_lateral(-3) = tan(30 deg) (g - 3) = 3.93``: every
+#: command of the product box maps to a roll reference inside the roll clip (and a thrust inside
+#: ``[0, 0.6]`` N: at most ``m sqrt(3.9^2 + (g + 5)^2) = 0.46`` N), so the cascade realises it
+#: in steady state. The axes' nominal ``+-5`` on both would ask up to 46 deg of roll at
+#: ``(a_y, a_z) = (5, -5)``, where the clip realises ``a_y = 2.78``: a mismatch of 2.2 m/s^2,
+#: half the input, that no robust set of these axes covers.
+ACCELERATION = {"lateral": (-3.9, 3.9), "vertical": (-3.0, 5.0)}
+
+#: Per axis, the weights ``(Q, R)`` of the designs' laws: ``high`` (IC's ``Omega_o``, eIC's inner
+#: law, the saturated LQR's law) = `VEHICLE_COST`; ``low`` (``Omega_v``, the domain and the safe
+#: set): continuous poles at ``w = (q1/r)^(1/4)``, damping ``sqrt(q2/r + 2 w^2) / (2 w) = 0.71``,
+#: ``w = 1.19`` rad/s lateral, ``1.50`` vertical (the slowest gains whose robust sets exist under
+#: `DISTURBANCE_HALF_WIDTHS`: a slower gain has a larger nominal set but lets the disturbance
+#: accumulate further); ``mid`` (eIC's ``Omega_s``): see `designs`.
+DESIGN_WEIGHTS = {
+    "lateral": {"high": VEHICLE_COST, "mid": (np.diag([1.0, 0.05]), np.array([[2e-2]])),
+                "low": (np.diag([2.0, 0.02]), np.array([[1.0]]))},
+    "vertical": {"high": VEHICLE_COST, "mid": (np.diag([1.0, 0.05]), np.array([[2e-2]])),
+                 "low": (np.diag([5.0, 0.04]), np.array([[1.0]]))},
+}
+
+#: Half-widths ``(p [m], v [m/s])`` of the per-axis boxes ``W`` of the robust designs: the
+#: one-step mismatch of the cascade against the double integrator measured by `mismatch_box`
+#: (``experiments/crazyflie.py``: its largest value over the sizing runs times a margin of 1.5),
+#: plus the gusts' bound (`gust_half_widths` of 1 m/s^2: ``(5e-5, 0.01)``).
+DISTURBANCE_HALF_WIDTHS = {"lateral": (2.0e-4, 0.018), "vertical": (1.0e-4, 0.014)}
+
+
+def realizable_lateral(vertical_min: float, params: CrazyflieParams = CrazyflieParams()) -> float:
+    """The largest lateral acceleration the roll clip realises for every vertical command
+    ``a_z >= vertical_min``: ``tan(roll_max) (g + vertical_min)`` [m/s^2] (`thrust_and_roll`:
+    ``tan(phi_ref) = -a_y / (g + a_z)``)."""
+    if not params.g + vertical_min > 0:
+        raise ValueError(f"vertical_min must be above -g = {-params.g}, got {vertical_min!r}")
+    return float(np.tan(params.roll_max) * (params.g + vertical_min))
+
+
+def gust_half_widths(bound=1.0, dt: float = 0.01) -> np.ndarray:
+    """What a gust of at most ``bound`` [m/s^2] (the clip of `gusts`) adds to one outer step of an
+    axis ``(p, v)``: ``(dt^2/2, dt) * bound``. Exact: the gust enters ``v'`` additively, held over
+    the step, and nothing else of the body depends on ``(p, v)``, so its effect on the step is
+    ``B w`` whatever the roll does."""
+    return np.array([dt**2 / 2.0, dt]) * float(bound)
+
+
+def disturbance_sets(half_widths=None) -> dict:
+    """``{"lateral": W, "vertical": W}``: the boxes ``|w_i| <= h_i`` of ``half_widths`` (default
+    `DISTURBANCE_HALF_WIDTHS`)."""
+    half_widths = DISTURBANCE_HALF_WIDTHS if half_widths is None else half_widths
+    out = {}
+    for axis in AXES:
+        h = np.asarray(half_widths[axis], dtype=float)
+        if h.shape != (2,) or not np.all(h >= 0):
+            raise ValueError(f"half_widths[{axis!r}] must be two half-widths >= 0 (p, v), got {half_widths[axis]!r}")
+        out[axis] = Polytope.box(-h, h)
+    return out
+
+
+def vehicle_problems(N: int = 800, W=None, acceleration=None, dt: float = 0.01) -> tuple:
+    """The two axes' `TrackingProblem` (lateral, vertical) of the designs: `double_integrator`,
+    ``|y| <= 2``, ``|z| <= 1.25`` m, ``|v| <= 5`` m/s, `ACCELERATION`, `VEHICLE_COST`, horizon
+    ``N``. ``W``: None (nominal), ``"fitted"`` (`disturbance_sets`) or ``{axis: Polytope}``."""
+    acceleration = ACCELERATION if acceleration is None else acceleration
+    if isinstance(W, str):
+        if W != "fitted":
+            raise ValueError(f"W must be None, 'fitted' or {{axis: Polytope}}, got {W!r}")
+        W = disturbance_sets()
+    A, B = double_integrator(dt)
+    out = []
+    for axis, p in zip(AXES, (2.0, 1.25)):
+        lo, hi = (float(a) for a in acceleration[axis])
+        if not lo < 0 < hi:
+            raise ValueError(f"acceleration[{axis!r}] must be (lower < 0 < upper), got {acceleration[axis]!r}")
+        out.append(TrackingProblem(A, B, Polytope.box([-p, -5.0], [p, 5.0]), Polytope.box([lo], [hi]), *VEHICLE_COST,
+                                   horizon=N, W=None if W is None else W[axis]))
+    return tuple(out)
+
+
+class AxisDesigns(NamedTuple):
+    """One kind's design of the vehicle: the per-axis controllers and their `icjax.decoupled`
+    combination (state ``(y, v_y, z, v_z)``, input ``(a_y, a_z)``), what `icjax.export_c` takes."""
+
+    lateral: object
+    vertical: object
+    controller: object
+
+
+_KINDS = ("ic", "eic", "lqr")
+_DISCOVERED: dict = {}  # (kind, axis, safe, W, weights) -> a design; other horizons re-assembled from its structure
+
+
+def _key(*arrays) -> bytes:
+    return b"|".join(np.ascontiguousarray(np.asarray(a, dtype=float)).tobytes() for a in arrays)
+
+
+def _axis_design(kind: str, problem: TrackingProblem, weights: dict, safe: bool):
+    """``kind``'s design of one axis; the structure (sets, cells, filter) is discovered once per
+    problem, weights and safety and re-assembled for other horizons (the horizon only enters the
+    feedforward, so the result equals a fresh design at that horizon)."""
+    from . import _design
+
+    names = {"ic": ("high", "low"), "eic": ("high", "mid", "low"), "lqr": ("high", "low")}[kind]
+    W = problem.W
+    key = (kind, bool(safe), _key(problem.A, problem.B, problem.X.F, problem.X.g, problem.U.F, problem.U.g,
+                                  problem.Q, problem.R, *(() if W is None else (W.F, W.g))),
+           _key(*(a for n in names for a in weights[n])))
+    if key not in _DISCOVERED:
+        w = {n: weights[n] for n in names}
+        if kind == "ic":
+            ctrl = _design.design_ic(problem, high=w["high"], low=w["low"], safe=safe)
+        elif kind == "eic":
+            ctrl = _design.design_eic(problem, high=w["high"], mid=w["mid"], low=w["low"], safe=safe)
+        else:
+            ctrl = _design.design_lqr(problem, law=w["high"], low=w["low"], safe=safe)
+        if len(_DISCOVERED) >= 64:
+            _DISCOVERED.pop(next(iter(_DISCOVERED)))
+        _DISCOVERED[key] = ctrl
+    ctrl = _DISCOVERED[key]
+    if ctrl.horizon == problem.horizon:
+        return ctrl
+    # the horizon is a static field of the laws and enters nothing else (sets, cells, filter)
+    return dataclasses.replace(ctrl, laws=tuple(dataclasses.replace(law, horizon=int(problem.horizon)) for law in ctrl.laws))
+
+
+def designs(N: int = 800, kinds=_KINDS, safe: bool = True, robust: bool = True, W=None, weights=None) -> dict:
+    """The vehicle's controllers of ``experiments/crazyflie.py``: per kind, both axes and their
+    decoupled combination.
+
+    Parameters
+    ----------
+    N : int
+        The preview (feedforward window) ``N`` of every law (800: 8 s at 100 Hz).
+    kinds : sequence of {"ic", "eic", "lqr"}
+        IC (``high``, ``low``), eIC (``high``, ``mid``, ``low``), the saturated LQR (law
+        ``high``, safe set of ``low``).
+    safe : bool
+        The safety filter onto ``S(x)`` (robust: ``S_W(x)``) of each axis's ``Omega_v``.
+    robust : bool
+        Design on ``problem.with_disturbance(W)``: robust invariant sets and filter.
+    W : dict, optional
+        ``{"lateral": Polytope, "vertical": Polytope}``; default `disturbance_sets` (the fitted
+        `DISTURBANCE_HALF_WIDTHS`). Ignored unless ``robust``.
+    weights : dict, optional
+        ``{axis: {"high": (Q, R), "mid": ..., "low": ...}}``; default `DESIGN_WEIGHTS`.
+
+    Returns
+    -------
+    dict
+        ``{kind: AxisDesigns(lateral, vertical, controller)}``. The first call per kind, axis,
+        safety and ``W`` designs (seconds to tens of seconds: the robust sets have a few hundred
+        facets); other horizons reuse that structure.
+    """
+    kinds = (kinds,) if isinstance(kinds, str) else tuple(kinds)
+    bad = [k for k in kinds if k not in _KINDS]
+    if bad or not kinds:
+        raise ValueError(f"kinds must be a non-empty sequence of {_KINDS}, got {kinds!r}")
+    weights = DESIGN_WEIGHTS if weights is None else weights
+    problems = vehicle_problems(N, W=(W if W is not None else disturbance_sets()) if robust else None)
+    from ._decoupled import decoupled
+
+    out = {}
+    for kind in kinds:
+        parts = [_axis_design(kind, p, weights[axis], safe) for axis, p in zip(AXES, problems)]
+        out[kind] = AxisDesigns(parts[0], parts[1], decoupled(parts))
+    return out
+
+
+def mpc(N: int = 800, tighten: bool = False, W=None, **options):
+    """The MPC of the vehicle's axes as one (`icjax.decoupled` of ``icjax.MPC`` per axis, which is
+    the MPC of their block-diagonal problem), horizon ``N``, `icjax.MPC`'s defaults unless
+    ``options`` say otherwise; ``tighten``: constraint-tightened under ``W`` (default
+    `disturbance_sets`)."""
+    from ._decoupled import decoupled
+    from ._mpc import MPC
+
+    problems = vehicle_problems(N, W=(W if W is not None else disturbance_sets()) if tighten else None)
+    return decoupled([MPC(p, tighten=tighten, **options) for p in problems])
+
+
+def mismatch(controller, family, runs: int, key=0, plant=None, block: int = 256):
+    """One-step errors of the double integrators along closed loops of ``controller`` around the
+    cascade, gusts taken out: per step ``e_k = y_{k+1} - A y_k - B u_k - B w_k`` (controller
+    coordinates, ``(runs, M, 4)``, NumPy).
+
+    ``family`` as for `icjax.monte_carlo` (run ``i`` is ``family(fold_in(key(key), i))``), with
+    ``x0`` the plant's state and optionally gusts ``w (M, 2)``; ``plant`` defaults to
+    `cascade_plant`. The gust's own part ``B w_k`` is exact (`gust_half_widths`), so what is left
+    is the model's mismatch, whatever the gust did to the loop. Runs are simulated in blocks of
+    ``block``.
+    """
+    from ._online import simulate_batch
+    from .disturbances import prediction_errors
+
+    plant = cascade_plant() if plant is None else plant
+    k = jax.random.key(key) if isinstance(key, int) else key
+    draw = jax.jit(jax.vmap(lambda i: family(jax.random.fold_in(k, i))))
+    A, B = np.asarray(controller.A), np.asarray(controller.B)
+    out = []
+    for start in range(0, int(runs), int(block)):
+        idx = jnp.arange(start, min(int(runs), start + int(block)), dtype=jnp.int32)
+        drawn = draw(idx)
+        x0, r = drawn[0], drawn[1]
+        w = drawn[2] if len(drawn) == 3 else None
+        tr = simulate_batch(controller, x0, r, w=w, plant=plant, output=output)
+        e = prediction_errors(np.asarray(tr.x), np.asarray(tr.u), A, B)
+        if w is not None:
+            e = e - np.asarray(w) @ B.T
+        out.append(e)
+    return np.concatenate(out)
+
+
+def mismatch_box(controllers, family, runs: int, key=0, margin: float = 1.5, gust_bound=1.0, plant=None) -> tuple:
+    """Per axis, the box ``W`` that covers the cascade's one-step mismatch with a margin, plus gusts.
+
+    `mismatch` along ``runs`` closed loops of every controller in ``controllers`` (the same
+    runs for each); per axis ``(p, v)``, `icjax.disturbances.fit_box` with ``margin`` over all
+    of them and ``extra = gust_half_widths(gust_bound)`` (0 or None: no gust term).
+
+    Returns
+    -------
+    (W, errors_max)
+        ``{"lateral": Polytope, "vertical": Polytope}`` and the largest measured ``|e|`` per
+        controller (``{name: (4,)}`` for a dict of controllers, else by position), before the margin.
+    """
+    from .disturbances import fit_box
+
+    named = controllers if isinstance(controllers, dict) else dict(enumerate(controllers))
+    peaks = {name: np.max(np.abs(mismatch(c, family, runs, key, plant)), axis=(0, 1)) for name, c in named.items()}
+    top = np.max(np.stack(list(peaks.values())), axis=0)
+    extra = None if not gust_bound else gust_half_widths(gust_bound)
+    W = {axis: fit_box(top[None, 2 * i:2 * i + 2], margin=margin, extra=extra) for i, axis in enumerate(AXES)}
+    return W, peaks

@@ -385,6 +385,7 @@ def waypoint_family(
     start: str = "random",
     x0: str = "output",
     gusts=None,
+    hold=None,
 ):
     """Random minimum-jerk trajectories through random waypoints, as a pure JAX family.
 
@@ -413,6 +414,15 @@ def waypoint_family(
         ``True``: `icjax.quadrotor.gusts` with its defaults; a dict: its keyword arguments
         (``rms``, ``tau``, ``bound``); a callable: ``draw(key, M) -> (M, 2)``. The family then
         also returns ``w``, drawn from its own key.
+    hold : None or (before, after)
+        Seconds at rest at both ends. ``before``: the reference hovers at the first waypoint for
+        ``before`` s before the first segment starts. ``after``: the segments that would end
+        later than ``M dt - after`` are dropped (the waypoints from the first one that does not
+        fit on are replaced by the last one reached), so every run ends at rest, holding its
+        last waypoint for at least ``after`` s; a run whose first segment does not fit hovers
+        throughout. Runs at rest at both ends do not depend on what the preview of a
+        controller would see past ``r_M``. None (default): neither (the last segment may be
+        cut at ``M dt``).
 
     Returns
     -------
@@ -448,6 +458,10 @@ def waypoint_family(
         draw_w = lambda key, M_: quadrotor.gusts(key, M_, dt=dt, **options)
     else:
         raise ValueError(f"gusts must be None, True, a dict of gust options or draw(key, M), got {gusts!r}")
+    if hold is not None:
+        before, after = (float(h) for h in hold)
+        if not (before >= 0 and after >= 0 and before + after < M * dt):
+            raise ValueError(f"hold must be (before, after) >= 0 s with before + after < M dt = {M * dt:g} s, got {hold!r}")
     t = dt * np.arange(M + 1)
     h = jnp.asarray(half)
 
@@ -460,6 +474,13 @@ def waypoint_family(
         c = jax.random.uniform(k_time, (n_waypoints - 1,), minval=slowdown[0], maxval=slowdown[1])
         # the floor also keeps the times strictly increasing where two waypoints coincide (d = 0)
         T = jnp.maximum(c * _segment_duration(d, speed, accel), min_duration)
+        if hold is not None:
+            # segments ending after M dt - after are dropped: their waypoints become the last one
+            # reached (a prefix fits, the ends increase), then a hover segment of `before` s first
+            fits = before + jnp.cumsum(T) <= M * dt - after
+            W = W[jnp.minimum(jnp.arange(n_waypoints), jnp.sum(fits))]
+            if before > 0:
+                W, T = jnp.concatenate([W[:1], W]), jnp.concatenate([jnp.full(1, before), T])
         times = jnp.concatenate([jnp.zeros(1), jnp.cumsum(T)])
         p, v = _min_jerk_at(W, times, jnp.asarray(t), jnp)
         r = _controller_coordinates(p, v, jnp)
