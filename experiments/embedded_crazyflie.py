@@ -4,9 +4,9 @@ accuracy against the JAX law.
 
     python experiments/embedded_crazyflie.py --out results/crazyflie [--count 1000]
 
-The controller is the experiment's (`icjax.quadrotor.designs`, its decoupled combination) where
-it exists, else the stand-in of tests/embedded/harness.py (`crazyflie_controller`: safe IC per
-axis at N = 800, low-gain weights (Q, 10 R)). It is exported in float (`icjax.export_c`),
+The controllers: the stand-in of tests/embedded/harness.py (`crazyflie_controller`: safe IC
+per axis at N = 800, low-gain weights (Q, 10 R)) and the experiment's IC
+(`icjax.quadrotor.designs`, its decoupled combination) where it exists. Each is exported in float (`icjax.export_c`),
 cross-compiled with ``arm-none-eabi-gcc -std=c99 -O2 -mcpu=cortex-m4 -mthumb
 -mfpu=fpv4-sp-d16 -mfloat-abi=hard -Wall -Wextra -Werror -pedantic`` and run by the embedded
 bench of the tests (tests/embedded: startup code, linker script, the on-device generator of the
@@ -15,7 +15,9 @@ built for the host and the JAX law (float32 and float64) on the same vectors. Th
 runs the export with the plain running feedforward sum (before the compensated one) for the
 accuracy comparison. Writes ``embedded.md`` and ``embedded.json`` (only those two files).
 
-The crazyflie experiment can call `measure(controller, out)` with its own controller.
+The crazyflie experiment can call `measure(controller)` with its own controller (the numbers
+as a dict) and `write(runs, out, meta)`. Runs the stand-in design of the tests and, where
+``icjax.quadrotor.designs`` exists, the experiment's IC (its defaults: safe, robust).
 """
 
 from __future__ import annotations
@@ -77,20 +79,9 @@ def machine() -> dict:
     }
 
 
-def _errors(run, u64, bound) -> dict:
-    """C float against the float64 law: over all vectors and where no bit is set (neither
-    the clip nor the filter acts, the LP is feasible)."""
-    e = (np.abs(run.u.astype(float) - u64) / bound).max(axis=1)
-    free = run.status == 0
-    return {"max": float(e.max()), "rms": float(np.sqrt(np.mean(e**2))), "max_status0": float(e[free].max()),
-            "status0_vectors": int(free.sum())}
-
-
-def measure(ctrl, out, count: int = 1000, seed: int = 1, source: str = "given", name: str = "crazyflie") -> dict:
-    """Run the bench on ``ctrl`` (the two axes, decoupled), write ``out/embedded.md`` and
-    ``out/embedded.json``; return the numbers."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+def measure(ctrl, out=None, count: int = 1000, seed: int = 1, source: str = "given", name: str = "crazyflie") -> dict:
+    """Run the bench on ``ctrl`` (the two axes, decoupled); the numbers as a dict. With ``out``
+    also write ``out/embedded.md`` and ``out/embedded.json`` (this controller alone)."""
     missing = harness.missing_tools()
     if missing:
         raise SystemExit(f"embedded_crazyflie: {', '.join(missing)} not on PATH (Debian: apt-get install "
@@ -102,30 +93,32 @@ def measure(ctrl, out, count: int = 1000, seed: int = 1, source: str = "given", 
         plain = harness.run_embedded(ctrl, Path(tmp) / "plain", name=name, count=count, seed=seed, kinematic=axes,
                                      transform=harness.plain_feedforward)
         header = (Path(tmp) / "compensated" / "src" / f"{name}.h").read_text()
-    report = harness.compare(run, ctrl, tol=1e-5, tol64=1e-5)
+    report = harness.compare(run, ctrl, tol=1e-5, tol64=1e-5, max_ties=count // 100)
     assert plain.arm_lines == plain.host_lines, "the plain variant: ARM and host differ"
     assert np.array_equal(plain.x, run.x) and np.array_equal(plain.preview, run.preview)
-    u64, _ = harness.jax_law(ctrl, run.x.astype(float), run.preview.astype(float), np.float64, window=False)
+    u64, _ = harness.jax_law(ctrl, run.x.astype(float), run.preview.astype(float), np.float64)
+    u32, _ = harness.jax_law(ctrl, run.x, run.preview, np.float32)
     bound = harness._bounds(ctrl)
     budget = icjax.embedded.operation_budget(ctrl, CLOCK_HZ, PERIOD_S, instructions=run.instructions["max"])
     seconds = time.perf_counter() - t0
-    parts = [dict(kind=f"{type(p).__name__}{' (safe)' if p.safe else ''}", n=int(np.shape(p.B)[0]), m=int(np.shape(p.B)[1]),
-                  N=int(p.horizon)) for p in ctrl.parts]
+    parts = [dict(kind=f"{type(p).__name__}{' (safe)' if p.safe else ''}{' (robust)' if getattr(p, 'robust', False) else ''}",
+                  n=int(np.shape(p.B)[0]), m=int(np.shape(p.B)[1]), N=int(p.horizon),
+                  facets=[int(np.shape(q.normals)[0]) for q in p.pairs if hasattr(q, "normals")],
+                  filter_rows=int(np.shape(p.safety.G)[0]) if p.safety is not None else 0) for p in ctrl.parts]
     fp = run.controller
-    data = {
-        "meta": {**machine(), "command": " ".join(["python", *sys.argv]) if sys.argv and sys.argv[0].endswith("embedded_crazyflie.py")
-                 else "embedded_crazyflie.measure", "controller": source, "parts": parts, "vectors": int(count),
-                 "seed": int(seed), "seconds": seconds},
+    ties = report["ties"]
+    return {
+        "controller": source, "parts": parts, "vectors": int(count), "seed": int(seed), "seconds": seconds,
         "controller_object": {"flash": fp.flash, "ram": fp.ram, "text": fp.text, "rodata": fp.rodata, "data": fp.data,
                               "bss": fp.bss, "stack_bound": fp.stack, "frames": fp.frames, "data_bytes": run.data_bytes,
                               "command": " ".join([Path(fp.command[0]).name, *fp.command[1:-4], "-c", f"{name}.c", "-o", f"{name}.o"])},
         "test_elf": {"flash": run.elf.flash, "ram": run.elf.ram, "text": run.elf.text, "rodata": run.elf.rodata,
                      "data": run.elf.data, "bss": run.elf.bss},
         "stack_measured": run.stack_bytes,
-        "stabilizer_task_stack": TASK_STACK,
         "instructions": run.instructions,
         "instructions_plain_sum": plain.instructions,
         "operations": run.operations,
+        "header_cost_line": next((line.strip(" *") for line in header.splitlines() if "Worst-case cost" in line), ""),
         "budget": {"clock_hz": CLOCK_HZ, "period_s": PERIOD_S, "cycles_per_op": budget.cycles_per_op,
                    "load_cycles": budget.load_cycles, "wait_states": budget.wait_states, "cycles": budget.cycles,
                    "arithmetic_cycles": budget.arithmetic, "memory_cycles": budget.memory, "seconds": budget.seconds,
@@ -133,100 +126,130 @@ def measure(ctrl, out, count: int = 1000, seed: int = 1, source: str = "given", 
         "accuracy": {
             "arm_equals_host": True,
             "status_mismatch_jax32": len(report["status_mismatch"]),
-            "c_vs_jax32_window": report["max_rel_error"],
-            "c_vs_jax32_recursion": report["max_rel_error_jax32_recursion"],
-            "jax32_window_vs_jax64": report["jax32_rel_error_64"],
-            "jax32_recursion_vs_jax64": report["jax32_recursion_rel_error_64"],
-            "compensated_vs_jax64": _errors(run, u64, bound),
-            "plain_vs_jax64": _errors(plain, u64, bound),
+            "c_vs_jax32": report["max_rel_error"],
+            "jax32_vs_jax64": report["jax32_rel_error_64"],
+            "jax32_excused": len(report["jax32_excused"]),
+            "ties": ties,
+            "tie_errors": {str(i): {"c": float((np.abs(run.u[i] - u64[i]) / bound).max()),
+                                    "jax32": float((np.abs(u32[i] - u64[i]) / bound).max())} for i in ties},
+            "compensated_vs_jax64": _errors(run, u64, bound, ties),
+            "plain_vs_jax64": _errors(plain, u64, bound, ties),
         },
         "status_bits": {str(1 << b): int(np.sum(run.status & (1 << b) > 0)) for b in range(6)},
-        "header_cost_line": next((line.strip(" *") for line in header.splitlines() if "Worst-case cost" in line), ""),
-        "sources": SOURCES,
     }
-    (out / "embedded.json").write_text(json.dumps(data, indent=2, default=float))
-    (out / "embedded.md").write_text(_markdown(data))
-    return data
 
 
-def _markdown(d: dict) -> str:
-    m, c, e, a, b = d["meta"], d["controller_object"], d["test_elf"], d["accuracy"], d["budget"]
+def _errors(run, u64, bound, ties=()) -> dict:
+    """C float against the float64 law: over all vectors, without the float32 ties, and where
+    no bit is set (neither the clip nor the filter acts, the LP is feasible)."""
+    e = (np.abs(run.u.astype(float) - u64) / bound).max(axis=1)
+    free, untied = run.status == 0, np.ones(len(e), bool)
+    untied[list(ties)] = False
+    return {"max": float(e.max()), "max_untied": float(e[untied].max()), "rms_untied": float(np.sqrt(np.mean(e[untied] ** 2))),
+            "max_status0_untied": float(e[free & untied].max()), "status0_vectors": int(free.sum())}
+
+
+def _section(d: dict) -> str:
+    c, e, a, b = d["controller_object"], d["test_elf"], d["accuracy"], d["budget"]
     ops, ins, ins0 = d["operations"], d["instructions"], d["instructions_plain_sum"]
     k, p = a["compensated_vs_jax64"], a["plain_vs_jax64"]
-    parts = "; ".join(f"{q['kind']} n={q['n']} m={q['m']} N={q['N']}" for q in m["parts"])
+    parts = "; ".join(f"{q['kind']} n={q['n']} m={q['m']} N={q['N']}, {'/'.join(map(str, q['facets'])) or 'no'} facets, "
+                      f"{q['filter_rows']} filter rows" for q in d["parts"])
     cyc = b["cycles_per_op"]
-    return f"""# The Crazyflie's two-axis controller on the STM32F405 (Cortex-M4F, 168 MHz)
+    ties = ", ".join(f"vector {i}: C {v['c']:.2e}, float32 JAX {v['jax32']:.2e}" for i, v in a["tie_errors"].items()) or "none"
+    return f"""## {d['controller']}
 
-`{m['command']}` on {m['date']} ({m['platform']}, {m['cpus']} CPUs; {m['arm-none-eabi-gcc']}; {m['qemu-system-arm']};
-host {m['host cc']}; JAX {m['jax']}). {m['seconds']:.0f} s.
+{parts}. One `icjax.decoupled` step over x (4), preview (801 x 4), u (2), `precision="float"`,
+compiled with `{c['command']}`. {d['seconds']:.0f} s.
 
-Controller: {m['controller']} ({parts}), one `icjax.decoupled` step over x (4), preview (801 x 4),
-u (2), exported with `precision="float"` and compiled with `{c['command']}`.
-
-## Footprint (`arm-none-eabi-size -A`, `icjax.embedded.footprint`)
+### Footprint (`arm-none-eabi-size -A`, `icjax.embedded.footprint`)
 
 | | flash (text + rodata + data) | text | rodata | RAM (data + bss) |
 |---|---:|---:|---:|---:|
 | controller object | {c['flash']} B | {c['text']} | {c['rodata']} | {c['ram']} B |
 | test ELF (+ startup, generator, newlib printf, semihosting) | {e['flash']} B | {e['text']} | {e['rodata']} | {e['ram']} B (data {e['data']}, bss {e['bss']}) |
 
-The export's data are {c['data_bytes']} B of `static const` arrays; GCC merges identical ones (here the
-two axes' feedforward tables where their laws coincide), hence the smaller rodata. The controller
-has no mutable state (RAM 0: all data `static const` in flash). Its stack per step:
-**{d['stack_measured']} B measured** on the device (painted and scanned around each call), equal to GCC's
-static bound ({c['stack_bound']} B, `-fstack-usage -fcallgraph-info`: the deepest call path, frames
-{c['frames']}). The Crazyflie firmware's stabilizer task, which runs the controllers, has
-{d['stabilizer_task_stack']} B of stack in all ({d['sources']['stabilizer stack']}); the step takes
-{100 * d['stack_measured'] / d['stabilizer_task_stack']:.0f} % of it. (Before this change, at commit
-2deaf41, the closed form kept two per-facet arrays on the stack: 760 B measured for the same
-controller; now it passes over the facets twice.)
+The export's data: {c['data_bytes']} B of `static const` arrays (GCC merges identical ones, e.g. the
+two axes' feedforward tables where their laws coincide). No mutable state (RAM 0). Stack of one
+step: **{d['stack_measured']} B measured** on the device (painted and scanned around each call);
+GCC's static bound {c['stack_bound']} B (`-fstack-usage -fcallgraph-info`, the deepest call path;
+frames {c['frames']}): {100 * d['stack_measured'] / TASK_STACK:.0f} % of the stabilizer task's {TASK_STACK} B.
 
-## Time per step
+### Time per step
 
-Worst-case operations per step, from the exported header: **{sum(ops.values())}** ({ops['mul']} multiplications,
-{ops['add']} additions/subtractions, {ops['div']} divisions, {ops['cmp']} comparisons; no square
-roots; fixed trip counts). `{d['header_cost_line']}`
+Worst-case operations from the exported header: **{sum(ops.values())}** ({ops['mul']} multiplications,
+{ops['add']} additions/subtractions, {ops['div']} divisions, {ops['cmp']} comparisons; no square roots;
+fixed trip counts).
 
-Estimate at 168 MHz against the 10 ms position loop ({d['sources']['position rate']}), an estimate
-by a cycle model, not a measurement (`icjax.embedded.operation_budget`): FPU cycles per operation
-as the Cortex-M4 TRM lists them (multiply and add {cyc['mul']}, divide {cyc['div']}, compare
-{cyc['cmp']} = VCMP + VMRS; no fused multiply-add under `-std=c99`), two operand loads per
-multiplication ({b['load_cycles']:g} cycles each, VLDR) and the flash wait states of the coefficient
-streamed through 16-byte flash lines ({b['wait_states']} wait states at 168 MHz: {d['sources']['flash wait states']}),
-integer work left out:
+- Estimate (cycle model, `icjax.embedded.operation_budget`: {cyc['mul']} cycle per multiply and add,
+  {cyc['div']} per divide, {cyc['cmp']} per compare, two {b['load_cycles']:g}-cycle operand loads per multiply and
+  {b['wait_states']}/4 flash wait cycles per coefficient): {b['arithmetic_cycles']:.0f} arithmetic + {b['memory_cycles']:.0f} memory =
+  **{b['cycles']:.0f} cycles = {b['seconds'] * 1e6:.0f} us at 168 MHz, {100 * b['fraction']:.1f} % of the 10 ms period**.
+- QEMU `-icount` (instructions, not cycles): {ins['mean']:.0f} per step (min {ins['min']:.0f}, max {ins['max']:.0f}):
+  {b['lower_s'] * 1e6:.0f} us at one instruction per cycle to {b['upper_s'] * 1e6:.0f} us with every instruction
+  waiting the full flash latency ({1 + b['wait_states']} cycles, no ART hits) and 14 cycles per division:
+  {100 * b['lower_s'] / b['period_s']:.1f} to {100 * b['upper_s'] / b['period_s']:.1f} % of the period.
+- The compensated feedforward sum: {ins['max'] - ins0['max']:.0f} of these instructions (plain sum {ins0['max']:.0f}).
 
-- {b['arithmetic_cycles']:.0f} arithmetic + {b['memory_cycles']:.0f} memory cycles = **{b['cycles']:.0f} cycles = {b['seconds'] * 1e6:.0f} us,
-  {100 * b['fraction']:.1f} % of the 10 ms period**.
-- Cross-check, QEMU `-icount` (instructions, not cycles): {ins['mean']:.0f} instructions per step
-  (min {ins['min']:.0f}, max {ins['max']:.0f}): {b['lower_s'] * 1e6:.0f} us at one instruction per cycle (the M4's best),
-  {b['upper_s'] * 1e6:.0f} us if every instruction waited the full flash latency ({1 + b['wait_states']} cycles) and each
-  division its 14 cycles (no ART cache hits at all): {100 * b['lower_s'] / b['period_s']:.1f} to {100 * b['upper_s'] / b['period_s']:.1f} % of the period.
-- The compensated feedforward sum costs {ins['max'] - ins0['max']:.0f} instructions per step of these (the
-  plain sum: {ins0['max']:.0f}).
+### Accuracy ({d['vectors']} vectors generated on the device, seed {d['seed']})
 
-## Accuracy ({m['vectors']} vectors generated on the device, seed {m['seed']})
+ARM == host bit for bit (inputs, status bits, the vectors' hashes); status bits equal to the
+float32 JAX law's ({a['status_mismatch_jax32']} mismatches). max |u_C - u| / (the input's bound, 5 m/s^2):
 
-ARM output equals the host build's bit for bit (inputs, status bits, the vectors' hashes); the
-status bits equal the float32 JAX law's ({a['status_mismatch_jax32']} mismatches). Errors are
-max |u_C - u| / (the input's bound, 5 m/s^2):
+| C float against the float64 JAX law | all | without ties | status 0, without ties | rms |
+|---|---:|---:|---:|---:|
+| Kahan-compensated feedforward (now) | {k['max']:.2e} | {k['max_untied']:.2e} | {k['max_status0_untied']:.2e} | {k['rms_untied']:.2e} |
+| plain running sum (before) | {p['max']:.2e} | {p['max_untied']:.2e} | {p['max_status0_untied']:.2e} | {p['rms_untied']:.2e} |
 
-| | all vectors | status 0 (no clip, no filter) | rms |
-|---|---:|---:|---:|
-| C float, Kahan-compensated feedforward, vs float64 JAX | {k['max']:.2e} | {k['max_status0']:.2e} | {k['rms']:.2e} |
-| C float, plain running sum (before), vs float64 JAX | {p['max']:.2e} | {p['max_status0']:.2e} | {p['rms']:.2e} |
+({k['status0_vectors']} vectors have status 0: no clip, no filter, LP feasible.) Ties: vectors where
+two facets' ratios are equal to float32's rounding and float32 picks the other one, whose
+decomposition differs (the law is discontinuous there): {ties}.
 
-({k['status0_vectors']} vectors have status 0.) The remaining maximum of the compensated build is at
-vectors where the safety filter acts (its bound h/g divides float32 rounding by the small input
-column g; the float32 JAX law has the same error there), not in the sum.
-
-Against the float32 JAX law (`icjax.step` on the same vectors): C within {a['c_vs_jax32_window']:.2e}
-with the feedforward by the window sum of eq. (12) (the C's sum); the float32 JAX law by its
-backward recursion (what `icjax.init` takes when the window reaches the end of the reference) is
-itself {a['jax32_recursion_vs_jax64']:.2e} off float64 (the window sum {a['jax32_window_vs_jax64']:.2e}), and the C is
-{a['c_vs_jax32_recursion']:.2e} from it.
+Against the float32 JAX law (`icjax.step`, feedforward by its backward recursion): max
+{a['c_vs_jax32']:.2e}; that law is itself up to {a['jax32_vs_jax64']:.2e} from float64 (with the ties), and at
+{a['jax32_excused']} vectors the C and it differ by more than 1e-5 where the C is within 1e-5 of float64
+(its recursion's rounding, not the C's).
 
 Status bits set (1 saturated, 2 infeasible, 4 filtered, 8 empty): {d['status_bits']}.
 """
+
+
+def write(runs: list, out, meta: dict):
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "embedded.json").write_text(json.dumps({"meta": meta, "sources": SOURCES, "runs": runs}, indent=2, default=float))
+    m = meta
+    text = f"""# The Crazyflie's two-axis controller on the STM32F405 (Cortex-M4F, 168 MHz)
+
+`{m['command']}` on {m['date']} ({m['platform']}, {m['cpus']} CPUs; {m['arm-none-eabi-gcc']}; {m['qemu-system-arm']};
+host {m['host cc']}; JAX {m['jax']}).
+
+The bench (tests/embedded: startup code, linker script, on-device generator) runs each
+controller's exported step under `qemu-system-arm -machine netduinoplus2` (semihosting) on 1000
+(x, preview) vectors generated on the device: per axis, smooth references (minimum-jerk
+segments through random waypoints with holds, sines) within the workspace less 0.25 m, 4 m/s
+and 3 m/s^2, hover, and a sixth of them the experiment's step; states near them (2, 10, 30 %
+tracking errors) or anywhere in and around each axis's domain; a quarter of the references end
+inside the window. The same C built for the host gives the same bits; the JAX law in float32
+and float64 on the same vectors gives the accuracy.
+
+Context (where each number comes from):
+
+- Stack: the firmware's stabilizer task, which runs the controllers, has {TASK_STACK} B in all
+  ({SOURCES['stabilizer stack']}).
+- Period: {SOURCES['position rate']} (10 ms).
+- Flash: {SOURCES['flash wait states']} (5 wait states at 168 MHz, prefetch and ART caches on).
+- FPU: {SOURCES['FPU cycles']}; no fused multiply-add is generated under `-std=c99`
+  (`-ffp-contract=off`). The cycle counts are an estimate, the QEMU instruction count a
+  cross-check (QEMU models neither the pipeline nor the wait states; its DWT cycle counter
+  reads 0).
+- Before this change (commit 2deaf41's export_c) the closed form kept two per-facet arrays and
+  the filter a per-row array on the stack: 760 B measured for the stand-in design, 1048 B for
+  the experiment's robust IC (302 and 208 facets, 230 and 139 filter rows); both now pass over
+  facets and rows twice instead.
+
+""" + "\n".join(_section(d) for d in runs)
+    (out / "embedded.md").write_text(text)
 
 
 def main():
@@ -235,10 +258,15 @@ def main():
     ap.add_argument("--count", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
-    ctrl, source = harness.crazyflie_controller(N=800)
-    data = measure(ctrl, args.out, count=args.count, seed=args.seed, source=source)
+    controllers = [harness.crazyflie_controller(N=800, stand_in=True)]
+    theirs = harness.crazyflie_controller(N=800)
+    if theirs[1] != controllers[0][1]:
+        controllers.append(theirs)
+    runs = [measure(ctrl, count=args.count, seed=args.seed, source=source) for ctrl, source in controllers]
+    meta = {**machine(), "command": " ".join(["python", "experiments/embedded_crazyflie.py", *sys.argv[1:]])}
+    write(runs, args.out, meta)
     print((Path(args.out) / "embedded.md").read_text())
-    return data
+    return runs
 
 
 if __name__ == "__main__":

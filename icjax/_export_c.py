@@ -28,8 +28,9 @@ the controller protocol (laws, chain of sets and pairs, box, filter):
 Every loop runs over a fixed size of the design (no data-dependent trip count); the header
 states the worst-case operation count, by kind (`operation_counts`: multiplications,
 additions, divisions, comparisons). The closed form keeps no per-facet array: it passes over
-the facets twice (the coefficient, then the feasibility at it), so the stack of a step is a
-few hundred bytes whatever the facet count. Only ``<math.h>`` is used (``HUGE_VAL``).
+the facets twice (the coefficient, then the feasibility at it), and the one-input filter over
+its rows twice (their scale, then the interval), so the stack of a step is a few hundred bytes
+whatever the facet and row counts. Only ``<math.h>`` is used (``HUGE_VAL``).
 
 An `icjax.decoupled` controller exports as one ``NAME_step`` over the concatenated state,
 input and reference: each part is the code above with its identifiers prefixed (``p0_``,
@@ -293,25 +294,41 @@ static void blend(int a, int b, const T la[NU], const T lb[NU], const T x[NX], c
 
 #if SAFE
 /* The Euclidean projection of u onto S(x) = {u : G u <= h0 - H x}; returns its status bits. */
+/* Row i of the filter's right-hand side at x: h_i = h0_i - H_i x. */
+static T filter_rhs(int i, const T x[NX])
+{
+    T s = 0;
+    int j;
+    for (j = 0; j < NX; ++j) s += FH[i][j] * x[j];
+    return FH0[i] - s;
+}
+
+/* m = 1 passes over the rows twice (their scale, then the interval), recomputing h_i: no
+ * per-row array on the stack; m > 1 keeps h for the candidates' rows. */
 static int project(const T x[NX], T u[NU])
 {
-    T h[NF], tol, out[NU], hmax = 0;
-    int i, j, empty = 0, changed = 0;
+    T tol, out[NU], hmax = 0;
+    int i, empty = 0, changed = 0;
+#if NU > 1
+    T h[NF];
+    int j;
+#endif
     for (i = 0; i < NF; ++i) {
-        T s = 0;
-        for (j = 0; j < NX; ++j) s += FH[i][j] * x[j];
-        h[i] = FH0[i] - s;
-        if ((h[i] < 0 ? -h[i] : h[i]) > hmax) hmax = h[i] < 0 ? -h[i] : h[i];
+        T hr = filter_rhs(i, x);
+#if NU > 1
+        h[i] = hr;
+#endif
+        if ((hr < 0 ? -hr : hr) > hmax) hmax = hr < 0 ? -hr : hr;
     }
     tol = TOLF * (1 + hmax);
 #if NU == 1
     {
         T hi = BIG, lo = -BIG;
         for (i = 0; i < NF; ++i) {
-            T g = FG[i][0];
-            if (g > tol) { if (h[i] / g < hi) hi = h[i] / g; }
-            else if (g < -tol) { if (h[i] / g > lo) lo = h[i] / g; }
-            else if (!(h[i] >= -tol)) empty = 1;
+            T g = FG[i][0], hr = filter_rhs(i, x);
+            if (g > tol) { if (hr / g < hi) hi = hr / g; }
+            else if (g < -tol) { if (hr / g > lo) lo = hr / g; }
+            else if (!(hr >= -tol)) empty = 1;
         }
         if (lo > hi + tol) empty = 1;
         out[0] = u[0] < lo ? lo : u[0];
@@ -522,8 +539,8 @@ def _counts(ctrl) -> np.ndarray:
         p = np.shape(ctrl.safety.G)[0]
         T = np.shape(ctrl.safety.cand_rows)[0]
         ops = ops + p * _ops(mul=n, add=n + 1, cmp=2) + _ops(mul=1, add=1)  # h = h0 - H x, tol
-        if m == 1:  # the interval
-            ops = ops + p * _ops(div=1, cmp=3) + _ops(add=1, cmp=4)
+        if m == 1:  # the interval, h recomputed
+            ops = ops + p * _ops(mul=n, add=n + 1, div=1, cmp=3) + _ops(add=1, cmp=4)
         else:  # u itself and every candidate active set
             cand = (m * m * _ops(mul=3, add=2) + p * _ops(mul=m, add=m + 1, cmp=1)
                     + _ops(mul=m, add=2 * m, cmp=1))
@@ -667,7 +684,7 @@ class _Code:
 
 # the template's own macros and functions: prefixed per part of a decoupled controller
 _PART_NAMES = ("NX", "NU", "NP", "NLAWS", "NPAIRS", "NJ", "NC", "SAFE", "ACTIVE_SET", "NS", "MAXPIV", "NF", "NT", "NR",
-               "TOLF", "BIG", "feedforward", "facet", "solve_pair", "blend", "project")
+               "TOLF", "BIG", "feedforward", "facet", "solve_pair", "blend", "filter_rhs", "project")
 _COMMENT = re.compile(r"/\*.*?\*/", re.S)
 
 

@@ -108,21 +108,25 @@ def crazyflie_axes(limits=(4.0, 3.0), workspace=(2.0, 1.25), margin=0.25, dt=0.0
     return tuple(Kinematic(w - margin, limits[0], limits[1], dt, min_duration) for w in workspace)
 
 
-def crazyflie_controller(N: int = 800):
+def crazyflie_controller(N: int = 800, stand_in: bool = False):
     """The Crazyflie's two axes as one `icjax.decoupled` controller (lateral, vertical; n = 4,
     m = 2): the experiment's designs where ``icjax.quadrotor.designs`` exists (its decoupled
     combination), else the stand-in: the safe IC per axis of `icjax.quadrotor.axis_problems`
-    with the low-gain weights ``(Q, 10 R)`` of ``AXIS_WEIGHTS`` (as tests/axes.py).
-    ``(controller, source)``, ``source`` naming which."""
+    with the low-gain weights ``(Q, 10 R)`` of ``AXIS_WEIGHTS`` (as tests/axes.py), also with
+    ``stand_in=True``. ``(controller, source)``, ``source`` naming which."""
     from icjax import quadrotor as q
 
     designs = getattr(q, "designs", None)
-    if designs is not None:
-        out = designs(N=N)
-        items = list(out.values()) if isinstance(out, dict) else (list(out) if isinstance(out, (tuple, list)) else [out])
-        found = [c for c in items if isinstance(c, icjax.DecoupledController)]
-        if found:
-            return found[0], "icjax.quadrotor.designs"
+    if designs is not None and not stand_in:
+        try:
+            out = designs(N=N, kinds=("ic",))
+        except TypeError:
+            out = designs(N=N)
+        items = [out.get("ic"), *out.values()] if isinstance(out, dict) else (list(out) if isinstance(out, (tuple, list)) else [out])
+        for item in items:
+            ctrl = getattr(item, "controller", item)  # AxisDesigns(lateral, vertical, controller)
+            if isinstance(ctrl, icjax.DecoupledController):
+                return ctrl, "icjax.quadrotor.designs(N=%d)['ic'] (the experiment's IC: defaults)" % N
     lateral, vertical = q.axis_problems(N=N)
     Q, R = q.AXIS_WEIGHTS
     ctrl = icjax.decoupled([icjax.design_ic(lateral, low=(Q, 10 * R), safe=True),
@@ -374,23 +378,22 @@ def run_embedded(ctrl, workdir, *, name: str = "emb_ctrl", precision: str = "flo
                        out["operation_counts"], out["data_bytes"])
 
 
-def jax_law(ctrl, x, preview, dtype=np.float32, batch=None, window: bool = True):
+def jax_law(ctrl, x, preview, dtype=np.float32, batch=None, window: bool = False):
     """icjax.step at k = 0 along the preview window (N + 1 samples), in ``dtype``.
 
-    ``window=True`` passes the window with one zero sample after it (a reference of N + 2
-    samples, which the window of N does not reach), so that `icjax.init` computes the
-    feedforward by the explicit window sum of eq. (12), the sum the C code computes;
-    ``window=False`` passes the window alone, and `icjax.init` takes the backward recursion
-    (10) (the window reaches the end of the reference). Both are the same law (equal to 1e-14
-    in float64); in float32 the recursion's own rounding is the larger (at N = 800 on the
-    Crazyflie's axes 1.2e-5 of the input bound against float64, the window sum's 5e-6)."""
+    ``window=False`` passes the window as the reference: `icjax.init` computes the feedforward
+    by the backward recursion (10) (the window reaches the end of the reference);
+    ``window=True`` appends one zero sample (a reference of N + 2 samples, which the window of
+    N does not reach), so that `icjax.init` takes the explicit window sum of eq. (12) (XLA's
+    reduction; O(N^2) per vector). Both are the same law (equal to 1e-14 in float64); in
+    float32 each has its own rounding, up to ~1e-5 of the input bound at N = 800."""
     import jax
     import jax.numpy as jnp
 
     if np.dtype(dtype) == np.float64 and not jax.config.jax_enable_x64:
         raise RuntimeError("jax_law in float64 needs jax.config.update('jax_enable_x64', True)")
     f = jax.jit(jax.vmap(lambda x, w: icjax.step(ctrl, icjax.init(ctrl, w), x)))
-    batch = (100 if window else 1000) if batch is None else int(batch)  # the window sum is O(N^2) per vector
+    batch = (100 if window else 1000) if batch is None else int(batch)
     us, ss = [], []
     for i in range(0, len(x), batch):
         w = np.asarray(preview[i : i + batch])
@@ -407,22 +410,29 @@ def _bounds(ctrl) -> np.ndarray:
     return np.maximum(np.abs(np.asarray(ctrl.box.lower, float)), np.abs(np.asarray(ctrl.box.upper, float)))
 
 
-def compare(run: EmbeddedRun, ctrl, tol: float = 1e-5, max_status_mismatch: int = 0, tol64=None, against64=None) -> dict:
+def compare(run: EmbeddedRun, ctrl, tol: float = 1e-5, max_status_mismatch: int = 0, tol64=None, max_ties: int = 0) -> dict:
     """Assert the bench's claims; return the numbers.
 
     1. QEMU's output (but its ARM-only lines) equals the host's line by line: the same inputs
        (the per-vector hash of x and the preview), status bits and inputs u, bit for bit.
     2. The C inputs are within ``tol`` of each input's bound ``max |U_i|`` of the JAX law in
-       the export's precision (``float32`` for float; `jax_law`, the window sum) on the same
-       vectors, and the status bits agree except at most ``max_status_mismatch`` vectors
-       (those are reported).
-    3. With ``against64`` (default: when ``tol64`` is given) and float64 enabled in JAX (as
-       the tests run), for float: the C inputs against the
-       float64 JAX law of the same float32 vectors (the exact law, to 1e-14),
-       ``max_rel_error_64`` (``tol64`` asserts it); the float32 JAX law against it by the
-       window sum (``jax32_rel_error_64``) and by the backward recursion
-       (``jax32_recursion_rel_error_64``); the C against the latter
-       (``max_rel_error_jax32_recursion``).
+       the export's precision (`jax_law`: ``float32`` for float) on the same vectors, and the
+       status bits agree except at most ``max_status_mismatch`` vectors (those are reported).
+    3. ``tol64`` (float, with float64 enabled in JAX, as the tests run) adds the float64 JAX
+       law of the same float32 vectors, the exact law, as the arbiter:
+
+       - the C is within ``tol64`` of it on every vector but the float32 law's ties: vectors
+         where the float32 JAX law is as far from it (more than ``tol64``) and the C within
+         ``tol`` of the float32 JAX law (float32 arithmetic resolves a tie of the optimum the
+         other way: a different facet or decomposition), at most ``max_ties`` of them;
+       - a vector where the C and the float32 JAX law differ by more than ``tol`` passes when
+         the C is within ``tol64`` of the float64 law: the difference is the float32 JAX
+         law's own rounding (its feedforward recursion's, up to ~1e-5 of the bound at
+         N = 800), not the C's.
+
+       Reported: ``max_rel_error_64`` (the C against float64, all vectors),
+       ``max_rel_error_64_untied`` (without the ties), ``jax32_rel_error_64`` (the float32 JAX
+       law against float64), ``ties`` and ``jax32_excused`` (the vectors of either rule).
     """
     import jax
 
@@ -434,31 +444,40 @@ def compare(run: EmbeddedRun, ctrl, tol: float = 1e-5, max_status_mismatch: int 
     dtype = np.float32 if run.precision == "float" else np.float64
     u_jax, s_jax = jax_law(ctrl, run.x, run.preview, dtype)
     bound = _bounds(ctrl)
-    err = (np.abs(run.u.astype(float) - u_jax.astype(float)) / bound).max(axis=1)
+    rel = lambda a, b: (np.abs(np.asarray(a, float) - np.asarray(b, float)) / bound).max(axis=1)
+    err = rel(run.u, u_jax)
     mismatch = np.flatnonzero(run.status != s_jax)
     worst = int(np.argmax(err))
     report = {"max_rel_error": float(err.max()), "worst": worst, "status_mismatch": mismatch.tolist(),
               "status_c": run.status[mismatch].tolist(), "status_jax": s_jax[mismatch].tolist()}
-    against64 = tol64 is not None if against64 is None else against64
-    if against64 and run.precision == "float" and jax.config.jax_enable_x64:
-        u64, _ = jax_law(ctrl, run.x.astype(float), run.preview.astype(float), np.float64, window=False)  # exact to 1e-14
-        u_rec, _ = jax_law(ctrl, run.x, run.preview, np.float32, window=False)
-        rel = lambda a, b: float((np.abs(np.asarray(a, float) - np.asarray(b, float)) / bound).max())
-        report.update(max_rel_error_64=rel(run.u, u64), jax32_rel_error_64=rel(u_jax, u64),
-                      jax32_recursion_rel_error_64=rel(u_rec, u64), max_rel_error_jax32_recursion=rel(run.u, u_rec))
-    assert err.max() <= tol, (f"C and JAX ({dtype.__name__}) inputs differ by {err.max():.3g} of the bound at vector {worst}: "
-                              f"C {run.u[worst]}, JAX {u_jax[worst]}, status C {run.status[worst]} JAX {s_jax[worst]}")
-    assert len(mismatch) <= max_status_mismatch, f"status bits differ at {len(mismatch)} vectors: {report}"
+    excused = np.zeros(run.count, bool)
     if tol64 is not None:
-        assert "max_rel_error_64" in report, "tol64 needs precision='float' and jax_enable_x64"
-        assert report["max_rel_error_64"] <= tol64, f"C float and JAX float64 differ by {report['max_rel_error_64']:.3g} of the bound"
+        if run.precision != "float" or not jax.config.jax_enable_x64:
+            raise ValueError("compare: tol64 needs precision='float' and jax_enable_x64")
+        u64, _ = jax_law(ctrl, run.x.astype(float), run.preview.astype(float), np.float64)  # exact to 1e-14
+        e64, j64 = rel(run.u, u64), rel(u_jax, u64)
+        ties = (e64 > tol64) & (j64 > tol64) & (err <= tol)
+        excused = (err > tol) & (e64 <= tol64)
+        report.update(max_rel_error_64=float(e64.max()), max_rel_error_64_untied=float(e64[~ties].max(initial=0)),
+                      jax32_rel_error_64=float(j64.max()), ties=np.flatnonzero(ties).tolist(),
+                      jax32_excused=np.flatnonzero(excused).tolist())
+        bad = np.flatnonzero((e64 > tol64) & ~ties)
+        assert len(bad) == 0, (f"C float and JAX float64 differ by {e64[bad].max():.3g} of the bound at {len(bad)} vectors "
+                               f"(not float32 ties), e.g. {bad[:5].tolist()}")
+        assert ties.sum() <= max_ties, f"{int(ties.sum())} float32 ties (at most {max_ties}): {np.flatnonzero(ties)[:10].tolist()}"
+    bad = np.flatnonzero((err > tol) & ~excused)
+    if len(bad):
+        i = int(bad[np.argmax(err[bad])])
+        raise AssertionError(f"C and JAX ({dtype.__name__}) inputs differ by {err[i]:.3g} of the bound at {len(bad)} vectors, "
+                             f"e.g. {i}: C {run.u[i]}, JAX {u_jax[i]}, status C {run.status[i]} JAX {s_jax[i]}")
+    assert len(mismatch) <= max_status_mismatch, f"status bits differ at {len(mismatch)} vectors: {report}"
     return report
 
 
-def bench(ctrl, workdir, *, tol: float = 1e-5, max_status_mismatch: int = 0, tol64=None, against64=None, **kwargs):
+def bench(ctrl, workdir, *, tol: float = 1e-5, max_status_mismatch: int = 0, tol64=None, max_ties: int = 0, **kwargs):
     """`run_embedded` then `compare`: ``(run, report)``; raises on any broken claim."""
     run = run_embedded(ctrl, workdir, **kwargs)
-    return run, compare(run, ctrl, tol=tol, max_status_mismatch=max_status_mismatch, tol64=tol64, against64=against64)
+    return run, compare(run, ctrl, tol=tol, max_status_mismatch=max_status_mismatch, tol64=tol64, max_ties=max_ties)
 
 
 def ci() -> bool:
