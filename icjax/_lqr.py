@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
-from ._linalg import cast
+from ._linalg import cast, split_float32, two_prod, two_sum
 from ._validate import as_matrix, check_pd, check_psd, check_stabilizable
 
 __all__ = ["dlqr", "tracking_gains", "TrackingLQR", "tracking_lqr", "design_gain", "gains_of", "feedforward", "feedforwards", "check_lqr_design"]
@@ -141,6 +141,15 @@ def dlqr(A, B, Q, R):
     ValueError
         Naming the argument: shapes, ``Q`` not PSD, ``R`` not PD, ``(A, B)`` not
         stabilisable, or no stabilising solution.
+
+    Examples
+    --------
+    >>> p = icjax.paper_problem()
+    >>> K, P = icjax.dlqr(p.A, p.B, p.Q, p.R)
+    >>> K.shape, P.shape
+    ((1, 2), (2, 2))
+    >>> bool(np.all(np.abs(np.linalg.eigvals(p.A + p.B @ K)) < 1))   # u = K x stabilises
+    True
     """
     if not _is_traced(A, B, Q, R):
         A, B, Q, R = check_lqr_design(A, B, Q, R)
@@ -226,7 +235,7 @@ def _window_sum(law: TrackingLQR, reference):
 
 
 def feedforward(law: TrackingLQR, reference):
-    """The feedforward sequence ``l_0 .. l_{M-1}`` of eqs. (9)-(13) (corrected, module docstring).
+    """The feedforward sequence ``l_0, ..., l_{M-1}`` of eqs. (9)-(13) (corrected, module docstring).
 
     ``l_k`` depends on the reference only, so it is computed once per reference, outside the
     closed loop: by the backward recursion (10) in ``O(M n^2)`` when the window covers the
@@ -241,6 +250,13 @@ def feedforward(law: TrackingLQR, reference):
     -------
     array (M, m)
         In the dtype of the reference.
+
+    Examples
+    --------
+    >>> p = icjax.paper_problem()
+    >>> law = icjax.tracking_lqr(p.A, p.B, p.Q, p.R, p.horizon)
+    >>> icjax.feedforward(law, icjax.references.sine(150)).shape    # l_0 .. l_149
+    (150, 1)
     """
     return feedforwards((law,), reference)[0]
 
@@ -250,29 +266,73 @@ def feedforwards(laws, reference) -> tuple:
 
     ``reference`` is ``(M+1, ..., n)``: any batch axes sit after time, so a batch of
     references needs no transposition between this scan and the closed loop. Returns one
-    ``(M, ..., m)`` array per law. The recursions of the laws are independent, so they run
-    stacked in a single ``lax.scan`` (the loop, not the arithmetic, is the cost).
+    ``(M, ..., m)`` array per law, in the reference's dtype. The recursions of the laws are
+    independent, so they run stacked in a single ``lax.scan`` (the loop, not the arithmetic, is
+    the cost).
+
+    In float32 the recursion runs in double-float arithmetic (``hi + lo`` pairs, error-free
+    sums and products), and the laws' matrices enter as ``hi + lo`` splits of their own
+    (float64) values: a plain float32 recursion over an 800-step preview lost ~1e-6 of the
+    feedforward's size (rounding of ``Ac`` compounded over the window), more than the generated
+    C's compensated window sum; this one matches the float64 law to ~1e-8 (measured on the
+    Crazyflie's axis). Float64 is the plain recursion.
     """
     reference = jnp.asarray(reference)
-    laws = [cast(law, reference.dtype) for law in laws]
     M = reference.shape[0] - 1
     if any(law.horizon < M for law in laws):
+        laws = [cast(law, reference.dtype) for law in laws]
         flat = reference.reshape(M + 1, -1, reference.shape[-1])
         per_law = [jax.vmap(partial(_window_sum, law), in_axes=1, out_axes=1)(flat) for law in laws]
         return tuple(l.reshape((M,) + reference.shape[1:-1] + (l.shape[-1],)) for l in per_law)
-    AcT = jnp.stack([law.Ac.T for law in laws])  # (L, n, n)
-    Q = jnp.stack([law.Q for law in laws])
-    ff = jnp.stack([law.ff for law in laws])  # (L, m, n)
     flat = reference.reshape(M + 1, -1, reference.shape[-1])  # (M+1, B, n)
+    mats = [jnp.stack([law.Ac.T for law in laws]), jnp.stack([law.Q for law in laws]), jnp.stack([law.ff for law in laws])]
+    if reference.dtype == jnp.float32:
+        l = _recursion_float32(*mats, flat)
+    else:
+        AcT, Q, ff = (a.astype(reference.dtype) for a in mats)  # (L, n, n), (L, n, n), (L, m, n)
 
-    def apply(Mats, v):  # (L, p, k) applied to (L, B, k) -> (L, B, p), unrolled over k (small)
-        return sum(Mats[:, None, :, j] * v[:, :, j, None] for j in range(Mats.shape[-1]))
+        def apply(Mats, v):  # (L, p, k) applied to (L, B, k) -> (L, B, p), unrolled over k (small)
+            return sum(Mats[:, None, :, j] * v[:, :, j, None] for j in range(Mats.shape[-1]))
 
-    # w_k = -b_k: w_{M+1} = 0, w_k = Ac' w_{k+1} + Q r_k;  l_k = S^{-1} B' w_{k+1}.
-    def back(w, r):
-        w = apply(AcT, w) + apply(Q, jnp.broadcast_to(r, (len(laws),) + r.shape))
-        return w, apply(ff, w)
+        # w_k = -b_k: w_{M+1} = 0, w_k = Ac' w_{k+1} + Q r_k;  l_k = S^{-1} B' w_{k+1}.
+        def back(w, r):
+            w = apply(AcT, w) + apply(Q, jnp.broadcast_to(r, (len(laws),) + r.shape))
+            return w, apply(ff, w)
 
-    w0 = jnp.zeros((len(laws),) + flat.shape[1:], reference.dtype)
-    _, l = jax.lax.scan(back, w0, flat[1:], reverse=True)  # (M, L, B, m)
+        w0 = jnp.zeros((len(laws),) + flat.shape[1:], reference.dtype)
+        _, l = jax.lax.scan(back, w0, flat[1:], reverse=True)  # (M, L, B, m)
     return tuple(l[:, i].reshape((M,) + reference.shape[1:-1] + (l.shape[-1],)) for i in range(len(laws)))
+
+
+def _recursion_float32(AcT, Q, ff, flat):
+    """The backward recursion of `feedforwards` in double-float arithmetic: ``(M, L, B, m)`` float32."""
+    splits = [split_float32(a) for a in (AcT, Q, ff)]
+    L = AcT.shape[0]
+
+    def apply(M, v):  # (hi, lo) matrices (L, p, k) times (hi, lo) vectors (L, B, k) -> (hi, lo) (L, B, p)
+        (Mh, Ml), (vh, vl) = M, v
+        s = c = None
+        for j in range(Mh.shape[-1]):
+            a, b = Mh[:, None, :, j], vh[:, :, j, None]
+            p, e = two_prod(a, b)
+            e = e + (a * vl[:, :, j, None] + Ml[:, None, :, j] * b)  # the lo parts, first order
+            if s is None:
+                s, c = p, e
+            else:
+                s, t = two_sum(s, p)
+                c = c + t + e
+        return two_sum(s, c)
+
+    def add(x, y):
+        s, e = two_sum(x[0], y[0])
+        return two_sum(s, e + x[1] + y[1])
+
+    def back(w, r):
+        r = jnp.broadcast_to(r, (L,) + r.shape)
+        w = add(apply(splits[0], w), apply(splits[1], (r, jnp.zeros_like(r))))
+        lh, ll = apply(splits[2], w)
+        return w, lh + ll
+
+    zero = jnp.zeros((L,) + flat.shape[1:], jnp.float32)
+    _, l = jax.lax.scan(back, (zero, zero), flat[1:], reverse=True)
+    return l

@@ -39,7 +39,6 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
 from ._controllers import HostController, JaxController
-from ._linalg import cast
 from ._online import _CHUNK as BLOCK
 from ._online import rollout
 from ._plant import check_plant
@@ -195,12 +194,13 @@ def _probe(family):
 
 def _device_chunk(controller, family, key, chunk: int, mesh: Mesh, hooks: dict, dtype, plant=None, output=None):
     """A jitted ``start -> {summary, extra, finite}`` for the runs ``start .. start + chunk - 1``."""
-    ctrl = cast(controller, dtype)  # compiled in: its numbers become constants of the loop
+    # the controller is compiled in (its numbers become constants of the loop); rollout casts it to
+    # the runs' dtype after the feedforwards, which it computes from the designed law
     draw = _family_block(family, key)
 
     def block(idx):
         x0, refs, w, finite = draw(idx)
-        traj, summary = rollout(ctrl, x0, refs, w, trajectory=bool(hooks), summary=True, plant=plant, output=output)
+        traj, summary = rollout(controller, x0, refs, w, trajectory=bool(hooks), summary=True, plant=plant, output=output)
         extra = {name: jax.vmap(fn)(traj, refs) for name, fn in hooks.items()}
         return {"summary": summary._asdict(), "extra": extra, "finite": finite}
 
@@ -448,6 +448,10 @@ def monte_carlo(
 ) -> MonteCarloResult:
     """Closed loops of ``runs`` random draws of ``family``, summarised per run, in bounded memory.
 
+    Each run is `icjax.simulate`'s closed loop (the law of `icjax.step`); its summary
+    (`RunSummary`: cost (1), the largest violations of ``X`` and ``U``, the status counts, the
+    final error) is folded in as the loop runs.
+
     Parameters
     ----------
     controller : Controller
@@ -502,6 +506,22 @@ def monte_carlo(
     -----
     CheckpointWarning
         A damaged chunk file of the checkpoint, named with what is wrong (it is recomputed).
+
+    Examples
+    --------
+    >>> problem = icjax.paper_problem()
+    >>> safe_ic = icjax.design_ic(problem, safe=True)
+    >>> family = icjax.references.paper_family(safe_ic.domain)
+    >>> study = icjax.monte_carlo(safe_ic, family, 512, key=0, progress=False)
+    >>> study.summary.cost.shape, study.table()["runs violating X or U"]
+    ((512,), 0)
+
+    Run ``i`` is ``family(fold_in(key, i))``, so any run can be regenerated:
+
+    >>> x0, r = family(jax.random.fold_in(jax.random.key(0), 7))
+    >>> tr = icjax.simulate(safe_ic, x0, r)
+    >>> bool(np.isclose(icjax.tracking_cost(tr.x, tr.u, r, problem.Q, problem.R), study.summary.cost[7]))
+    True
     """
     t_start = time.perf_counter()
     runs = _count("runs", runs)

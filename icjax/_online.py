@@ -77,11 +77,18 @@ def init(controller: JaxController, reference, dtype=None) -> ControllerState:
     ValueError
         A reference not of shape ``(M+1, n)`` with ``M >= 1`` (static shapes only: it works
         under ``jit`` and ``vmap``).
+
+    Examples
+    --------
+    >>> ctrl = icjax.design_ic(icjax.paper_problem(), safe=True)
+    >>> state = icjax.init(ctrl, icjax.references.sine(150))
+    >>> int(state.k), state.reference.shape, state.feedforward[0].shape
+    (0, (151, 2), (151, 1))
     """
     _check_inputs(controller, reference=reference, finite=False)
     reference = _float(reference) if dtype is None else jnp.asarray(reference, dtype)
     ctrl = cast(controller, reference.dtype)
-    ff = ctrl.feedforwards(reference)
+    ff = controller.feedforwards(reference)  # the designed law (float32: compensated, `feedforwards`)
     return ControllerState(
         k=jnp.zeros((), jnp.int32), reference=reference, feedforward=tuple(jnp.concatenate([l, jnp.zeros_like(l[:1])]) for l in ff),
         memory=ctrl.initial_memory(),
@@ -118,6 +125,17 @@ def step(controller: JaxController, state: ControllerState, x):
     ValueError
         ``x`` not of shape ``(n,)`` or ``state.reference`` not ``(M+1, n)`` (static shapes
         only: under ``vmap`` these are the per-example shapes).
+
+    Examples
+    --------
+    >>> problem = icjax.paper_problem()
+    >>> ctrl = icjax.design_ic(problem, safe=True)
+    >>> state = icjax.init(ctrl, icjax.references.sine(150))
+    >>> x = np.zeros(2)
+    >>> u, state, info = icjax.step(ctrl, state, x)
+    >>> u, int(state.k), icjax.Status(int(info.status))
+    (Array([1.], dtype=float64), 1, <Status.SATURATED: 1>)
+    >>> x = problem.A @ x + problem.B @ np.asarray(u)  # the plant; then step again at the new x
     """
     _check_inputs(controller, x, state.reference, names=("x", "state.reference"), finite=False)
     x = _float(x)
@@ -142,6 +160,15 @@ def interpolate(controller: JaxController, x, r) -> Decomposition:
     Returns
     -------
     Decomposition
+
+    Examples
+    --------
+    >>> ic = icjax.design_ic(icjax.paper_problem())
+    >>> d = icjax.interpolate(ic, np.array([8.0, 0.0]), np.zeros(2))
+    >>> bool(d.feasible), round(float(d.c), 4)
+    (True, 0.675)
+    >>> bool(np.allclose(d.c * d.outer + (1 - d.c) * d.inner, [8.0, 0.0]))
+    True
     """
     if not getattr(controller, "pairs", ()):
         raise TypeError(f"interpolate: a {type(controller).__name__} does not interpolate")
@@ -212,8 +239,7 @@ def _closed_loop(controller, x0, reference, w=None, plant=None, output=None):
     ``plant`` and ``output`` are static (compiled in; the same function objects reuse the
     compiled loop).
     """
-    controller = cast(controller, x0.dtype)
-    B = x0.shape[0]
+    B = x0.shape[0]  # (rollout casts the controller to x0's dtype)
     if B <= _CHUNK:
         return rollout(controller, x0, reference, w, plant=plant, output=output)[0]
     n_chunks = -(-B // _CHUNK)
@@ -243,9 +269,10 @@ def rollout(controller, x0, reference, w=None, trajectory: bool = True, summary:
     measured). The scan's inputs ``r_k``, ``l_k`` are what `step` reads from its state at
     index ``k``.
     """
-    A, B = controller.A, controller.B
     R = jnp.swapaxes(reference, 0, 1)  # (M+1, B, n)
-    ffs = controller.feedforwards(R)  # each (M, B, m_law)
+    ffs = controller.feedforwards(R)  # each (M, B, m_law), from the designed law (float32: compensated)
+    controller = cast(controller, x0.dtype)
+    A, B = controller.A, controller.B
 
     W = None if w is None else jnp.swapaxes(w, 0, 1)  # (M, B, ...)
     if plant is not None:
@@ -318,12 +345,15 @@ def _check_plant_of(controller, plant, output, x0, w, batched: bool, x_name: str
 
 
 def simulate(controller, x0, reference, w=None, plant=None, output=None) -> Trajectory:
-    """Closed loop ``x_{k+1} = A x_k + B u_k``, ``k = 0 .. M-1``, of any controller, or around
+    """Closed loop ``x_{k+1} = A x_k + B u_k``, ``k = 0, ..., M-1``, of any controller, or around
     a plant model of your own, ``x_{k+1} = plant(x_k, u_k, w_k)``.
 
     JAX controllers (IC, eIC, saturated LQR, safe or not, `icjax.decoupled`) run `step`'s law
-    in one ``lax.scan`` and work under ``jit``, ``vmap`` (over stacked controllers, ``x0`` and
-    references) and ``grad``, in the dtype of ``x0``. Host controllers (`MPC`,
+    in one ``lax.scan`` (per step: the feedforwards (9)-(13), computed once, the interpolation
+    LP (24)-(27) (eIC: (32)-(35), (38)-(41)) and the convex combination of the tracking laws
+    (8), saturation onto ``U``, the safety filter) and work under ``jit``, ``vmap`` (over
+    stacked controllers, ``x0`` and references) and ``grad``, in the dtype of ``x0``. The cost
+    of the result is eq. (1) (`tracking_cost`, `summarize`). Host controllers (`MPC`,
     `LPController`) run their own loop and return the same `Trajectory`.
 
     Parameters
@@ -356,6 +386,25 @@ def simulate(controller, x0, reference, w=None, plant=None, output=None) -> Traj
     ValueError
         Wrong shapes, NaN/inf in ``x0``, the reference or ``w`` (checked unless traced), or a
         ``plant``/``output`` that does not return the shapes above (`jax.eval_shape`).
+
+    Examples
+    --------
+    >>> problem = icjax.paper_problem()
+    >>> ic = icjax.design_ic(problem)
+    >>> r = icjax.references.sine(150)
+    >>> tr = icjax.simulate(ic, np.zeros(2), r)
+    >>> tr.x.shape, tr.u.shape, tr.c.shape
+    ((151, 2), (150, 1), (150,))
+
+    Around a plant model of your own (here: the model behind a one-step actuator lag; the plant's
+    state is ``(x1, x2, u_previous)``):
+
+    >>> import jax.numpy as jnp
+    >>> def lagged(x, u, w):
+    ...     return jnp.concatenate([problem.A @ x[:2] + problem.B[:, 0] * x[2] + w, u])
+    >>> tr = icjax.simulate(ic, np.zeros(3), r, plant=lagged, output=lambda x: x[:2])
+    >>> tr.x.shape, tr.plant_x.shape
+    ((151, 2), (151, 3))
     """
     if isinstance(controller, HostController):
         return controller.simulate(x0, reference, w=w, **_host_options(plant, output))
@@ -369,6 +418,9 @@ def simulate(controller, x0, reference, w=None, plant=None, output=None) -> Traj
 
 def simulate_batch(controller, x0s, references, w=None, plant=None, output=None) -> Trajectory:
     """Closed loops of a batch; equal to ``vmap(simulate)``, laid out time-major inside (faster).
+
+    The same law as `simulate` (`step`: LP (24)-(27) and the tracking laws (8) with their
+    feedforwards (9)-(13)), advanced in chunks of 256 runs.
 
     Parameters
     ----------
@@ -390,6 +442,16 @@ def simulate_batch(controller, x0s, references, w=None, plant=None, output=None)
     ValueError
         Wrong shapes, NaN/inf in ``x0s``, the references or ``w`` (checked unless traced), or
         a ``plant``/``output`` of the wrong shapes.
+
+    Examples
+    --------
+    >>> ic = icjax.design_ic(icjax.paper_problem())
+    >>> refs = np.stack([icjax.references.sine(150), icjax.references.step(150)])
+    >>> batch = icjax.simulate_batch(ic, np.zeros((2, 2)), refs)
+    >>> batch.x.shape
+    (2, 151, 2)
+    >>> np.round(np.asarray(icjax.tracking_cost(batch.x, batch.u, refs, ic.Q, ic.R)), 1)
+    array([301.8, 138.8])
     """
     if isinstance(controller, HostController):
         return controller.simulate_batch(x0s, references, w=w, **_host_options(plant, output))

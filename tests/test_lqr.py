@@ -205,3 +205,28 @@ def test_dlqr_no_stabilising_solution():
     A = np.diag([1.0, 0.5])
     with pytest.raises(ValueError, match="stabilising"):
         icjax.dlqr(A, np.eye(2), np.diag([0.0, 1.0]), np.eye(2))
+
+
+def test_float32_feedforward_is_compensated():
+    """Float32 feedforwards (the double-float recursion over the designed float64 law) equal the
+    float64 ones to the float32 rounding of the result (a few ulps) at an 800-step preview, where
+    a plain float32 recursion (written out here in NumPy) is several times further off."""
+    from icjax import quadrotor as q
+
+    lateral, _ = q.axis_problems(N=800)
+    law = icjax.tracking_lqr(lateral.A, lateral.B, lateral.Q, lateral.R, 800)
+    t = np.arange(801) * 0.01
+    r = np.stack([1.6 * np.sin(2 * np.pi * 0.25 * t), 1.6 * 2 * np.pi * 0.25 * np.cos(2 * np.pi * 0.25 * t)], axis=1)
+    l64 = np.asarray(icjax.feedforward(law, r))
+    l32 = np.asarray(icjax.feedforward(law, r.astype(np.float32)))
+    assert l32.dtype == np.float32
+    ulp = np.spacing(np.float32(np.abs(l64).max()))
+    err = np.abs(l32 - l64).max()
+    assert err <= 1.0 * ulp, (err, ulp)
+    f = np.float32
+    AcT, Q, ff = (np.asarray(a, f) for a in (law.Ac.T, law.Q, law.ff))
+    w, plain = np.zeros(2, f), np.zeros((800, 1), f)
+    for k in range(800, 0, -1):  # w_k = Ac' w_{k+1} + Q r_k, l_{k-1} = ff w_k
+        w = AcT @ w + Q @ r[k].astype(f)
+        plain[k - 1] = ff @ w
+    assert np.abs(plain - l64).max() > 2 * err
