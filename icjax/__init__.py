@@ -29,6 +29,7 @@ from ._structure import Structure, structure_changed
 from ._summary import RunSummary, summarize
 from ._sweep import sweep
 from ._trajectory import Status, Trajectory, tracking_cost
+from ._version import __version__ as __version__
 
 __all__ = [
     # problem

@@ -70,7 +70,7 @@ __all__ = [
 ]
 
 
-class Controller(abc.ABC):
+class Controller(abc.ABC):  # noqa: B024 (a marker: JAX and host controllers share no method)
     """Anything ``icjax.simulate`` can close the loop with."""
 
 

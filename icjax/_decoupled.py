@@ -204,7 +204,8 @@ def decoupled(controllers) -> DecoupledController:
     """One controller per axis: run ``controllers`` side by side as one JAX controller.
 
     Part ``i`` acts on its own block of the state, reference and input, in the order given
-    (module docstring); it works wherever a JAX controller does (`icjax.init`/`icjax.step`,
+    (module docstring), with its own law (IC: LP (24)-(27) and the tracking laws (8); eIC:
+    (32)-(35), (38)-(41); the LQR: (8)); the cost (1) is the sum of the parts'. It works wherever a JAX controller does (`icjax.init`/`icjax.step`,
     `icjax.simulate`, `icjax.simulate_batch`, `icjax.monte_carlo`, `icjax.redesign` with
     ``parts=``, `icjax.stack`, `icjax.export_c`).
 
@@ -229,6 +230,20 @@ def decoupled(controllers) -> DecoupledController:
     TypeError
         Something that is not a JAX controller (a host controller other than `icjax.MPC`, or
         MPCs mixed with JAX controllers).
+
+    Examples
+    --------
+    The Crazyflie's two axes, IC on the lateral one and the saturated LQR on the vertical one:
+
+    >>> from icjax import quadrotor
+    >>> lateral, vertical = quadrotor.axis_problems(N=50)
+    >>> Q, R = quadrotor.AXIS_WEIGHTS
+    >>> dec = icjax.decoupled([icjax.design_ic(lateral, low=(Q, 10 * R)), icjax.design_lqr(vertical, low=(Q, 10 * R))])
+    >>> dec.A.shape, dec.B.shape, dec.state_slices
+    ((4, 4), (4, 2), (slice(0, 2, None), slice(2, 4, None)))
+    >>> tr = icjax.simulate(dec, np.zeros(4), icjax.references.crazyflie_step(M=300))
+    >>> tr.x.shape, [c.shape for c in dec.split_c(tr.c)]
+    ((301, 4), [(300,), (300,)])
     """
     if isinstance(controllers, (JaxController, HostController)):
         raise ValueError("controllers must be a sequence of controllers, got a single controller")

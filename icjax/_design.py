@@ -39,8 +39,7 @@ from ._controllers import DesignedController, EICController, ICController, Input
 from ._decoupled import DecoupledController
 from ._interpolation import ClosedFormError, assemble_pair, discover_pair, step_flops
 from ._lqr import design_gain, tracking_lqr
-from ._polytope import Polytope
-from ._polytope import _linprog
+from ._polytope import Polytope, _linprog
 from ._problem import PAPER_WEIGHTS, TrackingProblem, disturbance_vertices, paper_problem
 from ._safety import assemble_filter, discover_filter
 from ._sets import assemble_set, assemble_vertices, max_invariant_set, set_structure, vertex_rows
@@ -423,6 +422,20 @@ def design_ic(problem: TrackingProblem, high=None, low=None, safe: bool = False,
     ValueError
         Bad weights (shapes, ``R`` not PD, no stabilising DARE solution), ``U`` not a box,
         ``Omega_o`` not inside ``Omega_v``, or sets too degenerate for the closed form.
+
+    Examples
+    --------
+    The paper's example: the sine row of Table I, and the safe variant that never leaves its domain.
+
+    >>> problem = icjax.paper_problem()               # eqs. (44)-(45)
+    >>> ic = icjax.design_ic(problem)                 # the weights of eq. (46)
+    >>> r = icjax.references.sine(150)                # eq. (47)
+    >>> tr = icjax.simulate(ic, np.zeros(2), r)
+    >>> round(float(icjax.tracking_cost(tr.x, tr.u, r, problem.Q, problem.R)), 1)
+    301.8
+    >>> safe = icjax.design_ic(problem, safe=True)
+    >>> int(tr.infeasible.sum()), int(icjax.simulate(safe, np.zeros(2), r).infeasible.sum())
+    (9, 0)
     """
     high = high if high is not None else (problem.Q, problem.R)
     return _design_with(ICController, problem, {"low": low, "high": high}, safe, sizes, nest, solver)
@@ -456,6 +469,17 @@ def design_eic(problem: TrackingProblem, high=None, mid=None, low=None, safe: bo
     -------
     EICController
         ``c = (c1, c2)`` per step: LP (32)-(35) and LP (38)-(41).
+
+    Examples
+    --------
+    >>> problem = icjax.paper_problem()
+    >>> eic = icjax.design_eic(problem)
+    >>> r = icjax.references.sine(150)
+    >>> tr = icjax.simulate(eic, np.zeros(2), r)
+    >>> tr.c.shape                                    # (c1, c2) per step
+    (150, 2)
+    >>> round(float(icjax.tracking_cost(tr.x, tr.u, r, problem.Q, problem.R)), 1)
+    285.3
     """
     high = high if high is not None else (problem.Q, problem.R)
     mid = mid if mid is not None else (problem.Q, 10.0 * problem.R)
@@ -479,6 +503,15 @@ def design_lqr(problem: TrackingProblem, law=None, low=None, safe: bool = False,
     Returns
     -------
     SaturatedLQR
+
+    Examples
+    --------
+    >>> problem = icjax.paper_problem()
+    >>> lqr = icjax.design_lqr(problem)
+    >>> r = icjax.references.sine(150)
+    >>> tr = icjax.simulate(lqr, np.zeros(2), r)
+    >>> round(float(icjax.tracking_cost(tr.x, tr.u, r, problem.Q, problem.R)), 1)
+    281.1
     """
     law = law if law is not None else (problem.Q, problem.R)
     return _design_with(SaturatedLQR, problem, {"law": law, "low": low}, safe, sizes, "check")
@@ -488,8 +521,11 @@ def design_lqr(problem: TrackingProblem, law=None, low=None, safe: bool = False,
 def redesign(controller: JaxController, parts=None, **weights) -> JaxController:
     """Re-assemble ``controller`` for new weights with its combinatorial structure kept.
 
-    Pure JAX: weights, controller and structure may be traced (``jit``, ``grad``, ``vmap``),
-    and two redesigns of one controller share one trace. At the controller's own weights the
+    Pure JAX: the DARE (5) with its implicit derivative, the tracking laws and feedforward gains
+    (8)-(13), the rows of the invariant sets of Algorithm 1, the facets and cells of LP
+    (24)-(27) and the safety filter, all from the kept structure. Weights, controller and
+    structure may be traced (``jit``, ``grad``, ``vmap``), and two redesigns of one controller
+    share one trace. At the controller's own weights the
     result is the controller (the same assembly code). It equals a fresh design while
     `structure_changed` says False for that design.
 
@@ -508,6 +544,31 @@ def redesign(controller: JaxController, parts=None, **weights) -> JaxController:
     -------
     JaxController
         Of the same kind, arrays in the dtype of the weights.
+
+    Examples
+    --------
+    New low-gain weights for a designed controller, in pure JAX (``jax.grad`` flows through it):
+
+    >>> problem = icjax.paper_problem()
+    >>> ic = icjax.design_ic(problem)
+    >>> Qv, Rv = icjax.PAPER_WEIGHTS["low"]
+    >>> new = icjax.redesign(ic, low=(Qv, 1.05 * Rv))
+    >>> fresh = icjax.design_ic(problem, low=(Qv, 1.05 * Rv))
+    >>> icjax.structure_changed(ic, fresh)            # so the redesign is the fresh design
+    False
+    >>> bool(np.allclose(new.domain.g, fresh.domain.g))
+    True
+
+    The closed-loop cost as a function of the low gain's ``log R`` (``jax.grad(J)`` is its
+    derivative, exact on the current structure):
+
+    >>> r = icjax.references.sine(150)
+    >>> def J(log_r):
+    ...     ctrl = icjax.redesign(ic, low=(Qv, jax.numpy.exp(log_r) * Rv))
+    ...     tr = icjax.simulate(ctrl, np.zeros(2), r)
+    ...     return icjax.tracking_cost(tr.x, tr.u, r, problem.Q, problem.R)
+    >>> round(float(J(0.0)), 1), round(float(J(0.05)), 1)
+    (301.8, 300.8)
     """
     if isinstance(controller, DecoupledController):
         return _redesign_parts(controller, parts, weights)
@@ -562,6 +623,20 @@ def stack(controllers) -> JaxController:
     -------
     JaxController
         Every leaf with a leading axis of ``len(controllers)``; use it under ``vmap``.
+
+    Examples
+    --------
+    A sweep over the low-gain weights in one compiled call:
+
+    >>> problem = icjax.paper_problem()
+    >>> Qv, Rv = icjax.PAPER_WEIGHTS["low"]
+    >>> designs = icjax.stack([icjax.design_ic(problem, low=(s * Qv, Rv)) for s in (0.5, 1.0, 2.0)])
+    >>> r = icjax.references.sine(150)
+    >>> trs = jax.vmap(icjax.simulate, in_axes=(0, None, None))(designs, np.zeros(2), r)
+    >>> trs.x.shape
+    (3, 151, 2)
+    >>> np.round(np.asarray(icjax.tracking_cost(trs.x, trs.u, r, problem.Q, problem.R)), 1)
+    array([293.2, 301.8, 310.2])
     """
     controllers = list(controllers)
     if not controllers:

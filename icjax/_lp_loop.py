@@ -75,6 +75,10 @@ def _inside(S, y) -> bool:
 class LPController(HostController):
     """An IC or eIC controller (not safe) whose LPs are solved by HiGHS every step.
 
+    The paper's online scheme: LP (24)-(27) (eIC: (32)-(35), (38)-(41)) as a generic LP per
+    step, then the convex combination of the tracking laws (8); the reference of the tests and
+    the LP rows of Table II.
+
     ``simulate`` returns a `Trajectory` of NumPy arrays; ``solve_time[k]`` is the time of
     step ``k``'s law (LPs included). With ``plant=`` (``icjax._plant``) the loop is, per step,
     ``y = output(x)``, the law at ``y``, ``x = plant(x, u, w_k)`` (the JAX functions called once

@@ -37,6 +37,14 @@ class Polytope:
         ``(p, n)`` facet normals (rows).
     g
         ``(p,)`` offsets.
+
+    Examples
+    --------
+    >>> P = icjax.Polytope.box([-1.0, -2.0], [1.0, 2.0])
+    >>> P.F.shape, P.g
+    ((4, 2), array([1., 2., 1., 2.]))
+    >>> bool(P.contains(np.array([0.5, 1.5]))), bool(P.contains(np.array([0.5, 2.5])))
+    (True, False)
     """
 
     F: jax.Array | np.ndarray

@@ -47,6 +47,23 @@ class TrackingProblem:
     symmetric PSD, ``R`` symmetric PD, ``(A, B)`` stabilisable, ``X``/``U`` non-empty and
     bounded with non-empty interior, ``0`` in both (the LQR sets are built around 0), ``W``
     non-empty and bounded (flat only as a box).
+
+    Examples
+    --------
+    A double integrator with ``|x_i| <= 5, 2`` and ``|u| <= 1``:
+
+    >>> A, B = np.array([[1.0, 1.0], [0.0, 1.0]]), np.array([[0.5], [1.0]])
+    >>> X, U = icjax.Polytope.box([-5.0, -2.0], [5.0, 2.0]), icjax.Polytope.box([-1.0], [1.0])
+    >>> problem = icjax.TrackingProblem(A, B, X, U, Q=np.eye(2), R=np.eye(1), horizon=30)
+    >>> problem.n, problem.m, problem.horizon
+    (2, 1, 30)
+
+    Bad data raises a ``ValueError`` that names the argument:
+
+    >>> icjax.TrackingProblem(A, B, X, U, Q=-np.eye(2), R=np.eye(1))
+    Traceback (most recent call last):
+        ...
+    ValueError: Q must be positive semidefinite (smallest eigenvalue -1)
     """
 
     A: np.ndarray
@@ -123,7 +140,15 @@ PAPER_WEIGHTS = {
 
 
 def paper_problem(horizon: int = 150) -> TrackingProblem:
-    """The example of Section V, eqs. (44)-(45), with ``Q = I2``, ``R = 1``."""
+    """The example of Section V, eqs. (44)-(45), with ``Q = I2``, ``R = 1``.
+
+    Examples
+    --------
+    >>> problem = icjax.paper_problem()
+    >>> problem.A, problem.B.ravel(), problem.horizon
+    (array([[1., 1.],
+           [0., 1.]]), array([1. , 0.3]), 150)
+    """
     return TrackingProblem(
         A=np.array([[1.0, 1.0], [0.0, 1.0]]),
         B=np.array([[1.0], [0.3]]),

@@ -147,6 +147,16 @@ def max_invariant_set(A, B, K, X: Polytope, U: Polytope, W: Polytope | None = No
     ValueError
         ``A + BK`` not Schur stable, an empty set (with ``W``: ``W`` too large for the gain; the
         message says by how much), or no convergence within ``max_iter``.
+
+    Examples
+    --------
+    The low-gain set ``Omega_v`` of the paper's example:
+
+    >>> p = icjax.paper_problem()
+    >>> K, _ = icjax.dlqr(p.A, p.B, *icjax.PAPER_WEIGHTS["low"])
+    >>> omega_v = icjax.max_invariant_set(p.A, p.B, np.asarray(K), p.X, p.U)
+    >>> bool(omega_v.contains(np.zeros(2))), bool(omega_v.contains(np.array([10.0, 5.0])))
+    (True, False)
     """
     if max_iter >= 2**POWER_BITS:
         raise ValueError(f"max_iter must be below {2**POWER_BITS} (powers are assembled over {POWER_BITS} bits)")

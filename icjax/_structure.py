@@ -86,7 +86,7 @@ class Structure:
             J, C = sizes[f"pair{i}.facets"], sizes[f"pair{i}.cells"]
             old, new = np.shape(self.sets[i].vertex_rows)[0], sizes[f"set{i}.vertices"]
 
-            def restack(idx):  # indices of the inner set's vertices move up with the outer padding
+            def restack(idx, old=old, new=new):  # indices of the inner set's vertices move up with the outer padding
                 idx = np.asarray(idx)
                 return np.where(idx >= old, idx + (new - old), idx).astype(np.int32)
 
@@ -156,7 +156,18 @@ def structure_changed(old, new) -> bool:
     """True if controller ``new`` (typically a fresh design at new weights) has a different
     combinatorial structure than ``old`` (order and padding aside): ``redesign(old, ...)`` at
     ``new``'s weights would then not reproduce ``new``. Cheap (no LP, no Qhull).
-    `icjax.decoupled` controllers compare part by part."""
+    `icjax.decoupled` controllers compare part by part.
+
+    Examples
+    --------
+    >>> p = icjax.paper_problem()
+    >>> ic = icjax.design_ic(p)
+    >>> Qv, Rv = icjax.PAPER_WEIGHTS["low"]
+    >>> icjax.structure_changed(ic, icjax.design_ic(p, low=(Qv, 1.05 * Rv)))
+    False
+    >>> icjax.structure_changed(ic, icjax.design_ic(p, low=(100 * Qv, Rv)))
+    True
+    """
     if type(old) is not type(new):
         return True
     if hasattr(old, "parts"):  # a DecoupledController (not imported here: it imports this module)

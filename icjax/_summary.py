@@ -126,6 +126,14 @@ def summarize(trajectory: Trajectory, reference, problem) -> RunSummary:
     -------
     RunSummary
         Every field with the batch axes of ``trajectory``.
+
+    Examples
+    --------
+    >>> problem = icjax.paper_problem()
+    >>> r = icjax.references.sine(150)
+    >>> s = icjax.summarize(icjax.simulate(icjax.design_ic(problem), np.zeros(2), r), r, problem)
+    >>> round(float(s.cost), 1), int(s.infeasible), int(s.saturated), float(s.violation_x)
+    (301.8, 9, 8, 0.0)
     """
     x = jnp.asarray(trajectory.x)
     u, r = jnp.asarray(trajectory.u, x.dtype), jnp.asarray(reference, x.dtype)

@@ -43,6 +43,9 @@ def shard_batch(x0s, references, devices=None):
 def sweep(controller, x0s, references, devices=None) -> Trajectory:
     """`simulate_batch` with the batch sharded over several JAX devices.
 
+    The same closed loops (the law of `step`: LP (24)-(27), the tracking laws (8)), one shard of
+    the batch per device.
+
     Parameters
     ----------
     controller : JaxController
@@ -56,6 +59,14 @@ def sweep(controller, x0s, references, devices=None) -> Trajectory:
     -------
     Trajectory
         Equal to ``simulate_batch(controller, x0s, references)``.
+
+    Examples
+    --------
+    >>> ic = icjax.design_ic(icjax.paper_problem())
+    >>> refs = np.stack([icjax.references.sine(150), icjax.references.step(150)] * 2)
+    >>> tr = icjax.sweep(ic, np.zeros((4, 2)), refs)   # sharded over jax.devices()
+    >>> tr.x.shape
+    (4, 151, 2)
     """
     x0s, references, B = shard_batch(x0s, references, devices)
     out = simulate_batch(controller, x0s, references)

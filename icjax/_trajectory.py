@@ -128,6 +128,13 @@ def tracking_cost(x, u, r, Q, R):
     -------
     array (...)
         Batched over leading axes.
+
+    Examples
+    --------
+    >>> x = np.array([[1.0, 0.0], [0.0, 0.5]])        # x_0, x_1 (M = 1)
+    >>> u = np.array([[0.5]])
+    >>> float(icjax.tracking_cost(x, u, np.zeros((2, 2)), np.eye(2), np.eye(1)))   # 1 + 0.25 + 0.25
+    1.5
     """
     e = jnp.asarray(x) - jnp.asarray(r)
     u = jnp.asarray(u)

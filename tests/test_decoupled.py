@@ -88,7 +88,7 @@ def test_step_api_equals_the_parts_steps(combos):
     step = jax.jit(icjax.step)
     state = icjax.init(dec, r)
     states = [icjax.init(p, r[:, s]) for p, s in zip(parts, dec.state_slices)]
-    for k in range(45):  # past the end of the reference too
+    for _ in range(45):  # past the end of the reference too
         u, state, info = step(dec, state, x)
         status = 0
         for i, (p, s, us, c) in enumerate(zip(parts, dec.state_slices, dec.input_slices, dec.split_c(info.c))):

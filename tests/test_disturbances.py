@@ -10,7 +10,7 @@ import qpsolvers
 from scipy.optimize import linprog
 
 import icjax
-from icjax._design import auto_low, fit_scale
+from icjax._design import auto_low
 from icjax._lqr import design_gain
 from icjax._safety import apply_filter
 from systems import integrator_chain, random_plant, weights

@@ -28,7 +28,7 @@ def test_reproduce_paper_quick(tmp_path):
     # MPC with horizon 150 and a shrinking horizon is the full OCP optimum (DESIGN: 118.0 step)
     assert rows[("step", "MPC")][2] == pytest.approx(118.0, abs=0.1)
     # every safe controller: no violations, no infeasible steps
-    for (ref, name), row in rows.items():
+    for (_, name), row in rows.items():
         if "safe" in name:
             assert row[6] <= 1e-9 and row[7] == 0, row
     assert rows[("sine", "IC")][7] == 9  # the published IC leaves its domain on the sine

@@ -16,8 +16,7 @@ import qpsolvers
 import quadprog
 
 import icjax
-from icjax import references
-from icjax import MPC, MPCSolveError
+from icjax import MPC, MPCSolveError, references
 
 PAPER_OPTIMA = {"step": 118.0, "triangle": 291.3, "sine": 280.9}  # quoted in the issue (x0 = 0)
 

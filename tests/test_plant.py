@@ -152,7 +152,7 @@ def test_jit_and_vmap_around_a_nonlinear_plant(designs):
     assert_same_loop(mapped, batch)
     for i in range(5):
         single = run(x0s[i], refs[i], ws[i])
-        assert_same_loop(jax.tree_util.tree_map(lambda a: a[i], batch), single)
+        assert_same_loop(jax.tree_util.tree_map(lambda a, i=i: a[i], batch), single)
 
 
 def test_gradient_through_a_nonlinear_plant(designs):

@@ -6,7 +6,6 @@ initial states in Omega_v (a third of them at 0.98 x a vertex), for the paper's 
 3-D plant and a plant with two inputs. The unsafe controllers' counts are printed beside.
 """
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
