@@ -106,10 +106,44 @@ def _check_api_complete(app):
 _RESULTS = re.compile(r"^```\{include-results\}[ \t]+(\S+)[ \t]*\n```[ \t]*$", flags=re.M)
 
 
+_FENCE = re.compile(r"^\s*(```|~~~)")
+_LINK = re.compile(r"(!?)\[([^\]]*)\]\(([^)\s]+)\)")
+
+
+def _results_text(path: Path, here: Path) -> str:
+    """A results file as MyST text for a page in directory ``here``: headings two levels down,
+    images relative to the page, and relative links to other files (a ``.json`` beside the
+    table, another results page) as download links, since those files are not pages of this
+    site (a plain link to them would be a missing cross-reference, a warning that fails ``-W``)."""
+
+    def relink(match):
+        bang, text, target = match.groups()
+        if re.match(r"^[a-z][a-z0-9+.-]*:|^#", target):  # a URL or an anchor: as it is
+            return match.group(0)
+        file = (path.parent / target.split("#")[0]).resolve()
+        rel = os.path.relpath(file, here)
+        if bang:
+            return f"![{text}]({rel})"
+        if file.is_file():
+            return f"{{download}}`{text or file.name} <{rel}>`"
+        return f"{text} (`{target}`)"
+
+    lines, fenced = [], False
+    for line in path.read_text().splitlines():
+        if _FENCE.match(line):
+            fenced = not fenced
+        elif not fenced:
+            if re.match(r"#{1,6}(\s|$)", line):
+                line = "##" + line
+            line = _LINK.sub(relink, line)
+        lines.append(line)
+    return "\n".join(lines)
+
+
 def _include_results(app, docname, source):
-    """Expand ```` ```{include-results} results/PATTERN ``` ```` into a MyST ``{include}`` of each
-    file of the repository that matches (sorted; their headings two levels down, their images
-    relative to them), so that a results file committed later appears without editing the page."""
+    """Expand ```` ```{include-results} results/PATTERN ``` ```` into the text of each file of the
+    repository that matches (sorted; see `_results_text`), so that a results file committed later
+    appears without editing the page."""
 
     def expand(match):
         pattern = match.group(1)
@@ -117,9 +151,9 @@ def _include_results(app, docname, source):
         if not found:
             return f"*Not in this checkout yet: `{pattern}`.*"
         here = (DOCS / docname).parent
-        return "\n\n".join(
-            f"```{{include}} {os.path.relpath(f, here)}\n:heading-offset: 2\n:relative-images:\n```" for f in found
-        )
+        for f in found:  # a changed results file rebuilds the page (Sphinx's own dependency)
+            app.env.note_dependency(str(f))
+        return "\n\n".join(_results_text(f, here) for f in found)
 
     source[0] = _RESULTS.sub(expand, source[0])
 
