@@ -391,8 +391,9 @@ def design_ic(problem: TrackingProblem, high=None, low=None, safe: bool = False,
         over a grid of scalings of the high-gain weights that nests ``Omega_o``.
     safe : bool
         Add the input filter onto ``S(x) = {u in U : A x + B u in Omega_v}``, which keeps the
-        state in ``Omega_v`` (proof in the README). With ``problem.W`` every set is robust and
-        the filter keeps ``X`` and ``U`` for every disturbance sequence in ``W``.
+        state in ``Omega_v`` (proof: the user guide's "Safe and robust variants"). With
+        ``problem.W`` every set is robust and the filter keeps ``X`` and ``U`` for every
+        disturbance sequence in ``W``.
     sizes : dict, optional
         Pad the structure to at least these array sizes (`Structure.sizes` keys), so that
         designs with different structures share compiled code.

@@ -28,7 +28,7 @@ import numpy as np  # noqa: E402
 
 import icjax  # noqa: E402
 
-TABLE_I_SINE_IC = 301.8  # Table I (results/paper/table1.md), the README's number
+TABLE_I_SINE_IC = 301.8  # Table I (results/paper/table1.md): IC on the sine
 
 
 def main() -> int:
