@@ -268,6 +268,11 @@ class DesignedController(JaxController):
         return self.laws[0].horizon
 
     @property
+    def tail(self) -> str:
+        """What the laws assume of the reference past its end: ``"zero"`` or ``"hold"`` (`TrackingProblem`)."""
+        return self.laws[0].tail
+
+    @property
     def safe(self) -> bool:
         return self.safety is not None
 

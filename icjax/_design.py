@@ -230,12 +230,12 @@ def _discover(kind, problem: TrackingProblem, sets: list, flt, nest: str, solver
 
 
 # ---------------------------------------------------------------------------- assemble (JAX)
-@partial(jax.jit, static_argnames=("kind", "horizon"))
-def assemble(kind, structure: Structure, plant: dict, weights: dict, horizon: int) -> JaxController:
+@partial(jax.jit, static_argnames=("kind", "horizon", "tail"))
+def assemble(kind, structure: Structure, plant: dict, weights: dict, horizon: int, tail: str = "zero") -> JaxController:
     """Every array of a ``kind`` controller from ``structure``, ``plant`` (``A, B, X, U, box``)
     and ``weights`` ``{name: (Q, R)}`` (pure JAX; see the module docstring)."""
     A, B, X, U, WV = plant["A"], plant["B"], plant["X"], plant["U"], plant["w_vertices"]
-    laws = {name: tracking_lqr(A, B, *weights[name], horizon) for name in dict.fromkeys(kind.LAW_NAMES + kind.SET_NAMES)}
+    laws = {name: tracking_lqr(A, B, *weights[name], horizon, tail) for name in dict.fromkeys(kind.LAW_NAMES + kind.SET_NAMES)}
     sets = [assemble_set(st, A, B, laws[name].K, X, U, WV) for st, name in zip(structure.sets, kind.SET_NAMES)]
     scales, V = [jnp.ones((), sets[0].g.dtype)], []
     if structure.pairs:
@@ -276,12 +276,12 @@ def _plant_of(ctrl: JaxController) -> dict:
     return _plant(ctrl.A, ctrl.B, ctrl.X, ctrl.U, ctrl.box, ctrl.cost, ctrl.w_vertices)
 
 
-def _assemble_float64(kind, structure, plant, weights, horizon):
+def _assemble_float64(kind, structure, plant, weights, horizon, tail="zero"):
     """Offline assembly: float64 whatever the user's setting (a scoped flag, restored on exit),
     returned as NumPy arrays like every other offline result."""
     with jax.enable_x64(True):
         weights = {k: tuple(np.asarray(w, dtype=float) for w in v) for k, v in weights.items()}
-        return jax.device_get(assemble(kind, structure, plant, weights, horizon))
+        return jax.device_get(assemble(kind, structure, plant, weights, horizon, tail))
 
 
 # ---------------------------------------------------------------------------- design
@@ -303,7 +303,7 @@ def design(kind, problem: TrackingProblem, weights: dict, safe: bool = False, si
     structure = _at_least(discover(kind, problem, weights, safe, nest, solver), sizes)
     WV = None if problem.W is None else disturbance_vertices(problem.W)
     plant = _plant(problem.A, problem.B, problem.X, problem.U, box, (problem.Q, problem.R), WV)
-    return _assemble_float64(kind, structure, plant, weights, problem.horizon)
+    return _assemble_float64(kind, structure, plant, weights, problem.horizon, problem.tail)
 
 
 def _size(S, n_exact: int = 4) -> float:
@@ -584,7 +584,7 @@ def redesign(controller: JaxController, parts=None, **weights) -> JaxController:
         raise ValueError(f"redesign: {type(controller).__name__} takes {allowed} only, got {unknown}")
     new = dict(controller.weights)
     new.update({k: _weight_pair(v, k) for k, v in weights.items() if v is not None})
-    return assemble(type(controller), controller.structure, _plant_of(controller), new, controller.horizon)
+    return assemble(type(controller), controller.structure, _plant_of(controller), new, controller.horizon, controller.tail)
 
 
 def _redesign_parts(controller: DecoupledController, parts, weights: dict) -> DecoupledController:
@@ -667,4 +667,5 @@ def pad(controller: JaxController, sizes: dict) -> JaxController:
     """``controller`` with its structure padded to at least ``sizes`` and re-assembled (float64):
     the same closed loop (padding is inert), in arrays of the given sizes."""
     structure = _at_least(controller.structure, sizes)
-    return _assemble_float64(type(controller), structure, _plant_of(controller), controller.weights, controller.horizon)
+    return _assemble_float64(type(controller), structure, _plant_of(controller), controller.weights, controller.horizon,
+                             controller.tail)

@@ -16,6 +16,11 @@ The paper's (10) writes ``A' + K B'``; it means ``Ac'``. The first term multipli
 ``r_{k+1}`` (not ``r_k``). The window stops at the end of the reference, ``r_M`` included:
 this is exactly the optimum of the unconstrained problem (1) with ``r_k = 0`` beyond ``M``
 and stationary cost-to-go ``x'Px`` (equivalently ``b_{M+1} = 0`` in the recursion (10)).
+That is the paper's convention (``tail="zero"``): it steers towards the origin over the last
+``~1 / |log rho(Ac)|`` steps. ``tail="hold"`` (a vehicle that hovers where the reference ends)
+instead reads ``r_k = r_M`` for ``k > M`` inside the window: ``l_k = sum_{i=1}^{N} Lbar_i r_{k+i}``
+with the held samples, i.e. the zero-tail law on the reference extended by ``N`` copies of
+``r_M``, as a C step given a held preview computes it.
 """
 
 from __future__ import annotations
@@ -178,6 +183,8 @@ class TrackingLQR:
         ``(n, n)`` the state weight that defines the feedforward.
     horizon
         feedforward window ``N`` (static).
+    tail
+        ``"zero"`` (the paper's) or ``"hold"``: the reference past its end (module docstring; static).
     """
 
     K: jax.Array
@@ -186,20 +193,31 @@ class TrackingLQR:
     ff: jax.Array
     Q: jax.Array
     horizon: int = dataclasses.field(metadata=dict(static=True))
+    tail: str = dataclasses.field(default="zero", metadata=dict(static=True))
 
 
-def _law(A, B, Q, R, P, horizon: int, xp) -> TrackingLQR:
+#: What a law assumes of the reference past ``r_M`` (module docstring).
+TAILS = ("zero", "hold")
+
+
+def check_tail(tail) -> str:
+    if tail not in TAILS:
+        raise ValueError(f"tail must be one of {TAILS}, got {tail!r}")
+    return tail
+
+
+def _law(A, B, Q, R, P, horizon: int, xp, tail: str = "zero") -> TrackingLQR:
     """Assemble the law from a DARE solution ``P`` with array module ``xp`` (NumPy or JAX)."""
     S = R + B.T @ P @ B
     K = -xp.linalg.solve(S, B.T @ P @ A)
-    return TrackingLQR(K=K, P=P, Ac=A + B @ K, ff=xp.linalg.solve(S, B.T), Q=Q, horizon=int(horizon))
+    return TrackingLQR(K=K, P=P, Ac=A + B @ K, ff=xp.linalg.solve(S, B.T), Q=Q, horizon=int(horizon), tail=check_tail(tail))
 
 
-def tracking_lqr(A, B, Q, R, horizon: int) -> TrackingLQR:
+def tracking_lqr(A, B, Q, R, horizon: int, tail: str = "zero") -> TrackingLQR:
     """The tracking LQR law of weights ``(Q, R)`` in JAX (differentiable; see ``dlqr``)."""
     _, P = dlqr(A, B, Q, R)
     A, B, Q, R = (jnp.asarray(a) for a in (A, B, Q, R))
-    return _law(A, B.reshape(A.shape[0], -1), Q, R, P, horizon, jnp)
+    return _law(A, B.reshape(A.shape[0], -1), Q, R, P, horizon, jnp, tail)
 
 
 def design_gain(A, B, Q, R) -> np.ndarray:
@@ -278,6 +296,21 @@ def feedforwards(laws, reference) -> tuple:
     Crazyflie's axis). Float64 is the plain recursion.
     """
     reference = jnp.asarray(reference)
+    out = _feedforwards_zero_tail(laws, reference)
+    return tuple(l if law.tail == "zero" else l + _held_tail(law, reference) for law, l in zip(laws, out))
+
+
+def _held_tail(law: TrackingLQR, reference):
+    """What ``tail="hold"`` adds to ``l_k``: ``sum_{i=M-k+1}^{N} Lbar_i r_M`` (0 where the window
+    ends inside the reference), from the suffix sums ``T_j = sum_{i=j}^{N} Lbar_i``."""
+    M, N = reference.shape[0] - 1, law.horizon
+    Lbar = gains_of(cast(law, reference.dtype))  # (N+1, m, n), Lbar[0] = 0
+    T = jnp.concatenate([jnp.cumsum(Lbar[::-1], axis=0)[::-1], jnp.zeros_like(Lbar[:1])])  # T[j], j = 0..N+1
+    first = jnp.minimum(M - jnp.arange(M) + 1, N + 1)  # the first held sample of step k's window
+    return jnp.einsum("kmn,...n->k...m", T[first], reference[-1])
+
+
+def _feedforwards_zero_tail(laws, reference) -> tuple:
     M = reference.shape[0] - 1
     if any(law.horizon < M for law in laws):
         laws = [cast(law, reference.dtype) for law in laws]

@@ -7,7 +7,7 @@ from typing import Optional
 
 import numpy as np
 
-from ._lqr import check_lqr_design
+from ._lqr import check_lqr_design, check_tail
 from ._polytope import Polytope
 
 __all__ = ["TrackingProblem", "paper_problem", "PAPER_WEIGHTS"]
@@ -41,6 +41,11 @@ class TrackingProblem:
     """Plant ``x+ = A x + B u (+ w)``, constraints ``x in X``, ``u in U``, cost (1) with ``Q``, ``R``.
 
     ``horizon`` is the length ``N`` of the feedforward window (IC) and of the MPC horizon.
+    ``tail`` is what the laws' feedforward (9)-(13) assumes of the reference past its end
+    ``r_M``: ``"zero"`` (the paper's: ``r = 0`` and cost-to-go ``x'Px``, so the laws steer
+    towards the origin over the last second or so) or ``"hold"`` (``r_k = r_M``: a vehicle that
+    stays where the reference ends); see ``icjax._lqr``. The MPC's shrinking horizon ends at
+    ``r_M`` either way.
     ``W`` (optional) is a polytope of additive disturbances ``w in W``: designs then use robust
     invariant sets and the safe variants keep ``X`` and ``U`` for every disturbance sequence in
     ``W``. All arrays are float64 NumPy (offline data); validated when built: shapes, ``Q``
@@ -74,6 +79,7 @@ class TrackingProblem:
     R: np.ndarray
     horizon: int = 150
     W: Optional[Polytope] = None
+    tail: str = "zero"
 
     def __post_init__(self):
         # shapes, Q PSD, R PD, (A, B) stabilisable and a stabilising DARE solution
@@ -86,6 +92,7 @@ class TrackingProblem:
             raise ValueError("X and U must contain the origin (the LQR invariant sets are built around it)")
         if int(self.horizon) != self.horizon or self.horizon < 1:
             raise ValueError(f"horizon must be a positive integer, got {self.horizon!r}")
+        check_tail(self.tail)
         W = None if self.W is None else _as_polytope(self.W, "W", n, require_interior=False)
         if W is not None:
             disturbance_vertices(W)  # a flat W must be a box
@@ -112,16 +119,18 @@ class TrackingProblem:
         problems = list(problems)
         if not problems or not all(isinstance(p, cls) for p in problems):
             raise ValueError("problems must be a non-empty sequence of icjax.TrackingProblem")
-        horizons = {p.horizon for p in problems}
+        horizons, tails = {p.horizon for p in problems}, {p.tail for p in problems}
         if len(horizons) != 1:
             raise ValueError(f"decoupled problems need one horizon, got {sorted(horizons)}")
+        if len(tails) != 1:
+            raise ValueError(f"decoupled problems need one tail, got {sorted(tails)}")
         Ws = [p.W for p in problems]
         if any(W is None for W in Ws) and not all(W is None for W in Ws):
             raise ValueError("decoupled problems: either every part has a disturbance set W or none has")
         diag = lambda name: scipy.linalg.block_diag(*[getattr(p, name) for p in problems])
         return cls(diag("A"), diag("B"), Polytope.product([p.X for p in problems]), Polytope.product([p.U for p in problems]),
                    diag("Q"), diag("R"), horizon=horizons.pop(),
-                   W=None if Ws[0] is None else Polytope.product(Ws))
+                   W=None if Ws[0] is None else Polytope.product(Ws), tail=tails.pop())
 
     def with_horizon(self, horizon: int) -> "TrackingProblem":
         return dataclasses.replace(self, horizon=horizon)

@@ -34,7 +34,15 @@ __all__ = ["uniform", "vertex", "gaussian", "prediction_errors", "fit_box", "out
 
 
 def uniform(W: Polytope):
-    """``draw(key, M)``: ``M`` independent samples, uniform in ``W``."""
+    """``draw(key, M)``: ``M`` independent samples, uniform in ``W``.
+
+    Examples
+    --------
+    >>> W = icjax.Polytope.box([-0.05, -0.05], [0.05, 0.05])
+    >>> w = icjax.disturbances.uniform(W)(jax.random.key(0), 150)
+    >>> w.shape, bool(np.all(np.abs(w) <= 0.05))
+    ((150, 2), True)
+    """
     box = W.box_bounds()
     if box is not None:
         lo, hi = (jnp.asarray(a) for a in box)
@@ -56,14 +64,30 @@ def uniform(W: Polytope):
 
 
 def vertex(W: Polytope):
-    """``draw(key, M)``: a vertex of ``W`` drawn uniformly at every step."""
+    """``draw(key, M)``: a vertex of ``W`` drawn uniformly at every step.
+
+    Examples
+    --------
+    >>> W = icjax.Polytope.box([-0.05, -0.05], [0.05, 0.05])
+    >>> w = icjax.disturbances.vertex(W)(jax.random.key(0), 150)
+    >>> bool(np.all(np.isclose(np.abs(w), 0.05)))     # a corner of W at every step
+    True
+    """
     V = jnp.asarray(disturbance_vertices(W))
     return lambda key, M: V[jax.random.randint(key, (M,), 0, V.shape[0])]
 
 
 def gaussian(W: Polytope, sigma: float = 0.5):
     """``draw(key, M)``: Gaussian around the centre of ``W`` (std ``sigma`` times the half-width
-    of ``W`` per coordinate), scaled back towards the centre onto ``W`` where it leaves it."""
+    of ``W`` per coordinate), scaled back towards the centre onto ``W`` where it leaves it.
+
+    Examples
+    --------
+    >>> W = icjax.Polytope.box([-0.05, -0.05], [0.05, 0.05])
+    >>> w = icjax.disturbances.gaussian(W, sigma=0.5)(jax.random.key(0), 1000)
+    >>> bool(np.all(np.abs(w) <= 0.05 + 1e-12))
+    True
+    """
     V = disturbance_vertices(W)
     F, g = (jnp.asarray(a) for a in W._np())
     centre = (V.max(axis=0) + V.min(axis=0)) / 2
@@ -118,8 +142,8 @@ def fit_box(errors, margin: float = 1.5, extra=None) -> Polytope:
         raise ValueError(f"margin must be >= 1 (a box that covers the errors), got {margin!r}")
     h = margin * np.max(np.abs(e.reshape(-1, e.shape[-1])), axis=0)
     if extra is not None:
-        extra = np.broadcast_to(np.asarray(extra, dtype=float), h.shape)
-        if not np.all(np.isfinite(extra)) or np.any(extra < 0):
+        extra = np.asarray(extra, dtype=float)
+        if extra.shape not in ((), h.shape) or not np.all(np.isfinite(extra)) or np.any(extra < 0):
             raise ValueError(f"extra must be finite half-widths >= 0 of shape {h.shape}, got {extra!r}")
         h = h + extra
     return Polytope.box(-h, h)

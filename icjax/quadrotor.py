@@ -362,13 +362,13 @@ ACCELERATION = {"lateral": (-3.9, 3.9), "vertical": (-3.0, 5.0)}
 #: Per axis, the weights ``(Q, R)`` of the designs' laws: ``high`` (IC's ``Omega_o``, eIC's inner
 #: law, the saturated LQR's law) = `VEHICLE_COST`; ``low`` (``Omega_v``, the domain and the safe
 #: set): continuous poles at ``w = (q1/r)^(1/4)``, damping ``sqrt(q2/r + 2 w^2) / (2 w) = 0.71``,
-#: ``w = 1.19`` rad/s lateral, ``1.50`` vertical (the slowest gains whose robust sets exist under
+#: ``w = 1.29`` rad/s lateral, ``1.50`` vertical (the slowest gains whose robust sets exist under
 #: `DISTURBANCE_HALF_WIDTHS`: a slower gain has a larger nominal set but lets the disturbance
 #: accumulate further); ``mid`` (eIC's ``Omega_s``): see `designs`.
 DESIGN_WEIGHTS = {
-    "lateral": {"high": VEHICLE_COST, "mid": (np.diag([1.0, 0.05]), np.array([[2e-2]])),
-                "low": (np.diag([2.0, 0.02]), np.array([[1.0]]))},
-    "vertical": {"high": VEHICLE_COST, "mid": (np.diag([1.0, 0.05]), np.array([[2e-2]])),
+    "lateral": {"high": VEHICLE_COST, "mid": (np.diag([1.0, 0.05]), np.array([[4e-3]])),
+                "low": (np.diag([2.8, 0.03]), np.array([[1.0]]))},
+    "vertical": {"high": VEHICLE_COST, "mid": (np.diag([1.0, 0.05]), np.array([[4e-3]])),
                  "low": (np.diag([5.0, 0.04]), np.array([[1.0]]))},
 }
 
@@ -376,7 +376,7 @@ DESIGN_WEIGHTS = {
 #: one-step mismatch of the cascade against the double integrator measured by `mismatch_box`
 #: (``experiments/crazyflie.py``: its largest value over the sizing runs times a margin of 1.5),
 #: plus the gusts' bound (`gust_half_widths` of 1 m/s^2: ``(5e-5, 0.01)``).
-DISTURBANCE_HALF_WIDTHS = {"lateral": (2.0e-4, 0.018), "vertical": (1.0e-4, 0.014)}
+DISTURBANCE_HALF_WIDTHS = {"lateral": (1.5e-4, 0.024), "vertical": (1.0e-4, 0.015)}
 
 
 def realizable_lateral(vertical_min: float, params: CrazyflieParams = CrazyflieParams()) -> float:
@@ -409,10 +409,13 @@ def disturbance_sets(half_widths=None) -> dict:
     return out
 
 
-def vehicle_problems(N: int = 800, W=None, acceleration=None, dt: float = 0.01) -> tuple:
+def vehicle_problems(N: int = 800, W=None, acceleration=None, dt: float = 0.01, tail: str = "hold") -> tuple:
     """The two axes' `TrackingProblem` (lateral, vertical) of the designs: `double_integrator`,
     ``|y| <= 2``, ``|z| <= 1.25`` m, ``|v| <= 5`` m/s, `ACCELERATION`, `VEHICLE_COST`, horizon
-    ``N``. ``W``: None (nominal), ``"fitted"`` (`disturbance_sets`) or ``{axis: Polytope}``."""
+    ``N``. ``W``: None (nominal), ``"fitted"`` (`disturbance_sets`) or ``{axis: Polytope}``.
+    ``tail="hold"``: the laws read the reference as held at its last sample (the vehicle hovers
+    where the run ends); the paper's ``"zero"`` would pull it towards the origin over the last
+    second of every run (`icjax.TrackingProblem`)."""
     acceleration = ACCELERATION if acceleration is None else acceleration
     if isinstance(W, str):
         if W != "fitted":
@@ -425,7 +428,7 @@ def vehicle_problems(N: int = 800, W=None, acceleration=None, dt: float = 0.01) 
         if not lo < 0 < hi:
             raise ValueError(f"acceleration[{axis!r}] must be (lower < 0 < upper), got {acceleration[axis]!r}")
         out.append(TrackingProblem(A, B, Polytope.box([-p, -5.0], [p, 5.0]), Polytope.box([lo], [hi]), *VEHICLE_COST,
-                                   horizon=N, W=None if W is None else W[axis]))
+                                   horizon=N, W=None if W is None else W[axis], tail=tail))
     return tuple(out)
 
 
@@ -469,13 +472,15 @@ def _axis_design(kind: str, problem: TrackingProblem, weights: dict, safe: bool)
             _DISCOVERED.pop(next(iter(_DISCOVERED)))
         _DISCOVERED[key] = ctrl
     ctrl = _DISCOVERED[key]
-    if ctrl.horizon == problem.horizon:
+    if ctrl.horizon == problem.horizon and ctrl.tail == problem.tail:
         return ctrl
-    # the horizon is a static field of the laws and enters nothing else (sets, cells, filter)
-    return dataclasses.replace(ctrl, laws=tuple(dataclasses.replace(law, horizon=int(problem.horizon)) for law in ctrl.laws))
+    # the horizon and the tail are static fields of the laws and enter nothing else (sets, cells, filter)
+    return dataclasses.replace(ctrl, laws=tuple(dataclasses.replace(law, horizon=int(problem.horizon), tail=problem.tail)
+                                                for law in ctrl.laws))
 
 
-def designs(N: int = 800, kinds=_KINDS, safe: bool = True, robust: bool = True, W=None, weights=None) -> dict:
+def designs(N: int = 800, kinds=_KINDS, safe: bool = True, robust: bool = True, W=None, weights=None,
+            tail: str = "hold") -> dict:
     """The vehicle's controllers of ``experiments/crazyflie.py``: per kind, both axes and their
     decoupled combination.
 
@@ -495,6 +500,8 @@ def designs(N: int = 800, kinds=_KINDS, safe: bool = True, robust: bool = True, 
         `DISTURBANCE_HALF_WIDTHS`). Ignored unless ``robust``.
     weights : dict, optional
         ``{axis: {"high": (Q, R), "mid": ..., "low": ...}}``; default `DESIGN_WEIGHTS`.
+    tail : {"hold", "zero"}
+        The reference past its end (`vehicle_problems`).
 
     Returns
     -------
@@ -508,7 +515,7 @@ def designs(N: int = 800, kinds=_KINDS, safe: bool = True, robust: bool = True, 
     if bad or not kinds:
         raise ValueError(f"kinds must be a non-empty sequence of {_KINDS}, got {kinds!r}")
     weights = DESIGN_WEIGHTS if weights is None else weights
-    problems = vehicle_problems(N, W=(W if W is not None else disturbance_sets()) if robust else None)
+    problems = vehicle_problems(N, W=(W if W is not None else disturbance_sets()) if robust else None, tail=tail)
     from ._decoupled import decoupled
 
     out = {}

@@ -1,5 +1,7 @@
 """dlqr against scipy.linalg, implicit gradients against finite differences, tracking gains."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -230,3 +232,47 @@ def test_float32_feedforward_is_compensated():
         w = AcT @ w + Q @ r[k].astype(f)
         plain[k - 1] = ff @ w
     assert np.abs(plain - l64).max() > 2 * err
+
+
+@pytest.mark.parametrize("N", [7, 30, 45])  # the window inside the reference, = M, past it
+def test_held_tail_is_the_zero_tail_law_on_the_held_reference(N):
+    """tail="hold": l_k = sum_{i<=N} Lbar_i r_{k+i} with r_k = r_M past the end, i.e. the paper's
+    (zero-tail) law on the reference extended by N copies of r_M, for one reference and a
+    time-major batch; and the window sum written out by hand."""
+    from icjax._lqr import feedforwards, gains_of
+
+    problem = icjax.paper_problem(horizon=N)
+    zero = icjax.tracking_lqr(problem.A, problem.B, problem.Q, problem.R, N)
+    hold = icjax.tracking_lqr(problem.A, problem.B, problem.Q, problem.R, N, tail="hold")
+    rng = np.random.default_rng(N)
+    r = rng.normal(size=(31, 3, 2))  # M = 30, a batch of 3 after time
+    extended = np.concatenate([r, np.repeat(r[-1:], N, axis=0)])
+    (l_hold,) = feedforwards((hold,), r)
+    (l_ext,) = feedforwards((zero,), extended)
+    np.testing.assert_allclose(np.asarray(l_hold), np.asarray(l_ext)[:30], rtol=1e-12, atol=1e-12)
+    Lbar = np.asarray(gains_of(zero))
+    by_hand = np.array([sum(Lbar[i] @ extended[k + i, 0] for i in range(1, N + 1)) for k in range(30)])
+    np.testing.assert_allclose(np.asarray(l_hold)[:, 0], by_hand, rtol=1e-10, atol=1e-12)
+    # the held tail differs from the paper's where the window passes r_M
+    (l_zero,) = feedforwards((zero,), r)
+    assert np.max(np.abs(np.asarray(l_zero - l_hold))[-1]) > 1e-3
+
+
+def test_tail_is_validated_and_kept_by_the_designs():
+    p = icjax.paper_problem()
+    with pytest.raises(ValueError, match="tail must be one of"):
+        dataclasses.replace(p, tail="mirror")
+    held = dataclasses.replace(p, tail="hold")
+    ic = icjax.design_ic(held)
+    assert ic.tail == "hold" and all(law.tail == "hold" for law in ic.laws)
+    Qv, Rv = icjax.PAPER_WEIGHTS["low"]
+    assert icjax.redesign(ic, low=(Qv, 1.05 * Rv)).tail == "hold"
+    with pytest.raises(ValueError, match="one tail"):
+        icjax.TrackingProblem.decoupled([p, held])
+    # the hold tail keeps a loop that ends at rest away from the origin there; the paper's pulls it back
+    r = np.zeros((151, 2))
+    r[:, 0] = 3.0
+    x0 = np.array([3.0, 0.0])
+    end_zero = np.asarray(icjax.simulate(icjax.design_lqr(p), x0, r).x)[-1]
+    end_hold = np.asarray(icjax.simulate(icjax.design_lqr(held), x0, r).x)[-1]
+    assert abs(end_hold[0] - 3.0) < 1e-9 and abs(end_zero[0] - 3.0) > 0.1
