@@ -52,7 +52,7 @@ def workload(m, batch: int) -> dict:
     runs = {}
     for name, dtype in [(k, jnp.float64) for k in ctrls] + [("IC", jnp.float32)]:
         # the controller cast by hand: the old version computed in the controller's dtype
-        c = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a, ctrls[name])
+        c = jax.tree_util.tree_map(lambda a, dtype=dtype: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a, ctrls[name])
         x0, r = jnp.zeros((batch, 2), dtype), jnp.asarray(refs, dtype)
         runs[f"{name} {dtype.__name__}"] = lambda c=c, x0=x0, r=r: m.simulate_batch(c, x0, r).x.block_until_ready()
     return runs

@@ -23,10 +23,7 @@ as a dict) and `write(runs, out, meta)`. Runs the stand-in design of the tests a
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
-import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -43,6 +40,9 @@ import icjax  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))
 from embedded import harness  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "experiments"))
+from reproduce_paper import machine as base_machine  # noqa: E402
 
 CLOCK_HZ, PERIOD_S = 168e6, 0.01  # the Crazyflie 2.x's STM32F405; the position loop at 100 Hz
 TASK_STACK = 3 * 150 * 4  # bytes: STABILIZER_TASK_STACKSIZE = 3 * configMINIMAL_STACK_SIZE words (see SOURCES)
@@ -66,16 +66,12 @@ def _version(cmd) -> str:
 
 
 def machine() -> dict:
+    """`reproduce_paper.machine` and the toolchain's versions."""
     return {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpus": os.cpu_count(),
-        "python": sys.version.split()[0],
-        "jax": jax.__version__,
+        **base_machine(),
         "arm-none-eabi-gcc": _version([harness.ARM_CC, "--version"]),
         "qemu-system-arm": _version([harness.QEMU, "--version"]),
         "host cc": _version([harness.HOST_CC, "--version"]),
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
 
 

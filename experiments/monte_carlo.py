@@ -91,7 +91,7 @@ def study(args, out: Path) -> dict:
                        "devices": len(jax.devices())}, "plants": {}}
     md = [f"# Monte Carlo: {args.runs} runs per controller (icjax.monte_carlo)", ""]
     samples = {}
-    for plant, problem, designs, family_kw, mpc in _plants(args.quick):
+    for plant, _problem, designs, family_kw, mpc in _plants(args.quick):
         domain = designs["IC"](False).domain
         rows, boundary, J = [], [], {}
         studies = [("mixed", args.runs, rows), ("vertex", max(1, args.runs // 10), boundary)]

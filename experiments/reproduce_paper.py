@@ -26,7 +26,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)  # a script, not the library: experiments are float64
 
-import matplotlib
+import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -251,11 +251,11 @@ def table2(problem, ctrls, refs, out, results, repeats: int, backends: list, bud
         if ctrl_name == "MPC":
             mpc = icjax.MPC(problem, solver=spec)
             mpc.prepare(len(r) - 1)  # build the QPs of every horizon length (design, not timed)
-            done, total, longest = _time_runs(lambda: mpc.simulate(x0, r), repeats, budget_s)
+            done, total, longest = _time_runs(lambda mpc=mpc: mpc.simulate(x0, r), repeats, budget_s)
         elif solver.startswith("HiGHS"):
             c = ctrls[spec]
             lp = icjax.LPController(c)
-            done, total, longest = _time_runs(lambda: icjax.simulate(lp, x0, r), repeats, budget_s)
+            done, total, longest = _time_runs(lambda lp=lp: icjax.simulate(lp, x0, r), repeats, budget_s)
         else:
             c = ctrls[spec]
             run = jax.jit(lambda x0, r, c=c: icjax.simulate(c, x0, r).x)

@@ -44,6 +44,7 @@ def samples(domain, count, rng):
     return x, r, scale
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n", [2, 3, 4, 5, 6, 8])
 def test_active_set_equals_highs(n):
     problem, kw = plant(n)
@@ -75,6 +76,7 @@ def test_active_set_equals_highs(n):
     assert counts["feasible"] > 100 and counts["infeasible"] > 50 and counts["boundary"] > 20, counts
 
 
+@pytest.mark.slow
 def test_both_lps_of_eic_equal_highs():
     """eIC's two LPs, (Omega_v, Omega_s + r) and (Omega_s + r, Omega_o + r), each solved by the active
     set from a cold start: c to 1e-9 and feasibility equal to HiGHS on states inside, on and outside."""
@@ -98,6 +100,7 @@ def test_both_lps_of_eic_equal_highs():
         assert 50 < feasible < len(x), (i, feasible)  # both outcomes exercised
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n", [3, 8])
 def test_closed_loop_equals_the_highs_loop(n):
     """J to 1e-8 against icjax.LPController (HiGHS every step) on random plants, warm starts on."""
@@ -119,6 +122,7 @@ def test_closed_loop_equals_the_highs_loop(n):
 
 @pytest.mark.parametrize("design,safe", [(icjax.design_ic, False), (icjax.design_ic, True), (icjax.design_eic, True)],
                          ids=["ic-published", "ic-safe", "eic-safe"])
+@pytest.mark.slow
 def test_active_set_and_closed_form_give_the_same_closed_loop(design, safe):
     x0s = np.array([[0.0, 0.0], [6.0, -2.0], [-9.5, 4.5]])  # the last one outside Omega_v
     refs = np.stack([icjax.references.sine(150), icjax.references.step(150), icjax.references.triangle(150)])
@@ -129,6 +133,7 @@ def test_active_set_and_closed_form_give_the_same_closed_loop(design, safe):
     assert np.any(np.asarray(b.infeasible) | np.asarray(b.empty))  # the outside start was exercised
 
 
+@pytest.mark.slow
 def test_three_d_closed_form_and_active_set_agree():
     """On every state a 3-D closed loop visits, both exact solvers find the same optimal c and a
     valid decomposition. The optimal (outer, inner) need not be unique (a face of the LP's
@@ -154,6 +159,7 @@ def test_three_d_closed_form_and_active_set_agree():
     assert ok.sum() > 1000
 
 
+@pytest.mark.slow
 def test_gradient_through_the_active_set_loop():
     """d J / d log(Rv) through redesign and the active-set closed loop equals a central difference."""
     ctrl = icjax.design_ic(P, solver="active_set")
@@ -185,6 +191,7 @@ def test_pivot_limit_is_flagged_and_falls_back():
     np.testing.assert_array_equal(np.asarray(tr.c)[np.asarray(tr.max_pivots)], 1.0)  # the low-gain fallback
 
 
+@pytest.mark.slow
 def test_auto_picks_by_dimension_and_designs_an_order_8_chain_quickly():
     assert type(icjax.design_ic(P).pair).__name__ == "InterpolationPair"  # n = 2: closed form
     chain = integrator_chain(8)
@@ -194,6 +201,7 @@ def test_auto_picks_by_dimension_and_designs_an_order_8_chain_quickly():
     assert np.all(np.isfinite(np.asarray(tr.x))) and not np.any(tr.max_pivots)
 
 
+@pytest.mark.slow
 def test_auto_keeps_the_closed_form_only_while_it_is_cheap():
     """``"auto"`` at n = 4: the 4-chain's closed form pads every step to its largest facet's cells
     (above the flop budget), so the active set is chosen; the triple integrator keeps the closed form (n <= 3 always does)."""

@@ -57,6 +57,7 @@ def assert_equals_parts(tr, parts, dec, runs, atol=1e-12):
     np.testing.assert_array_equal(np.asarray(tr.pivots), sum(np.asarray(r.pivots) for r in runs))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("combo", ["axes", "mixed"])
 def test_equals_the_parts_simulated_separately(combos, combo):
     parts = combos[combo]
@@ -111,6 +112,7 @@ def test_under_jit_and_vmap(combos):
     np.testing.assert_array_equal(np.asarray(mapped.status), np.asarray(batch.status))
 
 
+@pytest.mark.slow
 def test_redesign_by_part_and_its_gradient(combos):
     """redesign(dec, parts=[...]) is the decoupled redesign of the parts; at the parts' own
     weights it is dec; dJ/d(a part's weight) through it equals a central difference."""

@@ -66,6 +66,7 @@ def test_w_none_is_the_nominal_design_and_zero_w_the_nominal_loop():
     np.testing.assert_array_equal(plain.status, zero.status)
 
 
+@pytest.mark.slow
 def test_robust_redesign_is_exact_and_differentiable():
     ctrl = icjax.design_ic(PW, safe=True)
     red = icjax.redesign(ctrl, **ctrl.weights)
@@ -86,6 +87,7 @@ def test_robust_redesign_is_exact_and_differentiable():
     assert g == pytest.approx(fd, rel=1e-4)
 
 
+@pytest.mark.slow
 def test_robust_filter_projection_matches_quadprog():
     """S_W(x) = {u in U : A x + B u + W in Omega_v} (rows tightened by h_W, by HiGHS here)."""
     q = random_plant(3, 2, 1).with_disturbance(icjax.Polytope.box(-0.02 * np.ones(3), 0.02 * np.ones(3)))
@@ -126,6 +128,7 @@ def test_robust_safe_controllers_never_violate_under_disturbances():
     assert all(v > 0 for k, v in counts.items() if k.startswith("nominal")), counts
 
 
+@pytest.mark.slow
 def test_tightened_mpc_holds_the_constraints():
     """References on the edge of X (|x1| = 10) under vertex-switching disturbances: the
     constraint-tightened MPC never violates X or U and its QPs stay feasible; the nominal MPC,
@@ -147,6 +150,7 @@ def test_tightened_mpc_holds_the_constraints():
         icjax.MPC(P, tighten=True)
 
 
+@pytest.mark.slow
 def test_nesting_remedies_on_an_integrator_chain():
     """A 3rd-order chain whose natural low gain does not nest: "check" raises, "shrink" scales
     the high-gain set by the closed-form lambda (still invariant for the high gain), "auto"

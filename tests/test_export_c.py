@@ -90,6 +90,7 @@ def test_c_closed_loop_equals_simulate(name, design, r, safe, tmp_path):
     assert out["data_bytes"] > 0 and out["operations"] > 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["2d-IC-safe", "2d-eIC", "2in-IC-safe", "2d-eIC-as-safe", "3d-IC-as"])
 def test_c_randomised_states_equal_the_jax_step(name, tmp_path):
     """Random (x, r), a third of the states outside Omega_v: the same input and status bits as

@@ -48,6 +48,7 @@ def as_array(result):
     return np.stack([np.asarray(a, float) for a in result.summary])
 
 
+@pytest.mark.slow
 def test_summaries_equal_regenerated_runs(safe_ic, family, study):
     """Run i is family(fold_in(key, i)): re-simulated alone it gives the study's numbers."""
     k = jax.random.key(7)
@@ -385,6 +386,7 @@ def crazyflie_study(crazyflie):
                              output=quadrotor.output, summaries={"max_roll": max_roll})
 
 
+@pytest.mark.slow
 def test_a_plant_study_equals_regenerated_runs(crazyflie, crazyflie_study):
     """Run i re-simulated alone around the plant gives the study's numbers; the summaries are
     those of the outputs (summarize on Trajectory.x), the user's statistic sees plant_x."""
@@ -409,6 +411,7 @@ def test_a_plant_study_does_not_depend_on_the_chunk_size(crazyflie, crazyflie_st
     np.testing.assert_array_equal(as_array(other), as_array(crazyflie_study))
 
 
+@pytest.mark.slow
 def test_a_plant_study_checkpoint_fingerprints_the_plant(crazyflie, tmp_path):
     """Resumed with an equal plant (a new function object of the same model), refused with
     another model (the PD roll loop)."""

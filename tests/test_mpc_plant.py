@@ -75,6 +75,7 @@ def test_bad_plant_arguments(paper):
         mpc.simulate(np.array([20.0, 0.0]), r, plant=lambda x, u, w: x)
 
 
+@pytest.mark.slow
 def test_decoupled_mpcs_equal_the_axes_alone():
     """Per-axis MPCs as one (`icjax.decoupled`): one MPC on the block-diagonal problem, whose
     closed loop equals the two axes simulated separately."""
@@ -109,6 +110,7 @@ def test_decoupled_mpc_flies_the_cascade():
     assert abs(tr.x[-1, 0] - 1.5) < 0.05 and abs(tr.x[-1, 2] + 0.5) < 0.05  # arrived (y, z)
 
 
+@pytest.mark.slow
 def test_monte_carlo_of_the_mpc_around_a_plant():
     """`monte_carlo` of an MPC with ``plant=``: the runs of the study are its own closed loops."""
     lateral, vertical = q.axis_problems(N=30)

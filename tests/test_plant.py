@@ -77,6 +77,7 @@ def test_a_linear_plant_is_the_default_loop(designs, name):
     assert bool(np.any(ref.saturated))  # constraints act: not a trivially linear loop
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["ic-safe", "eic"])
 def test_a_linear_plant_is_the_default_loop_of_a_chunked_batch(designs, name):
     """300 runs (two chunks of 256, the last padded), with disturbances, and without them
@@ -155,6 +156,7 @@ def test_jit_and_vmap_around_a_nonlinear_plant(designs):
         assert_same_loop(jax.tree_util.tree_map(lambda a, i=i: a[i], batch), single)
 
 
+@pytest.mark.slow
 def test_gradient_through_a_nonlinear_plant(designs):
     """dJ/dx0 (the plant's start) and dJ/d log(R_low) through icjax.redesign: jax.grad equals
     central differences."""

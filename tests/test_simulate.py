@@ -159,6 +159,7 @@ def test_step_names_a_state_reference_of_the_wrong_shape(controllers):
         icjax.step(ctrl, state, np.zeros(2))
 
 
+@pytest.mark.slow
 def test_step_under_jit_and_vmap_with_the_checks(controllers):
     """The checks read static shapes only: vmap over states and x (per-example shapes), and
     over a stacked controller (leading axis on every array), gives the single jitted steps."""
@@ -188,6 +189,7 @@ def test_tracking_cost_is_eq1():
     assert float(icjax.tracking_cost(x, u, r, Q, R)) == pytest.approx(direct, rel=1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("safe", [False, True], ids=["published", "safe"])
 @pytest.mark.parametrize("design", [icjax.design_ic, icjax.design_eic, icjax.design_lqr], ids=["ic", "eic", "lqr"])
 def test_every_kind_computes_in_the_dtype_of_the_state(design, safe):

@@ -104,7 +104,7 @@ def test_robust_safe_ic_holds_on_the_vehicle_and_nominal_does_not(vehicle_runs):
     X = icjax.Polytope.product([p.X for p in problems])
     U = icjax.Polytope.product([p.U for p in problems])
     viol = {}
-    for name, (ctrl, tr) in out.items():
+    for name, (_, tr) in out.items():
         x, u = np.asarray(tr.x), np.asarray(tr.u)
         assert np.all(np.isfinite(x)) and np.asarray(tr.plant_x).shape == (256, 801, 7)
         vx = np.max(x @ np.asarray(X.F).T - np.asarray(X.g), axis=(1, 2))
