@@ -37,12 +37,13 @@ from reproduce_paper import machine  # noqa: E402
 from systems import integrator_chain, mpc_runs, random_plant  # noqa: E402
 
 #: name -> (MPC keyword arguments, at most this many of the runs: ProxSuite on the condensed form
-#: spends its 100 iterations on every failing step, ~70 ms each, so it runs on a few)
+#: spends up to 100 outer and 1500 inner iterations on every failing step, up to minutes each on
+#: the 8-chain, so it runs on the first two runs with at most 100 inner iterations)
 CONFIGS = {
     "default": ({}, None),
     "condensed (DAQP)": (dict(formulation="condensed"), None),
     "sparse (PIQP)": (dict(formulation="sparse"), None),
-    "ProxSuite condensed": (dict(solver="proxsuite", formulation="condensed"), 5),
+    "ProxSuite condensed": (dict(solver="proxsuite", formulation="condensed", solver_options=dict(max_iter_in=100)), 2),
     "ProxSuite sparse": (dict(solver="proxsuite", formulation="sparse"), None),
 }
 
@@ -71,13 +72,22 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=Path("results/mpc"))
     ap.add_argument("--runs", type=int, default=None, help="closed loops per plant (default 50, quick 2)")
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--resume", action="store_true", help="keep the plants already in formulations.json")
     args = ap.parse_args(argv)
     runs = args.runs or (2 if args.quick else 50)
     args.out.mkdir(parents=True, exist_ok=True)
     report = {"meta": {"command": " ".join(["python", *sys.argv]), "machine": machine(), "runs": runs}}
     rows = []
+    saved = args.out / "formulations.json"
+    if args.resume and saved.exists():  # an interrupted run: its finished plants stay as they are
+        old = json.loads(saved.read_text())
+        if old["meta"]["runs"] == runs:
+            report.update({k: v for k, v in old.items() if k != "meta"})
+            rows = old["meta"].get("rows", [])
     todo = list(plants(args.quick))
     for name, problem, M, half in tqdm(todo, desc="plants", unit="plant"):
+        if name in report:
+            continue
         tighten = half is not None
         if tighten:
             problem = problem.with_disturbance(icjax.Polytope.box(-half * np.ones(problem.n), half * np.ones(problem.n)))
@@ -112,6 +122,8 @@ def main(argv=None):
 
 
 def write(out: Path, runs: int, rows, report):
+    order = [name for name, *_ in plants(False)]  # a resumed run appends: the table keeps the plants' order
+    rows = sorted(rows, key=lambda row: order.index(row[0]) if row[0] in order else len(order))
     header = ["plant", "configuration", "solver, formulation", "steps QP_FAILED", "runs with failures",
               "max |J / J_quadprog - 1|", "median step [ms]", "quadprog step [ms]", "max violation of X"]
     md = [f"# MPC formulations: {runs} closed loops per plant against quadprog's exact condensed solve", "",
@@ -123,6 +135,7 @@ def write(out: Path, runs: int, rows, report):
            "the condensed QP is the reference and failed no step. `default` is `icjax.MPC(problem)`: DAQP on the condensed "
            "form while cond(H) <= 1e10 (and N m <= 200 with a shrinking horizon), else PIQP on the sparse form."]
     (out / "formulations.md").write_text("\n".join(md) + "\n")
+    report["meta"]["rows"] = rows
     (out / "formulations.json").write_text(json.dumps(report, indent=1, default=float))
 
 

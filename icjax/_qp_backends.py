@@ -31,6 +31,8 @@ __all__ = ["QPSolution", "WarmStart", "make_backend", "BACKENDS", "QPSOLVERS_BAC
 
 #: backends with an adapter of their own (workspace kept between steps)
 NATIVE_BACKENDS = ("proxsuite", "daqp", "piqp")
+#: PIQP: a max_iter result whose residuals are within this factor of eps_abs is accepted (`PiqpBackend.solve`)
+STALL_FACTOR = 10.0
 #: `qpsolvers` backends the MPC accepts as ``solver=`` (called cold each step)
 QPSOLVERS_BACKENDS = ("osqp", "clarabel", "highs", "quadprog", "proxqp")
 BACKENDS = NATIVE_BACKENDS + QPSOLVERS_BACKENDS
@@ -262,8 +264,13 @@ class PiqpBackend:
         status = solver.solve()
         res = solver.result
         z = (res.z_u - res.z_l) if work["nin"] else np.zeros(0)
+        # Near its rounding floor an interior point method can stall just above eps_abs: on the
+        # 8-integrator chain (cond(H) 1e10) PIQP ended at max_iter with a primal residual of
+        # 2.6e-9 against eps_abs = 2e-9 (the solution exact to 1e-8 in J). Such a result within
+        # STALL_FACTOR * eps_abs is accepted, like OSQP's "solved inaccurate"; anything else fails.
+        stalled = status == piqp.PIQP_MAX_ITER_REACHED and max(res.info.primal_res, res.info.dual_res) <= STALL_FACTOR * self.eps_abs
         return _checked(res.x, np.array(res.y) if work["neq"] else np.zeros(0), np.array(z), np.array(res.z_bu - res.z_bl),
-                        status == piqp.PIQP_SOLVED, res.info.iter)
+                        status == piqp.PIQP_SOLVED or stalled, res.info.iter)
 
 
 # ---------------------------------------------------------------------------- qpsolvers

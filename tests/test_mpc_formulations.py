@@ -63,6 +63,25 @@ def test_default_never_fails_on_integrator_chains(order, N):
         assert rel <= 1e-6, (name, rel)
 
 
+def test_piqp_stall_at_its_rounding_floor_is_accepted():
+    """Run 13, step 17 of experiments/mpc_formulations.py on the 8-chain (cond(H) 1.1e10, so the
+    sparse form on PIQP): PIQP stopped at max_iter with a primal residual of 2.6e-9 against
+    eps_abs = 2e-9, and the step was flagged QP_FAILED. Accepted within 10 eps_abs, its first input
+    equals DAQP's exact active-set solve of the condensed QP (quadprog, 6e-7 away on its own
+    loop, calls this state infeasible: it lies on the edge of the feasible set)."""
+    problem = chain(8, 60)
+    x0s, refs = mpc_runs(problem, 50, 150, seed=11)
+    mpc = MPC(problem)
+    assert (mpc.solver, mpc.formulation) == ("piqp", "sparse")
+    tr = mpc.simulate(x0s[13], refs[13])
+    assert int(tr.qp_failed.sum()) == 0
+    x17 = np.asarray(tr.x)[17]
+    u, sol = mpc.solve_qp(x17, refs[13], 17)
+    u_exact, sol_exact = MPC(problem, solver="daqp", formulation="condensed").solve_qp(x17, refs[13], 17)
+    assert sol.ok and sol_exact.ok
+    np.testing.assert_allclose(u[0], u_exact[0], atol=1e-6)  # the applied input (later moves of the plan are ill-determined)
+
+
 @pytest.mark.parametrize("order, N", [(5, 120), (8, 60)])
 def test_proxsuite_condensed_fails_where_the_default_does_not(order, N):
     """The contrast: ProxSuite on the condensed form (the former default) fails every step of the
