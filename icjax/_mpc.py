@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import os
 import time
+import weakref
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple, Optional
 
@@ -60,7 +61,7 @@ CONDENSED_MAX_VARIABLES_FIXED = 1000
 #: chains: DAQP on the condensed form is exact up to cond(H) = 6e10 and fails most steps from
 #: 7e12 (order 5, N = 60); the sparse form does not depend on it.
 CONDENSED_MAX_CONDITION = 1e10
-#: the memory the per-horizon QPs of one `MPC` may hold (least recently used ones are dropped)
+#: the memory the per-horizon QPs of all `MPC`s of the process hold together (least recently used dropped)
 CACHE_BYTES = 2 * 2**30
 #: the backend ``solver="auto"`` takes for each formulation (the fastest exact ones measured)
 AUTO_SOLVER = {"condensed": "daqp", "sparse": "piqp"}
@@ -174,9 +175,20 @@ class MPC(HostController):
     ):
         if not isinstance(problem, TrackingProblem):
             raise ValueError(f"problem must be an icjax.TrackingProblem, got {type(problem).__name__}")
-        self._options = dict(solver=solver, horizon=horizon, shrinking=shrinking, formulation=formulation, tol=tol,
-                             warm_start=warm_start, max_iter=max_iter, on_failure=on_failure, solver_options=solver_options,
-                             u_tol=u_tol, dense_backend=dense_backend, tighten=tighten)
+        self._options = dict(
+            solver=solver,
+            horizon=horizon,
+            shrinking=shrinking,
+            formulation=formulation,
+            tol=tol,
+            warm_start=warm_start,
+            max_iter=max_iter,
+            on_failure=on_failure,
+            solver_options=solver_options,
+            u_tol=u_tol,
+            dense_backend=dense_backend,
+            tighten=tighten,
+        )
         if solver not in self.SOLVERS:
             raise ValueError(f"solver must be one of {self.SOLVERS}, got {solver!r}")
         if formulation not in _FORMULATIONS:
@@ -199,6 +211,7 @@ class MPC(HostController):
         self.tighten = bool(tighten)
         self._xc, self._uc = self._constraints(problem, self.horizon, self.tighten)
         self._qps: dict = {}
+        _LIVE.add(self)
         self._plants: dict = {}  # (plant, output) -> their compiled batch functions
         self._pred: Optional[Prediction] = None
         self.formulation, self.choice = self._choose_formulation(formulation)
@@ -264,22 +277,24 @@ class MPC(HostController):
         return CondensedQP(self._pred, N, p.R, self._xc, self._uc)
 
     def _qp(self, N: int):
-        """The QP of horizon ``N``, from a cache of the most recently used ones that holds at most
-        ``CACHE_BYTES`` (a shrinking horizon needs one QP per length; at N = 800 condensed they
-        would not all fit in memory)."""
+        """The QP of horizon ``N``, from a cache of the most recently used ones. Every MPC of the
+        process shares ``CACHE_BYTES`` (a shrinking horizon needs one QP per length; at N = 800
+        they would not all fit in memory, and a study holds many MPCs): this one's oldest QPs go
+        first, then the oldest of the MPC holding the most."""
         qp = self._qps.pop(N, None)
         if qp is None:
             p = self.problem
             qp = self._condensed(N) if self.formulation == "condensed" else SparseQP(p.A, p.B, p.Q, p.R, N, self._xc, self._uc)
             qp.nbytes = _nbytes(qp)
-            while self._qps and sum(q.nbytes for q in self._qps.values()) + qp.nbytes > CACHE_BYTES:
-                self._qps.pop(next(iter(self._qps)))
+            _make_room(self, qp.nbytes)
         self._qps[N] = qp  # most recently used last
         return qp
 
     def _workspace(self, qp, thread: int = 0):
         key = (self.backend.name, thread if self.backend.parallel else 0)
         if key not in qp.cache:
+            if qp.cache:  # another thread's copy: its factorisations again
+                qp.nbytes += 2 * qp.nbytes // 3
             qp.cache[key] = self.backend.workspace(qp)
         return qp.cache[key]
 
@@ -395,7 +410,9 @@ class MPC(HostController):
         if w.ndim < 2 or w.shape[:2] != (B, M) or w.shape[2:] != per_step:
             want = f"({B}, {M}, {self.problem.n})" if plant is None else f"({B}, {M}, ...)"
             shown = want if batch is not None else want.replace(f"({B}, ", "(", 1)
-            raise ValueError(f"{name} must have shape {shown} (one disturbance per step), got {w.shape[1:] if batch is None else w.shape}")
+            raise ValueError(
+                f"{name} must have shape {shown} (one disturbance per step), got {w.shape[1:] if batch is None else w.shape}"
+            )
         if not np.all(np.isfinite(w)):
             raise ValueError(f"{name} contains NaN or inf")
         return w
@@ -410,8 +427,9 @@ class MPC(HostController):
                 raise ValueError(f"{name} must have shape ({n},), got {x0s.shape[1:]}")
             ys = x0s
         else:
-            check_plant(plant, output, x0s.shape[1:], np.float64, n, self.problem.m,
-                        None if w is None else w.shape[2:], x_name=name)
+            check_plant(
+                plant, output, x0s.shape[1:], np.float64, n, self.problem.m, None if w is None else w.shape[2:], x_name=name
+            )
             ys = self._compiled(plant, output)[1](x0s)
         for b, (x0, y0) in enumerate(zip(x0s, ys)):
             label = name if len(x0s) == 1 and name == "x0" else f"{name}[{b}]"
@@ -528,12 +546,17 @@ class MPC(HostController):
                     jobs = pool.map(solve, range(len(chunks)), chunks, *([a] * len(chunks) for a in (qp, V, guesses)))
                     results = [sol for part in jobs for sol in part]
                 times[:, k] = (time.perf_counter() - t0) / Bn
-                new = {"primal": np.zeros((Bn, qp.nv)), "y": np.zeros((Bn, qp.A.shape[0])),
-                       "z": np.zeros((Bn, qp.C.shape[0])), "zb": np.zeros((Bn, qp.nv))}
+                new = {
+                    "primal": np.zeros((Bn, qp.nv)),
+                    "y": np.zeros((Bn, qp.A.shape[0])),
+                    "z": np.zeros((Bn, qp.C.shape[0])),
+                    "zb": np.zeros((Bn, qp.nv)),
+                }
                 for b, sol in zip(order, results):
                     plan = plans[b]
-                    us[b, k], status[b, k] = self._apply(k, None if sol.primal is None else sol.primal[:m], sol.ok,
-                                                         None if plan is None else plan[:m])
+                    us[b, k], status[b, k] = self._apply(
+                        k, None if sol.primal is None else sol.primal[:m], sol.ok, None if plan is None else plan[:m]
+                    )
                     if sol.ok:
                         new["primal"][b] = sol.primal
                         for key in ("y", "z", "zb"):
@@ -552,12 +575,15 @@ class MPC(HostController):
         finally:
             if pool is not None:
                 pool.shutdown()
-        return Trajectory(x=xs, u=us, c=np.zeros((Bn, M)), status=status, solve_time=times,
-                          plant_x=None if plant is None else plant_x)
+        return Trajectory(
+            x=xs, u=us, c=np.zeros((Bn, M)), status=status, solve_time=times, plant_x=None if plant is None else plant_x
+        )
 
     def __repr__(self) -> str:
-        return (f"MPC(solver={self.solver!r}, formulation={self.formulation!r}, horizon={self.horizon}, "
-                f"shrinking={self.shrinking}, tol={self.tol:g}, warm_start={self.warm_start!r}, tighten={self.tighten})")
+        return (
+            f"MPC(solver={self.solver!r}, formulation={self.formulation!r}, horizon={self.horizon}, "
+            f"shrinking={self.shrinking}, tol={self.tol:g}, warm_start={self.warm_start!r}, tighten={self.tighten})"
+        )
 
 
 def decoupled_mpc(mpcs) -> MPC:
@@ -575,6 +601,25 @@ def decoupled_mpc(mpcs) -> MPC:
         raise ValueError(f"decoupled MPCs need one horizon, got {sorted(horizons)}")
     problem = TrackingProblem.decoupled([m.problem.with_horizon(m.horizon) for m in mpcs])
     return MPC(problem, **{**options[0], "horizon": None})
+
+
+#: every MPC alive in the process (their QP caches share CACHE_BYTES)
+_LIVE: "weakref.WeakSet[MPC]" = weakref.WeakSet()
+
+
+def _cached_bytes(mpc) -> int:
+    return sum(q.nbytes for q in mpc._qps.values())
+
+
+def _make_room(mpc, nbytes: int) -> None:
+    """Evict cached QPs until ``nbytes`` more fit in ``CACHE_BYTES`` over every live MPC."""
+    live = list(_LIVE)
+    total = sum(_cached_bytes(m) for m in live)
+    while total + nbytes > CACHE_BYTES:
+        victim = mpc if mpc._qps else max(live, key=_cached_bytes)
+        if not victim._qps:
+            return
+        total -= victim._qps.pop(next(iter(victim._qps))).nbytes
 
 
 def _nbytes(qp) -> int:

@@ -197,8 +197,12 @@ def test_step_qp_is_the_ocp(problem, formulation):
             assert dJ_ours == pytest.approx(dJ_oracle, rel=1e-10, abs=1e-8)
             feas_oracle = bool(np.all(G @ z <= h + 1e-12))
             Cv = qp.C @ v
-            feas_ours = bool(np.all(Cv <= qp.hi + 1e-12) and np.all(Cv >= qp.lo - 1e-12)
-                             and np.all(v <= qp.ub + 1e-12) and np.all(v >= qp.lb - 1e-12))
+            feas_ours = bool(
+                np.all(Cv <= qp.hi + 1e-12)
+                and np.all(Cv >= qp.lo - 1e-12)
+                and np.all(v <= qp.ub + 1e-12)
+                and np.all(v >= qp.lb - 1e-12)
+            )
             assert feas_ours == feas_oracle
             n_feasible += feas_oracle
     assert 0 < n_feasible < 30  # both outcomes were exercised
@@ -222,8 +226,10 @@ def test_step_qp_agrees_with_direct_dense_solve(problem, solver):
         np.testing.assert_allclose(traj.u[k], U_opt[0], atol=1e-5)
 
 
-@pytest.mark.parametrize("solver, formulation", [("proxsuite", "condensed"), ("proxsuite", "sparse"), ("daqp", "condensed"),
-                                                  ("piqp", "sparse"), ("piqp", "condensed")])
+@pytest.mark.parametrize(
+    "solver, formulation",
+    [("proxsuite", "condensed"), ("proxsuite", "sparse"), ("daqp", "condensed"), ("piqp", "sparse"), ("piqp", "condensed")],
+)
 def test_kkt_residuals(problem, solver, formulation):
     """The primal-dual solutions satisfy the KKT conditions of the step QP in the standard form:
     ``H z + g + A'y + C'z_C + z_b = 0``, feasibility, and complementarity (``z_i > 0`` only on an
@@ -241,7 +247,14 @@ def test_kkt_residuals(problem, solver, formulation):
         # tolerances relative to the data, as the solvers' own criteria are (the condensed H has
         # entries ~1e5, its multipliers reach ~1e4)
         scale = max(1.0, np.abs(qp.g).max(), np.abs(qp.H @ z).max())
-        size = max(1.0, np.abs(np.concatenate([qp.lo, qp.hi, qp.lb, qp.ub, qp.b])[np.isfinite(np.concatenate([qp.lo, qp.hi, qp.lb, qp.ub, qp.b]))]).max())
+        size = max(
+            1.0,
+            np.abs(
+                np.concatenate([qp.lo, qp.hi, qp.lb, qp.ub, qp.b])[
+                    np.isfinite(np.concatenate([qp.lo, qp.hi, qp.lb, qp.ub, qp.b]))
+                ]
+            ).max(),
+        )
         stat = qp.H @ z + qp.g + qp.A.T @ sol.y + qp.C.T @ sol.z + sol.zb
         assert np.abs(stat).max() <= 1e-7 * scale
         assert qp.A.shape[0] == 0 or np.abs(qp.A @ z - qp.b).max() <= 1e-9 * size
@@ -249,7 +262,9 @@ def test_kkt_residuals(problem, solver, formulation):
             assert (val - hi).max(initial=0) <= 1e-9 * size and (lo - val).max(initial=0) <= 1e-9 * size
             up, low = np.maximum(mult, 0), np.maximum(-mult, 0)
             gap_hi, gap_lo = np.where(np.isfinite(hi), hi - val, 0), np.where(np.isfinite(lo), val - lo, 0)
-            assert np.max(up * gap_hi, initial=0) <= 1e-9 * scale * size and np.max(low * gap_lo, initial=0) <= 1e-9 * scale * size
+            assert (
+                np.max(up * gap_hi, initial=0) <= 1e-9 * scale * size and np.max(low * gap_lo, initial=0) <= 1e-9 * scale * size
+            )
             assert np.all(up[~np.isfinite(hi)] == 0) and np.all(low[~np.isfinite(lo)] == 0)
             n_active += int((np.abs(mult) > 1e-6).sum())
     assert n_active > 0  # the check is not vacuous
@@ -300,8 +315,13 @@ def test_infeasible_qp_is_flagged(problem, solver):
     step, the QP is infeasible. The step is flagged, the fallback (shifted previous plan, zero
     at the first step, projected onto U) is applied, or MPCSolveError with on_failure='raise'."""
     tight = icjax.TrackingProblem(
-        A=problem.A, B=problem.B, X=problem.X, U=icjax.Polytope.box([-0.01], [0.01]),
-        Q=problem.Q, R=problem.R, horizon=5,
+        A=problem.A,
+        B=problem.B,
+        X=problem.X,
+        U=icjax.Polytope.box([-0.01], [0.01]),
+        Q=problem.Q,
+        R=problem.R,
+        horizon=5,
     )
     x0 = np.array([9.5, 4.0])
     r = np.zeros((6, 2))
@@ -365,3 +385,24 @@ def test_simulate_batch_qpsolvers_and_validation(problem):
         mpc.simulate_batch(np.array([[0.0, 0.0], [11.0, 0.0]]), r)
     with pytest.raises(ValueError, match="reference"):
         mpc.simulate_batch(x0s, np.stack([r, r, r]))
+
+
+def test_qp_caches_share_one_budget(monkeypatch):
+    """Several MPCs with shrinking horizons hold at most CACHE_BYTES of QPs together (a study of
+    MPCs at N = 100..800 ran out of memory with a budget per MPC), and still solve exactly."""
+    import icjax._mpc as mpc_module
+
+    problem = icjax.paper_problem(horizon=40)
+    r = references.sine(40)
+    mpcs = [MPC(problem), MPC(problem, formulation="sparse"), MPC(problem, solver="quadprog")]
+    budget = 3 * max(mpc_module._nbytes(m._qp(40)) for m in mpcs)
+    for m in mpcs:
+        m.clear_cache()
+    monkeypatch.setattr(mpc_module, "CACHE_BYTES", budget)
+    costs = []
+    for m in mpcs:
+        tr = m.simulate(np.zeros(2), r)
+        costs.append(float(icjax.tracking_cost(tr.x, tr.u, r, problem.Q, problem.R)))
+        assert sum(mpc_module._cached_bytes(o) for o in mpcs) <= budget
+    assert len(mpcs[0]._qps) < 40  # evicted (40 horizon lengths were built)
+    np.testing.assert_allclose(costs, costs[2], rtol=1e-7)

@@ -1,0 +1,958 @@
+"""The paper's application end to end: the Crazyflie 2.x's outer loop, on the nonlinear vehicle.
+
+    python experiments/crazyflie.py --out results/crazyflie [--runs 100000] [--mpc 100] [--mpc-long 20] [--quick]
+
+Two decoupled double integrators (lateral, vertical) at 100 Hz with an 800-step (8 s) preview,
+over the 1 kHz roll PID of ``icjax.quadrotor.cascade_plant`` (RK4, exact acceleration map, roll
+clip 30 deg), with the documented gusts (``icjax.quadrotor.gusts``: rms 0.3, tau 0.5 s, clipped
+at 1 m/s^2). Controllers (``icjax.quadrotor.designs``, weights and boxes documented there): IC,
+eIC and the saturated LQR, each nominal, safe (filter onto the nominal Omega_v) and robust safe
+(``problem.with_disturbance(W)``), and ``icjax.MPC`` with its defaults at N = 100, 200, 400, 800
+(``icjax.quadrotor.mpc``), nominal and constraint-tightened under W.
+
+In order, each file written as soon as its numbers exist:
+
+1. ``designs.json``: the designs (facets, scales, design time); ``sizing.md``/``.json`` and
+   ``mismatch.png``: W per axis from the one-step errors of the double integrators along closed
+   loops of the robust laws on the vehicle (``icjax.quadrotor.mismatch_box``: margin 1.5, plus the
+   gusts' bound), against the committed ``DISTURBANCE_HALF_WIDTHS``.
+2. ``eic.md``/``.json``: where eIC loses (one lateral axis, the linear model, the issue's weights):
+   cost per branch of the chain law, and eIC's middle weights swept.
+3. ``scenarios.md``/``.json``, ``path_yz.png``, ``signals_step.png``, ``signals_eight.png``: the
+   authors' step (no gusts) and a figure-eight (one gust draw) on the vehicle, every controller.
+4. ``compute.json``: per-step compute: the JAX closed loops batched (controller and linear model
+   only), the generated C step (``icjax.export_c``, ``cc -O2``, host), the MPC's solves.
+5. ``preview.json``, ``preview.png``: J and compute against the preview length N.
+6. ``monte_carlo.json``, ``hist_J.png``: ``--runs`` random waypoint trajectories
+   (``icjax.references.waypoint_family``: 5 waypoints anywhere in the workspace, at rest 0.5 s
+   before and 1 s after, 3 m/s, 2 m/s^2) with gusts, every JAX controller on the same runs (with
+   the runs whose one-step errors left W, and the largest roll); MPC on the first ``--mpc``
+   (N = 100) and ``--mpc-long`` (N = 200, 400, 800) of them.
+7. ``crazyflie.md``: the tables and the conclusions; ``results.json`` everything.
+"""
+
+from __future__ import annotations
+
+import os
+
+if "jax" not in __import__("sys").modules:  # a script's choice: one JAX CPU device per core
+    os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import shutil  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)  # a script, not the library: experiments are float64
+
+import jax.numpy as jnp  # noqa: E402
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from tqdm.auto import tqdm  # noqa: E402
+
+import icjax  # noqa: E402
+from icjax import quadrotor as q  # noqa: E402
+from icjax.disturbances import outside, prediction_errors  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from reproduce_paper import machine, save_figure  # noqa: E402
+
+KINDS = {"ic": "IC", "eic": "eIC", "lqr": "LQR"}
+VARIANTS = {
+    "nominal": dict(safe=False, robust=False),
+    "safe": dict(safe=True, robust=False),
+    "robust safe": dict(safe=True, robust=True),
+}
+M = 800
+DT = 0.01
+
+
+def family_of(quick: bool, **kw):
+    """The study's runs: waypoints anywhere in the workspace (walls included), at rest at both
+    ends, with gusts; x0 the vehicle hovering at the first waypoint."""
+    return icjax.references.waypoint_family(
+        M=M, dt=DT, x0="plant", gusts=True, hold=(0.5, 1.0), limits=(3.0, 2.0), margin=0.0, **kw
+    )
+
+
+def fmt(v, digits=4):
+    if isinstance(v, (bool, np.bool_)):
+        return "yes" if v else "no"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        v = float(v)
+        return "–" if not np.isfinite(v) else f"{v:.{digits}g}"
+    return str(v)
+
+
+def md_table(header, rows):
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + [
+        "| " + " | ".join(fmt(c) for c in r) + " |" for r in rows
+    ]
+
+
+def to_json(o):
+    """numpy scalars and arrays as JSON numbers and lists."""
+    return np.asarray(o).tolist()
+
+
+class Results:
+    def __init__(self, out: Path, meta: dict):
+        self.out, self.data = out, {"meta": meta}
+
+    def put(self, key, value, file=None):
+        self.data[key] = value
+        if file:
+            (self.out / file).write_text(json.dumps(value, indent=1, default=to_json))
+        (self.out / "results.json").write_text(json.dumps(self.data, indent=1, default=to_json))
+
+
+# ------------------------------------------------------------------------------------------ designs
+def all_designs(N=M):
+    """``{"IC robust safe": controller, ...}`` (decoupled, both axes) and the design times."""
+    ctrls, times, info = {}, {}, {}
+    for variant, kw in VARIANTS.items():
+        t0 = time.perf_counter()
+        for kind, d in q.designs(N, **kw).items():
+            name = f"{KINDS[kind]} {variant}"
+            ctrls[name] = d.controller
+            info[name] = {
+                axis: {"facets": [int(np.shape(S.g)[-1]) for S in part.sets], "scales": [float(s) for s in part.scales]}
+                for axis, part in (("lateral", d.lateral), ("vertical", d.vertical))
+            }
+        times[variant] = time.perf_counter() - t0
+    return ctrls, times, info
+
+
+def axis_blocks():
+    A, B = q.double_integrator(DT)
+    return np.kron(np.eye(2), A), np.kron(np.eye(2), B)
+
+
+# ------------------------------------------------------------------------------------------ sizing
+def sizing(out: Path, res: Results, runs: int, seed: int):
+    """W from the robust laws' loops (without the filter) on runs disjoint from the study's."""
+    laws = {f"{KINDS[k]} robust law": d.controller for k, d in q.designs(M, safe=False, robust=True).items()}
+    nominal = {f"{KINDS[k]} nominal": d.controller for k, d in q.designs(M, safe=False, robust=False).items()}
+    family = family_of(False)
+    key = seed + 1000  # runs disjoint from the study's (key = seed)
+    errors = {}
+    for name, c in tqdm({**laws, **nominal}.items(), desc="sizing W (mismatch)"):
+        errors[name] = q.mismatch(c, family, runs, key=key)
+    peaks = {name: np.max(np.abs(e), axis=(0, 1)) for name, e in errors.items()}
+    top = np.max(np.stack([peaks[n] for n in laws]), axis=0)
+    gust = q.gust_half_widths(1.0, DT)
+    fitted = {
+        axis: icjax.disturbances.fit_box(top[None, 2 * i : 2 * i + 2], margin=1.5, extra=gust).box_bounds()[1]
+        for i, axis in enumerate(q.AXES)
+    }
+    committed = {axis: np.asarray(q.DISTURBANCE_HALF_WIDTHS[axis]) for axis in q.AXES}
+    covered = {axis: bool(np.all(fitted[axis] <= committed[axis] + 1e-12)) for axis in q.AXES}
+    quant = {name: np.percentile(np.abs(e), [99.0, 99.99], axis=(0, 1)) for name, e in errors.items()}
+    data = {
+        "runs": runs,
+        "key": key,
+        "margin": 1.5,
+        "gust_half_widths": gust,
+        "fitted": fitted,
+        "committed": committed,
+        "covered": covered,
+        "peaks": peaks,
+        "p99": {n: v[0] for n, v in quant.items()},
+        "p99.99": {n: v[1] for n, v in quant.items()},
+    }
+    rows = [[name, *peaks[name], *quant[name][1]] for name in errors]
+    md = [
+        "# Sizing W: one-step mismatch of the double integrators on the vehicle",
+        "",
+        f"{runs} runs per controller of the study's family (key {key}: disjoint from the Monte Carlo's), gusts "
+        "taken out exactly (`e - B w`). W per axis = 1.5 x the largest |e| over the robust laws (IC, eIC, LQR "
+        "designed for W, without the filter) + the gusts' bound B x 1 m/s^2 = (5e-5 m, 0.01 m/s).",
+        "",
+    ]
+    md += md_table(
+        [
+            "loop",
+            "max e_y [m]",
+            "max e_vy [m/s]",
+            "max e_z [m]",
+            "max e_vz [m/s]",
+            "p99.99 e_y",
+            "p99.99 e_vy",
+            "p99.99 e_z",
+            "p99.99 e_vz",
+        ],
+        rows,
+    )
+    md += [""] + md_table(
+        ["axis", "fitted half-widths (p [m], v [m/s])", "committed DISTURBANCE_HALF_WIDTHS", "covered"],
+        [
+            [a, f"({fitted[a][0]:.3g}, {fitted[a][1]:.3g})", f"({committed[a][0]:.3g}, {committed[a][1]:.3g})", covered[a]]
+            for a in q.AXES
+        ],
+    )
+    (out / "sizing.md").write_text("\n".join(md) + "\n")
+    res.put("sizing", data, "sizing.json")
+    # the distribution of the velocity errors per axis, with W
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    for ax, i, axis in ((axes[0], 1, "lateral"), (axes[1], 3, "vertical")):
+        lim = max(committed[axis][1], np.max(np.abs(np.concatenate([e[..., i].ravel() for e in errors.values()])))) * 1.1
+        bins = np.linspace(-lim, lim, 121)
+        for name, e in errors.items():
+            ax.hist(e[..., i].ravel(), bins=bins, histtype="step", log=True, label=name)
+        for s in (-1, 1):
+            ax.axvline(s * committed[axis][1], color="k", ls="--", lw=1)
+            ax.axvline(s * (committed[axis][1] - gust[1]), color="0.5", ls=":", lw=1)
+        ax.set_xlabel(f"one-step error of v ({axis}) [m/s], gusts removed")
+        ax.set_title(f"{axis}: W (dashed), W less the gust term (dotted)")
+    axes[0].set_ylabel("steps")
+    axes[1].legend(fontsize="x-small")
+    save_figure(fig, out / "mismatch.png")
+    return data
+
+
+# ------------------------------------------------------------------------------------------ eIC study
+def eic_study(out: Path, res: Results, quick: bool):
+    """The issue's lateral axis on the linear model: IC vs eIC per branch, eIC's middle swept."""
+    Qh, Rh = np.diag([1.0, 0.05]), np.array([[2e-3]])
+    Ql, Rl = 0.05 * np.diag([1 / 4, 1 / 25]), np.array([[0.2]])
+    lat = q.axis_problems(N=800, Q=Qh, R=Rh)[0]
+    k = np.arange(601)
+    refs = {
+        "step 1.5 m at 1 s": icjax.references.crazyflie_step(600)[:, :2],
+        "sine 1.6 m, 0.25 Hz": np.stack(
+            [1.6 * np.sin(2 * np.pi * 0.25 * k * DT), 1.6 * 2 * np.pi * 0.25 * np.cos(2 * np.pi * 0.25 * k * DT)], axis=1
+        ),
+    }
+    mids = {"(Q, 10R)": 10.0, "(Q, 3R)": 3.0, "(Q, 2R)": 2.0, "(Q, 1.5R)": 1.5}
+    if quick:
+        mids = {"(Q, 10R)": 10.0}
+    ctrls = {
+        "IC safe": icjax.design_ic(lat, high=(Qh, Rh), low=(Ql, Rl), safe=True),
+        "LQR safe": icjax.design_lqr(lat, law=(Qh, Rh), low=(Ql, Rl), safe=True),
+    }
+    for name, f in tqdm(mids.items(), desc="eIC middle weights"):
+        ctrls[f"eIC safe, mid {name}"] = icjax.design_eic(lat, high=(Qh, Rh), mid=(Qh, f * Rh), low=(Ql, Rl), safe=True)
+    rows, data = [], {}
+    for ref_name, r in refs.items():
+        for name, c in ctrls.items():
+            tr = icjax.simulate(c, np.zeros(2), r)
+            J = float(icjax.summarize(tr, r, lat).cost)
+            br = branch_costs(tr, r, lat)
+            data[f"{ref_name}|{name}"] = {"J": J, "branches": br, "scales": [float(s) for s in getattr(c, "scales", ())]}
+            rows.append(
+                [
+                    ref_name,
+                    name,
+                    J,
+                    ", ".join(f"{b}: {n} steps, {s:.1f}" for b, (n, s) in br.items()),
+                    " / ".join(f"{float(s):.2f}" for s in c.scales),
+                ]
+            )
+    md = [
+        "# eIC: which branch and which law cost it",
+        "",
+        "One lateral axis on the linear model (double integrator, 0.01 s, |p| <= 2, |v| <= 5, |a| <= 5), N = 800, "
+        "600 steps from rest; cost and high gain (diag(1, 0.05), 2e-3), low gain (0.05 diag(1/4, 1/25), 0.2). "
+        "Branches of the chain law per step: Omega_o (high gain, c = 0), the Omega_s-Omega_o interpolation, the "
+        "Omega_v-Omega_s interpolation (IC: Omega_v-Omega_o); each with its steps and its share of J.",
+        "",
+    ]
+    md += md_table(
+        ["reference", "controller", "J", "branches (steps, stage cost)", "set scales (Omega_v / Omega_s / Omega_o)"], rows
+    )
+    (out / "eic.md").write_text("\n".join(md) + "\n")
+    res.put("eic", data, "eic.json")
+    return data, md
+
+
+def branch_costs(tr, r, problem):
+    """Per branch of the chain law: (steps, sum of stage costs)."""
+    c = np.asarray(tr.c)
+    x, u = np.asarray(tr.x), np.asarray(tr.u)
+    e = x[:-1] - r[:-1]
+    stage = np.einsum("ki,ij,kj->k", e, problem.Q, e) + np.einsum("ki,ij,kj->k", u, problem.R, u)
+    infeasible = (np.asarray(tr.status) & int(icjax.Status.INFEASIBLE)) != 0
+    if c.ndim == 1:
+        br = np.where(c > 0, "Omega_v-Omega_o interpolation", "Omega_o (high gain)")
+    else:
+        br = np.where(
+            c[:, 0] > 0,
+            "Omega_v-Omega_s interpolation",
+            np.where(c[:, 1] > 0, "Omega_s-Omega_o interpolation", "Omega_o (high gain)"),
+        )
+    br = np.where(infeasible, "infeasible (low-gain fallback)", br)
+    return {b: (int(np.sum(br == b)), float(stage[br == b].sum())) for b in dict.fromkeys(br)}
+
+
+# ------------------------------------------------------------------------------------------ scenarios
+def thrust_roll_ref(u):
+    F, phi_ref = jax.vmap(q.thrust_and_roll)(jnp.asarray(u))
+    return np.asarray(F), np.asarray(phi_ref)
+
+
+def scenarios(out: Path, res: Results, ctrls: dict, mpcs: dict):
+    plant = q.cascade_plant()
+    cases = {
+        "step": (icjax.references.crazyflie_step(M, DT), None),
+        "figure-eight": (icjax.references.figure_eight(M, DT), np.asarray(q.gusts(jax.random.key(5), M))),
+    }
+    problem = ctrls["IC nominal"]
+    trajs, rows, data = {}, [], {}
+    x0 = np.asarray(q.hover_state())
+    for case, (r, w) in cases.items():
+        for name, c in tqdm({**ctrls, **mpcs}.items(), desc=f"scenario {case}"):
+            tr = icjax.simulate(c, x0, r, w=w, plant=plant, output=q.output)
+            s = icjax.summarize(tr, r, problem)
+            phi = np.degrees(np.abs(np.asarray(tr.plant_x)[:, 2]))
+            st = np.asarray(getattr(tr, "solve_time", None)) if getattr(tr, "solve_time", None) is not None else None
+            d = {
+                "J": float(s.cost),
+                "violation_x": float(s.violation_x),
+                "violation_u": float(s.violation_u),
+                "max_roll_deg": float(phi.max()),
+                "filtered": int(s.filtered),
+                "empty": int(s.empty),
+                "infeasible": int(s.infeasible),
+                "qp_failed": int(s.qp_failed),
+            }
+            if st is not None:
+                d["solve_ms_median"] = float(np.median(st) * 1e3)
+            data[f"{case}|{name}"] = d
+            rows.append(
+                [
+                    case,
+                    name,
+                    d["J"],
+                    d["violation_x"],
+                    d["max_roll_deg"],
+                    d["filtered"],
+                    d["empty"],
+                    d.get("solve_ms_median", float("nan")),
+                ]
+            )
+            trajs[(case, name)] = tr
+    md = [
+        "# Scenarios on the vehicle (x0 = hover at the origin)",
+        "",
+        "The authors' step (y 0 -> 1.5 m at 1 s, z 0 -> -0.5 m at 2 s, no gusts) and a figure-eight (1.5 m x 0.75 m "
+        "in 8 s, one gust draw, key 5).",
+        "",
+    ]
+    md += md_table(
+        [
+            "case",
+            "controller",
+            "J",
+            "max violation of X",
+            "max |roll| [deg]",
+            "filtered steps",
+            "empty S(x)",
+            "MPC median solve [ms]",
+        ],
+        rows,
+    )
+    (out / "scenarios.md").write_text("\n".join(md) + "\n")
+    res.put("scenarios", data, "scenarios.json")
+    scenario_figures(out, trajs, cases)
+    return data
+
+
+FIG_CONTROLLERS = ("IC robust safe", "eIC robust safe", "LQR robust safe", "IC nominal", "MPC N=800")
+
+
+def scenario_figures(out: Path, trajs: dict, cases: dict):
+    names = [n for n in FIG_CONTROLLERS if any(k[1] == n for k in trajs)]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.6))
+    for ax, case in zip(axes, cases):
+        r = cases[case][0]
+        ax.add_patch(plt.Rectangle((-2, -1.25), 4, 2.5, fill=False, ls="--", color="0.4", label="workspace X"))
+        ax.plot(r[:, 0], r[:, 2], "k:", lw=1.5, label="reference")
+        for n in names:
+            x = np.asarray(trajs[(case, n)].x)
+            ax.plot(x[:, 0], x[:, 2], lw=1.1, label=n)
+        ax.set_xlim(-2.2, 2.2)
+        ax.set_ylim(-1.4, 1.4)
+        ax.set_aspect("equal")
+        ax.set_xlabel("y [m]")
+        ax.set_ylabel("z [m]")
+        ax.set_title(f"{case}: path in the y-z plane")
+    axes[1].legend(fontsize="x-small", loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    save_figure(fig, out / "path_yz.png")
+    t = DT * np.arange(M + 1)
+    for case, tag in (("step", "step"), ("figure-eight", "eight")):
+        r = cases[case][0]
+        fig, axes = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
+        axes[0].plot(t, r[:, 0], "k:", lw=1.5, label="reference")
+        axes[1].plot(t, r[:, 2], "k:", lw=1.5)
+        for n in names:
+            tr = trajs[(case, n)]
+            x, px = np.asarray(tr.x), np.asarray(tr.plant_x)
+            F, _ = thrust_roll_ref(tr.u)
+            (line,) = axes[0].plot(t, x[:, 0], lw=1, label=n)
+            axes[1].plot(t, x[:, 2], lw=1, color=line.get_color())
+            axes[2].plot(t, np.degrees(px[:, 2]), lw=1, color=line.get_color())
+            axes[3].step(t[:-1], F, where="post", lw=1, color=line.get_color())
+        for ax, lim in ((axes[0], 2.0), (axes[1], 1.25)):
+            ax.axhline(lim, color="0.5", ls="--", lw=0.8)
+            ax.axhline(-lim, color="0.5", ls="--", lw=0.8)
+        for s in (-1, 1):
+            axes[2].axhline(s * 30, color="0.5", ls="--", lw=0.8)
+        axes[3].axhline(q.CrazyflieParams().thrust_max, color="0.5", ls="--", lw=0.8)
+        axes[3].axhline(q.CrazyflieParams().mass * q.CrazyflieParams().g, color="0.7", ls=":", lw=0.8)
+        axes[0].set_ylabel("y [m]")
+        axes[1].set_ylabel("z [m]")
+        axes[2].set_ylabel("roll [deg]")
+        axes[3].set_ylabel("thrust F [N]")
+        axes[3].set_xlabel("t [s]")
+        axes[0].set_title(
+            f"{case} on the vehicle: position, roll (clip of the reference +-30 deg), thrust (max 0.6 N, hover dotted)"
+        )
+        axes[0].legend(fontsize="x-small", ncol=2)
+        save_figure(fig, out / f"signals_{tag}.png")
+
+
+# ------------------------------------------------------------------------------------------ compute
+def jax_step_us(ctrl, x0, refs, repeats: int = 3) -> float:
+    """Microseconds per controller step of a batched closed loop on the controller's own model
+    (no plant: the controller's cost), the controller compiled in."""
+    run = jax.jit(lambda x0, r: icjax.simulate_batch(ctrl, x0, r).u)
+    run(x0, refs).block_until_ready()
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        run(x0, refs).block_until_ready()
+        best = min(best, time.perf_counter() - t0)
+    return best / (refs.shape[0] * (refs.shape[1] - 1)) * 1e6
+
+
+HARNESS = r"""
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <time.h>
+#include "ctrl.h"
+typedef ctrl_real T;
+#define M 800
+#define REPEATS %(repeats)d
+/* the authors' step on the design model (two double integrators at 0.01 s): y 1.5 m at 1 s, z -0.5 m at 2 s */
+static T ref_at(int k, int i) { if (k > M) return 0; if (i == 0) return k >= 100 ? (T)1.5 : 0; if (i == 2) return k >= 200 ? (T)-0.5 : 0; return 0; }
+int main(void)
+{
+    static T preview[(CTRL_NP + 1) * 4];
+    double times[REPEATS], sink = 0;
+    int k, rep, l, i;
+    for (rep = 0; rep < REPEATS; ++rep) {
+        T x[4] = {0, 0, 0, 0}, u[2];
+        double ns = 0;
+        for (k = 0; k < M; ++k) {
+            struct timespec t0, t1;
+            for (l = 0; l <= CTRL_NP; ++l) for (i = 0; i < 4; ++i) preview[l * 4 + i] = ref_at(k + l, i);
+            clock_gettime(CLOCK_MONOTONIC, &t0);
+            ctrl_step(x, preview, u);
+            clock_gettime(CLOCK_MONOTONIC, &t1);
+            ns += (t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec);
+            for (i = 0; i < 2; ++i) { x[2 * i] += (T)0.01 * x[2 * i + 1] + (T)5e-5 * u[i]; x[2 * i + 1] += (T)0.01 * u[i]; }
+            sink += u[0];
+        }
+        times[rep] = ns / M;
+    }
+    for (rep = 0; rep < REPEATS; ++rep) printf("%%.3f\n", times[rep]);
+    fprintf(stderr, "%%g\n", sink);
+    return 0;
+}
+"""
+
+
+def c_step_ns(ctrl, repeats: int, workdir: Path) -> dict:
+    """The generated C step (double) on the host: median over repeats of the mean time per call."""
+    info = icjax.export_c(ctrl, workdir, name="ctrl", precision="double")
+    (workdir / "harness.c").write_text(HARNESS % {"repeats": repeats})
+    exe = workdir / "bench"
+    subprocess.run(
+        ["cc", "-std=c99", "-O2", str(info["source"]), str(workdir / "harness.c"), "-o", str(exe), "-lm"],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    t = np.array([float(v) for v in subprocess.run([str(exe)], check=True, capture_output=True, text=True).stdout.split()])
+    return {"ns_median": float(np.median(t)), "data_bytes": int(info["data_bytes"]), "operations": int(info["operations"])}
+
+
+# ------------------------------------------------------------------------------------------ Monte Carlo
+def hooks(W: dict):
+    """Per run: how far the one-step errors of the double integrators (gusts included, as W
+    includes them) left W (largest violation, steps outside), and the largest |roll|."""
+    A4, B4 = axis_blocks()
+    Wp = icjax.Polytope.product([W[a] for a in q.AXES])
+
+    def w_out(traj, ref):
+        v, n = outside(prediction_errors(traj.x, traj.u, A4, B4), Wp)
+        return jnp.stack([v, n.astype(v.dtype)])
+
+    def roll(traj, ref):
+        return jnp.degrees(jnp.max(jnp.abs(traj.plant_x[:, 2])))
+
+    return {"W": w_out, "roll": roll}
+
+
+def mc_row(name, res, base=None, n_base=0):
+    t = res.table()
+    ext = res.extra
+    row = {
+        "controller": name,
+        "runs": t["runs"],
+        "mean J": t["mean J"],
+        "p99 J": t["p99 J"],
+        "runs violating X or U": t["runs violating X or U"],
+        "max violation of X": t["max violation of X"],
+        "runs with empty S(x)": t["runs with empty S(x)"],
+        "runs with filtered steps": t["runs with filtered steps"],
+        "runs with infeasible steps": t["runs with infeasible steps"],
+        "runs with QP failures": t["runs with QP failures"],
+        "seconds": res.seconds,
+    }
+    if "W" in ext:
+        row["runs with e outside W"] = int(np.sum(ext["W"][:, 0] > 0))
+        row["steps with e outside W"] = int(np.sum(ext["W"][:, 1]))
+        row["max roll [deg]"] = float(np.max(ext["roll"]))
+    if base is not None and n_base:
+        row["J / J_MPC"] = float(np.mean(np.asarray(res.summary.cost)[:n_base] / base[:n_base]))
+    return row
+
+
+# ------------------------------------------------------------------------------------------ main
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("results/crazyflie"))
+    ap.add_argument("--runs", type=int, default=None, help="Monte Carlo runs per JAX controller (default 10^5, quick 512)")
+    ap.add_argument(
+        "--runs-others",
+        type=int,
+        default=None,
+        help="Monte Carlo runs of the nominal and safe variants except IC nominal (default runs / 10)",
+    )
+    ap.add_argument(
+        "--mpc",
+        type=int,
+        default=None,
+        help="MPC runs at N = 100 (nominal, tightened): the first of the same runs (default 100, quick 2)",
+    )
+    ap.add_argument("--mpc-long", type=int, default=None, help="MPC runs at N = 200, 400, 800 (default 20, quick 1)")
+    ap.add_argument("--sizing-runs", type=int, default=None, help="runs per controller for sizing W (default 1024, quick 64)")
+    ap.add_argument(
+        "--sweep-runs", type=int, default=None, help="runs per preview length for the JAX controllers (default 2048, quick 256)"
+    )
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args(argv)
+    quick = args.quick
+    runs = args.runs or (512 if quick else 100_000)
+    runs_others = args.runs_others or max(runs // 10, 1)
+    n_mpc = args.mpc if args.mpc is not None else (2 if quick else 100)
+    n_long = args.mpc_long if args.mpc_long is not None else (1 if quick else 20)
+    n_size = args.sizing_runs or (64 if quick else 1024)
+    n_sweep = args.sweep_runs or (256 if quick else 2048)
+    horizons = (100, 200, 400, 800)
+    previews = (25, 50, 100, 200, 400, 800) if not quick else (50, 800)
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    meta = {
+        "command": " ".join(["python", *(sys.argv if argv is None else ["experiments/crazyflie.py", *argv])]),
+        "machine": machine(),
+        "devices": len(jax.devices()),
+        "runs": runs,
+        "runs_others": runs_others,
+        "mpc_runs": n_mpc,
+        "mpc_long_runs": n_long,
+        "sizing_runs": n_size,
+        "sweep_runs": n_sweep,
+        "seed": args.seed,
+        "quick": quick,
+        "weights": {a: {k: [np.asarray(m).tolist() for m in v] for k, v in q.DESIGN_WEIGHTS[a].items()} for a in q.AXES},
+        "acceleration": q.ACCELERATION,
+        "W_half_widths": q.DISTURBANCE_HALF_WIDTHS,
+    }
+    res = Results(out, meta)
+    timing = {}
+
+    # 1. designs and W
+    t0 = time.perf_counter()
+    ctrls, design_times, design_info = all_designs()
+    res.put("designs", {"seconds": design_times, "sets": design_info}, "designs.json")
+    size = sizing(out, res, n_size, args.seed)
+    timing["designs + sizing"] = time.perf_counter() - t0
+    print(
+        f"designs {design_times}; W fitted {size['fitted']} committed {size['committed']} covered {size['covered']}", flush=True
+    )
+
+    # 2. eIC
+    t0 = time.perf_counter()
+    eic, eic_md = eic_study(out, res, quick)
+    timing["eIC study"] = time.perf_counter() - t0
+
+    # MPCs: icjax.MPC(problem) with its defaults, per N; the tightened one where W allows it
+    mpcs, mpc_info = {}, {}
+    for N in horizons:
+        m = q.mpc(N)
+        mpcs[f"MPC N={N}"] = m
+        mpc_info[f"MPC N={N}"] = {
+            "solver": m.solver,
+            "formulation": m.formulation,
+            "choice": m.choice,
+            "warm_start": m.warm_start,
+        }
+    for N in (100, 800):
+        try:
+            m = q.mpc(N, tighten=True)
+            mpcs[f"MPC tightened N={N}"] = m
+            mpc_info[f"MPC tightened N={N}"] = {
+                "solver": m.solver,
+                "formulation": m.formulation,
+                "choice": m.choice,
+                "warm_start": m.warm_start,
+            }
+        except ValueError as err:
+            mpc_info[f"MPC tightened N={N}"] = {"infeasible": str(err)}
+    res.put("mpc", mpc_info)
+
+    # 3. scenarios
+    t0 = time.perf_counter()
+    scenarios(out, res, ctrls, {k: v for k, v in mpcs.items() if quick is False or k in ("MPC N=100", "MPC N=800")})
+    timing["scenarios"] = time.perf_counter() - t0
+
+    # 4. compute per step: JAX batched (controller + linear model), C on the host
+    t0 = time.perf_counter()
+    family = family_of(quick)
+    draw = jax.jit(jax.vmap(lambda i: family(jax.random.fold_in(jax.random.key(args.seed), i))))
+    B_bench = 512 if quick else 4096
+    x0p, refs_b, _ = draw(jnp.arange(B_bench, dtype=jnp.int32))
+    y0 = jax.vmap(q.output)(x0p)
+    compute = {"jax_batch": B_bench, "jax_us": {}, "c_ns": {}}
+    for name, c in tqdm(ctrls.items(), desc="JAX step time"):
+        compute["jax_us"][name] = jax_step_us(c, y0, refs_b)
+    have_cc = shutil.which("cc") is not None
+    if have_cc:
+        with tempfile.TemporaryDirectory() as tmp:
+            for name in tqdm([n for n in ctrls if n.endswith("robust safe") or n == "IC nominal"], desc="C step time"):
+                work = Path(tmp) / name.replace(" ", "_")
+                compute["c_ns"][name] = c_step_ns(ctrls[name], 5 if quick else 50, work)
+    res.put("compute", compute, "compute.json")
+    timing["compute"] = time.perf_counter() - t0
+
+    # 5. Monte Carlo, MPC first (on the first of the runs; the preview sweep uses it), the JAX controllers last
+    plant = q.cascade_plant()
+    t0 = time.perf_counter()
+    mc_mpc = {}
+    for name, n in [("MPC N=100", n_mpc), ("MPC tightened N=100", n_mpc)] + [(f"MPC N={N}", n_long) for N in horizons[1:]]:
+        if name in mpcs and n:
+            mc_mpc[name] = icjax.monte_carlo(mpcs[name], family, n, key=args.seed, plant=plant, output=q.output)
+            res.put("monte_carlo_mpc_partial", {k: mc_row(k, r) for k, r in mc_mpc.items()})
+    timing["Monte Carlo (MPC)"] = time.perf_counter() - t0
+    mpc_ms = {}  # the MPCs' solve per step on the step and figure-eight loops, then their QPs are dropped
+    for N in horizons:
+        st = scen_solve_times(mpcs.get(f"MPC N={N}"), plant) if f"MPC N={N}" in mpcs else None
+        if st is not None:
+            mpc_ms[N] = st
+    for m in mpcs.values():
+        m.clear_cache()
+    del mpcs
+    jax.clear_caches()
+
+    # 6. Monte Carlo of the JAX controllers on the same runs (the robust safe ones and IC nominal on all
+    #    `runs`, the others on the first `runs_others`), checkpointed: an interrupted run resumes
+    t0 = time.perf_counter()
+    W = q.disturbance_sets()
+    hk = hooks(W)
+    mc = {}
+    ckpt = out / "checkpoints"
+    order = sorted(ctrls, key=lambda n: (not n.endswith("robust safe"), n != "IC nominal"))  # the guarantee first
+    for name in order:
+        c = ctrls[name]
+        n_runs = runs if (name.endswith("robust safe") or name == "IC nominal") else runs_others
+        mc[name] = icjax.monte_carlo(
+            c,
+            family,
+            n_runs,
+            key=args.seed,
+            plant=plant,
+            output=q.output,
+            summaries=hk,
+            checkpoint=None if quick else ckpt / name.replace(" ", "_"),
+        )
+        res.put("monte_carlo_partial", {n: mc_row(n, r) for n, r in mc.items()})
+    timing["Monte Carlo (JAX)"] = time.perf_counter() - t0
+    base_name = "MPC N=100" if "MPC N=100" in mc_mpc else None
+    base = np.asarray(mc_mpc[base_name].summary.cost) if base_name else None
+    rows = {n: mc_row(n, mc[n], base, n_mpc) for n in ctrls if n in mc}
+    rows.update({n: mc_row(n, r, base, min(n_mpc, r.runs)) for n, r in mc_mpc.items()})
+    # J against the MPC at N = 800 on its runs
+    if "MPC N=800" in mc_mpc:
+        b8 = np.asarray(mc_mpc["MPC N=800"].summary.cost)
+        for n, r in {**mc, **mc_mpc}.items():
+            rows[n]["J / J_MPC800"] = float(np.mean(np.asarray(r.summary.cost)[: len(b8)] / b8))
+    res.put("monte_carlo", rows, "monte_carlo.json")
+    mc_figures(out, mc, mc_mpc)
+
+    # 7. preview sweep: robust safe JAX controllers (and IC nominal) at several N, MPC at its horizons
+    t0 = time.perf_counter()
+    sweep = {"N": list(previews), "runs": n_sweep, "J": {}, "jax_us": {}, "c_ns": {}, "mpc_long_runs": n_long}
+    sweep_names = ["IC robust safe", "eIC robust safe", "LQR robust safe"]
+    xs_b, refs_s = x0p[: min(B_bench, 1024)], refs_b[: min(B_bench, 1024)]
+    for name in sweep_names:
+        kind = {"IC": "ic", "eIC": "eic", "LQR": "lqr"}[name.split()[0]]
+        sweep["J"][name], sweep["jax_us"][name], sweep["c_ns"][name] = [], [], []
+        for N in tqdm(previews, desc=f"preview sweep {name}"):
+            c = q.designs(N, kinds=(kind,))[kind].controller
+            r = icjax.monte_carlo(c, family, n_sweep, key=args.seed, plant=plant, output=q.output, progress=False)
+            sweep["J"][name].append(float(np.mean(r.summary.cost)))
+            sweep["jax_us"][name].append(jax_step_us(c, jax.vmap(q.output)(xs_b), refs_s, repeats=2))
+            if have_cc:
+                with tempfile.TemporaryDirectory() as tmp:
+                    sweep["c_ns"][name].append(c_step_ns(c, 5 if quick else 20, Path(tmp))["ns_median"])
+            res.put("preview", sweep, "preview.json")
+            jax.clear_caches()  # one compiled loop per preview length and kind: keep memory flat
+    sweep["mpc"] = {}
+    for N in horizons:
+        name = f"MPC N={N}"
+        if name in mc_mpc:
+            r = mc_mpc[name]
+            sweep["mpc"][name] = {"N": N, "runs": r.runs}
+    # the same first n_long runs for every controller, for J against N
+    sweep["J_first"] = {}
+    if n_long:
+        for name in sweep_names:
+            kind = {"IC": "ic", "eIC": "eic", "LQR": "lqr"}[name.split()[0]]
+            sweep["J_first"][name] = [
+                float(
+                    np.mean(
+                        icjax.monte_carlo(
+                            q.designs(N, kinds=(kind,))[kind].controller,
+                            family,
+                            n_long,
+                            key=args.seed,
+                            plant=plant,
+                            output=q.output,
+                            progress=False,
+                        ).summary.cost
+                    )
+                )
+                for N in previews
+            ]
+        sweep["J_first"]["MPC"] = {
+            N: float(np.mean(mc_mpc[f"MPC N={N}"].summary.cost[:n_long])) for N in horizons if f"MPC N={N}" in mc_mpc
+        }
+    sweep["mpc_solve_ms"] = mpc_ms
+    res.put("preview", sweep, "preview.json")
+    preview_figure(out, sweep, horizons)
+    timing["preview sweep"] = time.perf_counter() - t0
+
+    # 8. the report
+    timing["total"] = time.perf_counter() - t_start
+    res.put("timing", timing)
+    write_report(out, res.data)
+    print((out / "crazyflie.md").read_text())
+
+
+_SOLVE_CACHE: dict = {}
+
+
+def scen_solve_times(mpc, plant):
+    """Median and p99 of the MPC's per-step solve times over the step and the figure-eight
+    closed loops (milliseconds), from one run of each (cached by the object)."""
+    if mpc is None:
+        return None
+    if id(mpc) not in _SOLVE_CACHE:
+        x0 = np.asarray(q.hover_state())
+        times = []
+        for r, w in (
+            (icjax.references.crazyflie_step(M, DT), None),
+            (icjax.references.figure_eight(M, DT), np.asarray(q.gusts(jax.random.key(5), M))),
+        ):
+            times.append(np.asarray(mpc.simulate(x0, r, w=w, plant=plant, output=q.output).solve_time))
+        t = np.concatenate(times) * 1e3
+        _SOLVE_CACHE[id(mpc)] = {"median": float(np.median(t)), "p99": float(np.percentile(t, 99)), "max": float(t.max())}
+    return _SOLVE_CACHE[id(mpc)]
+
+
+def mc_figures(out: Path, mc: dict, mc_mpc: dict):
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    J = {n: np.asarray(r.summary.cost) for n, r in mc.items() if "safe" in n}
+    hi = np.percentile(np.concatenate(list(J.values())), 99.5)
+    icjax.plotting.plot_histograms(
+        J, axes[0], bins=np.linspace(0, hi, 80), title="J over the Monte Carlo runs (safe variants)", fontsize="x-small"
+    )
+    if "MPC N=100" in mc_mpc:
+        base = np.asarray(mc_mpc["MPC N=100"].summary.cost)
+        ratios = {n: np.asarray(r.summary.cost)[: len(base)] / base for n, r in mc.items() if "robust safe" in n}
+        icjax.plotting.plot_histograms(
+            ratios,
+            axes[1],
+            bins=30,
+            density=False,
+            xlabel="J / J_MPC (N = 100)",
+            title=f"robust safe against MPC on its {len(base)} runs",
+            fontsize="x-small",
+        )
+    save_figure(fig, out / "hist_J.png")
+
+
+def preview_figure(out: Path, sweep: dict, horizons):
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.3))
+    Ns = sweep["N"]
+    for name, J in sweep["J"].items():
+        axes[0].plot(Ns, J, "o-", label=f"{name} ({sweep['runs']} runs)")
+    for name, J in sweep.get("J_first", {}).items():
+        if name == "MPC":
+            ks = sorted(int(k) for k in J)
+            axes[0].plot(ks, [J[k] for k in ks], "ks--", label=f"MPC (first {sweep['mpc_long_runs']} runs)")
+        else:
+            axes[0].plot(Ns, J, ".:", color="0.6", lw=0.8)
+    axes[0].set_xscale("log")
+    axes[0].set_xlabel("preview N [steps of 0.01 s]")
+    axes[0].set_ylabel("mean J on the vehicle")
+    axes[0].set_title("J against the preview (dotted: the same first runs as MPC)")
+    axes[0].legend(fontsize="x-small")
+    for name, us in sweep["jax_us"].items():
+        axes[1].plot(Ns, us, "o-", label=f"{name}: JAX batched")
+    for name, ns in sweep["c_ns"].items():
+        if ns:
+            axes[1].plot(Ns, np.asarray(ns) / 1e3, "^--", label=f"{name}: C step (host)")
+    ms = sweep.get("mpc_solve_ms", {})
+    if ms:
+        ks = sorted(int(k) for k in ms)
+        axes[1].plot(ks, [ms[k]["median"] * 1e3 for k in ks], "ks-", label="MPC solve (median)")
+    axes[1].set_xscale("log")
+    axes[1].set_yscale("log")
+    axes[1].set_xlabel("preview / horizon N")
+    axes[1].set_ylabel("compute per step [us]")
+    axes[1].set_title("per-step compute against N")
+    axes[1].legend(fontsize="x-small")
+    save_figure(fig, out / "preview.png")
+
+
+def findings(data: dict) -> list:
+    """Sentences computed from the results (the narrative lives in the docs and the README)."""
+    mc, comp, sweep = data["monte_carlo"], data["compute"], data["preview"]
+    jax_rows = {n: r for n, r in mc.items() if not n.startswith("MPC")}
+    safe_ok = {n: r for n, r in jax_rows.items() if r["runs violating X or U"] == 0}
+    out = []
+    viol = {n: r["runs violating X or U"] for n, r in jax_rows.items()}
+    out.append("- Runs violating X or U: " + ", ".join(f"{n} {v} of {jax_rows[n]['runs']}" for n, v in viol.items()) + ".")
+    if safe_ok:
+        best = min(safe_ok, key=lambda n: safe_ok[n]["mean J"])
+        out.append(
+            f"- Lowest mean J without a violating run: **{best}** ({safe_ok[best]['mean J']:.4g}); "
+            + ", ".join(f"{n} {r['mean J']:.4g}" for n, r in safe_ok.items() if n != best)
+            + "."
+        )
+    for n, key in (("MPC N=100", "J / J_MPC"), ("MPC N=800", "J / J_MPC800")):
+        if n in mc:
+            out.append(
+                f"- {n}: mean J {mc[n]['mean J']:.4g} on its {mc[n]['runs']} runs; J / J_{n.replace(' ', '_')} of the "
+                "robust safe JAX controllers on the same runs: "
+                + ", ".join(f"{k} {r.get(key, float('nan')):.3g}" for k, r in jax_rows.items() if "robust safe" in k)
+                + "."
+            )
+    ms = sweep.get("mpc_solve_ms", {})
+    m800 = ms.get(800, ms.get("800"))
+    if m800:
+        c = comp["c_ns"].get("IC robust safe", {}).get("ns_median")
+        j = comp["jax_us"].get("IC robust safe")
+        out.append(
+            f"- Compute per step at N = 800: MPC median solve {m800['median']:.3g} ms (p99 {m800['p99']:.3g} ms) against "
+            f"the 10 ms period; IC robust safe {j:.3g} us batched in JAX"
+            + (f", {c / 1e3:.3g} us as C on the host" if c else "")
+            + "."
+        )
+    outside = {n: r.get("runs with e outside W") for n, r in jax_rows.items() if "robust" in n}
+    out.append(
+        "- Runs whose one-step mismatch left W (robust safe): "
+        + ", ".join(f"{n} {v}" for n, v in outside.items())
+        + ": the guarantee holds where e stays in W; beyond it the margin of the sets did the rest."
+    )
+    return out
+
+
+def write_report(out: Path, data: dict):
+    meta, mc, comp, scen = data["meta"], data["monte_carlo"], data["compute"], data["scenarios"]
+    sweep = data["preview"]
+    mpc_ms = sweep.get("mpc_solve_ms", {})
+    lines = [
+        "# The Crazyflie 2.x: IC as the outer loop of the cascade, on the nonlinear vehicle",
+        "",
+        f"Command: `{meta['command']}`  ",
+        f"Machine: {meta['machine']['platform']}, {meta['machine']['cpus']} CPUs ({meta['devices']} JAX CPU devices), "
+        f"JAX {meta['machine']['jax']}  ",
+        f"Date: {meta['machine']['date']}; total {data['timing']['total'] / 60:.1f} min "
+        f"({', '.join(f'{k} {v / 60:.1f}' for k, v in data['timing'].items() if k != 'total')} min)",
+        "",
+    ]
+    header = [
+        "controller",
+        "J step",
+        "J figure-eight",
+        "MC mean J",
+        "J / J_MPC (N=100)",
+        "runs violating X or U",
+        "runs with e outside W",
+        "max roll [deg]",
+        "JAX batched [us/step]",
+        "C step [us]",
+        "MPC solve median [ms]",
+    ]
+    rows = []
+    for name, r in mc.items():
+        N = int(name.split("N=")[1]) if "N=" in name else None
+        c_ns = comp["c_ns"].get(name, {}).get("ns_median")
+        rows.append(
+            [
+                name,
+                scen.get(f"step|{name}", {}).get("J", np.nan),
+                scen.get(f"figure-eight|{name}", {}).get("J", np.nan),
+                r["mean J"] if r["runs"] == meta["runs"] else f"{r['mean J']:.4g} ({r['runs']} runs)",
+                r.get("J / J_MPC", np.nan),
+                f"{r['runs violating X or U']} / {r['runs']}",
+                r.get("runs with e outside W", "–"),
+                r.get("max roll [deg]", np.nan),
+                comp["jax_us"].get(name, np.nan),
+                np.nan if c_ns is None else c_ns / 1e3,
+                mpc_ms.get(N, mpc_ms.get(str(N), {})).get("median", np.nan) if N and "tightened" not in name else np.nan,
+            ]
+        )
+    lines += ["## The table", ""] + md_table(header, rows) + [""]
+    lines += [
+        "J: cost (1) of the run on the vehicle's outputs, Q = diag(1, 0.05), R = 2e-3 per axis. J / J_MPC: mean over "
+        "the MPC's runs (the first of the same runs). Runs with e outside W: runs where the one-step error of the double "
+        "integrators (the cascade's mismatch plus the gust) left the robust designs' W at least once: there the "
+        "robust guarantee's premise failed and only the sets' margin kept X. JAX batched: one controller step of "
+        f"a batch of {comp['jax_batch']} closed loops on the design model (CPU). C step: the generated double-precision "
+        "C on the host (`cc -O2`), the authors' step. MPC: `icjax.MPC` per axis with its defaults "
+        "(`icjax.quadrotor.mpc`), median solve per step over the step and figure-eight loops.",
+        "",
+    ]
+    lines += ["## Findings (from the numbers above)", ""] + findings(data) + [""]
+    lines += [
+        "## Files",
+        "",
+        "`sizing.md` (W per axis), `eic.md` (where eIC loses), `scenarios.md`, `monte_carlo.json`, "
+        "`preview.json`, `compute.json`; figures `path_yz.png`, `signals_step.png`, `signals_eight.png`, `hist_J.png`, "
+        "`preview.png`, `mismatch.png`; the Cortex-M4F build: `embedded.md`.",
+        "",
+    ]
+    (out / "crazyflie.md").write_text("\n".join(lines) + "\n")
+    return lines
+
+
+if __name__ == "__main__":
+    main()
