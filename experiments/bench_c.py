@@ -80,11 +80,20 @@ def c_step_ns(ctrl, precision: str, repeats: int, workdir: Path) -> dict:
     out = icjax.export_c(ctrl, workdir, name="ctrl", precision=precision)
     (workdir / "harness.c").write_text(HARNESS % {"repeats": repeats})
     exe = workdir / "bench"
-    subprocess.run(["cc", "-std=c99", "-O2", str(out["source"]), str(workdir / "harness.c"), "-o", str(exe), "-lm"],
-                   check=True, capture_output=True, text=True)
+    subprocess.run(
+        ["cc", "-std=c99", "-O2", str(out["source"]), str(workdir / "harness.c"), "-o", str(exe), "-lm"],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
     res = subprocess.run([str(exe)], check=True, capture_output=True, text=True)
     t = np.array([float(v) for v in res.stdout.split()])
-    return {"ns_median": float(np.median(t)), "ns_min": float(t.min()), "data_bytes": out["data_bytes"], "operations": out["operations"]}
+    return {
+        "ns_median": float(np.median(t)),
+        "ns_min": float(t.min()),
+        "data_bytes": out["data_bytes"],
+        "operations": out["operations"],
+    }
 
 
 def main(argv=None):
@@ -115,8 +124,12 @@ def main(argv=None):
     mpc.prepare(150)
     mpc_times = np.concatenate([mpc.simulate(np.zeros(2), r).solve_time for _ in range(3 if args.quick else 10)])
     mpc_us = float(np.median(mpc_times) * 1e6)
-    meta = {"command": " ".join(["python", *sys.argv]), "machine": machine(), "repeats": repeats,
-            "cc": subprocess.run(["cc", "--version"], capture_output=True, text=True).stdout.splitlines()[0]}
+    meta = {
+        "command": " ".join(["python", *sys.argv]),
+        "machine": machine(),
+        "repeats": repeats,
+        "cc": subprocess.run(["cc", "--version"], capture_output=True, text=True).stdout.splitlines()[0],
+    }
     lines = [
         "# bench_c: the generated C step against a jitted JAX step and the default MPC",
         "",
@@ -134,8 +147,10 @@ def main(argv=None):
     ]
     for row in rows:
         d, f = row["double"], row["float"]
-        lines.append(f"| {row['controller']} | {d['ns_median']:.0f} | {f['ns_median']:.0f} | {d['data_bytes']} / {f['data_bytes']} | "
-                     f"{d['operations']} | {row['jax_step_us']:.1f} | {mpc_us * 1e3 / d['ns_median']:.0f}x |")
+        lines.append(
+            f"| {row['controller']} | {d['ns_median']:.0f} | {f['ns_median']:.0f} | {d['data_bytes']} / {f['data_bytes']} | "
+            f"{d['operations']} | {row['jax_step_us']:.1f} | {mpc_us * 1e3 / d['ns_median']:.0f}x |"
+        )
     text = "\n".join(lines) + "\n"
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -131,8 +131,9 @@ def scaling(quick: bool) -> list:
                 rows.append({"plant": plant, "n": n, "solver": solver, "error": str(err)[:120]})
                 continue
             design_s = time.perf_counter() - t0
-            family = icjax.references.paper_family(ctrl.domain, N=M, starts="inside", direction=direction,
-                                                   amplitude=(0.5, 3.0), level=(-1.0, 1.0))
+            family = icjax.references.paper_family(
+                ctrl.domain, N=M, starts="inside", direction=direction, amplitude=(0.5, 3.0), level=(-1.0, 1.0)
+            )
             x0, refs = jax.jit(jax.vmap(family))(jax.random.split(jax.random.key(0), batch))
             loop = jax.jit(lambda a, b, c=ctrl: icjax.simulate_batch(c, a, b))
             tr = loop(x0, refs)
@@ -144,23 +145,32 @@ def scaling(quick: bool) -> list:
                 times.append(time.perf_counter() - t1)
             print(f"  {plant} {solver}: design and loop {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
             lat = step_latency(ctrl, np.asarray(refs[0]))
-            rows.append({
-                "plant": plant, "n": n, "solver": solver, "batch": batch, "design_s": design_s,
-                "sets": f"{ctrl.omega_low.n_facets} / {ctrl.omega_high.n_facets}",
-                "facets": ctrl.pair.n_facets if solver == "closed_form" else None,
-                "cells": ctrl.pair.n_cells if solver == "closed_form" else None,
-                "lambda": float(ctrl.scales[1]),
-                "steps_per_s": batch * M / float(np.median(times)),
-                "latency_us": float(np.median(lat) * 1e6),
-                "pivots_mean": float(np.mean(np.asarray(tr.pivots))), "pivots_max": int(np.max(np.asarray(tr.pivots))),
-                "pivot_limit_steps": int(np.sum(np.asarray(tr.max_pivots))),
-            })
+            rows.append(
+                {
+                    "plant": plant,
+                    "n": n,
+                    "solver": solver,
+                    "batch": batch,
+                    "design_s": design_s,
+                    "sets": f"{ctrl.omega_low.n_facets} / {ctrl.omega_high.n_facets}",
+                    "facets": ctrl.pair.n_facets if solver == "closed_form" else None,
+                    "cells": ctrl.pair.n_cells if solver == "closed_form" else None,
+                    "lambda": float(ctrl.scales[1]),
+                    "steps_per_s": batch * M / float(np.median(times)),
+                    "latency_us": float(np.median(lat) * 1e6),
+                    "pivots_mean": float(np.mean(np.asarray(tr.pivots))),
+                    "pivots_max": int(np.max(np.asarray(tr.pivots))),
+                    "pivot_limit_steps": int(np.sum(np.asarray(tr.max_pivots))),
+                }
+            )
             print(json.dumps(rows[-1]), flush=True)
         if any(r["plant"] == plant and "error" not in r for r in rows):  # MPC on the same runs
             t_mpc = time.perf_counter()
             mpc = icjax.MPC(problem)
             mpc.prepare(M)
-            st = np.concatenate([mpc.simulate(np.asarray(x0[i]), np.asarray(refs[i])).solve_time for i in range(1 if quick else 5)])
+            st = np.concatenate(
+                [mpc.simulate(np.asarray(x0[i]), np.asarray(refs[i])).solve_time for i in range(1 if quick else 5)]
+            )
             print(f"  MPC on {plant}: {time.perf_counter() - t_mpc:.1f} s", file=sys.stderr, flush=True)
             for r in rows:
                 if r["plant"] == plant:
@@ -170,14 +180,30 @@ def scaling(quick: bool) -> list:
 
 
 def scaling_markdown(rows) -> str:
-    head = ("\n## Scaling with the state size: closed form against active set (IC)\n\n"
-            f"Batch {max(r.get('batch', 0) for r in rows)} of random references and starts inside Omega_v (`paper_family`), the controller compiled "
-            "in; latency: one jitted `icjax.step` from Python; MPC: `icjax.MPC(problem)` (its default solver and "
-            "formulation), the plant's horizon (shrinking), on 5 of the runs, "
-            "median solver time per step. Chains: `tests/systems.py`, natural low gain (I, 10) with nest=\"shrink\" "
-            "(lambda); the random plant: `random_plant(5, 1, 5)` with high (I, 0.1), low (0.1 I, 10).\n\n")
-    header = ["plant", "n", "solver", "sets v / o", "Minkowski facets / cells", "lambda", "design [s]", "M steps/s",
-              "ns per step", "step latency [us]", "pivots mean / max", "pivot-limit steps", "MPC step [us]", "MPC solver"]
+    head = (
+        "\n## Scaling with the state size: closed form against active set (IC)\n\n"
+        f"Batch {max(r.get('batch', 0) for r in rows)} of random references and starts inside Omega_v (`paper_family`), the controller compiled "
+        "in; latency: one jitted `icjax.step` from Python; MPC: `icjax.MPC(problem)` (its default solver and "
+        "formulation), the plant's horizon (shrinking), on 5 of the runs, "
+        'median solver time per step. Chains: `tests/systems.py`, natural low gain (I, 10) with nest="shrink" '
+        "(lambda); the random plant: `random_plant(5, 1, 5)` with high (I, 0.1), low (0.1 I, 10).\n\n"
+    )
+    header = [
+        "plant",
+        "n",
+        "solver",
+        "sets v / o",
+        "Minkowski facets / cells",
+        "lambda",
+        "design [s]",
+        "M steps/s",
+        "ns per step",
+        "step latency [us]",
+        "pivots mean / max",
+        "pivot-limit steps",
+        "MPC step [us]",
+        "MPC solver",
+    ]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in rows:
         if "error" in r:
@@ -230,9 +256,11 @@ def main(argv=None):
     scale_rows = scaling(args.quick)
     scale_md = scaling_markdown(scale_rows)
     (args.out / "bench_scaling.json").write_text(json.dumps({"meta": meta, "rows": scale_rows}, indent=2))
-    (args.out / "bench_scaling.md").write_text(f"# bench_ic: scaling\n\nCommand: `{meta['command']}`  \nMachine: "
-                                               f"{meta['machine']['platform']}, {meta['machine']['cpus']} CPUs  \n"
-                                               f"Date: {meta['machine']['date']}\n" + scale_md)
+    (args.out / "bench_scaling.md").write_text(
+        f"# bench_ic: scaling\n\nCommand: `{meta['command']}`  \nMachine: "
+        f"{meta['machine']['platform']}, {meta['machine']['cpus']} CPUs  \n"
+        f"Date: {meta['machine']['date']}\n" + scale_md
+    )
     print(scale_md)
     if args.scaling_only:
         return

@@ -44,8 +44,13 @@ CTRLS = {{"IC": lambda: icjax.design_ic(P), "IC safe": lambda: icjax.design_ic(P
 def python(code: str, *args, env=None) -> dict:
     """Run ``code`` after the prelude in a fresh process with ``args``; its last line is JSON."""
     src = textwrap.dedent(PRELUDE.format(distributed="")) + textwrap.dedent(code)
-    res = subprocess.run([sys.executable, "-c", src, *map(str, args)], capture_output=True, text=True, cwd=ROOT,
-                         env=dict(os.environ, JAX_PLATFORMS="cpu", **(env or {})))
+    res = subprocess.run(
+        [sys.executable, "-c", src, *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=dict(os.environ, JAX_PLATFORMS="cpu", **(env or {})),
+    )
     if res.returncode:
         raise RuntimeError(res.stderr[-3000:])
     return json.loads(res.stdout.strip().splitlines()[-1])
@@ -103,11 +108,22 @@ def free_port() -> int:
 
 def two_processes(runs: int) -> dict:
     port = free_port()
-    dist = ('jax.config.update("jax_cpu_collectives_implementation", "gloo")\n'
-            f'jax.distributed.initialize("127.0.0.1:{port}", num_processes=2, process_id=int(sys.argv[-1]))')
+    dist = (
+        'jax.config.update("jax_cpu_collectives_implementation", "gloo")\n'
+        f'jax.distributed.initialize("127.0.0.1:{port}", num_processes=2, process_id=int(sys.argv[-1]))'
+    )
     src = textwrap.dedent(PRELUDE.format(distributed=dist)) + textwrap.dedent(PROCESSES)
-    procs = [subprocess.Popen([sys.executable, "-c", src, str(runs), str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                              text=True, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu")) for i in range(2)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", src, str(runs), str(i)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=ROOT,
+            env=dict(os.environ, JAX_PLATFORMS="cpu"),
+        )
+        for i in range(2)
+    ]
     outs = [p.communicate() for p in procs]
     if any(p.returncode for p in procs):
         raise RuntimeError(outs[0][1][-2000:] + outs[1][1][-2000:])
@@ -137,7 +153,10 @@ def main(argv=None):
     runs = 16_384 if args.quick else 262_144
     procs = [
         {"layout": "1 process, 1 device", **python(PROCESSES, runs)},
-        {"layout": "1 process, 2 host devices", **python(PROCESSES, runs, env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})},
+        {
+            "layout": "1 process, 2 host devices",
+            **python(PROCESSES, runs, env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}),
+        },
         {"layout": "2 processes on localhost (gloo)", **two_processes(runs)},
     ]
     print(procs, flush=True)
@@ -154,16 +173,31 @@ def main(argv=None):
         "| controller | simulate_batch [runs/s] | monte_carlo [runs/s] | monte_carlo [M steps/s] | ratio |",
         "|---|---|---|---|---|",
     ]
-    md += [f"| {r['controller']} | {r['simulate_batch runs/s']:.0f} | {r['monte_carlo runs/s']:.0f} | "
-           f"{r['monte_carlo runs/s'] * 150 / 1e6:.2f} | {r['ratio']:.2f} |" for r in rows]
-    md += ["", f"monte_carlo: median of 3 studies of {sizes[0]} runs each, after one that compiled its chunk "
-           "(8 blocks of 256 runs per device); simulate_batch: median of 5 calls on 8192 given runs.", "",
-           "## Peak resident memory (a fresh process per row; safe IC)", "",
-           "| method | runs | peak RSS [MB] | seconds | mean J |", "|---|---|---|---|---|"]
+    md += [
+        f"| {r['controller']} | {r['simulate_batch runs/s']:.0f} | {r['monte_carlo runs/s']:.0f} | "
+        f"{r['monte_carlo runs/s'] * 150 / 1e6:.2f} | {r['ratio']:.2f} |"
+        for r in rows
+    ]
+    md += [
+        "",
+        f"monte_carlo: median of 3 studies of {sizes[0]} runs each, after one that compiled its chunk "
+        "(8 blocks of 256 runs per device); simulate_batch: median of 5 calls on 8192 given runs.",
+        "",
+        "## Peak resident memory (a fresh process per row; safe IC)",
+        "",
+        "| method | runs | peak RSS [MB] | seconds | mean J |",
+        "|---|---|---|---|---|",
+    ]
     md += [f"| {m['mode']} | {m['runs']} | {m['peak_rss_MB']:.0f} | {m['seconds']:.1f} | {m['mean J']:.2f} |" for m in memory]
-    md += ["", "sweep: the first round's way (NumPy references, one sharded call, trajectories back).", "",
-           f"## Processes and devices ({runs} runs of safe IC, compile excluded)", "",
-           "| layout | runs/s | seconds |", "|---|---|---|"]
+    md += [
+        "",
+        "sweep: the first round's way (NumPy references, one sharded call, trajectories back).",
+        "",
+        f"## Processes and devices ({runs} runs of safe IC, compile excluded)",
+        "",
+        "| layout | runs/s | seconds |",
+        "|---|---|---|",
+    ]
     md += [f"| {p['layout']} | {p['runs/s']:.0f} | {p['seconds']:.1f} |" for p in procs]
     same = len({p["digest"] for p in procs}) == 1
     md += ["", f"The three layouts returned {'the same' if same else 'DIFFERENT'} per-run costs (sum {procs[0]['digest']:.10g})."]
@@ -171,8 +205,9 @@ def main(argv=None):
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "bench_monte_carlo.md").write_text(text)
-    (args.out / "bench_monte_carlo.json").write_text(json.dumps({"meta": meta, "throughput": rows, "memory": memory,
-                                                                  "processes": procs}, indent=1))
+    (args.out / "bench_monte_carlo.json").write_text(
+        json.dumps({"meta": meta, "throughput": rows, "memory": memory, "processes": procs}, indent=1)
+    )
 
 
 if __name__ == "__main__":

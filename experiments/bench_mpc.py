@@ -69,8 +69,15 @@ def vertex_switching(rng, M: int, corner) -> np.ndarray:
 def axis_problem(N: int) -> icjax.TrackingProblem:
     """The lateral Crazyflie axis at 100 Hz with the weights of the MPC issue, horizon ``N``."""
     A, B = icjax.quadrotor.double_integrator(0.01)
-    return icjax.TrackingProblem(A, B, icjax.Polytope.box([-2.0, -5.0], [2.0, 5.0]), icjax.Polytope.box([-5.0], [5.0]),
-                                 np.diag([1.0, 0.05]), np.array([[2e-3]]), horizon=N)
+    return icjax.TrackingProblem(
+        A,
+        B,
+        icjax.Polytope.box([-2.0, -5.0], [2.0, 5.0]),
+        icjax.Polytope.box([-5.0], [5.0]),
+        np.diag([1.0, 0.05]),
+        np.array([[2e-3]]),
+        horizon=N,
+    )
 
 
 def axis_loop(M: int, rng):
@@ -103,10 +110,18 @@ def run_configs(problem, x0, r, w, configs, repeats: int):
         traj = trajs[name]
         J = cost(problem, traj, r)
         out[name] = {
-            "solver": mpcs[name].solver, "formulation": mpcs[name].formulation, "choice": mpcs[name].choice,
-            "J": J, "median_ms": float(np.median(t) * 1e3), "p95_ms": float(np.percentile(t, 95) * 1e3),
-            "max_ms": float(t.max() * 1e3), "mean_ms": float(t.mean() * 1e3), "setup_s": float(setup[name]),
-            "failed_steps": int(traj.qp_failed.sum()), "steps": M, "repeats": repeats,
+            "solver": mpcs[name].solver,
+            "formulation": mpcs[name].formulation,
+            "choice": mpcs[name].choice,
+            "J": J,
+            "median_ms": float(np.median(t) * 1e3),
+            "p95_ms": float(np.percentile(t, 95) * 1e3),
+            "max_ms": float(t.max() * 1e3),
+            "mean_ms": float(t.mean() * 1e3),
+            "setup_s": float(setup[name]),
+            "failed_steps": int(traj.qp_failed.sum()),
+            "steps": M,
+            "repeats": repeats,
             "max_dx_vs_reference": None if ref is None else float(np.abs(traj.x - ref.x).max()),
         }
         print(f"  {name}: {out[name]['median_ms']:.3f} ms median, J {J:.8g}", file=sys.stderr, flush=True)
@@ -153,8 +168,13 @@ def batch_bench(B: int, repeats: int):
         bat = mpc.simulate_batch(x0s, refs)
         best["simulate_batch"] = min(best["simulate_batch"], time.perf_counter() - t0)
     dx = max(float(np.abs(bat.x[b] - seq[b].x).max()) for b in range(B))
-    return {"B": B, "solver": mpc.solver, "formulation": mpc.formulation, "max_dx": dx,
-            "rows": [{"method": k, "s": v, "loops_per_s": B / v} for k, v in best.items()]}
+    return {
+        "B": B,
+        "solver": mpc.solver,
+        "formulation": mpc.formulation,
+        "max_dx": dx,
+        "rows": [{"method": k, "s": v, "loops_per_s": B / v} for k, v in best.items()],
+    }
 
 
 def fmt_table(header, rows):
@@ -168,9 +188,20 @@ def config_rows(stats: dict, lead=()):
     rows = []
     for name, v in stats.items():
         rel = v.get("J_rel_vs_reference")
-        rows.append([*lead, name, f"{v['solver']}, {v['formulation']}", f"{v['median_ms']:.3f}", f"{v['p95_ms']:.3f}",
-                     f"{v['max_ms']:.2f}", f"{v['median_ms'] / fastest:.2f}", "-" if rel is None else f"{rel:+.1e}",
-                     f"{v['max_dx_vs_reference']:.1e}" if v["max_dx_vs_reference"] is not None else "-", v["failed_steps"]])
+        rows.append(
+            [
+                *lead,
+                name,
+                f"{v['solver']}, {v['formulation']}",
+                f"{v['median_ms']:.3f}",
+                f"{v['p95_ms']:.3f}",
+                f"{v['max_ms']:.2f}",
+                f"{v['median_ms'] / fastest:.2f}",
+                "-" if rel is None else f"{rel:+.1e}",
+                f"{v['max_dx_vs_reference']:.1e}" if v["max_dx_vs_reference"] is not None else "-",
+                v["failed_steps"],
+            ]
+        )
     return rows
 
 
@@ -182,7 +213,9 @@ def figure(sweep: dict, path: Path):
         p95 = np.array([sweep[N][name]["p95_ms"] for N in horizons])
         mx = np.array([sweep[N][name]["max_ms"] for N in horizons])
         default = name.startswith("default")
-        line = ax.plot(horizons, med, "k--" if default else "o-", label=name, lw=2.0 if default else 1.2, zorder=3 if default else 2)[0]
+        line = ax.plot(
+            horizons, med, "k--" if default else "o-", label=name, lw=2.0 if default else 1.2, zorder=3 if default else 2
+        )[0]
         ax.fill_between(horizons, med, p95, color=line.get_color(), alpha=0.15)
         ax.plot(horizons, mx, ":", color=line.get_color(), lw=0.8)
     ax.axhline(10.0, color="k", lw=0.8, ls="--")
@@ -193,8 +226,7 @@ def figure(sweep: dict, path: Path):
     ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax.set_xlabel("horizon N (steps of 0.01 s)")
     ax.set_ylabel("solve time per step [ms]")
-    ax.set_title("MPC per step, disturbed closed loop (double integrator): median (line), p95 (band), max (dotted)",
-                 fontsize=9)
+    ax.set_title("MPC per step, disturbed closed loop (double integrator): median (line), p95 (band), max (dotted)", fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -226,16 +258,36 @@ def main(argv=None):
 
     cmd = "python " + " ".join([sys.argv[0]] + (argv if argv is not None else sys.argv[1:]))
     meta = {
-        "command": cmd, "date": datetime.datetime.now().isoformat(timespec="seconds"), "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(), "python": platform.python_version(),
-        "cpu_count": os.cpu_count(), "loadavg_before": load_before, "loadavg_after": load_after, "versions": _versions(),
-        "quick": bool(args.quick), "sweep_steps": steps, "repeats": repeats,
+        "command": cmd,
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "python": platform.python_version(),
+        "cpu_count": os.cpu_count(),
+        "loadavg_before": load_before,
+        "loadavg_after": load_after,
+        "versions": _versions(),
+        "quick": bool(args.quick),
+        "sweep_steps": steps,
+        "repeats": repeats,
     }
-    header = ["N", "configuration", "solver, form", "median [ms]", "p95 [ms]", "max [ms]", "median / fastest",
-              "J vs quadprog", "max |x - x_quadprog|", "failed steps"]
+    header = [
+        "N",
+        "configuration",
+        "solver, form",
+        "median [ms]",
+        "p95 [ms]",
+        "max [ms]",
+        "median / fastest",
+        "J vs quadprog",
+        "max |x - x_quadprog|",
+        "failed steps",
+    ]
     sweep_rows = [row for N in horizons for row in config_rows(sweep[N], (N,))]
-    ratio = {N: sweep[N]["default (auto)"]["median_ms"] / min(v["median_ms"] for v in sweep[N].values() if v["failed_steps"] == 0)
-             for N in horizons}
+    ratio = {
+        N: sweep[N]["default (auto)"]["median_ms"] / min(v["median_ms"] for v in sweep[N].values() if v["failed_steps"] == 0)
+        for N in horizons
+    }
     md = [
         "# MPC benchmark: per-step solve time against the horizon (eq. (14))",
         "",
@@ -253,7 +305,8 @@ def main(argv=None):
         fmt_table(header, sweep_rows),
         "",
         "Default against the fastest configuration without failures (median): "
-        + ", ".join(f"N = {N}: {ratio[N]:.2f}x" for N in horizons) + ".",
+        + ", ".join(f"N = {N}: {ratio[N]:.2f}x" for N in horizons)
+        + ".",
         "",
         "![per-step time against N](bench_mpc.png)",
         "",
@@ -264,17 +317,30 @@ def main(argv=None):
         f"## Batch throughput (paper example, default MPC = {batch['solver']} on the {batch['formulation']} form, "
         f"B = {batch['B']})",
         "",
-        fmt_table(["method", "time [s]", "closed loops / s"],
-                  [[row["method"], f"{row['s']:.2f}", f"{row['loops_per_s']:.1f}"] for row in batch["rows"]]),
+        fmt_table(
+            ["method", "time [s]", "closed loops / s"],
+            [[row["method"], f"{row['s']:.2f}", f"{row['loops_per_s']:.1f}"] for row in batch["rows"]],
+        ),
         "",
         f"max |x_batch - x_sequential| = {batch['max_dx']:.1e}.",
     ]
     text = "\n".join(md) + "\n"
     print(text)
     (out / "bench_mpc.md").write_text(text)
-    (out / "bench_mpc.json").write_text(json.dumps({"meta": meta, "sweep": {str(N): v for N, v in sweep.items()},
-                                                    "paper": paper, "batch": batch, "default_over_fastest": ratio},
-                                                   indent=2, default=float) + "\n")
+    (out / "bench_mpc.json").write_text(
+        json.dumps(
+            {
+                "meta": meta,
+                "sweep": {str(N): v for N, v in sweep.items()},
+                "paper": paper,
+                "batch": batch,
+                "default_over_fastest": ratio,
+            },
+            indent=2,
+            default=float,
+        )
+        + "\n"
+    )
     figure(sweep, out / "bench_mpc.png")
 
 

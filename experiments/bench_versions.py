@@ -47,12 +47,19 @@ def import_old(ref: str, folder: Path):
 def workload(m, batch: int) -> dict:
     """Name -> a function that runs one batched closed loop of version ``m``."""
     p = m.paper_problem()
-    ctrls = {"IC": m.design_ic(p), "eIC": m.design_eic(p), "IC safe": m.design_ic(p, safe=True), "LQR (saturated)": m.design_lqr(p)}
+    ctrls = {
+        "IC": m.design_ic(p),
+        "eIC": m.design_eic(p),
+        "IC safe": m.design_ic(p, safe=True),
+        "LQR (saturated)": m.design_lqr(p),
+    }
     refs, _ = m.references.random_references(np.random.default_rng(0), batch, N=150, domain=ctrls["IC"].omega_low)
     runs = {}
     for name, dtype in [(k, jnp.float64) for k in ctrls] + [("IC", jnp.float32)]:
         # the controller cast by hand: the old version computed in the controller's dtype
-        c = jax.tree_util.tree_map(lambda a, dtype=dtype: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a, ctrls[name])
+        c = jax.tree_util.tree_map(
+            lambda a, dtype=dtype: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a, ctrls[name]
+        )
         x0, r = jnp.zeros((batch, 2), dtype), jnp.asarray(refs, dtype)
         runs[f"{name} {dtype.__name__}"] = lambda c=c, x0=x0, r=r: m.simulate_batch(c, x0, r).x.block_until_ready()
     return runs

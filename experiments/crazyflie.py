@@ -949,7 +949,18 @@ def write_report(out: Path, data: dict):
         "`preview.json`, `compute.json`; figures `path_yz.png`, `signals_step.png`, `signals_eight.png`, `hist_J.png`, "
         "`preview.png`, `mismatch.png`; the Cortex-M4F build: `embedded.md`.",
         "",
+        "## Figures",
+        "",
     ]
+    figures = {
+        "path_yz.png": "The y-z paths of the step and the figure-eight on the vehicle, with the workspace X",
+        "signals_step.png": "The step: position, roll and thrust",
+        "signals_eight.png": "The figure-eight (one gust draw): position, roll and thrust",
+        "preview.png": "J and compute per step against the preview length N",
+        "hist_J.png": "J over the Monte Carlo runs, and against MPC on its runs",
+        "mismatch.png": "The one-step mismatch of the double integrators on the vehicle, with W",
+    }
+    lines += [f"![{text}]({name})\n" for name, text in figures.items() if (out / name).exists()]
     (out / "crazyflie.md").write_text("\n".join(lines) + "\n")
     return lines
 

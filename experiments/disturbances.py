@@ -49,17 +49,29 @@ KINDS = {"uniform": icjax.disturbances.uniform, "vertex": icjax.disturbances.ver
 def plants():
     paper = icjax.paper_problem()
     W = icjax.Polytope.box([-0.05, -0.05], [0.05, 0.05])
-    yield "paper example, W = +-0.05", paper, W, {
-        "IC": lambda p, safe: icjax.design_ic(p, safe=safe),
-        "eIC": lambda p, safe: icjax.design_eic(p, safe=safe),
-        "LQR": lambda p, safe: icjax.design_lqr(p, safe=safe),
-    }, dict(N=150)
+    yield (
+        "paper example, W = +-0.05",
+        paper,
+        W,
+        {
+            "IC": lambda p, safe: icjax.design_ic(p, safe=safe),
+            "eIC": lambda p, safe: icjax.design_eic(p, safe=safe),
+            "LQR": lambda p, safe: icjax.design_lqr(p, safe=safe),
+        },
+        dict(N=150),
+    )
     q = random_plant(3, 1, 1)
     hi, lo = weights(q)
-    yield "3-D plant, W = +-0.02", q, icjax.Polytope.box(-0.02 * np.ones(3), 0.02 * np.ones(3)), {
-        "IC": lambda p, safe: icjax.design_ic(p, high=hi, low=lo, safe=safe),
-        "LQR": lambda p, safe: icjax.design_lqr(p, law=hi, low=lo, safe=safe),
-    }, dict(N=60, direction=np.ones(3) / np.sqrt(3.0), amplitude=(0.5, 2.0), level=(-1.0, 1.0))
+    yield (
+        "3-D plant, W = +-0.02",
+        q,
+        icjax.Polytope.box(-0.02 * np.ones(3), 0.02 * np.ones(3)),
+        {
+            "IC": lambda p, safe: icjax.design_ic(p, high=hi, low=lo, safe=safe),
+            "LQR": lambda p, safe: icjax.design_lqr(p, law=hi, low=lo, safe=safe),
+        },
+        dict(N=60, direction=np.ones(3) / np.sqrt(3.0), amplitude=(0.5, 2.0), level=(-1.0, 1.0)),
+    )
 
 
 def controllers(problem, W, designs):
@@ -73,7 +85,9 @@ def controllers(problem, W, designs):
 
 def table(header, rows):
     fmt = lambda v: f"{v:.4g}" if isinstance(v, float) else str(v)  # noqa: E731
-    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + ["| " + " | ".join(fmt(c) for c in r) + " |" for r in rows]
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + [
+        "| " + " | ".join(fmt(c) for c in r) + " |" for r in rows
+    ]
 
 
 def disturbed_tables(problem, W, ctrls, mpcs, out):
@@ -87,8 +101,16 @@ def disturbed_tables(problem, W, ctrls, mpcs, out):
             for name, c in {**ctrls, **mpcs}.items():
                 tr = icjax.simulate(c, np.zeros(n), r, w=w)
                 s = icjax.summarize(tr, r, problem)
-                rows.append([kind, ref_name, name, float(s.cost), float(max(s.violation_x, s.violation_u)),
-                             int(s.infeasible + s.empty + s.qp_failed)])
+                rows.append(
+                    [
+                        kind,
+                        ref_name,
+                        name,
+                        float(s.cost),
+                        float(max(s.violation_x, s.violation_u)),
+                        int(s.infeasible + s.empty + s.qp_failed),
+                    ]
+                )
                 if name.startswith("MPC") and ref_name == "sine":
                     st = np.asarray(tr.solve_time) * 1e3
                     times.append([name, kind, float(np.median(st)), float(st.max()), float(st.mean())])
@@ -103,10 +125,21 @@ def disturbed_tables(problem, W, ctrls, mpcs, out):
         t0 = time.perf_counter()
         for _ in range(100):
             run(np.zeros(n), refs["sine"], w).block_until_ready()
-        times.append([name + " (closed form, JAX, one jitted run)", "vertex", (time.perf_counter() - t0) / 100 / 150 * 1e3,
-                      float("nan"), float("nan")])
-    (out / "table1.md").write_text("\n".join(table(["disturbance", "reference", "controller", "J", "max violation", "flagged steps"], rows)) + "\n")
-    (out / "table2.md").write_text("\n".join(table(["controller", "disturbance", "median [ms]", "max [ms]", "mean [ms]"], times)) + "\n")
+        times.append(
+            [
+                name + " (closed form, JAX, one jitted run)",
+                "vertex",
+                (time.perf_counter() - t0) / 100 / 150 * 1e3,
+                float("nan"),
+                float("nan"),
+            ]
+        )
+    (out / "table1.md").write_text(
+        "\n".join(table(["disturbance", "reference", "controller", "J", "max violation", "flagged steps"], rows)) + "\n"
+    )
+    (out / "table2.md").write_text(
+        "\n".join(table(["controller", "disturbance", "median [ms]", "max [ms]", "mean [ms]"], times)) + "\n"
+    )
     # the sets, nominal and robust, with one disturbed trajectory of the robust safe IC
     fig, ax = plt.subplots(figsize=(8, 5))
     plotting.plot_polytope(problem.X, ax, color="0.5", linestyle="--", alpha=0.0, label=r"$\mathcal{X}$")
@@ -161,12 +194,31 @@ def main(argv=None):
             base = results["MPC tightened"].summary.cost
             for name, res in results.items():
                 t = res.table()
-                rows.append([kind, name, t["runs"], t["mean J"], float(np.mean(res.summary.cost[:n_mpc] / base)),
-                             t["runs violating X or U"], t["runs with infeasible steps"], t["runs with empty S(x)"],
-                             t["runs with QP failures"]])
+                rows.append(
+                    [
+                        kind,
+                        name,
+                        t["runs"],
+                        t["mean J"],
+                        float(np.mean(res.summary.cost[:n_mpc] / base)),
+                        t["runs violating X or U"],
+                        t["runs with infeasible steps"],
+                        t["runs with empty S(x)"],
+                        t["runs with QP failures"],
+                    ]
+                )
                 J[f"{kind}|{name}"] = res.summary.cost
-        header = ["disturbance", "controller", "runs", "mean J", "J / J_MPC tightened", "runs violating X or U",
-                  "runs with infeasible steps", "runs with empty S(x)", "runs with QP failures"]
+        header = [
+            "disturbance",
+            "controller",
+            "runs",
+            "mean J",
+            "J / J_MPC tightened",
+            "runs violating X or U",
+            "runs with infeasible steps",
+            "runs with empty S(x)",
+            "runs with QP failures",
+        ]
         md += ["### Monte Carlo: starts in 0.98 robust Omega_v (a third at a vertex), references scaled into it", ""]
         md += table(header, rows) + [""]
         report[plant] = rows
@@ -175,15 +227,18 @@ def main(argv=None):
         for ax, kind in zip(axes, KINDS):
             costs = {k.split("|")[1]: v for k, v in J.items() if k.startswith(kind) and "MPC" not in k and "safe" in k}
             hi = np.percentile(np.concatenate(list(costs.values())), 99)
-            plotting.plot_histograms(costs, ax, bins=np.linspace(0, hi, 60), title=f"{plant}: {kind} disturbances",
-                                     fontsize="x-small")
+            plotting.plot_histograms(
+                costs, ax, bins=np.linspace(0, hi, 60), title=f"{plant}: {kind} disturbances", fontsize="x-small"
+            )
         axes[1].set_ylabel("")
         save_figure(fig, out / f"hist_J_{tag}.png")
-    md += ["Nominal: designed for W = 0 (and its safe filter onto S(x) of the nominal set); robust: problem.W set "
-           "(robust sets, the filter onto S_W(x)). Violating: a state outside X or an input outside U by more than "
-           "1e-7. MPC tightened: constraints tightened by the disturbance tube (Chisci, Rossiter, Zappa 2001), "
-           "recursively feasible with the shrinking horizon.",
-           f"Total {time.perf_counter() - t_start:.0f} s."]
+    md += [
+        "Nominal: designed for W = 0 (and its safe filter onto S(x) of the nominal set); robust: problem.W set "
+        "(robust sets, the filter onto S_W(x)). Violating: a state outside X or an input outside U by more than "
+        "1e-7. MPC tightened: constraints tightened by the disturbance tube (Chisci, Rossiter, Zappa 2001), "
+        "recursively feasible with the shrinking horizon.",
+        f"Total {time.perf_counter() - t_start:.0f} s.",
+    ]
     (out / "disturbances.md").write_text("\n".join(md) + "\n")
     (out / "results.json").write_text(json.dumps(report, indent=1, default=float))
     print("\n".join(md))

@@ -48,13 +48,13 @@ CLOCK_HZ, PERIOD_S = 168e6, 0.01  # the Crazyflie 2.x's STM32F405; the position 
 TASK_STACK = 3 * 150 * 4  # bytes: STABILIZER_TASK_STACKSIZE = 3 * configMINIMAL_STACK_SIZE words (see SOURCES)
 SOURCES = {
     "stabilizer stack": "bitcraze/crazyflie-firmware src/config/config.h: STABILIZER_TASK_STACKSIZE "
-                        "(3 * configMINIMAL_STACK_SIZE), FREERTOS_MIN_STACK_SIZE 150; FreeRTOS "
-                        "portable/GCC/ARM_CM4F/portmacro.h: StackType_t is uint32_t (stack depths in words)",
+    "(3 * configMINIMAL_STACK_SIZE), FREERTOS_MIN_STACK_SIZE 150; FreeRTOS "
+    "portable/GCC/ARM_CM4F/portmacro.h: StackType_t is uint32_t (stack depths in words)",
     "position rate": "bitcraze/crazyflie-firmware src/modules/interface/stabilizer_types.h: POSITION_RATE RATE_100_HZ",
     "flash wait states": "bitcraze/crazyflie-firmware src/lib/CMSIS/STM32F4xx/Source/system_stm32f4xx.c: "
-                         "FLASH_ACR_PRFTEN | FLASH_ACR_ICEN | FLASH_ACR_DCEN | FLASH_ACR_LATENCY_5WS",
+    "FLASH_ACR_PRFTEN | FLASH_ACR_ICEN | FLASH_ACR_DCEN | FLASH_ACR_LATENCY_5WS",
     "FPU cycles": "Arm Cortex-M4 Technical Reference Manual, FPU instruction timing: VADD/VSUB/VMUL 1, VDIV 14, "
-                  "VSQRT 14, VCMP 1 (+ VMRS 1 to branch), VLDR 2",
+    "VSQRT 14, VCMP 1 (+ VMRS 1 to branch), VLDR 2",
 }
 
 
@@ -80,14 +80,17 @@ def measure(ctrl, out=None, count: int = 1000, seed: int = 1, source: str = "giv
     also write ``out/embedded.md`` and ``out/embedded.json`` (this controller alone)."""
     missing = harness.missing_tools()
     if missing:
-        raise SystemExit(f"embedded_crazyflie: {', '.join(missing)} not on PATH (Debian: apt-get install "
-                         "gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm)")
+        raise SystemExit(
+            f"embedded_crazyflie: {', '.join(missing)} not on PATH (Debian: apt-get install "
+            "gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm)"
+        )
     axes = harness.crazyflie_axes()
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         run = harness.run_embedded(ctrl, Path(tmp) / "compensated", name=name, count=count, seed=seed, kinematic=axes)
-        plain = harness.run_embedded(ctrl, Path(tmp) / "plain", name=name, count=count, seed=seed, kinematic=axes,
-                                     transform=harness.plain_feedforward)
+        plain = harness.run_embedded(
+            ctrl, Path(tmp) / "plain", name=name, count=count, seed=seed, kinematic=axes, transform=harness.plain_feedforward
+        )
         header = (Path(tmp) / "compensated" / "src" / f"{name}.h").read_text()
     report = harness.compare(run, ctrl, tol=1e-5, tol64=1e-5, max_ties=count // 100)
     assert plain.arm_lines == plain.host_lines, "the plain variant: ARM and host differ"
@@ -97,28 +100,64 @@ def measure(ctrl, out=None, count: int = 1000, seed: int = 1, source: str = "giv
     bound = harness._bounds(ctrl)
     budget = icjax.embedded.operation_budget(ctrl, CLOCK_HZ, PERIOD_S, instructions=run.instructions["max"])
     seconds = time.perf_counter() - t0
-    parts = [dict(kind=f"{type(p).__name__}{' (safe)' if p.safe else ''}{' (robust)' if getattr(p, 'robust', False) else ''}",
-                  n=int(np.shape(p.B)[0]), m=int(np.shape(p.B)[1]), N=int(p.horizon),
-                  facets=[int(np.shape(q.normals)[0]) for q in p.pairs if hasattr(q, "normals")],
-                  filter_rows=int(np.shape(p.safety.G)[0]) if p.safety is not None else 0) for p in ctrl.parts]
+    parts = [
+        dict(
+            kind=f"{type(p).__name__}{' (safe)' if p.safe else ''}{' (robust)' if getattr(p, 'robust', False) else ''}",
+            n=int(np.shape(p.B)[0]),
+            m=int(np.shape(p.B)[1]),
+            N=int(p.horizon),
+            facets=[int(np.shape(q.normals)[0]) for q in p.pairs if hasattr(q, "normals")],
+            filter_rows=int(np.shape(p.safety.G)[0]) if p.safety is not None else 0,
+        )
+        for p in ctrl.parts
+    ]
     fp = run.controller
     ties = report["ties"]
     return {
-        "controller": source, "parts": parts, "vectors": int(count), "seed": int(seed), "seconds": seconds,
-        "controller_object": {"flash": fp.flash, "ram": fp.ram, "text": fp.text, "rodata": fp.rodata, "data": fp.data,
-                              "bss": fp.bss, "stack_bound": fp.stack, "frames": fp.frames, "data_bytes": run.data_bytes,
-                              "command": " ".join([Path(fp.command[0]).name, *fp.command[1:-4], "-c", f"{name}.c", "-o", f"{name}.o"])},
-        "test_elf": {"flash": run.elf.flash, "ram": run.elf.ram, "text": run.elf.text, "rodata": run.elf.rodata,
-                     "data": run.elf.data, "bss": run.elf.bss},
+        "controller": source,
+        "parts": parts,
+        "vectors": int(count),
+        "seed": int(seed),
+        "seconds": seconds,
+        "controller_object": {
+            "flash": fp.flash,
+            "ram": fp.ram,
+            "text": fp.text,
+            "rodata": fp.rodata,
+            "data": fp.data,
+            "bss": fp.bss,
+            "stack_bound": fp.stack,
+            "frames": fp.frames,
+            "data_bytes": run.data_bytes,
+            "command": " ".join([Path(fp.command[0]).name, *fp.command[1:-4], "-c", f"{name}.c", "-o", f"{name}.o"]),
+        },
+        "test_elf": {
+            "flash": run.elf.flash,
+            "ram": run.elf.ram,
+            "text": run.elf.text,
+            "rodata": run.elf.rodata,
+            "data": run.elf.data,
+            "bss": run.elf.bss,
+        },
         "stack_measured": run.stack_bytes,
         "instructions": run.instructions,
         "instructions_plain_sum": plain.instructions,
         "operations": run.operations,
         "header_cost_line": next((line.strip(" *") for line in header.splitlines() if "Worst-case cost" in line), ""),
-        "budget": {"clock_hz": CLOCK_HZ, "period_s": PERIOD_S, "cycles_per_op": budget.cycles_per_op,
-                   "load_cycles": budget.load_cycles, "wait_states": budget.wait_states, "cycles": budget.cycles,
-                   "arithmetic_cycles": budget.arithmetic, "memory_cycles": budget.memory, "seconds": budget.seconds,
-                   "fraction": budget.fraction, "lower_s": budget.lower_s, "upper_s": budget.upper_s},
+        "budget": {
+            "clock_hz": CLOCK_HZ,
+            "period_s": PERIOD_S,
+            "cycles_per_op": budget.cycles_per_op,
+            "load_cycles": budget.load_cycles,
+            "wait_states": budget.wait_states,
+            "cycles": budget.cycles,
+            "arithmetic_cycles": budget.arithmetic,
+            "memory_cycles": budget.memory,
+            "seconds": budget.seconds,
+            "fraction": budget.fraction,
+            "lower_s": budget.lower_s,
+            "upper_s": budget.upper_s,
+        },
         "accuracy": {
             "arm_equals_host": True,
             "status_mismatch_jax32": len(report["status_mismatch"]),
@@ -126,8 +165,13 @@ def measure(ctrl, out=None, count: int = 1000, seed: int = 1, source: str = "giv
             "jax32_vs_jax64": report["jax32_rel_error_64"],
             "jax32_excused": len(report["jax32_excused"]),
             "ties": ties,
-            "tie_errors": {str(i): {"c": float((np.abs(run.u[i] - u64[i]) / bound).max()),
-                                    "jax32": float((np.abs(u32[i] - u64[i]) / bound).max())} for i in ties},
+            "tie_errors": {
+                str(i): {
+                    "c": float((np.abs(run.u[i] - u64[i]) / bound).max()),
+                    "jax32": float((np.abs(u32[i] - u64[i]) / bound).max()),
+                }
+                for i in ties
+            },
             "compensated_vs_jax64": _errors(run, u64, bound, ties),
             "plain_vs_jax64": _errors(plain, u64, bound, ties),
         },
@@ -141,72 +185,80 @@ def _errors(run, u64, bound, ties=()) -> dict:
     e = (np.abs(run.u.astype(float) - u64) / bound).max(axis=1)
     free, untied = run.status == 0, np.ones(len(e), bool)
     untied[list(ties)] = False
-    return {"max": float(e.max()), "max_untied": float(e[untied].max()), "rms_untied": float(np.sqrt(np.mean(e[untied] ** 2))),
-            "max_status0_untied": float(e[free & untied].max()), "status0_vectors": int(free.sum())}
+    return {
+        "max": float(e.max()),
+        "max_untied": float(e[untied].max()),
+        "rms_untied": float(np.sqrt(np.mean(e[untied] ** 2))),
+        "max_status0_untied": float(e[free & untied].max()),
+        "status0_vectors": int(free.sum()),
+    }
 
 
 def _section(d: dict) -> str:
     c, e, a, b = d["controller_object"], d["test_elf"], d["accuracy"], d["budget"]
     ops, ins, ins0 = d["operations"], d["instructions"], d["instructions_plain_sum"]
     k, p = a["compensated_vs_jax64"], a["plain_vs_jax64"]
-    parts = "; ".join(f"{q['kind']} n={q['n']} m={q['m']} N={q['N']}, {'/'.join(map(str, q['facets'])) or 'no'} facets, "
-                      f"{q['filter_rows']} filter rows" for q in d["parts"])
+    parts = "; ".join(
+        f"{q['kind']} n={q['n']} m={q['m']} N={q['N']}, {'/'.join(map(str, q['facets'])) or 'no'} facets, "
+        f"{q['filter_rows']} filter rows"
+        for q in d["parts"]
+    )
     cyc = b["cycles_per_op"]
     ties = ", ".join(f"vector {i}: C {v['c']:.2e}, float32 JAX {v['jax32']:.2e}" for i, v in a["tie_errors"].items()) or "none"
-    return f"""## {d['controller']}
+    return f"""## {d["controller"]}
 
 {parts}. One `icjax.decoupled` step over x (4), preview (801 x 4), u (2), `precision="float"`,
-compiled with `{c['command']}`. {d['seconds']:.0f} s.
+compiled with `{c["command"]}`. {d["seconds"]:.0f} s.
 
 ### Footprint (`arm-none-eabi-size -A`, `icjax.embedded.footprint`)
 
 | | flash (text + rodata + data) | text | rodata | RAM (data + bss) |
 |---|---:|---:|---:|---:|
-| controller object | {c['flash']} B | {c['text']} | {c['rodata']} | {c['ram']} B |
-| test ELF (+ startup, generator, newlib printf, semihosting) | {e['flash']} B | {e['text']} | {e['rodata']} | {e['ram']} B (data {e['data']}, bss {e['bss']}) |
+| controller object | {c["flash"]} B | {c["text"]} | {c["rodata"]} | {c["ram"]} B |
+| test ELF (+ startup, generator, newlib printf, semihosting) | {e["flash"]} B | {e["text"]} | {e["rodata"]} | {e["ram"]} B (data {e["data"]}, bss {e["bss"]}) |
 
-The export's data: {c['data_bytes']} B of `static const` arrays (GCC merges identical ones, e.g. the
+The export's data: {c["data_bytes"]} B of `static const` arrays (GCC merges identical ones, e.g. the
 two axes' feedforward tables where their laws coincide). No mutable state (RAM 0). Stack of one
-step: **{d['stack_measured']} B measured** on the device (painted and scanned around each call);
-GCC's static bound {c['stack_bound']} B (`-fstack-usage -fcallgraph-info`, the deepest call path;
-frames {c['frames']}): {100 * d['stack_measured'] / TASK_STACK:.0f} % of the stabilizer task's {TASK_STACK} B.
+step: **{d["stack_measured"]} B measured** on the device (painted and scanned around each call);
+GCC's static bound {c["stack_bound"]} B (`-fstack-usage -fcallgraph-info`, the deepest call path;
+frames {c["frames"]}): {100 * d["stack_measured"] / TASK_STACK:.0f} % of the stabilizer task's {TASK_STACK} B.
 
 ### Time per step
 
-Worst-case operations from the exported header: **{sum(ops.values())}** ({ops['mul']} multiplications,
-{ops['add']} additions/subtractions, {ops['div']} divisions, {ops['cmp']} comparisons; no square roots;
+Worst-case operations from the exported header: **{sum(ops.values())}** ({ops["mul"]} multiplications,
+{ops["add"]} additions/subtractions, {ops["div"]} divisions, {ops["cmp"]} comparisons; no square roots;
 fixed trip counts).
 
-- Estimate (cycle model, `icjax.embedded.operation_budget`: {cyc['mul']} cycle per multiply and add,
-  {cyc['div']} per divide, {cyc['cmp']} per compare, two {b['load_cycles']:g}-cycle operand loads per multiply and
-  {b['wait_states']}/4 flash wait cycles per coefficient): {b['arithmetic_cycles']:.0f} arithmetic + {b['memory_cycles']:.0f} memory =
-  **{b['cycles']:.0f} cycles = {b['seconds'] * 1e6:.0f} us at 168 MHz, {100 * b['fraction']:.1f} % of the 10 ms period**.
-- QEMU `-icount` (instructions, not cycles): {ins['mean']:.0f} per step (min {ins['min']:.0f}, max {ins['max']:.0f}):
-  {b['lower_s'] * 1e6:.0f} us at one instruction per cycle to {b['upper_s'] * 1e6:.0f} us with every instruction
-  waiting the full flash latency ({1 + b['wait_states']} cycles, no ART hits) and 14 cycles per division:
-  {100 * b['lower_s'] / b['period_s']:.1f} to {100 * b['upper_s'] / b['period_s']:.1f} % of the period.
-- The compensated feedforward sum: {ins['max'] - ins0['max']:.0f} of these instructions (plain sum {ins0['max']:.0f}).
+- Estimate (cycle model, `icjax.embedded.operation_budget`: {cyc["mul"]} cycle per multiply and add,
+  {cyc["div"]} per divide, {cyc["cmp"]} per compare, two {b["load_cycles"]:g}-cycle operand loads per multiply and
+  {b["wait_states"]}/4 flash wait cycles per coefficient): {b["arithmetic_cycles"]:.0f} arithmetic + {b["memory_cycles"]:.0f} memory =
+  **{b["cycles"]:.0f} cycles = {b["seconds"] * 1e6:.0f} us at 168 MHz, {100 * b["fraction"]:.1f} % of the 10 ms period**.
+- QEMU `-icount` (instructions, not cycles): {ins["mean"]:.0f} per step (min {ins["min"]:.0f}, max {ins["max"]:.0f}):
+  {b["lower_s"] * 1e6:.0f} us at one instruction per cycle to {b["upper_s"] * 1e6:.0f} us with every instruction
+  waiting the full flash latency ({1 + b["wait_states"]} cycles, no ART hits) and 14 cycles per division:
+  {100 * b["lower_s"] / b["period_s"]:.1f} to {100 * b["upper_s"] / b["period_s"]:.1f} % of the period.
+- The compensated feedforward sum: {ins["max"] - ins0["max"]:.0f} of these instructions (plain sum {ins0["max"]:.0f}).
 
-### Accuracy ({d['vectors']} vectors generated on the device, seed {d['seed']})
+### Accuracy ({d["vectors"]} vectors generated on the device, seed {d["seed"]})
 
 ARM == host bit for bit (inputs, status bits, the vectors' hashes); status bits equal to the
-float32 JAX law's ({a['status_mismatch_jax32']} mismatches). max |u_C - u| / (the input's bound, 5 m/s^2):
+float32 JAX law's ({a["status_mismatch_jax32"]} mismatches). max |u_C - u| / (the input's bound, 5 m/s^2):
 
 | C float against the float64 JAX law | all | without ties | status 0, without ties | rms |
 |---|---:|---:|---:|---:|
-| Kahan-compensated feedforward (now) | {k['max']:.2e} | {k['max_untied']:.2e} | {k['max_status0_untied']:.2e} | {k['rms_untied']:.2e} |
-| plain running sum (before) | {p['max']:.2e} | {p['max_untied']:.2e} | {p['max_status0_untied']:.2e} | {p['rms_untied']:.2e} |
+| Kahan-compensated feedforward (now) | {k["max"]:.2e} | {k["max_untied"]:.2e} | {k["max_status0_untied"]:.2e} | {k["rms_untied"]:.2e} |
+| plain running sum (before) | {p["max"]:.2e} | {p["max_untied"]:.2e} | {p["max_status0_untied"]:.2e} | {p["rms_untied"]:.2e} |
 
-({k['status0_vectors']} vectors have status 0: no clip, no filter, LP feasible.) Ties: vectors where
+({k["status0_vectors"]} vectors have status 0: no clip, no filter, LP feasible.) Ties: vectors where
 two facets' ratios are equal to float32's rounding and float32 picks the other one, whose
 decomposition differs (the law is discontinuous there): {ties}.
 
 Against the float32 JAX law (`icjax.step`, feedforward by its backward recursion): max
-{a['c_vs_jax32']:.2e}; that law is itself up to {a['jax32_vs_jax64']:.2e} from float64 (with the ties), and at
-{a['jax32_excused']} vectors the C and it differ by more than 1e-5 where the C is within 1e-5 of float64
+{a["c_vs_jax32"]:.2e}; that law is itself up to {a["jax32_vs_jax64"]:.2e} from float64 (with the ties), and at
+{a["jax32_excused"]} vectors the C and it differ by more than 1e-5 where the C is within 1e-5 of float64
 (its recursion's rounding, not the C's).
 
-Status bits set (1 saturated, 2 infeasible, 4 filtered, 8 empty): {d['status_bits']}.
+Status bits set (1 saturated, 2 infeasible, 4 filtered, 8 empty): {d["status_bits"]}.
 """
 
 
@@ -217,8 +269,8 @@ def write(runs: list, out, meta: dict):
     m = meta
     text = f"""# The Crazyflie's two-axis controller on the STM32F405 (Cortex-M4F, 168 MHz)
 
-`{m['command']}` on {m['date']} ({m['platform']}, {m['cpus']} CPUs; {m['arm-none-eabi-gcc']}; {m['qemu-system-arm']};
-host {m['host cc']}; JAX {m['jax']}).
+`{m["command"]}` on {m["date"]} ({m["platform"]}, {m["cpus"]} CPUs; {m["arm-none-eabi-gcc"]}; {m["qemu-system-arm"]};
+host {m["host cc"]}; JAX {m["jax"]}).
 
 The bench (tests/embedded: startup code, linker script, on-device generator) runs each
 controller's exported step under `qemu-system-arm -machine netduinoplus2` (semihosting) on 1000
@@ -232,10 +284,10 @@ and float64 on the same vectors gives the accuracy.
 Context (where each number comes from):
 
 - Stack: the firmware's stabilizer task, which runs the controllers, has {TASK_STACK} B in all
-  ({SOURCES['stabilizer stack']}).
-- Period: {SOURCES['position rate']} (10 ms).
-- Flash: {SOURCES['flash wait states']} (5 wait states at 168 MHz, prefetch and ART caches on).
-- FPU: {SOURCES['FPU cycles']}; no fused multiply-add is generated under `-std=c99`
+  ({SOURCES["stabilizer stack"]}).
+- Period: {SOURCES["position rate"]} (10 ms).
+- Flash: {SOURCES["flash wait states"]} (5 wait states at 168 MHz, prefetch and ART caches on).
+- FPU: {SOURCES["FPU cycles"]}; no fused multiply-add is generated under `-std=c99`
   (`-ffp-contract=off`). The cycle counts are an estimate, the QEMU instruction count a
   cross-check (QEMU models neither the pipeline nor the wait states; its DWT cycle counter
   reads 0).

@@ -51,20 +51,32 @@ def _plants(quick: bool):
     from systems import random_plant, weights
 
     paper = icjax.paper_problem()
-    yield "paper example", paper, {
-        "IC": lambda safe: icjax.design_ic(paper, safe=safe),
-        "eIC": lambda safe: icjax.design_eic(paper, safe=safe),
-        "LQR (saturated)": lambda safe: icjax.design_lqr(paper, safe=safe),
-    }, dict(N=150), icjax.MPC(paper)
+    yield (
+        "paper example",
+        paper,
+        {
+            "IC": lambda safe: icjax.design_ic(paper, safe=safe),
+            "eIC": lambda safe: icjax.design_eic(paper, safe=safe),
+            "LQR (saturated)": lambda safe: icjax.design_lqr(paper, safe=safe),
+        },
+        dict(N=150),
+        icjax.MPC(paper),
+    )
     if quick:
         return  # a smoke run: the paper's example only
     q = random_plant(3, 1, 1)
     hi, lo = weights(q)
     direction = np.ones(3) / np.sqrt(3.0)
-    yield "3-D plant of the tests", q, {
-        "IC": lambda safe: icjax.design_ic(q, high=hi, low=lo, safe=safe),
-        "LQR (saturated)": lambda safe: icjax.design_lqr(q, law=hi, low=lo, safe=safe),
-    }, dict(N=60, direction=direction, amplitude=(0.5, 2.0), level=(-1.0, 1.0)), icjax.MPC(q)
+    yield (
+        "3-D plant of the tests",
+        q,
+        {
+            "IC": lambda safe: icjax.design_ic(q, high=hi, low=lo, safe=safe),
+            "LQR (saturated)": lambda safe: icjax.design_lqr(q, law=hi, low=lo, safe=safe),
+        },
+        dict(N=60, direction=direction, amplitude=(0.5, 2.0), level=(-1.0, 1.0)),
+        icjax.MPC(q),
+    )
 
 
 def _fmt(v):
@@ -86,9 +98,18 @@ def study(args, out: Path) -> dict:
     from reproduce_paper import machine, save_figure
 
     lead = jax.process_index() == 0
-    report = {"meta": {"command": " ".join(["python", *sys.argv]), "machine": machine(), "runs": args.runs,
-                       "mpc_runs": args.mpc, "seed": args.seed, "processes": jax.process_count(),
-                       "devices": len(jax.devices())}, "plants": {}}
+    report = {
+        "meta": {
+            "command": " ".join(["python", *sys.argv]),
+            "machine": machine(),
+            "runs": args.runs,
+            "mpc_runs": args.mpc,
+            "seed": args.seed,
+            "processes": jax.process_count(),
+            "devices": len(jax.devices()),
+        },
+        "plants": {},
+    }
     md = [f"# Monte Carlo: {args.runs} runs per controller (icjax.monte_carlo)", ""]
     samples = {}
     for plant, _problem, designs, family_kw, mpc in _plants(args.quick):
@@ -107,8 +128,9 @@ def study(args, out: Path) -> dict:
                     results[label] = icjax.monte_carlo(design(safe), family, runs, key=args.seed, checkpoint=ck)
             n_mpc = min(args.mpc, runs)
             if n_mpc:
-                results["MPC"] = icjax.monte_carlo(mpc, family, n_mpc, key=args.seed,
-                                                  checkpoint=args.checkpoint / plant.replace(" ", "_") / f"{starts}-MPC")
+                results["MPC"] = icjax.monte_carlo(
+                    mpc, family, n_mpc, key=args.seed, checkpoint=args.checkpoint / plant.replace(" ", "_") / f"{starts}-MPC"
+                )
             for label, res in results.items():
                 t = res.table()
                 ratio = res.summary.cost[:n_mpc] / results["MPC"].summary.cost if n_mpc else np.nan
@@ -117,10 +139,24 @@ def study(args, out: Path) -> dict:
                     J[label] = res.summary.cost
                     samples[f"{plant}|{label}"] = np.stack([np.asarray(a, float)[:10_000] for a in res.summary])
         report["plants"][plant] = {"mixed": rows, "vertex": boundary}
-        cols = ["controller", "runs", "mean J", "median J", "p90 J", "p99 J", "mean J / J_MPC", "runs violating X or U",
-                "runs with infeasible steps", "runs with empty S(x)", "runs with filtered steps", "seconds"]
-        for title, table in ((f"## {plant}: starts in 0.98 Omega_v, a third at 0.98 x a vertex", rows),
-                             (f"### {plant}: boundary starts only (0.98 x a vertex)", boundary)):
+        cols = [
+            "controller",
+            "runs",
+            "mean J",
+            "median J",
+            "p90 J",
+            "p99 J",
+            "mean J / J_MPC",
+            "runs violating X or U",
+            "runs with infeasible steps",
+            "runs with empty S(x)",
+            "runs with filtered steps",
+            "seconds",
+        ]
+        for title, table in (
+            (f"## {plant}: starts in 0.98 Omega_v, a third at 0.98 x a vertex", rows),
+            (f"### {plant}: boundary starts only (0.98 x a vertex)", boundary),
+        ):
             if not table:
                 continue
             md += [title, "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
@@ -130,19 +166,28 @@ def study(args, out: Path) -> dict:
             tag = "paper" if plant.startswith("paper") else "3d"
             hi = np.percentile(np.concatenate(list(J.values())), 99)
             fig, ax = plt.subplots(figsize=(7, 4))
-            plotting.plot_histograms(J, ax, bins=np.linspace(0, hi, 80),
-                                     title=f"{plant}: tracking cost over {args.runs} runs per controller")
+            plotting.plot_histograms(
+                J, ax, bins=np.linspace(0, hi, 80), title=f"{plant}: tracking cost over {args.runs} runs per controller"
+            )
             save_figure(fig, out / f"hist_J_{tag}.png")
             if "MPC" in J:
                 fig, ax = plt.subplots(figsize=(7, 4))
                 ratios = {label: cost[: len(J["MPC"])] / J["MPC"] for label, cost in J.items() if label != "MPC"}
-                plotting.plot_histograms(ratios, ax, bins=40, density=False, xlabel="J / J_MPC",
-                                         title=f"{plant}: cost relative to MPC on its {len(J['MPC'])} runs")
+                plotting.plot_histograms(
+                    ratios,
+                    ax,
+                    bins=40,
+                    density=False,
+                    xlabel="J / J_MPC",
+                    title=f"{plant}: cost relative to MPC on its {len(J['MPC'])} runs",
+                )
                 save_figure(fig, out / f"hist_ratio_{tag}.png")
-    md += ["J of eq. (1). J / J_MPC: on the first runs, which MPC also did (same keys). Violating: a state "
-           "outside X or an input outside U by more than 1e-7. Infeasible: steps where the interpolation LP had "
-           "no solution (low-gain fallback); empty S(x): steps where the safe filter could not act. Seconds: "
-           "the wall time of each study on this machine."]
+    md += [
+        "J of eq. (1). J / J_MPC: on the first runs, which MPC also did (same keys). Violating: a state "
+        "outside X or an input outside U by more than 1e-7. Infeasible: steps where the interpolation LP had "
+        "no solution (low-gain fallback); empty S(x): steps where the safe filter could not act. Seconds: "
+        "the wall time of each study on this machine."
+    ]
     if lead:
         (out / "monte_carlo.md").write_text("\n".join(md) + "\n")
         (out / "monte_carlo.json").write_text(json.dumps(report, indent=1, default=float))
@@ -179,8 +224,20 @@ def main(argv=None):
         with socket.socket() as sock:  # a free port for the coordinator
             sock.bind(("127.0.0.1", 0))
             port = sock.getsockname()[1]
-        cmds = [[sys.executable, __file__, *base, "--coordinator", f"127.0.0.1:{port}",
-                 "--num-processes", str(args.processes), "--process-id", str(i)] for i in range(args.processes)]
+        cmds = [
+            [
+                sys.executable,
+                __file__,
+                *base,
+                "--coordinator",
+                f"127.0.0.1:{port}",
+                "--num-processes",
+                str(args.processes),
+                "--process-id",
+                str(i),
+            ]
+            for i in range(args.processes)
+        ]
         procs = [subprocess.Popen(c, env=dict(os.environ, JAX_PLATFORMS="cpu")) for c in cmds]
         codes = [p.wait() for p in procs]
         if any(codes):

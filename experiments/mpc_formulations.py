@@ -99,8 +99,13 @@ def main(argv=None):
         t0 = time.perf_counter()
         ref = ref_mpc.simulate_batch(x0s, refs, w=w)
         J0 = costs(ref, refs, problem)
-        entry = {"quadprog condensed": {"failed_steps": int(ref.qp_failed.sum()), "median_ms": float(np.median(ref.solve_time) * 1e3),
-                                        "seconds": time.perf_counter() - t0}}
+        entry = {
+            "quadprog condensed": {
+                "failed_steps": int(ref.qp_failed.sum()),
+                "median_ms": float(np.median(ref.solve_time) * 1e3),
+                "seconds": time.perf_counter() - t0,
+            }
+        }
         for cname, (kw, cap) in CONFIGS.items():
             mpc = icjax.MPC(problem, tighten=tighten, **kw)
             t0 = time.perf_counter()
@@ -108,14 +113,31 @@ def main(argv=None):
             tr = mpc.simulate_batch(x0s[sel], refs[sel], w=None if w is None else w[sel])
             rel = np.abs(costs(tr, refs[sel], problem) - J0[sel]) / J0[sel]
             viol = float(np.max(problem.X.F @ tr.x.reshape(-1, problem.n).T - problem.X.g[:, None]))
-            entry[cname] = {"solver": mpc.solver, "formulation": mpc.formulation, "choice": mpc.choice,
-                            "failed_steps": int(tr.qp_failed.sum()), "runs_with_failures": int(np.sum(tr.qp_failed.any(axis=1))),
-                            "max_rel_J": float(rel.max()), "median_ms": float(np.median(tr.solve_time) * 1e3),
-                            "max_violation_X": viol, "seconds": time.perf_counter() - t0}
+            entry[cname] = {
+                "solver": mpc.solver,
+                "formulation": mpc.formulation,
+                "choice": mpc.choice,
+                "failed_steps": int(tr.qp_failed.sum()),
+                "runs_with_failures": int(np.sum(tr.qp_failed.any(axis=1))),
+                "max_rel_J": float(rel.max()),
+                "median_ms": float(np.median(tr.solve_time) * 1e3),
+                "max_violation_X": viol,
+                "seconds": time.perf_counter() - t0,
+            }
             label = cname if cap is None or cap >= runs else f"{cname} (first {cap} runs)"
-            rows.append([name, label, f"{mpc.solver}, {mpc.formulation}", entry[cname]["failed_steps"],
-                         entry[cname]["runs_with_failures"], f"{rel.max():.1e}", f"{entry[cname]['median_ms']:.3f}",
-                         f"{entry['quadprog condensed']['median_ms']:.3f}", f"{max(viol, 0.0):.1e}"])
+            rows.append(
+                [
+                    name,
+                    label,
+                    f"{mpc.solver}, {mpc.formulation}",
+                    entry[cname]["failed_steps"],
+                    entry[cname]["runs_with_failures"],
+                    f"{rel.max():.1e}",
+                    f"{entry[cname]['median_ms']:.3f}",
+                    f"{entry['quadprog condensed']['median_ms']:.3f}",
+                    f"{max(viol, 0.0):.1e}",
+                ]
+            )
         report[name] = entry
         write(args.out, runs, rows, report)
     print((args.out / "formulations.md").read_text())
@@ -124,16 +146,33 @@ def main(argv=None):
 def write(out: Path, runs: int, rows, report):
     order = [name for name, *_ in plants(False)]  # a resumed run appends: the table keeps the plants' order
     rows = sorted(rows, key=lambda row: order.index(row[0]) if row[0] in order else len(order))
-    header = ["plant", "configuration", "solver, formulation", "steps QP_FAILED", "runs with failures",
-              "max |J / J_quadprog - 1|", "median step [ms]", "quadprog step [ms]", "max violation of X"]
-    md = [f"# MPC formulations: {runs} closed loops per plant against quadprog's exact condensed solve", "",
-          f"`{report['meta']['command']}`, {report['meta']['machine']['date']}, {report['meta']['machine']['platform']}, "
-          f"{report['meta']['machine']['cpus']} CPUs (shared: times are indicative, compare within a row).", "",
-          "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    header = [
+        "plant",
+        "configuration",
+        "solver, formulation",
+        "steps QP_FAILED",
+        "runs with failures",
+        "max |J / J_quadprog - 1|",
+        "median step [ms]",
+        "quadprog step [ms]",
+        "max violation of X",
+    ]
+    md = [
+        f"# MPC formulations: {runs} closed loops per plant against quadprog's exact condensed solve",
+        "",
+        f"`{report['meta']['command']}`, {report['meta']['machine']['date']}, {report['meta']['machine']['platform']}, "
+        f"{report['meta']['machine']['cpus']} CPUs (shared: times are indicative, compare within a row).",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+    ]
     md += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    md += ["", "Same starts, references (and disturbances) for every configuration; quadprog (Goldfarb-Idnani, exact) on "
-           "the condensed QP is the reference and failed no step. `default` is `icjax.MPC(problem)`: DAQP on the condensed "
-           "form while cond(H) <= 1e10 (and N m <= 200 with a shrinking horizon), else PIQP on the sparse form."]
+    md += [
+        "",
+        "Same starts, references (and disturbances) for every configuration; quadprog (Goldfarb-Idnani, exact) on "
+        "the condensed QP is the reference and failed no step. `default` is `icjax.MPC(problem)`: DAQP on the condensed "
+        "form while cond(H) <= 1e10 (and N m <= 200 with a shrinking horizon), else PIQP on the sparse form.",
+    ]
     (out / "formulations.md").write_text("\n".join(md) + "\n")
     report["meta"]["rows"] = rows
     (out / "formulations.json").write_text(json.dumps(report, indent=1, default=float))

@@ -69,10 +69,13 @@ def main(argv=None):
         designs["IC auto safe"] = icjax.design_ic(problem, high=high, low=auto_low, safe=True)
         designs["LQR safe"] = icjax.design_lqr(problem, law=high, low=low, safe=True)
         lam = float(designs["IC shrink"].scales[1])
-        both = icjax.Polytope(np.vstack([designs["IC shrink"].domain.F, designs["IC auto"].domain.F]),
-                              np.concatenate([designs["IC shrink"].domain.g, designs["IC auto"].domain.g]))
-        family = icjax.references.paper_family(both, N=2 * problem.horizon, starts="inside", amplitude=(0.5, 4.0),
-                                               level=(-2.0, 2.0))
+        both = icjax.Polytope(
+            np.vstack([designs["IC shrink"].domain.F, designs["IC auto"].domain.F]),
+            np.concatenate([designs["IC shrink"].domain.g, designs["IC auto"].domain.g]),
+        )
+        family = icjax.references.paper_family(
+            both, N=2 * problem.horizon, starts="inside", amplitude=(0.5, 4.0), level=(-2.0, 2.0)
+        )
         res = {k: icjax.monte_carlo(c, family, runs, key=11, progress=False) for k, c in designs.items()}
         mpc = icjax.MPC(problem)
         res["MPC"] = icjax.monte_carlo(mpc, family, n_mpc, key=11, progress=False)
@@ -82,20 +85,47 @@ def main(argv=None):
         for name, r in res.items():
             t = r.table()
             entry[name] = {**t, "J / J_MPC": float(np.mean(r.summary.cost[:n_mpc] / base))}
-            rows.append([plant, name if name != "MPC" else f"MPC ({entry_solver})", f"{lam:.3g}" if name.startswith("IC shrink") else "-",
-                         f"Qv {np.diag(auto_low[0]).round(4).tolist()}, Rv {float(auto_low[1][0, 0]):g}" if name.startswith("IC auto") else "-",
-                         f"{t['mean J']:.4g}", f"{entry[name]['J / J_MPC']:.4g}", t["runs violating X or U"],
-                         t["runs with infeasible steps"], f"{time.perf_counter() - t0:.0f}"])
+            rows.append(
+                [
+                    plant,
+                    name if name != "MPC" else f"MPC ({entry_solver})",
+                    f"{lam:.3g}" if name.startswith("IC shrink") else "-",
+                    f"Qv {np.diag(auto_low[0]).round(4).tolist()}, Rv {float(auto_low[1][0, 0]):g}"
+                    if name.startswith("IC auto")
+                    else "-",
+                    f"{t['mean J']:.4g}",
+                    f"{entry[name]['J / J_MPC']:.4g}",
+                    t["runs violating X or U"],
+                    t["runs with infeasible steps"],
+                    f"{time.perf_counter() - t0:.0f}",
+                ]
+            )
         report[plant] = entry
-    header = ["plant", "controller", "lambda* (shrink)", "low weights (auto)", "mean J", "J / J_MPC", "runs violating X or U",
-              "runs with infeasible steps", "seconds so far"]
-    md = [f"# Nesting remedies: J over {runs} runs (MPC: first {n_mpc})", "",
-          "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    header = [
+        "plant",
+        "controller",
+        "lambda* (shrink)",
+        "low weights (auto)",
+        "mean J",
+        "J / J_MPC",
+        "runs violating X or U",
+        "runs with infeasible steps",
+        "seconds so far",
+    ]
+    md = [
+        f"# Nesting remedies: J over {runs} runs (MPC: first {n_mpc})",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+    ]
     md += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    md += ["", "shrink: the natural low-gain weights (I, 10 R) with Omega_o scaled by lambda* to fit into Omega_v; "
-           "auto: the low-gain weights of the grid (sigma Q, rho R) with the largest nested Omega_v. Runs: "
-           "references along the first state scaled into both domains, starts inside them. MPC: `icjax.MPC(problem)` "
-           "(its default solver and formulation, named in the table)."]
+    md += [
+        "",
+        "shrink: the natural low-gain weights (I, 10 R) with Omega_o scaled by lambda* to fit into Omega_v; "
+        "auto: the low-gain weights of the grid (sigma Q, rho R) with the largest nested Omega_v. Runs: "
+        "references along the first state scaled into both domains, starts inside them. MPC: `icjax.MPC(problem)` "
+        "(its default solver and formulation, named in the table).",
+    ]
     (args.out / "nesting.md").write_text("\n".join(md) + "\n")
     (args.out / "nesting.json").write_text(json.dumps(report, indent=1, default=float))
     print("\n".join(md))

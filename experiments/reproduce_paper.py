@@ -111,7 +111,18 @@ def design_summary(ctrls) -> dict:
 
 
 def table1(problem, ctrls, mpc, refs, out, results):
-    header = ["reference", "controller", "J", "% vs MPC", "paper J", "paper %", "max violation", "infeasible", "saturated", "filtered"]
+    header = [
+        "reference",
+        "controller",
+        "J",
+        "% vs MPC",
+        "paper J",
+        "paper %",
+        "max violation",
+        "infeasible",
+        "saturated",
+        "filtered",
+    ]
     rows, trajs = [], {}
     for ref_name, r in tqdm(refs.items(), desc="Table I", unit="reference"):
         runs = {}

@@ -112,7 +112,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--lr", type=float, default=0.1, help="Adam step in log-weight space")
     ap.add_argument("--variant", choices=("ic", "safe", "both"), default="both")
     ap.add_argument("--tune-high", action="store_true", help="also tune the high-gain (Q, R)")
-    ap.add_argument("--mpc", type=int, default=None, help="MPC on this many held-out references per family (default all, quick 1)")
+    ap.add_argument(
+        "--mpc", type=int, default=None, help="MPC on this many held-out references per family (default all, quick 1)"
+    )
     args = ap.parse_args(argv)
     steps = args.steps if args.steps is not None else (5 if args.quick else 100)
     n_train = args.train or (12 if args.quick else 96)
@@ -173,7 +175,10 @@ def main(argv=None) -> dict:
         frac = (b - a) / (b - J_mpc)
         tuned_rep = res["held_out"][f"{label} (tuned)"]
         res["gap_closed"][label] = {
-            "before": b, "after": a, "MPC": J_mpc, "fraction": frac,
+            "before": b,
+            "after": a,
+            "MPC": J_mpc,
+            "fraction": frac,
             "text": f"mean J {b:.2f} -> {a:.2f} vs MPC {J_mpc:.2f}: {100 * frac:.1f}% of the gap closed; tuned controller "
             f"on the held-out set: {tuned_rep['violating']} violating, {tuned_rep['infeasible']} infeasible references",
         }

@@ -119,8 +119,9 @@ def independent_rows(F: np.ndarray) -> np.ndarray:
 def cold_memory(pair: ActiveSetPair, outer_rows: int, inner_rows: int, n: int, dtype) -> ActiveSetMemory:
     """The memory that makes the next solve start cold."""
     basis = jnp.concatenate([jnp.asarray([outer_rows + inner_rows], jnp.int32), jnp.asarray(pair.init_rows, jnp.int32)])
-    return ActiveSetMemory(basis=basis, inverse=jnp.zeros((n + 1, n + 1), dtype), column=jnp.zeros(n + 1, dtype),
-                           valid=jnp.zeros((), bool))
+    return ActiveSetMemory(
+        basis=basis, inverse=jnp.zeros((n + 1, n + 1), dtype), column=jnp.zeros(n + 1, dtype), valid=jnp.zeros((), bool)
+    )
 
 
 def _system(outer: Polytope, p, inner: Polytope, o, x):
@@ -200,14 +201,17 @@ def _pivots(B0, inv0, A, b, tol, cost, max_pivots: int):
     @jax.custom_batching.custom_vmap
     def run(B0, inv0, A, b, tol, cost):
         state = (B0, inv0, *_vertex(B0, inv0, A, b), jnp.zeros((), jnp.int32), jnp.zeros((), bool))
-        return jax.lax.while_loop(lambda st: _searching(st, tol, max_pivots),
-                                  lambda st: _pivot(st, A, b, tol, cost, max_pivots), state)
+        return jax.lax.while_loop(
+            lambda st: _searching(st, tol, max_pivots), lambda st: _pivot(st, A, b, tol, cost, max_pivots), state
+        )
 
     @run.def_vmap
     def run_batch(axis_size, in_batched, B0, inv0, A, b, tol, cost):
         # the batch, compacted: pivot everyone while many search, then gather the few that do
         spread = lambda a, bat: a if bat else jnp.broadcast_to(a, (axis_size,) + a.shape)  # noqa: E731
-        B0, inv0, b, tol = (spread(a, bat) for a, bat in zip((B0, inv0, b, tol), (in_batched[0], in_batched[1], in_batched[3], in_batched[4])))
+        B0, inv0, b, tol = (
+            spread(a, bat) for a, bat in zip((B0, inv0, b, tol), (in_batched[0], in_batched[1], in_batched[3], in_batched[4]))
+        )
         data, data_batched = (A, b, tol, cost), (in_batched[2], True, True, in_batched[5])
         axes = jax.tree_util.tree_map(lambda bat: 0 if bat else None, data_batched)
         y0, s0 = jax.vmap(_vertex, in_axes=(0, 0, axes[0], 0))(B0, inv0, A, b)
@@ -239,7 +243,9 @@ def _pivots(B0, inv0, A, b, tol, cost, max_pivots: int):
     return run(B0, inv0, A, b, tol, cost)
 
 
-def solve_pair_active_set(pair: ActiveSetPair, outer: Polytope, p, inner: Polytope, o, x, memory: ActiveSetMemory) -> ActiveSetSolution:
+def solve_pair_active_set(
+    pair: ActiveSetPair, outer: Polytope, p, inner: Polytope, o, x, memory: ActiveSetMemory
+) -> ActiveSetSolution:
     """Optimum of LP (24)-(27) for the pair by the dual simplex method (module docstring)."""
     n = x.shape[0]
     A, b = _system(outer, p, inner, o, x)
@@ -259,10 +265,12 @@ def solve_pair_active_set(pair: ActiveSetPair, outer: Polytope, p, inner: Polyto
     cold = jnp.concatenate([jnp.asarray([rows - 2], jnp.int32), init])
     Finv = jax.lax.stop_gradient(pair.init_inv)
     h = A_c[1][init]  # -(g_I + F_I p)
-    inv_cold = jnp.concatenate([
-        jnp.concatenate([matvec(Finv, h)[:, None], Finv], axis=1),  # z = F_I^{-1} (b_I + h b_0), h = -(g_I + F_I p)
-        jnp.concatenate([-jnp.ones((1, 1), x.dtype), jnp.zeros((1, n), x.dtype)], axis=1),
-    ])
+    inv_cold = jnp.concatenate(
+        [
+            jnp.concatenate([matvec(Finv, h)[:, None], Finv], axis=1),  # z = F_I^{-1} (b_I + h b_0), h = -(g_I + F_I p)
+            jnp.concatenate([-jnp.ones((1, 1), x.dtype), jnp.zeros((1, n), x.dtype)], axis=1),
+        ]
+    )
     # the warm basis: the previous inverse updated for the new last column (Sherman-Morrison)
     delta = A_c[1][memory.basis] - memory.column
     u = matvec(memory.inverse, delta)

@@ -253,8 +253,11 @@ class DesignedController(JaxController):
         for the closed form)."""
         n = np.shape(self.A)[-1]
         return tuple(
-            cold_memory(pair, np.shape(self.sets[i].g)[-1], np.shape(self.sets[i + 1].g)[-1], n, jnp.asarray(self.sets[i].g).dtype)
-            if isinstance(pair, ActiveSetPair) else None
+            cold_memory(
+                pair, np.shape(self.sets[i].g)[-1], np.shape(self.sets[i + 1].g)[-1], n, jnp.asarray(self.sets[i].g).dtype
+            )
+            if isinstance(pair, ActiveSetPair)
+            else None
             for i, pair in enumerate(self.pairs)
         )
 
@@ -350,8 +353,9 @@ class _Interpolating(DesignedController):
             u = ui if u is None else jnp.where(chosen == i, ui, u)
         c = jnp.stack([jnp.where(chosen == i, ci, 0.0) for i, ci in enumerate(cs)])
         # a solve at its pivot limit is not feasible: the low-gain fallback, flagged MAX_PIVOTS
-        return LawOutput(u=u, c=c[0] if len(cs) == 1 else c, infeasible=~feasible & ~maxed, maxed=maxed, memory=memory,
-                         pivots=pivots)
+        return LawOutput(
+            u=u, c=c[0] if len(cs) == 1 else c, infeasible=~feasible & ~maxed, maxed=maxed, memory=memory, pivots=pivots
+        )
 
     @property
     def omega_high(self) -> Polytope:
@@ -421,8 +425,14 @@ class SaturatedLQR(DesignedController):
 
     def law_input(self, x, r, ff, memory) -> LawOutput:
         false = jnp.zeros((), bool)
-        return LawOutput(u=matvec(self.laws[0].K, x) + ff[0], c=jnp.zeros((), x.dtype), infeasible=false, maxed=false,
-                         memory=memory, pivots=jnp.zeros((), jnp.int32))
+        return LawOutput(
+            u=matvec(self.laws[0].K, x) + ff[0],
+            c=jnp.zeros((), x.dtype),
+            infeasible=false,
+            maxed=false,
+            memory=memory,
+            pivots=jnp.zeros((), jnp.int32),
+        )
 
     @property
     def law(self) -> TrackingLQR:
@@ -453,4 +463,3 @@ def decompose(ctrl: _Interpolating, x, r) -> Decomposition:
     outer = jnp.where(has_outer, z / jnp.where(has_outer, c, 1.0), outer_default)
     inner = jnp.where(has_inner, (x - z) / jnp.where(has_inner, 1.0 - c, 1.0), r)
     return Decomposition(pair=chosen, c=c, outer=outer, inner=inner, feasible=feasible)
-

@@ -59,8 +59,10 @@ def _block_diag(blocks):
     rows = []
     for i, b in enumerate(blocks):
         p = np.shape(b)[-2]
-        row = [xp.broadcast_to(xp.asarray(b, dtype), lead + (p, q)) if j == i else xp.zeros(lead + (p, q), dtype)
-               for j, q in enumerate(cols)]
+        row = [
+            xp.broadcast_to(xp.asarray(b, dtype), lead + (p, q)) if j == i else xp.zeros(lead + (p, q), dtype)
+            for j, q in enumerate(cols)
+        ]
         rows.append(xp.concatenate(row, axis=-1))
     return xp.concatenate(rows, axis=-2)
 
@@ -187,7 +189,7 @@ class DecoupledController(JaxController):
         us, infos, memories, start = [], [], [], 0
         for part, s, mem in zip(self.parts, self.state_slices, memory):
             count = len(part.laws)
-            u, info, mem = part.control(x[s], r[s], tuple(ff[start:start + count]), mem)
+            u, info, mem = part.control(x[s], r[s], tuple(ff[start : start + count]), mem)
             start += count
             us.append(u)
             infos.append(info)
@@ -257,10 +259,13 @@ def decoupled(controllers) -> DecoupledController:
     parts = []
     for i, c in enumerate(controllers):
         if isinstance(c, HostController) or not isinstance(c, JaxController):
-            raise TypeError(f"decoupled: controllers[{i}] is a {type(c).__name__}; decoupled takes JAX controllers "
-                            "(IC, eIC, saturated LQR)")
+            raise TypeError(
+                f"decoupled: controllers[{i}] is a {type(c).__name__}; decoupled takes JAX controllers (IC, eIC, saturated LQR)"
+            )
         if np.ndim(c.A) != 2:
-            raise ValueError(f"decoupled: controllers[{i}] is a stack of designs (A of shape {np.shape(c.A)}); pass single "
-                             "designs and stack the decoupled controllers with icjax.stack")
+            raise ValueError(
+                f"decoupled: controllers[{i}] is a stack of designs (A of shape {np.shape(c.A)}); pass single "
+                "designs and stack the decoupled controllers with icjax.stack"
+            )
         parts.extend(c.parts if isinstance(c, DecoupledController) else [c])
     return DecoupledController(parts=tuple(parts))

@@ -45,7 +45,19 @@ from ._safety import assemble_filter, discover_filter
 from ._sets import assemble_set, assemble_vertices, max_invariant_set, set_structure, vertex_rows
 from ._structure import Structure
 
-__all__ = ["discover", "assemble", "design", "design_ic", "design_eic", "design_lqr", "redesign", "pad", "stack", "auto_low", "fit_scale"]
+__all__ = [
+    "discover",
+    "assemble",
+    "design",
+    "design_ic",
+    "design_eic",
+    "design_lqr",
+    "redesign",
+    "pad",
+    "stack",
+    "auto_low",
+    "fit_scale",
+]
 
 
 def _input_box(U: Polytope) -> InputBox:
@@ -94,7 +106,9 @@ def _purify(F: np.ndarray, g: np.ndarray, x: np.ndarray, tol: float = 1e-9) -> n
     scale = 1.0 + np.abs(g).max()
     for _ in range(n + 1):
         active = np.abs(F @ x - g) <= tol * scale
-        null = np.linalg.svd(F[active] if active.any() else np.zeros((1, n)))[2][np.linalg.matrix_rank(F[active], tol=1e-9) if active.any() else 0:]
+        null = np.linalg.svd(F[active] if active.any() else np.zeros((1, n)))[2][
+            np.linalg.matrix_rank(F[active], tol=1e-9) if active.any() else 0 :
+        ]
         if len(null) == 0:
             return x
         d = null[0]
@@ -205,8 +219,10 @@ def _discover(kind, problem: TrackingProblem, sets: list, flt, nest: str, solver
     try:
         found = [set_structure(S, vertices=closed_form) for S in sets]
     except QhullError as err:  # the vertex enumeration (halfspace intersection) of a set
-        raise ClosedFormError(f"closed form: Qhull failed enumerating the vertices of an invariant set "
-                              f"({str(err).splitlines()[0]}); use solver='active_set'") from None
+        raise ClosedFormError(
+            f"closed form: Qhull failed enumerating the vertices of an invariant set "
+            f"({str(err).splitlines()[0]}); use solver='active_set'"
+        ) from None
     structures, vertices, scales, pairs = [found[0][0]], [found[0][1]], [1.0], []
     for i in range(1, len(sets)):  # each set nested into the previous one (itself maybe shrunk)
         st, V = found[i]
@@ -245,7 +261,8 @@ def assemble(kind, structure: Structure, plant: dict, weights: dict, horizon: in
             sets[i], V[i] = Polytope(sets[i].F, lam * sets[i].g), lam * V[i]
             scales.append(lam)
     pairs = [
-        dataclasses.replace(ps, init_inv=jnp.linalg.inv(sets[i].F[ps.init_rows])) if isinstance(ps, ActiveSetPair)
+        dataclasses.replace(ps, init_inv=jnp.linalg.inv(sets[i].F[ps.init_rows]))
+        if isinstance(ps, ActiveSetPair)
         else assemble_pair(ps, V[i], V[i + 1])
         for i, ps in enumerate(structure.pairs)
     ]
@@ -293,8 +310,9 @@ def _at_least(structure: Structure, sizes) -> Structure:
     return structure.pad({k: max(v, sizes.get(k, 0)) for k, v in own.items()})
 
 
-def design(kind, problem: TrackingProblem, weights: dict, safe: bool = False, sizes=None, nest: str = "shrink",
-           solver: str = "auto") -> JaxController:
+def design(
+    kind, problem: TrackingProblem, weights: dict, safe: bool = False, sizes=None, nest: str = "shrink", solver: str = "auto"
+) -> JaxController:
     """``assemble(discover(...))`` for any kind; ``sizes`` pads the structure to at least these
     array sizes (``Structure.sizes()`` keys)."""
     if not isinstance(problem, TrackingProblem):
@@ -329,7 +347,9 @@ def _size(S, n_exact: int = 4) -> float:
     return float(np.prod(widths))
 
 
-def auto_low(kind, problem: TrackingProblem, weights: dict, scales_q=(1.0, 0.1, 0.01, 0.001), scales_r=(1.0, 10.0, 100.0, 1000.0)):
+def auto_low(
+    kind, problem: TrackingProblem, weights: dict, scales_q=(1.0, 0.1, 0.01, 0.001), scales_r=(1.0, 10.0, 100.0, 1000.0)
+):
     """``low="auto"``: the low-gain weights ``(sigma Q_hi, rho R_hi)`` of the grid with the largest
     ``Omega_v`` (its volume; beyond ``n = 4`` the volume of its bounding box, `_size`) among those
     whose next inner set nests without shrinking (tested by support LPs, no vertex enumeration).
@@ -360,23 +380,29 @@ def auto_low(kind, problem: TrackingProblem, weights: dict, scales_q=(1.0, 0.1, 
             if lam >= 1.0 - 1e-9 and (best is None or size > best[0]):
                 best = (size, low)
     if best is None:
-        raise ValueError(f"low='auto': no low-gain weights of the grid nest Omega_{inner} (lambda < 1 is how much it "
-                         f"would have to shrink); tried " + "; ".join(tried))
+        raise ValueError(
+            f"low='auto': no low-gain weights of the grid nest Omega_{inner} (lambda < 1 is how much it "
+            f"would have to shrink); tried " + "; ".join(tried)
+        )
     return best[1]
 
 
 def _default_low(problem: TrackingProblem):
     """The paper's low-gain weights (46) for its example plant; other problems must say."""
     paper = paper_problem()
-    if problem.A.shape == paper.A.shape and problem.B.shape == paper.B.shape and np.allclose(
-        problem.A, paper.A
-    ) and np.allclose(problem.B, paper.B):
+    if (
+        problem.A.shape == paper.A.shape
+        and problem.B.shape == paper.B.shape
+        and np.allclose(problem.A, paper.A)
+        and np.allclose(problem.B, paper.B)
+    ):
         return PAPER_WEIGHTS["low"]
     raise ValueError("low: give the low-gain weights (Qv, Rv) for problems other than the paper's 2-D example")
 
 
-def design_ic(problem: TrackingProblem, high=None, low=None, safe: bool = False, sizes=None, nest: str = "shrink",
-              solver: str = "auto") -> ICController:
+def design_ic(
+    problem: TrackingProblem, high=None, low=None, safe: bool = False, sizes=None, nest: str = "shrink", solver: str = "auto"
+) -> ICController:
     """Design IC (Section IV): interpolation between a low- and a high-gain tracking LQR.
 
     Parameters
@@ -453,8 +479,16 @@ def _design_with(kind, problem, weights, safe, sizes, nest, solver="auto"):
     return design(kind, problem, weights, safe, sizes, nest, solver)
 
 
-def design_eic(problem: TrackingProblem, high=None, mid=None, low=None, safe: bool = False, sizes=None, nest: str = "shrink",
-               solver: str = "auto") -> EICController:
+def design_eic(
+    problem: TrackingProblem,
+    high=None,
+    mid=None,
+    low=None,
+    safe: bool = False,
+    sizes=None,
+    nest: str = "shrink",
+    solver: str = "auto",
+) -> EICController:
     """Design eIC (Section IV-B): three laws and nested sets ``Omega_o < Omega_s < Omega_v``.
 
     Parameters
@@ -574,8 +608,10 @@ def redesign(controller: JaxController, parts=None, **weights) -> JaxController:
     if isinstance(controller, DecoupledController):
         return _redesign_parts(controller, parts, weights)
     if parts is not None:
-        raise ValueError(f"redesign: parts= is for icjax.decoupled controllers; a {type(controller).__name__} takes "
-                         f"its weights by name ({', '.join(f'{k}=' for k in getattr(controller, 'weights', {}))})")
+        raise ValueError(
+            f"redesign: parts= is for icjax.decoupled controllers; a {type(controller).__name__} takes "
+            f"its weights by name ({', '.join(f'{k}=' for k in getattr(controller, 'weights', {}))})"
+        )
     if not isinstance(controller, DesignedController):
         raise TypeError(f"redesign: expected a JAX controller (IC, eIC, saturated LQR), got {type(controller).__name__}")
     unknown = [k for k, v in weights.items() if v is not None and k not in controller.weights]
@@ -591,8 +627,10 @@ def _redesign_parts(controller: DecoupledController, parts, weights: dict) -> De
     """`redesign` of a decoupled controller: part by part, as ``parts`` says."""
     count = len(controller.parts)
     if weights:
-        raise ValueError(f"redesign: a DecoupledController takes parts=[...] (one dict of weights or None per part, "
-                         f"{count} here), got {', '.join(f'{k}=' for k in weights)}")
+        raise ValueError(
+            f"redesign: a DecoupledController takes parts=[...] (one dict of weights or None per part, "
+            f"{count} here), got {', '.join(f'{k}=' for k in weights)}"
+        )
     if parts is None:
         return controller
     if isinstance(parts, dict) or not hasattr(parts, "__len__") or len(parts) != count:
@@ -601,8 +639,9 @@ def _redesign_parts(controller: DecoupledController, parts, weights: dict) -> De
     new = []
     for i, (part, w) in enumerate(zip(controller.parts, parts)):
         if w is not None and not isinstance(w, dict):
-            raise ValueError(f"redesign: parts[{i}] must be a dict of weights (e.g. dict(high=(Q, R))) or None, "
-                             f"got {type(w).__name__}")
+            raise ValueError(
+                f"redesign: parts[{i}] must be a dict of weights (e.g. dict(high=(Q, R))) or None, got {type(w).__name__}"
+            )
         new.append(part if w is None else redesign(part, **w))
     return DecoupledController(parts=tuple(new))
 
@@ -647,8 +686,9 @@ def stack(controllers) -> JaxController:
     if kind is DecoupledController:
         for i, c in enumerate(controllers):
             if type(c) is not kind or len(c.parts) != len(first.parts):
-                raise ValueError(f"stack: controllers[{i}] is not a DecoupledController of {len(first.parts)} parts "
-                                 f"like controllers[0]")
+                raise ValueError(
+                    f"stack: controllers[{i}] is not a DecoupledController of {len(first.parts)} parts like controllers[0]"
+                )
         return DecoupledController(parts=tuple(stack([c.parts[j] for c in controllers]) for j in range(len(first.parts))))
     for i, c in enumerate(controllers):
         if type(c) is not kind:
@@ -667,5 +707,6 @@ def pad(controller: JaxController, sizes: dict) -> JaxController:
     """``controller`` with its structure padded to at least ``sizes`` and re-assembled (float64):
     the same closed loop (padding is inert), in arrays of the given sizes."""
     structure = _at_least(controller.structure, sizes)
-    return _assemble_float64(type(controller), structure, _plant_of(controller), controller.weights, controller.horizon,
-                             controller.tail)
+    return _assemble_float64(
+        type(controller), structure, _plant_of(controller), controller.weights, controller.horizon, controller.tail
+    )

@@ -508,13 +508,15 @@ def _active_set_pair(n: int, NS: int, max_pivots: int) -> np.ndarray:
     ops = NS * _ops(mul=3 * n, add=3 * n + 4)  # the rows of the LP
     ops = ops + _ops(cmp=2 * NR) + _ops(cmp=2 * NR * n1) + _ops(mul=1, add=2)  # scales, tol
     ops = ops + n * _ops(mul=1, add=n) + n * n * _ops(mul=1, add=1)  # the cost, the cold inverse
-    per_pass = (n1 * n1 * _ops(mul=1, add=1)  # the vertex
-                + NR * _ops(mul=n1, add=n1 + 1, cmp=2)  # slacks, the most violated row
-                + n1 * (n1 * _ops(mul=2, add=2) + _ops(cmp=1))  # direction, reduced costs
-                + n1 * _ops(div=1, cmp=2)  # the ratio test
-                + n1 * _ops(mul=1, add=2, div=1, cmp=3)  # its ties
-                + n1 * (n1 * _ops(mul=1, add=1) + _ops(add=1))  # Sherman-Morrison: w
-                + n1 * n1 * _ops(mul=1, add=1, div=1))  # and the rank-one update
+    per_pass = (
+        n1 * n1 * _ops(mul=1, add=1)  # the vertex
+        + NR * _ops(mul=n1, add=n1 + 1, cmp=2)  # slacks, the most violated row
+        + n1 * (n1 * _ops(mul=2, add=2) + _ops(cmp=1))  # direction, reduced costs
+        + n1 * _ops(div=1, cmp=2)  # the ratio test
+        + n1 * _ops(mul=1, add=2, div=1, cmp=3)  # its ties
+        + n1 * (n1 * _ops(mul=1, add=1) + _ops(add=1))  # Sherman-Morrison: w
+        + n1 * n1 * _ops(mul=1, add=1, div=1)
+    )  # and the rank-one update
     ops = ops + (max_pivots + 1) * per_pass
     return ops + 2 * n1 * (n1 * _ops(mul=1, add=1) + _ops(add=1)) + _ops(cmp=2 + n)  # refinement, clip
 
@@ -542,8 +544,7 @@ def _counts(ctrl) -> np.ndarray:
         if m == 1:  # the interval, h recomputed
             ops = ops + p * _ops(mul=n, add=n + 1, div=1, cmp=3) + _ops(add=1, cmp=4)
         else:  # u itself and every candidate active set
-            cand = (m * m * _ops(mul=3, add=2) + p * _ops(mul=m, add=m + 1, cmp=1)
-                    + _ops(mul=m, add=2 * m, cmp=1))
+            cand = m * m * _ops(mul=3, add=2) + p * _ops(mul=m, add=m + 1, cmp=1) + _ops(mul=m, add=2 * m, cmp=1)
             ops = ops + (T + 1) * cand
         ops = ops + m * _ops(add=1, cmp=2)  # the change flag
     return ops
@@ -570,8 +571,10 @@ def operation_count(ctrl: JaxController) -> int:
 
 
 def _describe(counts: dict) -> str:
-    return (f"{counts['mul']} multiplications, {counts['add']} additions/subtractions, {counts['div']} divisions, "
-            f"{counts['cmp']} comparisons")
+    return (
+        f"{counts['mul']} multiplications, {counts['add']} additions/subtractions, {counts['div']} divisions, "
+        f"{counts['cmp']} comparisons"
+    )
 
 
 _EXAMPLE = r"""/* {name}_example.c: the closed loop x+ = A x + B u of {name}_step along a reference, and J of
@@ -626,19 +629,28 @@ class _Code:
         n, m = np.shape(ctrl.B)
         N = ctrl.horizon
         lbar = np.stack([np.asarray(gains_of(law))[1:] for law in ctrl.laws])  # (L, N, m, n)
-        data = {"LBAR": lbar, "K": np.stack([np.asarray(law.K) for law in ctrl.laws]),
-                "LOWER": np.asarray(ctrl.box.lower), "UPPER": np.asarray(ctrl.box.upper)}
+        data = {
+            "LBAR": lbar,
+            "K": np.stack([np.asarray(law.K) for law in ctrl.laws]),
+            "LOWER": np.asarray(ctrl.box.lower),
+            "UPPER": np.asarray(ctrl.box.upper),
+        }
         J = C = 0
         active_set = bool(ctrl.pairs) and isinstance(ctrl.pairs[0], ActiveSetPair)
         NS = max(np.shape(S.g)[0] for S in ctrl.sets)
         if active_set:
+
             def pad_rows(S):
                 F, g = np.asarray(S.F), np.asarray(S.g)
                 return np.vstack([F, np.zeros((NS - len(g), n))]), np.concatenate([g, np.ones(NS - len(g))])
+
             padded = [pad_rows(S) for S in ctrl.sets]
-            data.update(SETF=np.stack([F for F, _ in padded]), SETG=np.stack([g for _, g in padded]),
-                        INIT=np.stack([np.asarray(p.init_rows, np.int32) for p in ctrl.pairs]),
-                        INITINV=np.stack([np.asarray(p.init_inv) for p in ctrl.pairs]))
+            data.update(
+                SETF=np.stack([F for F, _ in padded]),
+                SETG=np.stack([g for _, g in padded]),
+                INIT=np.stack([np.asarray(p.init_rows, np.int32) for p in ctrl.pairs]),
+                INITINV=np.stack([np.asarray(p.init_inv) for p in ctrl.pairs]),
+            )
         elif ctrl.pairs:
             pairs, J, C = _padded_pairs(ctrl)
             if C == 1:  # one cell per facet: no selection, no weights needed
@@ -650,8 +662,12 @@ class _Code:
             Tc = np.shape(f.cand_rows)[0]
             data.update(FG=f.G, FH=f.H, FH0=f.h0)
             if m > 1:  # the candidates of the enumeration (m = 1 is an interval)
-                data.update(CAND_ROWS=np.asarray(f.cand_rows, np.int32), CAND_MASK=np.asarray(f.cand_mask, float),
-                            CAND_PINV=f.cand_pinv, CAND_PROJ=f.cand_proj)
+                data.update(
+                    CAND_ROWS=np.asarray(f.cand_rows, np.int32),
+                    CAND_MASK=np.asarray(f.cand_mask, float),
+                    CAND_PINV=f.cand_pinv,
+                    CAND_PROJ=f.cand_proj,
+                )
         arrays, size = [], 0
         for key, value in data.items():
             ctype = "unsigned char" if key == "CELL_VALID" else ("int" if key in ("CAND_ROWS", "INIT") else "T")
@@ -661,7 +677,9 @@ class _Code:
         self.n, self.m, self.N, self.size, self.counts = n, m, N, size, operation_counts(ctrl)
         self.ops = sum(self.counts.values())
         self.data_names = tuple(data)
-        weights = "; ".join(f"{k}: Q = {np.asarray(q).tolist()}, R = {np.asarray(r).tolist()}" for k, (q, r) in ctrl.weights.items())
+        weights = "; ".join(
+            f"{k}: Q = {np.asarray(q).tolist()}, R = {np.asarray(r).tolist()}" for k, (q, r) in ctrl.weights.items()
+        )
         facets = ", ".join(f"{s}: {P.n_facets}" for s, P in zip(ctrl.SET_NAMES, ctrl.sets))
         pair_facets = ", ".join(("active set" if isinstance(p, ActiveSetPair) else str(p.n_facets)) for p in ctrl.pairs) or "none"
         flt = f"rows {np.shape(ctrl.safety.G)[0]}, candidates {Tc}" if ctrl.safe else "none"
@@ -683,8 +701,30 @@ class _Code:
 
 
 # the template's own macros and functions: prefixed per part of a decoupled controller
-_PART_NAMES = ("NX", "NU", "NP", "NLAWS", "NPAIRS", "NJ", "NC", "SAFE", "ACTIVE_SET", "NS", "MAXPIV", "NF", "NT", "NR",
-               "TOLF", "BIG", "feedforward", "facet", "solve_pair", "blend", "filter_rhs", "project")
+_PART_NAMES = (
+    "NX",
+    "NU",
+    "NP",
+    "NLAWS",
+    "NPAIRS",
+    "NJ",
+    "NC",
+    "SAFE",
+    "ACTIVE_SET",
+    "NS",
+    "MAXPIV",
+    "NF",
+    "NT",
+    "NR",
+    "TOLF",
+    "BIG",
+    "feedforward",
+    "facet",
+    "solve_pair",
+    "blend",
+    "filter_rhs",
+    "project",
+)
 _COMMENT = re.compile(r"/\*.*?\*/", re.S)
 
 
@@ -693,7 +733,7 @@ def _prefixed(text: str, names, prefix: str) -> str:
     word = re.compile(r"\b(" + "|".join(map(re.escape, names)) + r")\b")
     pieces, last = [], 0
     for c in _COMMENT.finditer(text):
-        pieces += [word.sub(prefix + r"\1", text[last:c.start()]), c.group(0)]
+        pieces += [word.sub(prefix + r"\1", text[last : c.start()]), c.group(0)]
         last = c.end()
     return "".join(pieces + [word.sub(prefix + r"\1", text[last:])])
 
@@ -702,10 +742,14 @@ def _in_place(body: str, name: str, stride: str) -> str:
     """A part's template reading its blocks in place: a ``static`` step on pointers (the state
     and input at their offsets), the preview rows with the full state's ``stride``."""
     swaps = (
-        (f"int {name}_step(const T x[NX], const T preview[(NP + 1) * NX], T u[NU])",
-         f"static int {name}_step(const T *x, const T *preview, T *u)"),
-        ("static void feedforward(const T preview[(NP + 1) * NX], T ff[NLAWS][NU])",
-         "static void feedforward(const T *preview, T ff[NLAWS][NU])"),
+        (
+            f"int {name}_step(const T x[NX], const T preview[(NP + 1) * NX], T u[NU])",
+            f"static int {name}_step(const T *x, const T *preview, T *u)",
+        ),
+        (
+            "static void feedforward(const T preview[(NP + 1) * NX], T ff[NLAWS][NU])",
+            "static void feedforward(const T *preview, T ff[NLAWS][NU])",
+        ),
         ("preview + l * NX;", f"preview + l * {stride};"),
     )
     for old, new in swaps:
@@ -746,11 +790,18 @@ def _single(ctrl, name: str, precision: str):
     comment = (
         f"/* {name}: {code.kind}, generated by icjax on {datetime.date.today().isoformat()}.\n"
         f" * Plant: n = {code.n} states, m = {code.m} inputs; preview N = {code.N} (the feedforward window).\n"
-        + details + _footer(name, code.size, code.counts, precision)
+        + details
+        + _footer(name, code.size, code.counts, precision)
     )
     header = _header(name, name.upper(), comment, code.n, code.m, code.N, precision)
-    source = (comment + f'#include <float.h>\n#include <math.h>\n#include "{name}.h"\n\n'
-              + f"#define T {name}_real\n" + code.defines + "\n" + code.body)
+    source = (
+        comment
+        + f'#include <float.h>\n#include <math.h>\n#include "{name}.h"\n\n'
+        + f"#define T {name}_real\n"
+        + code.defines
+        + "\n"
+        + code.body
+    )
     return header, source, code.size, code.counts
 
 
@@ -764,14 +815,20 @@ def _decoupled(ctrl: DecoupledController, name: str, precision: str):
         code = _Code(part, f"{name}_part{i}", precision)
         size += code.size
         text = code.defines + "\n" + _in_place(code.body, f"{name}_part{i}", f"{up}_NX")
-        parts.append(f"/* ================================================ part {i}: {code.kind} */\n"
-                     + _prefixed(text, _PART_NAMES + code.data_names, f"p{i}_"))
+        parts.append(
+            f"/* ================================================ part {i}: {code.kind} */\n"
+            + _prefixed(text, _PART_NAMES + code.data_names, f"p{i}_")
+        )
         offset = lambda a, k: a if k == 0 else f"{a} + {k}"
-        calls.append(f"    status |= {name}_part{i}_step({offset('x', xs.start)}, {offset('preview', xs.start)}, "
-                     f"{offset('u', us.start)});  /* x[{xs.start}..{xs.stop - 1}], u[{us.start}..{us.stop - 1}] */\n")
-        lines.append(f"Part {i}: {code.kind}, states {xs.start}..{xs.stop - 1}, inputs {us.start}..{us.stop - 1}, "
-                     f"preview N = {code.N}, {code.ops} operations, {code.size} bytes.\n"
-                     + "".join(f"  {line}\n" for line in code.details.splitlines()))
+        calls.append(
+            f"    status |= {name}_part{i}_step({offset('x', xs.start)}, {offset('preview', xs.start)}, "
+            f"{offset('u', us.start)});  /* x[{xs.start}..{xs.stop - 1}], u[{us.start}..{us.stop - 1}] */\n"
+        )
+        lines.append(
+            f"Part {i}: {code.kind}, states {xs.start}..{xs.stop - 1}, inputs {us.start}..{us.stop - 1}, "
+            f"preview N = {code.N}, {code.ops} operations, {code.size} bytes.\n"
+            + "".join(f"  {line}\n" for line in code.details.splitlines())
+        )
     counts = operation_counts(ctrl)
     comment = (
         f"/* {name}: DecoupledController of {len(ctrl.parts)} parts, generated by icjax on "
@@ -786,8 +843,13 @@ def _decoupled(ctrl: DecoupledController, name: str, precision: str):
         f"int {name}_step(const T x[{up}_NX], const T preview[({up}_NP + 1) * {up}_NX], T u[{up}_NU])\n{{\n"
         "    int status = 0;\n" + "".join(calls) + "    return status;\n}\n"
     )
-    source = (comment + f'#include <float.h>\n#include <math.h>\n#include "{name}.h"\n\n#define T {name}_real\n\n'
-              + "\n".join(parts) + "\n" + step)
+    source = (
+        comment
+        + f'#include <float.h>\n#include <math.h>\n#include "{name}.h"\n\n#define T {name}_real\n\n'
+        + "\n".join(parts)
+        + "\n"
+        + step
+    )
     return header, source, size, counts
 
 
@@ -835,16 +897,31 @@ def export_c(
     directory.mkdir(parents=True, exist_ok=True)
     (directory / f"{name}.h").write_text(header)
     (directory / f"{name}.c").write_text(source)
-    out = {"header": directory / f"{name}.h", "source": directory / f"{name}.c", "data_bytes": size,
-           "operations": sum(counts.values()), "operation_counts": counts}
+    out = {
+        "header": directory / f"{name}.h",
+        "source": directory / f"{name}.c",
+        "data_bytes": size,
+        "operations": sum(counts.values()),
+        "operation_counts": counts,
+    }
     if reference is not None:
         r = np.asarray(reference, dtype=float)
         if r.ndim != 2 or r.shape[1] != n or len(r) < 2:
             raise ValueError(f"reference must have shape (M+1, {n}), got {r.shape}")
         x0 = np.zeros(n) if x0 is None else np.asarray(x0, dtype=float)
-        text = _EXAMPLE.format(name=name, up=up, M=len(r) - 1, n=n, m=m, A=_braces(ctrl.A, precision),
-                               B=_braces(ctrl.B, precision), Q=_braces(ctrl.Q, precision), R=_braces(ctrl.R, precision),
-                               ref=_braces(r, precision), x0=_braces(x0, precision))
+        text = _EXAMPLE.format(
+            name=name,
+            up=up,
+            M=len(r) - 1,
+            n=n,
+            m=m,
+            A=_braces(ctrl.A, precision),
+            B=_braces(ctrl.B, precision),
+            Q=_braces(ctrl.Q, precision),
+            R=_braces(ctrl.R, precision),
+            ref=_braces(r, precision),
+            x0=_braces(x0, precision),
+        )
         (directory / f"{name}_example.c").write_text(text)
         out["example"] = directory / f"{name}_example.c"
     return out

@@ -51,8 +51,16 @@ from scipy.spatial import ConvexHull, Delaunay, QhullError
 from ._linalg import matvec
 from ._validate import tolerance
 
-__all__ = ["ClosedFormError", "InterpolationPair", "PairStructure", "PairSolution", "discover_pair", "assemble_pair",
-           "solve_pair", "step_flops"]
+__all__ = [
+    "ClosedFormError",
+    "InterpolationPair",
+    "PairStructure",
+    "PairSolution",
+    "discover_pair",
+    "assemble_pair",
+    "solve_pair",
+    "step_flops",
+]
 
 MAX_CELLS = 4096  # per facet, before giving up on a (very degenerate) face pair
 

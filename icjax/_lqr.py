@@ -36,7 +36,17 @@ import scipy.linalg
 from ._linalg import cast, split_float32, two_prod, two_sum
 from ._validate import as_matrix, check_pd, check_psd, check_stabilizable
 
-__all__ = ["dlqr", "tracking_gains", "TrackingLQR", "tracking_lqr", "design_gain", "gains_of", "feedforward", "feedforwards", "check_lqr_design"]
+__all__ = [
+    "dlqr",
+    "tracking_gains",
+    "TrackingLQR",
+    "tracking_lqr",
+    "design_gain",
+    "gains_of",
+    "feedforward",
+    "feedforwards",
+    "check_lqr_design",
+]
 
 _SDA_ITERATIONS = 48  # quadratic convergence: error ~ rho(Ac)^(2^k); 48 covers rho = 1 - 1e-12
 

@@ -127,8 +127,7 @@ def _check_family(family, key, n: int, m: int = 1, plant=None, output=None):
     except Exception as err:  # noqa: BLE001  (report any failure of the user's function)
         raise ValueError(f"family(key) failed: {err}") from err
     shapes = tuple(getattr(a, "shape", None) for a in out) if isinstance(out, tuple) else (None,)
-    ok = (len(shapes) in (2, 3) and None not in shapes and len(shapes[1]) == 2 and shapes[1][1] == n
-          and shapes[1][0] >= 2)
+    ok = len(shapes) in (2, 3) and None not in shapes and len(shapes[1]) == 2 and shapes[1][1] == n and shapes[1][0] >= 2
     if plant is None and output is None:
         ok = ok and shapes[0] == (n,) and (len(shapes) == 2 or shapes[2] == (shapes[1][0] - 1, n))
         if not ok:
@@ -168,14 +167,28 @@ _COMPILED: dict = {}  # a few compiled studies, so that a repeated or resumed st
 def _cached_device_chunk(controller, family, key, chunk: int, mesh: Mesh, hooks: dict, dtype, plant=None, output=None):
     """`_device_chunk`, kept for the last few (controller, family, plant, ...) by identity. The
     entry holds the objects themselves, so their ids cannot be reused while it exists."""
-    ident = (id(controller), id(family), np.asarray(jax.random.key_data(key)).tobytes(), chunk,
-             tuple(d.id for d in mesh.devices.flat), tuple((k, id(f)) for k, f in hooks.items()), str(dtype),
-             id(plant), id(output))
+    ident = (
+        id(controller),
+        id(family),
+        np.asarray(jax.random.key_data(key)).tobytes(),
+        chunk,
+        tuple(d.id for d in mesh.devices.flat),
+        tuple((k, id(f)) for k, f in hooks.items()),
+        str(dtype),
+        id(plant),
+        id(output),
+    )
     if ident not in _COMPILED:
         if len(_COMPILED) >= 4:
             _COMPILED.pop(next(iter(_COMPILED)))
-        _COMPILED[ident] = (controller, family, hooks, plant, output,
-                            _device_chunk(controller, family, key, chunk, mesh, hooks, dtype, plant, output))
+        _COMPILED[ident] = (
+            controller,
+            family,
+            hooks,
+            plant,
+            output,
+            _device_chunk(controller, family, key, chunk, mesh, hooks, dtype, plant, output),
+        )
     return _COMPILED[ident][-1]
 
 
@@ -234,7 +247,9 @@ def _host_chunk(controller: HostController, family, key, plant=None, output=None
 
     def compute(start: int, stop: int) -> dict:
         idx = start + jnp.arange(-(-(stop - start) // BLOCK) * BLOCK, dtype=jnp.int32)
-        x0, refs, w, finite = (None if a is None else np.asarray(a).reshape((-1,) + a.shape[2:])[: stop - start] for a in draw(idx))
+        x0, refs, w, finite = (
+            None if a is None else np.asarray(a).reshape((-1,) + a.shape[2:])[: stop - start] for a in draw(idx)
+        )
         summary = jax.device_get(summarize(controller.simulate_batch(x0, refs, w=w, **options), refs, controller.problem))
         return {"summary": summary._asdict(), "extra": {}, "finite": finite}
 
@@ -344,8 +359,9 @@ class _Checkpoint:
         try:
             old = json.loads(manifest.read_text())
         except (OSError, ValueError) as err:
-            raise ValueError(f"checkpoint {str(self.path)!r}: manifest.json is unreadable ({err}); "
-                             "pass another path or delete it") from err
+            raise ValueError(
+                f"checkpoint {str(self.path)!r}: manifest.json is unreadable ({err}); pass another path or delete it"
+            ) from err
         if not isinstance(old, dict) or old.get("format") != _FORMAT:
             raise ValueError(
                 f"checkpoint {str(self.path)!r} has format {old.get('format') if isinstance(old, dict) else None!r}, "
@@ -550,9 +566,13 @@ def monte_carlo(
     if checkpoint is not None:
         probe = _probe(family)(k, jnp.asarray([0, 1, runs - 1], jnp.int32))
         fingerprint = {
-            "runs": runs, "chunk": chunk, "key": np.asarray(jax.random.key_data(k)).tolist(),
+            "runs": runs,
+            "chunk": chunk,
+            "key": np.asarray(jax.random.key_data(k)).tolist(),
             "controller": type(controller).__name__ + ":" + (_digest(controller) if not host else repr(controller)),
-            "family": _digest(probe), "summaries": sorted(hooks), "dtype": str(x0_spec.dtype),
+            "family": _digest(probe),
+            "summaries": sorted(hooks),
+            "dtype": str(x0_spec.dtype),
         }
         if plant is not None:  # only then: checkpoints of studies without a plant keep their fingerprint
             fingerprint["plant"] = _plant_digest(plant, output, probe, m)
@@ -566,16 +586,23 @@ def monte_carlo(
     if jax.process_count() > 1:  # processes resume only the chunks all of them have
         done = np.all(multihost_utils.process_allgather(done), axis=0)
     parts = [None] * n_chunks
-    bar = tqdm(total=runs, unit="run", unit_scale=True, desc=f"monte_carlo {type(controller).__name__}",
-               disable=not progress or jax.process_index() != 0)
+    bar = tqdm(
+        total=runs,
+        unit="run",
+        unit_scale=True,
+        desc=f"monte_carlo {type(controller).__name__}",
+        disable=not progress or jax.process_index() != 0,
+    )
     for c in range(n_chunks):
         lo, hi = c * chunk, min(runs, (c + 1) * chunk)
         out = loaded.pop(c) if done[c] else compute(lo, hi)
         bad = np.flatnonzero(~np.asarray(out["finite"])[: hi - lo])
         if bad.size:
             i = lo + int(bad[0])
-            raise ValueError(f"family returned NaN or inf in x0 or the reference of run {i} "
-                             f"(regenerate it with family(jax.random.fold_in(jax.random.key(key), {i})))")
+            raise ValueError(
+                f"family returned NaN or inf in x0 or the reference of run {i} "
+                f"(regenerate it with family(jax.random.fold_in(jax.random.key(key), {i})))"
+            )
         if not done[c] and store is not None:
             store.save(c, out)
         parts[c] = jax.tree_util.tree_map(lambda a, m=hi - lo: np.asarray(a)[:m], out)
@@ -583,6 +610,9 @@ def monte_carlo(
     bar.close()
     joined = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)
     return MonteCarloResult(
-        summary=RunSummary(**joined["summary"]), extra=joined["extra"], runs=runs,
-        seconds=time.perf_counter() - t_start, resumed_chunks=int(done.sum()),
+        summary=RunSummary(**joined["summary"]),
+        extra=joined["extra"],
+        runs=runs,
+        seconds=time.perf_counter() - t_start,
+        resumed_chunks=int(done.sum()),
     )

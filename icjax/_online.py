@@ -90,7 +90,9 @@ def init(controller: JaxController, reference, dtype=None) -> ControllerState:
     ctrl = cast(controller, reference.dtype)
     ff = controller.feedforwards(reference)  # the designed law (float32: compensated, `feedforwards`)
     return ControllerState(
-        k=jnp.zeros((), jnp.int32), reference=reference, feedforward=tuple(jnp.concatenate([l, jnp.zeros_like(l[:1])]) for l in ff),
+        k=jnp.zeros((), jnp.int32),
+        reference=reference,
+        feedforward=tuple(jnp.concatenate([l, jnp.zeros_like(l[:1])]) for l in ff),
         memory=ctrl.initial_memory(),
     )
 
@@ -177,8 +179,9 @@ def interpolate(controller: JaxController, x, r) -> Decomposition:
 
 
 # ---------------------------------------------------------------------------- the closed loop
-def _check_inputs(controller, x0=None, reference=None, batched: bool = False, w=None, names=("x0", "reference"),
-                  finite: bool = True, plant=None):
+def _check_inputs(
+    controller, x0=None, reference=None, batched: bool = False, w=None, names=("x0", "reference"), finite: bool = True, plant=None
+):
     """Check the arguments of `init`, `step`, `simulate` and `simulate_batch` before tracing.
 
     Shapes are read with ``np.shape`` only, so the checks hold under ``jit`` and ``vmap`` (where
@@ -218,8 +221,9 @@ def _check_inputs(controller, x0=None, reference=None, batched: bool = False, w=
             want_w = lead + (shape_r[-2] - 1,)
             if np.shape(w)[: len(want_w)] != want_w:
                 want = "(" + "".join(f"{a}, " for a in want_w) + "...)"
-                raise ValueError(f"w must have shape {want} (one sample per step, of the shape the plant takes), "
-                                 f"got {np.shape(w)}")
+                raise ValueError(
+                    f"w must have shape {want} (one sample per step, of the shape the plant takes), got {np.shape(w)}"
+                )
     if not finite:
         return
     for name, value in ((r_name, reference), (x_name, x0), ("w", w)):
@@ -319,8 +323,9 @@ def rollout(controller, x0, reference, w=None, trajectory: bool = True, summary:
         x = path if plant is None else jnp.concatenate([jnp.swapaxes(out[3], 0, 1), y_M[:, None]], axis=1)
         u, c, status, pivots = (jnp.swapaxes(a, 0, 1) for a in (u, info.c, info.status, info.pivots))
         outside = ~controller.domain.contains(reference[:, :-1], tol=tolerance(x0.dtype, 10.0))
-        traj = Trajectory(x=x, u=u, c=c, status=status, reference_outside=outside, pivots=pivots,
-                          plant_x=None if plant is None else path)
+        traj = Trajectory(
+            x=x, u=u, c=c, status=status, reference_outside=outside, pivots=pivots, plant_x=None if plant is None else path
+        )
     return traj, (summary_end(acc, y_M, R[-1], controller) if summary else None)
 
 
@@ -339,9 +344,10 @@ def _check_plant_of(controller, plant, output, x0, w, batched: bool, x_name: str
     if plant is None and output is None:
         return
     skip = 1 if batched else 0
-    w_shape = None if w is None else np.shape(w)[skip + 1:]
-    check_plant(plant, output, np.shape(x0)[skip:], x0.dtype, np.shape(controller.A)[-1], np.shape(controller.B)[-1],
-                w_shape, x_name)
+    w_shape = None if w is None else np.shape(w)[skip + 1 :]
+    check_plant(
+        plant, output, np.shape(x0)[skip:], x0.dtype, np.shape(controller.A)[-1], np.shape(controller.B)[-1], w_shape, x_name
+    )
 
 
 def simulate(controller, x0, reference, w=None, plant=None, output=None) -> Trajectory:
@@ -458,5 +464,4 @@ def simulate_batch(controller, x0s, references, w=None, plant=None, output=None)
     _check_inputs(controller, x0s, references, batched=True, w=w, names=("x0s", "references"), plant=plant)
     x0s, references = _as_float(x0s, references)
     _check_plant_of(controller, plant, output, x0s, w, True, "x0s")
-    return _closed_loop(controller, x0s, references, None if w is None else jnp.asarray(w, x0s.dtype), plant=plant,
-                        output=output)
+    return _closed_loop(controller, x0s, references, None if w is None else jnp.asarray(w, x0s.dtype), plant=plant, output=output)

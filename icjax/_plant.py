@@ -76,8 +76,9 @@ def check_plant(plant, output, x_shape, dtype, n: int, m: int, w_shape=None, x_n
         raise ValueError(f"plant(x, u, w) failed for x of shape {x_shape} ({x_name}), u ({m},) and w {w_shape}: {err}") from err
     if _shape_of(nxt) != (x_shape, dtype):
         got = f"shape {_shape_of(nxt)[0]} and dtype {_shape_of(nxt)[1]}" if hasattr(nxt, "shape") else type(nxt).__name__
-        raise ValueError(f"plant(x, u, w) must return the next plant state, of {x_name}'s shape {x_shape} and dtype "
-                         f"{dtype}; got {got}")
+        raise ValueError(
+            f"plant(x, u, w) must return the next plant state, of {x_name}'s shape {x_shape} and dtype {dtype}; got {got}"
+        )
     try:
         y = jax.eval_shape(identity if output is None else output, x)
     except Exception as err:  # noqa: BLE001

@@ -58,9 +58,7 @@ class Polytope:
         if F.ndim < 2:
             raise ValueError(f"Polytope: F must be a 2-D array (p, n), got shape {np.shape(F)}")
         if g.shape != F.shape[:-1]:
-            raise ValueError(
-                f"Polytope: g must have shape {F.shape[:-1]} to match F {F.shape}, got {np.shape(g)}"
-            )
+            raise ValueError(f"Polytope: g must have shape {F.shape[:-1]} to match F {F.shape}, got {np.shape(g)}")
 
     # ------------------------------------------------------------------ construction
     @classmethod

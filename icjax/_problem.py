@@ -128,9 +128,17 @@ class TrackingProblem:
         if any(W is None for W in Ws) and not all(W is None for W in Ws):
             raise ValueError("decoupled problems: either every part has a disturbance set W or none has")
         diag = lambda name: scipy.linalg.block_diag(*[getattr(p, name) for p in problems])
-        return cls(diag("A"), diag("B"), Polytope.product([p.X for p in problems]), Polytope.product([p.U for p in problems]),
-                   diag("Q"), diag("R"), horizon=horizons.pop(),
-                   W=None if Ws[0] is None else Polytope.product(Ws), tail=tails.pop())
+        return cls(
+            diag("A"),
+            diag("B"),
+            Polytope.product([p.X for p in problems]),
+            Polytope.product([p.U for p in problems]),
+            diag("Q"),
+            diag("R"),
+            horizon=horizons.pop(),
+            W=None if Ws[0] is None else Polytope.product(Ws),
+            tail=tails.pop(),
+        )
 
     def with_horizon(self, horizon: int) -> "TrackingProblem":
         return dataclasses.replace(self, horizon=horizon)

@@ -129,8 +129,10 @@ class Constraints(NamedTuple):
 
     def rows(self, stages) -> tuple[np.ndarray, np.ndarray]:
         """Tightened ``(lo, hi)`` of the rows at the prediction steps ``stages``, stage-major."""
-        return (np.concatenate([self.lo + self.t_lo[l] for l in stages]) if len(stages) else self.lo[:0],
-                np.concatenate([self.hi - self.t_hi[l] for l in stages]) if len(stages) else self.hi[:0])
+        return (
+            np.concatenate([self.lo + self.t_lo[l] for l in stages]) if len(stages) else self.lo[:0],
+            np.concatenate([self.hi - self.t_hi[l] for l in stages]) if len(stages) else self.hi[:0],
+        )
 
     def bounds(self, stages) -> tuple[np.ndarray, np.ndarray]:
         """The same as per-coordinate bounds (``self.box`` must exist): ``D`` is a signed permutation."""

@@ -247,8 +247,17 @@ class PiqpBackend:
         _override(s, self.options)
         conv = (lambda M: sp.csc_matrix(M)) if sparse else (lambda M: np.asfortranarray(_dense(M)))
         neq, nin = qp.A.shape[0], qp.C.shape[0]
-        solver.setup(conv(qp.H), np.zeros(qp.nv), conv(qp.A) if neq else None, np.zeros(neq) if neq else None,
-                     conv(qp.C) if nin else None, qp.lo0 if nin else None, qp.hi0 if nin else None, qp.lb, qp.ub)
+        solver.setup(
+            conv(qp.H),
+            np.zeros(qp.nv),
+            conv(qp.A) if neq else None,
+            np.zeros(neq) if neq else None,
+            conv(qp.C) if nin else None,
+            qp.lo0 if nin else None,
+            qp.hi0 if nin else None,
+            qp.lb,
+            qp.ub,
+        )
         return dict(solver=solver, neq=neq, nin=nin)
 
     def solve(self, work, qp, v: QPVectors, guess: WarmStart) -> QPSolution:
@@ -268,9 +277,17 @@ class PiqpBackend:
         # 8-integrator chain (cond(H) 1e10) PIQP ended at max_iter with a primal residual of
         # 2.6e-9 against eps_abs = 2e-9 (the solution exact to 1e-8 in J). Such a result within
         # STALL_FACTOR * eps_abs is accepted, like OSQP's "solved inaccurate"; anything else fails.
-        stalled = status == piqp.PIQP_MAX_ITER_REACHED and max(res.info.primal_res, res.info.dual_res) <= STALL_FACTOR * self.eps_abs
-        return _checked(res.x, np.array(res.y) if work["neq"] else np.zeros(0), np.array(z), np.array(res.z_bu - res.z_bl),
-                        status == piqp.PIQP_SOLVED or stalled, res.info.iter)
+        stalled = (
+            status == piqp.PIQP_MAX_ITER_REACHED and max(res.info.primal_res, res.info.dual_res) <= STALL_FACTOR * self.eps_abs
+        )
+        return _checked(
+            res.x,
+            np.array(res.y) if work["neq"] else np.zeros(0),
+            np.array(z),
+            np.array(res.z_bu - res.z_bl),
+            status == piqp.PIQP_SOLVED or stalled,
+            res.info.iter,
+        )
 
 
 # ---------------------------------------------------------------------------- qpsolvers
@@ -292,18 +309,36 @@ class QpsolversBackend:
         C = qp.C
         sparse = self.name in SPARSE_CAPABLE and qp.formulation == "sparse"
         conv = (lambda M: sp.csc_matrix(M)) if sparse or self.name in ("osqp", "clarabel", "highs") else _dense
-        G = sp.vstack([sp.csr_matrix(C)[fin_hi], -sp.csr_matrix(C)[fin_lo]]) if sp.issparse(C) else np.vstack([C[fin_hi], -C[fin_lo]])
+        G = (
+            sp.vstack([sp.csr_matrix(C)[fin_hi], -sp.csr_matrix(C)[fin_lo]])
+            if sp.issparse(C)
+            else np.vstack([C[fin_hi], -C[fin_lo]])
+        )
         has_lb, has_ub = bool(np.any(_finite(qp.lb))), bool(np.any(_finite(qp.ub)))
-        return dict(H=conv(qp.H), G=conv(G) if G.shape[0] else None, A=conv(qp.A) if qp.A.shape[0] else None,
-                    fin_hi=fin_hi, fin_lo=fin_lo, has_lb=has_lb, has_ub=has_ub)
+        return dict(
+            H=conv(qp.H),
+            G=conv(G) if G.shape[0] else None,
+            A=conv(qp.A) if qp.A.shape[0] else None,
+            fin_hi=fin_hi,
+            fin_lo=fin_lo,
+            has_lb=has_lb,
+            has_ub=has_ub,
+        )
 
     def solve(self, work, qp, v: QPVectors, guess: WarmStart) -> QPSolution:
         import qpsolvers
 
         h = np.concatenate([v.hi[work["fin_hi"]], -v.lo[work["fin_lo"]]])
-        prob = qpsolvers.Problem(work["H"], v.g, work["G"], h if work["G"] is not None else None, work["A"],
-                                 v.b if work["A"] is not None else None,
-                                 lb=v.lb if work["has_lb"] else None, ub=v.ub if work["has_ub"] else None)
+        prob = qpsolvers.Problem(
+            work["H"],
+            v.g,
+            work["G"],
+            h if work["G"] is not None else None,
+            work["A"],
+            v.b if work["A"] is not None else None,
+            lb=v.lb if work["has_lb"] else None,
+            ub=v.ub if work["has_ub"] else None,
+        )
         with warnings.catch_warnings():
             # a failed solve is reported through `found` and flagged as a QP failure
             warnings.simplefilter("ignore")

@@ -55,8 +55,13 @@ class Prediction:
 
     def blocks(self, N: int):
         n, m, px = self.n, self.m, self.px
-        return (self.Phi[: N * n], self.Gamma[: N * n, : N * m], self.QG[: N * n, : N * m],
-                self.DxG[: N * px, : N * m], self.DxPhi[: N * px])
+        return (
+            self.Phi[: N * n],
+            self.Gamma[: N * n, : N * m],
+            self.QG[: N * n, : N * m],
+            self.DxG[: N * px, : N * m],
+            self.DxPhi[: N * px],
+        )
 
     def gamma_q_gamma(self, N: int) -> np.ndarray:
         """``Gamma' Qbar Gamma`` of horizon ``N``: the trailing ``(N m, N m)`` block of the longest

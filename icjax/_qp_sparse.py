@@ -66,11 +66,15 @@ class SparseQP:
         px = 0 if xc.box is not None else len(xc.lo)
         for l in range(N):  # stage l: the rows of u_l, then those of x_{l+1}
             if pu:
-                c_rows.append(sp.hstack([sp.csr_matrix((pu, l * s)), sp.csr_matrix(uc.D), sp.csr_matrix((pu, self.nv - l * s - m))]))
+                c_rows.append(
+                    sp.hstack([sp.csr_matrix((pu, l * s)), sp.csr_matrix(uc.D), sp.csr_matrix((pu, self.nv - l * s - m))])
+                )
                 a, b = uc.rows([l])
                 lo.append(a), hi.append(b)
             if px:
-                c_rows.append(sp.hstack([sp.csr_matrix((px, l * s + m)), sp.csr_matrix(xc.D), sp.csr_matrix((px, self.nv - (l + 1) * s))]))
+                c_rows.append(
+                    sp.hstack([sp.csr_matrix((px, l * s + m)), sp.csr_matrix(xc.D), sp.csr_matrix((px, self.nv - (l + 1) * s))])
+                )
                 a, b = xc.rows([l + 1])
                 lo.append(a), hi.append(b)
         self.C = sp.vstack(c_rows, format="csc") if c_rows else sp.csc_matrix((0, self.nv))
@@ -87,5 +91,11 @@ class SparseQP:
         g[:, :, m:] = -(rbar.reshape(Bn, N, n) @ self.Q.T)
         b = np.zeros((Bn, N * n))
         b[:, :n] = X @ self.Ad.T
-        return QPVectors(g=g.reshape(Bn, -1), b=b, lo=np.broadcast_to(self.lo0, (Bn, len(self.lo0))),
-                         hi=np.broadcast_to(self.hi0, (Bn, len(self.hi0))), lb=self.lb, ub=self.ub)
+        return QPVectors(
+            g=g.reshape(Bn, -1),
+            b=b,
+            lo=np.broadcast_to(self.lo0, (Bn, len(self.lo0))),
+            hi=np.broadcast_to(self.hi0, (Bn, len(self.hi0))),
+            lb=self.lb,
+            ub=self.ub,
+        )

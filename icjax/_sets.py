@@ -119,8 +119,9 @@ def _empty_by(F, g) -> float:
     return float(res.x[-1]) if res.status == 0 else float("inf")
 
 
-def max_invariant_set(A, B, K, X: Polytope, U: Polytope, W: Polytope | None = None, max_iter: int = 500,
-                      tol: float = 1e-9) -> InvariantSet:
+def max_invariant_set(
+    A, B, K, X: Polytope, U: Polytope, W: Polytope | None = None, max_iter: int = 500, tol: float = 1e-9
+) -> InvariantSet:
     """Algorithm 1: the maximal (robust) positively invariant set of ``A + BK`` in ``X`` with ``Kx in U``.
 
     Parameters

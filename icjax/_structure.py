@@ -117,7 +117,9 @@ class Structure:
         for s in self.sets:
             valid = np.asarray(s.valid)
             rows = [(int(b), int(t)) for b, t in zip(np.asarray(s.base), np.asarray(s.power))]
-            verts = [frozenset(rows[r] for r in vr) for vr, ok in zip(np.asarray(s.vertex_rows), np.asarray(s.vertex_valid)) if ok]
+            verts = [
+                frozenset(rows[r] for r in vr) for vr, ok in zip(np.asarray(s.vertex_rows), np.asarray(s.vertex_valid)) if ok
+            ]
             row_names.append(rows)
             vertex_names.append(verts)
             sets.append((frozenset(r for r, ok in zip(rows, valid) if ok), bool(np.asarray(s.shrink))))

@@ -27,9 +27,7 @@ def shard_batch(x0s, references, devices=None):
     devices = list(jax.devices() if devices is None else devices)
     x0s, references = np.asarray(x0s), np.asarray(references)
     if x0s.ndim != 2 or references.ndim != 3 or len(x0s) != len(references):
-        raise ValueError(
-            f"x0s must be (B, n) and references (B, M+1, n) with the same B, got {x0s.shape} and {references.shape}"
-        )
+        raise ValueError(f"x0s must be (B, n) and references (B, M+1, n) with the same B, got {x0s.shape} and {references.shape}")
     B = len(x0s)
     pad = (-B) % len(devices)
     if pad:  # repeat the last sample: padding runs are real closed loops, dropped afterwards

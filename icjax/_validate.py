@@ -56,9 +56,7 @@ def check_stabilizable(A: np.ndarray, B: np.ndarray, name: str = "(A, B)") -> No
         if abs(lam) >= 1.0 - 1e-12:
             M = np.hstack([A - lam * np.eye(n), B])
             if np.linalg.matrix_rank(M, tol=1e-9 * max(1.0, np.abs(M).max())) < n:
-                raise ValueError(
-                    f"{name} is not stabilisable: the mode at eigenvalue {lam:.6g} cannot be moved by B"
-                )
+                raise ValueError(f"{name} is not stabilisable: the mode at eigenvalue {lam:.6g} cannot be moved by B")
 
 
 def tolerance(dtype, scale):

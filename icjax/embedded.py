@@ -34,8 +34,19 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["CORTEX_M4F", "STRICT_C99", "CORTEX_M4F_CYCLES", "Footprint", "Budget", "arm_build", "footprint",
-           "operation_budget", "section_sizes", "stack_bound", "find_tool"]
+__all__ = [
+    "CORTEX_M4F",
+    "STRICT_C99",
+    "CORTEX_M4F_CYCLES",
+    "Footprint",
+    "Budget",
+    "arm_build",
+    "footprint",
+    "operation_budget",
+    "section_sizes",
+    "stack_bound",
+    "find_tool",
+]
 
 CORTEX_M4F = ("-mcpu=cortex-m4", "-mthumb", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard")
 """Code generation for the Cortex-M4F with its single-precision FPU (hard-float ABI)."""
@@ -84,8 +95,10 @@ class Footprint:
 
     def __str__(self) -> str:
         stack = "" if self.stack is None else f", stack of the step {self.stack} B (static bound)"
-        return (f"{Path(self.path).name}: flash {self.flash} B (text {self.text}, rodata {self.rodata}, "
-                f"data {self.data}), RAM {self.ram} B (data {self.data}, bss {self.bss}){stack}")
+        return (
+            f"{Path(self.path).name}: flash {self.flash} B (text {self.text}, rodata {self.rodata}, "
+            f"data {self.data}), RAM {self.ram} B (data {self.data}, bss {self.bss}){stack}"
+        )
 
 
 def find_tool(name: str) -> str:
@@ -140,8 +153,16 @@ def section_sizes(path, size_tool: str = "arm-none-eabi-size") -> Footprint:
     return Footprint(Path(path), text, rodata, data, bss, loaded, cmd)
 
 
-def arm_build(source_dir, name: str = "icjax_ctrl", *, outdir=None, cc: str = "arm-none-eabi-gcc",
-              cpu_flags=CORTEX_M4F, flags=STRICT_C99, extra_flags=()) -> Footprint:
+def arm_build(
+    source_dir,
+    name: str = "icjax_ctrl",
+    *,
+    outdir=None,
+    cc: str = "arm-none-eabi-gcc",
+    cpu_flags=CORTEX_M4F,
+    flags=STRICT_C99,
+    extra_flags=(),
+) -> Footprint:
     """Cross-compile ``source_dir/NAME.c`` (from `icjax.export_c`) to ``NAME.o`` and measure it.
 
     Parameters
@@ -180,8 +201,18 @@ def arm_build(source_dir, name: str = "icjax_ctrl", *, outdir=None, cc: str = "a
     stack, frames, external = None, {}, ()
     with tempfile.TemporaryDirectory() as tmp:
         probe = Path(tmp) / f"{name}.o"
-        cmd_su = (compiler, *flags, *cpu_flags, *extra_flags, "-fstack-usage", "-fcallgraph-info=su", "-c", str(src),
-                  "-o", str(probe))
+        cmd_su = (
+            compiler,
+            *flags,
+            *cpu_flags,
+            *extra_flags,
+            "-fstack-usage",
+            "-fcallgraph-info=su",
+            "-c",
+            str(src),
+            "-o",
+            str(probe),
+        )
         if subprocess.run(cmd_su, capture_output=True, text=True, cwd=tmp).returncode == 0:
             ci = probe.with_suffix(".ci")
             if ci.is_file():
@@ -269,8 +300,18 @@ def footprint(controller, name: str = "icjax_ctrl", precision: str = "float", wo
     with tempfile.TemporaryDirectory() as tmp:
         export_c(controller, tmp, name=name, precision=precision)
         fp = arm_build(tmp, name, **build)
-        return Footprint(Path(fp.path.name), fp.text, fp.rodata, fp.data, fp.bss, fp.sections, fp.command, fp.stack,
-                         fp.frames, fp.external_calls)
+        return Footprint(
+            Path(fp.path.name),
+            fp.text,
+            fp.rodata,
+            fp.data,
+            fp.bss,
+            fp.sections,
+            fp.command,
+            fp.stack,
+            fp.frames,
+            fp.external_calls,
+        )
 
 
 CORTEX_M4F_CYCLES = {"mul": 1, "add": 1, "div": 14, "cmp": 2}
@@ -346,19 +387,31 @@ class Budget:
 
     def __str__(self) -> str:
         ops = ", ".join(f"{v} {k}" for k, v in self.operations.items())
-        text = (f"{self.total_operations} operations per step ({ops}); estimated {self.cycles:.0f} cycles "
-                f"({self.arithmetic:.0f} arithmetic + {self.memory:.0f} loads and flash waits) = "
-                f"{self.seconds * 1e6:.0f} us at {self.clock_hz / 1e6:g} MHz, {100 * self.fraction:.2f} % of the "
-                f"{self.period_s * 1e3:g} ms period")
+        text = (
+            f"{self.total_operations} operations per step ({ops}); estimated {self.cycles:.0f} cycles "
+            f"({self.arithmetic:.0f} arithmetic + {self.memory:.0f} loads and flash waits) = "
+            f"{self.seconds * 1e6:.0f} us at {self.clock_hz / 1e6:g} MHz, {100 * self.fraction:.2f} % of the "
+            f"{self.period_s * 1e3:g} ms period"
+        )
         if self.instructions is not None:
-            text += (f"; from {self.instructions:.0f} instructions: {self.lower_s * 1e6:.0f} us (1 per cycle) to "
-                     f"{self.upper_s * 1e6:.0f} us ({1 + self.wait_states} cycles each), "
-                     f"{100 * self.lower_s / self.period_s:.1f} to {100 * self.upper_s / self.period_s:.1f} % of the period")
+            text += (
+                f"; from {self.instructions:.0f} instructions: {self.lower_s * 1e6:.0f} us (1 per cycle) to "
+                f"{self.upper_s * 1e6:.0f} us ({1 + self.wait_states} cycles each), "
+                f"{100 * self.lower_s / self.period_s:.1f} to {100 * self.upper_s / self.period_s:.1f} % of the period"
+            )
         return text
 
 
-def operation_budget(controller, clock_hz: float = 168e6, period_s: float = 0.01, *, cycles_per_op=None,
-                     load_cycles: float = 2.0, wait_states: int = FLASH_WAIT_STATES, instructions=None) -> Budget:
+def operation_budget(
+    controller,
+    clock_hz: float = 168e6,
+    period_s: float = 0.01,
+    *,
+    cycles_per_op=None,
+    load_cycles: float = 2.0,
+    wait_states: int = FLASH_WAIT_STATES,
+    instructions=None,
+) -> Budget:
     """The worst-case operations of one exported step (``precision="float"`` on the FPU) and
     an estimate of their time against the sampling period.
 
@@ -383,5 +436,12 @@ def operation_budget(controller, clock_hz: float = 168e6, period_s: float = 0.01
     missing = set(counts) - set(cycles)
     if missing:
         raise ValueError(f"cycles_per_op lacks {sorted(missing)}")
-    return Budget(counts, cycles, float(load_cycles), int(wait_states), float(clock_hz), float(period_s),
-                  None if instructions is None else float(instructions))
+    return Budget(
+        counts,
+        cycles,
+        float(load_cycles),
+        int(wait_states),
+        float(clock_hz),
+        float(period_s),
+        None if instructions is None else float(instructions),
+    )

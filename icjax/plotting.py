@@ -8,8 +8,15 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["polytope_outline", "plot_polytope", "plot_sets", "plot_state_plane", "plot_tracking", "plot_signals",
-           "plot_histograms"]
+__all__ = [
+    "polytope_outline",
+    "plot_polytope",
+    "plot_sets",
+    "plot_state_plane",
+    "plot_tracking",
+    "plot_signals",
+    "plot_histograms",
+]
 
 
 def _axes(ax):

@@ -366,10 +366,16 @@ ACCELERATION = {"lateral": (-3.9, 3.9), "vertical": (-3.0, 5.0)}
 #: `DISTURBANCE_HALF_WIDTHS`: a slower gain has a larger nominal set but lets the disturbance
 #: accumulate further); ``mid`` (eIC's ``Omega_s``): see `designs`.
 DESIGN_WEIGHTS = {
-    "lateral": {"high": VEHICLE_COST, "mid": (np.diag([1.0, 0.05]), np.array([[4e-3]])),
-                "low": (np.diag([2.8, 0.03]), np.array([[1.0]]))},
-    "vertical": {"high": VEHICLE_COST, "mid": (np.diag([1.0, 0.05]), np.array([[4e-3]])),
-                 "low": (np.diag([5.0, 0.04]), np.array([[1.0]]))},
+    "lateral": {
+        "high": VEHICLE_COST,
+        "mid": (np.diag([1.0, 0.05]), np.array([[4e-3]])),
+        "low": (np.diag([2.8, 0.03]), np.array([[1.0]])),
+    },
+    "vertical": {
+        "high": VEHICLE_COST,
+        "mid": (np.diag([1.0, 0.05]), np.array([[4e-3]])),
+        "low": (np.diag([5.0, 0.04]), np.array([[1.0]])),
+    },
 }
 
 #: Half-widths ``(p [m], v [m/s])`` of the per-axis boxes ``W`` of the robust designs: the
@@ -427,8 +433,18 @@ def vehicle_problems(N: int = 800, W=None, acceleration=None, dt: float = 0.01, 
         lo, hi = (float(a) for a in acceleration[axis])
         if not lo < 0 < hi:
             raise ValueError(f"acceleration[{axis!r}] must be (lower < 0 < upper), got {acceleration[axis]!r}")
-        out.append(TrackingProblem(A, B, Polytope.box([-p, -5.0], [p, 5.0]), Polytope.box([lo], [hi]), *VEHICLE_COST,
-                                   horizon=N, W=None if W is None else W[axis], tail=tail))
+        out.append(
+            TrackingProblem(
+                A,
+                B,
+                Polytope.box([-p, -5.0], [p, 5.0]),
+                Polytope.box([lo], [hi]),
+                *VEHICLE_COST,
+                horizon=N,
+                W=None if W is None else W[axis],
+                tail=tail,
+            )
+        )
     return tuple(out)
 
 
@@ -457,9 +473,22 @@ def _axis_design(kind: str, problem: TrackingProblem, weights: dict, safe: bool)
 
     names = {"ic": ("high", "low"), "eic": ("high", "mid", "low"), "lqr": ("high", "low")}[kind]
     W = problem.W
-    key = (kind, bool(safe), _key(problem.A, problem.B, problem.X.F, problem.X.g, problem.U.F, problem.U.g,
-                                  problem.Q, problem.R, *(() if W is None else (W.F, W.g))),
-           _key(*(a for n in names for a in weights[n])))
+    key = (
+        kind,
+        bool(safe),
+        _key(
+            problem.A,
+            problem.B,
+            problem.X.F,
+            problem.X.g,
+            problem.U.F,
+            problem.U.g,
+            problem.Q,
+            problem.R,
+            *(() if W is None else (W.F, W.g)),
+        ),
+        _key(*(a for n in names for a in weights[n])),
+    )
     if key not in _DISCOVERED:
         w = {n: weights[n] for n in names}
         if kind == "ic":
@@ -475,12 +504,12 @@ def _axis_design(kind: str, problem: TrackingProblem, weights: dict, safe: bool)
     if ctrl.horizon == problem.horizon and ctrl.tail == problem.tail:
         return ctrl
     # the horizon and the tail are static fields of the laws and enter nothing else (sets, cells, filter)
-    return dataclasses.replace(ctrl, laws=tuple(dataclasses.replace(law, horizon=int(problem.horizon), tail=problem.tail)
-                                                for law in ctrl.laws))
+    return dataclasses.replace(
+        ctrl, laws=tuple(dataclasses.replace(law, horizon=int(problem.horizon), tail=problem.tail) for law in ctrl.laws)
+    )
 
 
-def designs(N: int = 800, kinds=_KINDS, safe: bool = True, robust: bool = True, W=None, weights=None,
-            tail: str = "hold") -> dict:
+def designs(N: int = 800, kinds=_KINDS, safe: bool = True, robust: bool = True, W=None, weights=None, tail: str = "hold") -> dict:
     """The vehicle's controllers of ``experiments/crazyflie.py``: per kind, both axes and their
     decoupled combination.
 
@@ -588,5 +617,5 @@ def mismatch_box(controllers, family, runs: int, key=0, margin: float = 1.5, gus
     peaks = {name: np.max(np.abs(mismatch(c, family, runs, key, plant)), axis=(0, 1)) for name, c in named.items()}
     top = np.max(np.stack(list(peaks.values())), axis=0)
     extra = None if not gust_bound else gust_half_widths(gust_bound)
-    W = {axis: fit_box(top[None, 2 * i:2 * i + 2], margin=margin, extra=extra) for i, axis in enumerate(AXES)}
+    W = {axis: fit_box(top[None, 2 * i : 2 * i + 2], margin=margin, extra=extra) for i, axis in enumerate(AXES)}
     return W, peaks

@@ -131,8 +131,18 @@ def tune(
     value_and_grad = _loss(problem, weights_of, penalty)
     opt = optax.inject_hyperparams(optax.adam)(learning_rate=lr)
     state = opt.init(theta)
-    history = dict(step=[], mean_J=[], penalty=[], lr=[], structure_changes=0, rejected=0, design_failures=0,
-                   sizes=[dict(sizes)], time_grad_s=0.0, time_design_s=0.0)
+    history = dict(
+        step=[],
+        mean_J=[],
+        penalty=[],
+        lr=[],
+        structure_changes=0,
+        rejected=0,
+        design_failures=0,
+        sizes=[dict(sizes)],
+        time_grad_s=0.0,
+        time_design_s=0.0,
+    )
     bar = tqdm(range(steps + 1), desc="tune", leave=False, disable=not progress)
     for step in bar:
         t0 = time.perf_counter()

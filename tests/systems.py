@@ -50,8 +50,9 @@ def mpc_runs(problem: icjax.TrackingProblem, count: int, M: int, seed: int = 0, 
     inner = icjax.Polytope(problem.X.F, 0.7 * problem.X.g)
     x0s, refs = [], []
     for _ in range(max_tries):
-        cand, _ = icjax.references.random_references(rng, 2 * count, N=M, domain=inner, direction=np.eye(n)[0],
-                                                     amplitude=(0.5, 4.0), level=(-2.0, 2.0))
+        cand, _ = icjax.references.random_references(
+            rng, 2 * count, N=M, domain=inner, direction=np.eye(n)[0], amplitude=(0.5, 4.0), level=(-2.0, 2.0)
+        )
         for r in cand:
             x0 = rng.uniform(-1.0, 1.0, n) * 2.0 * 0.3 ** np.arange(n)
             if mpc.solve_qp(x0, r, 0)[1].ok:

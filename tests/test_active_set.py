@@ -106,8 +106,9 @@ def test_closed_loop_equals_the_highs_loop(n):
     """J to 1e-8 against icjax.LPController (HiGHS every step) on random plants, warm starts on."""
     problem, kw = plant(n)
     ctrl = icjax.design_ic(problem, solver="active_set", **kw)
-    family = icjax.references.paper_family(ctrl.domain, N=40, starts="inside", direction=np.ones(n) / np.sqrt(n),
-                                           amplitude=(0.5, 2.0), level=(-1.0, 1.0))
+    family = icjax.references.paper_family(
+        ctrl.domain, N=40, starts="inside", direction=np.ones(n) / np.sqrt(n), amplitude=(0.5, 2.0), level=(-1.0, 1.0)
+    )
     x0, refs = jax.jit(jax.vmap(family))(jax.random.split(jax.random.key(n), 6))
     tr = icjax.simulate_batch(ctrl, x0, refs)
     assert float(jnp.mean(tr.pivots)) < 2.0 and not np.any(tr.max_pivots)  # warm starts: few pivots
@@ -120,8 +121,11 @@ def test_closed_loop_equals_the_highs_loop(n):
         np.testing.assert_array_equal(np.asarray(tr.infeasible[i]), ref.infeasible)
 
 
-@pytest.mark.parametrize("design,safe", [(icjax.design_ic, False), (icjax.design_ic, True), (icjax.design_eic, True)],
-                         ids=["ic-published", "ic-safe", "eic-safe"])
+@pytest.mark.parametrize(
+    "design,safe",
+    [(icjax.design_ic, False), (icjax.design_ic, True), (icjax.design_eic, True)],
+    ids=["ic-published", "ic-safe", "eic-safe"],
+)
 @pytest.mark.slow
 def test_active_set_and_closed_form_give_the_same_closed_loop(design, safe):
     x0s = np.array([[0.0, 0.0], [6.0, -2.0], [-9.5, 4.5]])  # the last one outside Omega_v
@@ -141,7 +145,9 @@ def test_three_d_closed_form_and_active_set_agree():
     optimum value c may not."""
     problem, kw = plant(3)
     cf, aset = icjax.design_ic(problem, solver="closed_form", **kw), icjax.design_ic(problem, solver="active_set", **kw)
-    family = icjax.references.paper_family(cf.domain, N=40, direction=np.ones(3) / np.sqrt(3), amplitude=(0.5, 2.0), level=(-1, 1))
+    family = icjax.references.paper_family(
+        cf.domain, N=40, direction=np.ones(3) / np.sqrt(3), amplitude=(0.5, 2.0), level=(-1, 1)
+    )
     x0, refs = jax.jit(jax.vmap(family))(jax.random.split(jax.random.key(0), 64))
     tr = icjax.simulate_batch(cf, x0, refs)
     steps = tr.x.shape[1] - 1
@@ -182,6 +188,7 @@ def test_gradient_through_the_active_set_loop():
     assert ga == pytest.approx(fa, rel=1e-5)
 
 
+@pytest.mark.slow
 def test_pivot_limit_is_flagged_and_falls_back():
     ctrl = icjax.design_ic(P, solver="active_set")
     tight = dataclasses.replace(ctrl, pairs=(dataclasses.replace(ctrl.pairs[0], max_pivots=1),))

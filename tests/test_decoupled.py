@@ -53,7 +53,9 @@ def assert_equals_parts(tr, parts, dec, runs, atol=1e-12):
         np.testing.assert_allclose(np.asarray(c), np.asarray(run.c), atol=atol, err_msg=f"c of part {i}")
         status = status | np.asarray(run.status)
     np.testing.assert_array_equal(np.asarray(tr.status), status)
-    np.testing.assert_array_equal(np.asarray(tr.reference_outside), np.any([np.asarray(r.reference_outside) for r in runs], axis=0))
+    np.testing.assert_array_equal(
+        np.asarray(tr.reference_outside), np.any([np.asarray(r.reference_outside) for r in runs], axis=0)
+    )
     np.testing.assert_array_equal(np.asarray(tr.pivots), sum(np.asarray(r.pivots) for r in runs))
 
 
@@ -81,6 +83,7 @@ def test_equals_the_parts_simulated_separately(combos, combo):
     np.testing.assert_array_equal(np.asarray(s.saturated), np.asarray(np.sum(tr.saturated, axis=-1)))
 
 
+@pytest.mark.slow
 def test_step_api_equals_the_parts_steps(combos):
     parts = combos["mixed"]
     dec = icjax.decoupled(parts)

@@ -29,7 +29,11 @@ def _designs():
         for safe in (False, True):
             tag = f"{plant}{' safe' if safe else ''}"
             yield f"{tag} IC", icjax.design_ic(problem, safe=safe, **w), w
-            yield f"{tag} LQR", icjax.design_lqr(problem, law=w["high"], low=w["low"], safe=safe), dict(law=w["high"], low=w["low"])
+            yield (
+                f"{tag} LQR",
+                icjax.design_lqr(problem, law=w["high"], low=w["low"], safe=safe),
+                dict(law=w["high"], low=w["low"]),
+            )
             if plant == "2d":
                 w3 = dict(w, mid=W["mid"])
                 yield f"{tag} eIC", icjax.design_eic(problem, safe=safe, **w3), w3
@@ -61,6 +65,7 @@ def test_redesign_at_the_design_weights_is_the_design(name, ctrl, w):
     assert max(errors.values()) <= 1e-12, max(errors.items(), key=lambda kv: kv[1])
 
 
+@pytest.mark.slow
 def test_redesign_matches_a_fresh_design_while_the_structure_holds():
     ctrl = icjax.design_ic(PROBLEM)
     low = (W["low"][0] * np.diag([1.001, 1.0]), W["low"][1])  # 0.1% of Qv keeps the structure

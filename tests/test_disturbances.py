@@ -122,7 +122,9 @@ def test_robust_safe_controllers_never_violate_under_disturbances():
     for name, design in (("IC", icjax.design_ic), ("eIC", icjax.design_eic), ("LQR", icjax.design_lqr)):
         counts[f"robust {name} safe"] = icjax.monte_carlo(design(PW, safe=True), family, 10_000, key=3, progress=False)
     for name, design, safe in (("IC", icjax.design_ic, False), ("IC", icjax.design_ic, True), ("LQR", icjax.design_lqr, True)):
-        counts[f"nominal {name}{' safe' if safe else ''}"] = icjax.monte_carlo(design(P, safe=safe), family, 2000, key=3, progress=False)
+        counts[f"nominal {name}{' safe' if safe else ''}"] = icjax.monte_carlo(
+            design(P, safe=safe), family, 2000, key=3, progress=False
+        )
     counts = {k: v.table()["runs violating X or U"] for k, v in counts.items()}
     assert all(v == 0 for k, v in counts.items() if k.startswith("robust")), counts
     assert all(v > 0 for k, v in counts.items() if k.startswith("nominal")), counts
@@ -177,6 +179,7 @@ def test_nesting_remedies_on_an_integrator_chain():
     assert np.all(np.isfinite(np.asarray(tr.x)))
 
 
+@pytest.mark.slow
 def test_disturbance_generators_stay_in_w():
     diamond = icjax.Polytope.from_arrays([[1, 1], [-1, -1], [1, -1], [-1, 1]], [0.1] * 4)
     key = jax.random.key(0)

@@ -51,8 +51,10 @@ MISSING = harness.missing_tools()
 @pytest.fixture(scope="module", autouse=True)
 def _tools():
     if MISSING:
-        message = (f"embedded bench: {', '.join(MISSING)} not on PATH (Debian: apt-get install gcc-arm-none-eabi "
-                   "libnewlib-arm-none-eabi qemu-system-arm)")
+        message = (
+            f"embedded bench: {', '.join(MISSING)} not on PATH (Debian: apt-get install gcc-arm-none-eabi "
+            "libnewlib-arm-none-eabi qemu-system-arm)"
+        )
         if harness.ci():
             pytest.fail(message + "; CI is set, so a missing tool fails the test")
         pytest.skip(message)
@@ -73,10 +75,13 @@ def check_run(run, ctrl, tol=1e-5, tol64=None, max_ties=0):
     if run.precision == "float":  # no soft-float calls: the compiler's bound covers the whole step
         assert run.controller.external_calls == () and run.stack_bytes <= run.controller.stack, run.controller
     report = harness.compare(run, ctrl, tol=tol, tol64=tol64, max_ties=max_ties)
-    print(f"  C vs JAX: max |u_C - u_JAX| / bound = {report['max_rel_error']:.3g}"
-          + "".join(f", {k} {report[k]:.3g}" for k in ("max_rel_error_64", "max_rel_error_64_untied", "jax32_rel_error_64")
-                    if k in report)
-          + "".join(f", {k} {report[k]}" for k in ("ties", "jax32_excused") if k in report))
+    print(
+        f"  C vs JAX: max |u_C - u_JAX| / bound = {report['max_rel_error']:.3g}"
+        + "".join(
+            f", {k} {report[k]:.3g}" for k in ("max_rel_error_64", "max_rel_error_64_untied", "jax32_rel_error_64") if k in report
+        )
+        + "".join(f", {k} {report[k]}" for k in ("ties", "jax32_excused") if k in report)
+    )
     # the vectors: states inside and outside the domain, every shape of preview, flagged steps
     inside = np.asarray(ctrl.domain.contains(run.x.astype(float)))
     assert 0.2 < inside.mean() < 0.95, inside.mean()
@@ -102,6 +107,7 @@ def test_safe_paper_ic_double_on_stm32f405(paper_ic, tmp_path):
     check_run(run, paper_ic, tol=1e-9)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["paper-eIC-safe", "2in-IC-safe"])
 def test_other_designs_on_stm32f405(case, tmp_path):
     """An eIC (a chain of three pairs) and a two-input IC (the m = 2 projection of the filter)."""

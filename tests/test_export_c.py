@@ -22,7 +22,9 @@ def build(ctrl, tmp_path, precision="double", name="ctrl"):
     """Export, compile to a shared library (strict flags), load the step function."""
     out = icjax.export_c(ctrl, tmp_path, name=name, precision=precision)
     lib = tmp_path / f"lib{name}.so"
-    subprocess.run([CC, *FLAGS, "-shared", "-fPIC", str(out["source"]), "-o", str(lib), "-lm"], check=True, capture_output=True, text=True)
+    subprocess.run(
+        [CC, *FLAGS, "-shared", "-fPIC", str(out["source"]), "-o", str(lib), "-lm"], check=True, capture_output=True, text=True
+    )
     T = ctypes.c_double if precision == "double" else ctypes.c_float
     step = getattr(ctypes.CDLL(str(lib)), f"{name}_step")
     step.restype = ctypes.c_int
@@ -66,7 +68,11 @@ def _cases():
         r = np.outer(3.0 * np.sin(2 * np.pi * t / 30), np.ones(n) / np.sqrt(n))
         yield f"{tag}-IC", lambda safe, q=q, hi=hi, lo=lo: icjax.design_ic(q, high=hi, low=lo, safe=safe), r
         if tag == "3d":  # the active-set solver in C: eIC above, IC here
-            yield f"{tag}-IC-as", lambda safe, q=q, hi=hi, lo=lo: icjax.design_ic(q, high=hi, low=lo, safe=safe, solver="active_set"), r
+            yield (
+                f"{tag}-IC-as",
+                lambda safe, q=q, hi=hi, lo=lo: icjax.design_ic(q, high=hi, low=lo, safe=safe, solver="active_set"),
+                r,
+            )
         yield f"{tag}-LQR", lambda safe, q=q, hi=hi, lo=lo: icjax.design_lqr(q, law=hi, low=lo, safe=safe), r
 
 
@@ -117,6 +123,7 @@ def test_c_randomised_states_equal_the_jax_step(name, tmp_path):
     assert outside > 50 and np.any(np.asarray(info.status) & (icjax.Status.INFEASIBLE | icjax.Status.EMPTY))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["2d-IC", "2d-eIC-safe", "2in-LQR-safe"])
 def test_c_float_closed_loop_cost(name, tmp_path):
     """float: J within 1e-3 (relative) of the JAX float32 closed loop."""
@@ -257,7 +264,8 @@ def test_c_float_feedforward_is_compensated(tmp_path):
     refs = np.stack([p, A[:, None] * w[:, None] * np.cos(w[:, None] * t + ph[:, None])], axis=2).astype(np.float32)
     x = (refs[:, 0] + rng.uniform(-0.05, 0.05, (count, 2))).astype(np.float32)
     u64, _, info = jax.jit(jax.vmap(lambda x, r: icjax.step(ctrl, icjax.init(ctrl, r), x)))(
-        jnp.asarray(x, float), jnp.asarray(refs, float))
+        jnp.asarray(x, float), jnp.asarray(refs, float)
+    )
     free = np.asarray(info.status) == 0
     assert free.sum() > 100
     errors = {}

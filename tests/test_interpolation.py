@@ -67,9 +67,7 @@ def check_against_highs(x, r, outer, inner, outer_off, inner_off, decompose):
 def test_paper_example_exact_on_10k_samples(paper_ic):
     x, r = random_states(paper_ic, 10_000, 0)
     f = jax.jit(jax.vmap(lambda x, r: solve_pair(paper_ic.pair, x, jnp.zeros(2), r)))
-    feas, infeas = check_against_highs(
-        x, r, paper_ic.omega_low, paper_ic.omega_high, lambda r: 0 * r, lambda r: r, f
-    )
+    feas, infeas = check_against_highs(x, r, paper_ic.omega_low, paper_ic.omega_high, lambda r: 0 * r, lambda r: r, f)
     assert feas > 1000 and infeas > 1000  # both cases really exercised
 
 
@@ -78,9 +76,7 @@ def test_other_dimensions_exact(other_ic):
     n = other_ic.A.shape[0]
     x, r = random_states(other_ic, 2000, 1)
     f = jax.jit(jax.vmap(lambda x, r: solve_pair(other_ic.pair, x, jnp.zeros(n), r)))
-    feas, infeas = check_against_highs(
-        x, r, other_ic.omega_low, other_ic.omega_high, lambda r: 0 * r, lambda r: r, f
-    )
+    feas, infeas = check_against_highs(x, r, other_ic.omega_low, other_ic.omega_high, lambda r: 0 * r, lambda r: r, f)
     assert feas > 300 and infeas > 300
 
 
@@ -109,6 +105,7 @@ def test_interpolate_decomposition(paper_ic):
     np.testing.assert_allclose(np.asarray(dec.outer)[~feasible], x[~feasible])
 
 
+@pytest.mark.slow
 def test_eic_decomposition_picks_the_deciding_pair():
     """eIC: x - r in Omega_s decides the s-o pair (both parts shifted), else the v-s pair."""
     eic = icjax.design_eic(icjax.paper_problem())

@@ -93,6 +93,7 @@ def test_paper_facet_counts():
     assert counts["high"] == 6 and counts["low"] == 22
 
 
+@pytest.mark.slow
 def test_facets_are_differentiable_in_K():
     p = icjax.paper_problem()
     K = design_gain(p.A, p.B, p.Q, p.R)

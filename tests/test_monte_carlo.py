@@ -78,6 +78,7 @@ def test_identical_for_two_chunk_sizes(safe_ic, family, study):
     np.testing.assert_array_equal(as_array(other), as_array(study))
 
 
+@pytest.mark.slow
 def test_a_user_family_and_a_user_statistic(safe_ic):
     """A family written by the user (steps from random starts inside a box), and a per-run
     statistic computed in the loop from the trajectory."""
@@ -100,6 +101,7 @@ def test_a_user_family_and_a_user_statistic(safe_ic):
     np.testing.assert_array_equal(as_array(plain), as_array(res))
 
 
+@pytest.mark.slow
 def test_mpc_joins_on_the_same_runs(family, study):
     mpc = icjax.MPC(P, horizon=60)
     res = icjax.monte_carlo(mpc, family, 5, key=7, progress=False)
@@ -110,6 +112,7 @@ def test_mpc_joins_on_the_same_runs(family, study):
     assert np.all(res.summary.cost <= np.asarray(study.summary.cost[:5]) * (1 + 1e-9))  # MPC is the optimum
 
 
+@pytest.mark.slow
 def test_bad_input(safe_ic, family, tmp_path):
     with pytest.raises(ValueError, match="runs must be an integer >= 1"):
         icjax.monte_carlo(safe_ic, family, 0)
@@ -158,7 +161,7 @@ def _truncate(f, ck):
 
 def _flip_bytes(f, ck):
     data = bytearray(f.read_bytes())
-    data[len(data) // 2: len(data) // 2 + 8] = bytes(b ^ 0xFF for b in data[len(data) // 2: len(data) // 2 + 8])
+    data[len(data) // 2 : len(data) // 2 + 8] = bytes(b ^ 0xFF for b in data[len(data) // 2 : len(data) // 2 + 8])
     f.write_bytes(bytes(data))
 
 
@@ -273,7 +276,9 @@ def test_bad_chunk_sizes(safe_ic, family, chunk):
 
 def _run_python(code, env=None, timeout=600):
     env = dict(os.environ, JAX_PLATFORMS="cpu", **(env or {}))
-    return subprocess.Popen([sys.executable, "-c", textwrap.dedent(code)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(code)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
 
 
 STUDY = """
@@ -289,7 +294,9 @@ family = icjax.references.paper_family(ctrl.domain, N=60)
 def test_resume_after_kill_9_gives_the_identical_result(safe_ic, family, tmp_path):
     ck = tmp_path / "ck"
     runs = 256 * 24
-    proc = _run_python(STUDY + f"icjax.monte_carlo(ctrl, family, {runs}, key=5, chunk=256, checkpoint={str(ck)!r}, progress=False)")
+    proc = _run_python(
+        STUDY + f"icjax.monte_carlo(ctrl, family, {runs}, key=5, chunk=256, checkpoint={str(ck)!r}, progress=False)"
+    )
     deadline = time.time() + 300
     while time.time() < deadline and len(list(ck.glob("chunk_*.npz"))) < 3:
         time.sleep(0.05)
@@ -307,11 +314,15 @@ def test_resume_after_kill_9_gives_the_identical_result(safe_ic, family, tmp_pat
 
 @pytest.mark.slow
 def test_identical_on_two_host_devices(study):
-    proc = _run_python(STUDY + f"""
+    proc = _run_python(
+        STUDY
+        + f"""
 assert len(jax.devices()) == 2
 res = icjax.monte_carlo(ctrl, family, {RUNS}, key=7, chunk=256, progress=False)
 print("RESULT", np.stack([np.asarray(a, float) for a in res.summary]).tobytes().hex())
-""", env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+""",
+        env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"},
+    )
     out, err = proc.communicate(timeout=600)
     assert proc.returncode == 0, err[-3000:]
     got = np.frombuffer(bytes.fromhex(out.split("RESULT ")[1].strip())).reshape(as_array(study).shape)
@@ -331,15 +342,19 @@ def test_identical_on_two_processes(safe_ic, family, study, tmp_path):
     records every chunk, and this process resumes all of them without a warning."""
     port = _free_port()
     ck = tmp_path / "ck"
-    code = """
+    code = (
+        """
 import sys, jax
 jax.config.update("jax_cpu_collectives_implementation", "gloo")
 jax.distributed.initialize("127.0.0.1:{port}", num_processes=2, process_id={pid})
-""" + STUDY + """
+"""
+        + STUDY
+        + """
 assert jax.process_count() == 2 and len(jax.devices()) == 2
 res = icjax.monte_carlo(ctrl, family, {runs}, key=7, chunk=256, checkpoint={ck!r}, progress=False)
 np.save({out!r}, np.stack([np.asarray(a, float) for a in res.summary]))
 """
+    )
     procs = [_run_python(code.format(port=port, pid=i, runs=RUNS, ck=str(ck), out=str(tmp_path / f"p{i}.npy"))) for i in range(2)]
     for p in procs:
         _, err = p.communicate(timeout=600)
@@ -382,8 +397,17 @@ def max_roll(tr, r):
 @pytest.fixture(scope="module")
 def crazyflie_study(crazyflie):
     ctrl, family, plant = crazyflie
-    return icjax.monte_carlo(ctrl, family, PLANT_RUNS, key=3, chunk=256, progress=False, plant=plant,
-                             output=quadrotor.output, summaries={"max_roll": max_roll})
+    return icjax.monte_carlo(
+        ctrl,
+        family,
+        PLANT_RUNS,
+        key=3,
+        chunk=256,
+        progress=False,
+        plant=plant,
+        output=quadrotor.output,
+        summaries={"max_roll": max_roll},
+    )
 
 
 @pytest.mark.slow
@@ -405,6 +429,7 @@ def test_a_plant_study_equals_regenerated_runs(crazyflie, crazyflie_study):
     assert crazyflie_study.table()["runs with saturated steps"] > 0 and np.all(crazyflie_study.extra["max_roll"] > 1e-3)
 
 
+@pytest.mark.slow
 def test_a_plant_study_does_not_depend_on_the_chunk_size(crazyflie, crazyflie_study):
     ctrl, family, plant = crazyflie
     other = icjax.monte_carlo(ctrl, family, PLANT_RUNS, key=3, chunk=1024, progress=False, plant=plant, output=quadrotor.output)
@@ -418,13 +443,22 @@ def test_a_plant_study_checkpoint_fingerprints_the_plant(crazyflie, tmp_path):
     ctrl, family, plant = crazyflie
     ck = tmp_path / "ck"
     first = icjax.monte_carlo(ctrl, family, 256, key=3, checkpoint=ck, progress=False, plant=plant, output=quadrotor.output)
-    again = icjax.monte_carlo(ctrl, family, 256, key=3, checkpoint=ck, progress=False, plant=quadrotor.cascade_plant(),
-                              output=quadrotor.output)
+    again = icjax.monte_carlo(
+        ctrl, family, 256, key=3, checkpoint=ck, progress=False, plant=quadrotor.cascade_plant(), output=quadrotor.output
+    )
     assert again.resumed_chunks == 1
     np.testing.assert_array_equal(as_array(again), as_array(first))
     with pytest.raises(ValueError, match="belongs to another study .*plant"):
-        icjax.monte_carlo(ctrl, family, 256, key=3, checkpoint=ck, progress=False, plant=quadrotor.cascade_plant(attitude="pd"),
-                          output=quadrotor.output)
+        icjax.monte_carlo(
+            ctrl,
+            family,
+            256,
+            key=3,
+            checkpoint=ck,
+            progress=False,
+            plant=quadrotor.cascade_plant(attitude="pd"),
+            output=quadrotor.output,
+        )
 
 
 def test_a_family_is_checked_against_the_plant(crazyflie):
@@ -448,17 +482,22 @@ def test_a_family_is_checked_against_the_plant(crazyflie):
 def test_a_plant_study_is_identical_on_two_devices_and_on_two_processes(crazyflie_study, tmp_path):
     """The CRAZYFLIE study on two host devices of one process, and on two processes (gloo):
     every process gets the full result, equal to the single-device one."""
-    code = """
+    code = (
+        """
 import jax
 jax.config.update("jax_enable_x64", True)
 import numpy as np, icjax
 assert len(jax.devices()) == 2
-""" + CRAZYFLIE + f"""
+"""
+        + CRAZYFLIE
+        + f"""
 res = icjax.monte_carlo(ctrl, family, {PLANT_RUNS}, key=3, chunk=256, progress=False, plant=plant, output=q.output)
 np.save(OUT, np.stack([np.asarray(a, float) for a in res.summary]))
 """
-    devices = _run_python(code.replace("OUT", repr(str(tmp_path / "devices.npy"))),
-                          env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    )
+    devices = _run_python(
+        code.replace("OUT", repr(str(tmp_path / "devices.npy"))), env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    )
     _, err = devices.communicate(timeout=600)
     assert devices.returncode == 0, err[-3000:]
     np.testing.assert_array_equal(np.load(tmp_path / "devices.npy"), as_array(crazyflie_study))
@@ -468,7 +507,9 @@ import jax
 jax.config.update("jax_cpu_collectives_implementation", "gloo")
 jax.distributed.initialize("127.0.0.1:{port}", num_processes=2, process_id={pid})
 """
-    procs = [_run_python(head.format(port=port, pid=i) + code.replace("OUT", repr(str(tmp_path / f"p{i}.npy")))) for i in range(2)]
+    procs = [
+        _run_python(head.format(port=port, pid=i) + code.replace("OUT", repr(str(tmp_path / f"p{i}.npy")))) for i in range(2)
+    ]
     for p in procs:
         _, err = p.communicate(timeout=600)
         assert p.returncode == 0, err[-3000:]

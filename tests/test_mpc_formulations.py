@@ -44,8 +44,12 @@ def compare(problem, x0s, refs, w=None, tighten=False, **configs):
     return out
 
 
-FORMS = dict(default={}, condensed=dict(formulation="condensed"), sparse=dict(formulation="sparse"),
-             proxsuite_sparse=dict(solver="proxsuite", formulation="sparse"))
+FORMS = dict(
+    default={},
+    condensed=dict(formulation="condensed"),
+    sparse=dict(formulation="sparse"),
+    proxsuite_sparse=dict(solver="proxsuite", formulation="sparse"),
+)
 
 
 @pytest.mark.slow
@@ -126,8 +130,15 @@ def test_horizon_800_disturbed():
     default (sparse form, by size) solves every step, and its J is DAQP's exact condensed one to
     1e-6."""
     A, B = icjax.quadrotor.double_integrator(0.01)
-    problem = icjax.TrackingProblem(A, B, icjax.Polytope.box([-2.0, -5.0], [2.0, 5.0]), icjax.Polytope.box([-5.0], [5.0]),
-                                    np.diag([1.0, 0.05]), np.array([[2e-3]]), horizon=800)
+    problem = icjax.TrackingProblem(
+        A,
+        B,
+        icjax.Polytope.box([-2.0, -5.0], [2.0, 5.0]),
+        icjax.Polytope.box([-5.0], [5.0]),
+        np.diag([1.0, 0.05]),
+        np.array([[2e-3]]),
+        horizon=800,
+    )
     M = 1000
     t = np.arange(M + 1) * 0.01
     om = 2 * np.pi * 0.25
@@ -151,8 +162,15 @@ def test_auto_rule():
     assert MPC(paper).formulation == "condensed" and MPC(paper).solver == "daqp"
     assert MPC(chain(5, 120)).formulation == "sparse"
     A, B = icjax.quadrotor.double_integrator(0.01)
-    axis = icjax.TrackingProblem(A, B, icjax.Polytope.box([-2.0, -5.0], [2.0, 5.0]), icjax.Polytope.box([-5.0], [5.0]),
-                                 np.diag([1.0, 0.05]), np.array([[2e-3]]), horizon=400)
+    axis = icjax.TrackingProblem(
+        A,
+        B,
+        icjax.Polytope.box([-2.0, -5.0], [2.0, 5.0]),
+        icjax.Polytope.box([-5.0], [5.0]),
+        np.diag([1.0, 0.05]),
+        np.array([[2e-3]]),
+        horizon=400,
+    )
     assert MPC(axis).formulation == "sparse" and MPC(axis).solver == "piqp"  # shrinking: one QP per length
     assert MPC(axis, shrinking=False).formulation == "condensed"  # fixed horizon: one dense QP
     assert MPC(paper, solver="proxsuite").warm_start == "none" and MPC(paper).warm_start == "shift"

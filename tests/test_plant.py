@@ -141,6 +141,7 @@ def test_the_lp_loop_takes_the_plant_too(designs):
     np.testing.assert_array_equal(lp.status, np.asarray(tr.status))
 
 
+@pytest.mark.slow
 def test_jit_and_vmap_around_a_nonlinear_plant(designs):
     ctrl = designs["eic-safe"]
     rng = np.random.default_rng(3)
@@ -213,7 +214,10 @@ def _state3(x, u, w):
     "kwargs,match",
     [
         (dict(plant=lambda x, u, w: x[:2]), r"plant\(x, u, w\) must return the next plant state, of x0's shape \(3,\)"),
-        (dict(plant=lambda x, u, w: x.astype(jnp.float32)), r"plant\(x, u, w\) must return .* dtype float64; got shape \(3,\) and dtype float32"),
+        (
+            dict(plant=lambda x, u, w: x.astype(jnp.float32)),
+            r"plant\(x, u, w\) must return .* dtype float64; got shape \(3,\) and dtype float32",
+        ),
         (dict(plant=lambda x, u, w: x @ u), r"plant\(x, u, w\) failed for x of shape \(3,\) \(x0\), u \(1,\) and w \(2,\)"),
         (dict(plant=_state3), r"output\(x\) must return the controller's state, shape \(2,\) .* got shape \(3,\) .*pass output="),
         (dict(plant=_state3, output=lambda x: x[:1]), r"output\(x\) must return the controller's state, shape \(2,\)"),
@@ -232,10 +236,13 @@ def test_bad_plant_arguments_of_a_batch_and_without_a_plant(designs):
     with pytest.raises(ValueError, match=r"x0s must have shape \(B, \.\.\.\)"):
         icjax.simulate_batch(designs["ic"], np.zeros(()), SINE[None], plant=lagged, output=first_two)
     with pytest.raises(ValueError, match=r"w must have shape \(4, 150, \.\.\.\)"):
-        icjax.simulate_batch(designs["ic"], np.zeros((4, 3)), np.stack([SINE] * 4), w=np.zeros((4, 2)), plant=lagged,
-                             output=first_two)
+        icjax.simulate_batch(
+            designs["ic"], np.zeros((4, 3)), np.stack([SINE] * 4), w=np.zeros((4, 2)), plant=lagged, output=first_two
+        )
     with pytest.raises(ValueError, match=r"output\(x\) must return the controller's state, shape \(2,\)"):
         icjax.simulate_batch(designs["ic"], np.zeros((4, 3)), np.stack([SINE] * 4), plant=lagged)
     # the per-run shapes are checked under vmap too
     with pytest.raises(ValueError, match=r"plant\(x, u, w\) must return the next plant state"):
-        jax.vmap(lambda x0: icjax.simulate(designs["ic"], x0, SINE, plant=lambda x, u, w: x[:2], output=first_two))(jnp.zeros((3, 3)))
+        jax.vmap(lambda x0: icjax.simulate(designs["ic"], x0, SINE, plant=lambda x, u, w: x[:2], output=first_two))(
+            jnp.zeros((3, 3))
+        )

@@ -97,6 +97,7 @@ def test_waypoint_family_respects_the_limits_under_jit_and_vmap():
     assert not np.allclose(r[0], r[1])
 
 
+@pytest.mark.slow
 def test_waypoint_family_plant_start_and_gusts():
     key = jax.random.key(4)
     _, r = jax.jit(references.waypoint_family())(key)
@@ -112,7 +113,11 @@ def test_waypoint_family_plant_start_and_gusts():
     custom = lambda k, M: jnp.ones((M, 2))
     np.testing.assert_array_equal(np.asarray(jax.jit(references.waypoint_family(gusts=custom))(key)[2]), 1.0)
     bad_arguments = (
-        dict(x0="state"), dict(start="corner"), dict(n_waypoints=1), dict(gusts="strong"), dict(limits=(0.0, 1.0)),
+        dict(x0="state"),
+        dict(start="corner"),
+        dict(n_waypoints=1),
+        dict(gusts="strong"),
+        dict(limits=(0.0, 1.0)),
         dict(min_duration=0.0),
     )
     for bad in bad_arguments:

@@ -99,6 +99,7 @@ def test_safe_controllers_hold_the_constraints_in_float32():
                 assert worst > 1e-2, design.__name__
 
 
+@pytest.mark.slow
 def test_filter_projection_matches_a_qp_solver():
     """For m = 2 the active-set enumeration equals the Euclidean projection by a QP solver."""
     problem = random_plant(3, 2, 1)

@@ -115,7 +115,12 @@ def test_bad_input(controllers, x0, r, match):
     [
         (np.zeros(2), np.zeros((1, 151, 2)), None, r"x0s must have shape \(B, 2\), got \(2,\)"),
         (np.zeros((4, 3)), np.zeros((4, 151, 2)), None, r"x0s must have shape \(B, 2\), got \(4, 3\)"),
-        (np.zeros((4, 2)), np.zeros((3, 151, 2)), None, r"references must have shape \(4, M\+1, 2\) with M >= 1, got \(3, 151, 2\)"),
+        (
+            np.zeros((4, 2)),
+            np.zeros((3, 151, 2)),
+            None,
+            r"references must have shape \(4, M\+1, 2\) with M >= 1, got \(3, 151, 2\)",
+        ),
         (np.zeros((4, 2)), np.zeros((151, 2)), None, r"references must have shape \(4, M\+1, 2\)"),
         (np.zeros((4, 2)), np.zeros((4, 1, 2)), None, r"references must have shape \(4, M\+1, 2\) with M >= 1"),
         (np.zeros((4, 2)), np.zeros((4, 151, 2)), np.zeros((4, 151, 2)), r"w must have shape \(4, 150, 2\)"),

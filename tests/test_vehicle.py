@@ -52,8 +52,11 @@ def test_fit_box_and_outside():
     v2, n2 = outside(e2, W)
     assert int(n2[3]) == 3 and int(np.sum(np.asarray(n2))) == 3
     np.testing.assert_allclose(float(v2[3]), e2[3, 30, 1] - hi[1], rtol=1e-12)
-    for bad, match in ((dict(margin=0.9), "margin must be >= 1"), (dict(extra=[-1.0, 0.0]), "extra must be finite"),
-                       (dict(extra=[1.0, 2.0, 3.0]), "extra")):
+    for bad, match in (
+        (dict(margin=0.9), "margin must be >= 1"),
+        (dict(extra=[-1.0, 0.0]), "extra must be finite"),
+        (dict(extra=[1.0, 2.0, 3.0]), "extra"),
+    ):
         with pytest.raises(ValueError, match=match):
             fit_box(e, **bad)
     with pytest.raises(ValueError, match="NaN or inf"):
@@ -71,8 +74,9 @@ def test_acceleration_boxes_are_realized_by_the_cascade():
             assert 0.0 < float(F) < P.thrust_max
             assert abs(float(phi)) < P.roll_max
             # the body's acceleration at that roll and thrust is the command
-            np.testing.assert_allclose([-float(F) / P.mass * np.sin(float(phi)),
-                                        float(F) / P.mass * np.cos(float(phi)) - P.g], [ay, az], atol=1e-12)
+            np.testing.assert_allclose(
+                [-float(F) / P.mass * np.sin(float(phi)), float(F) / P.mass * np.cos(float(phi)) - P.g], [ay, az], atol=1e-12
+            )
     with pytest.raises(ValueError, match="vertical_min"):
         q.realizable_lateral(-20.0)
 

@@ -47,15 +47,17 @@ FLASH_BYTES, RAM_BYTES = 1024 * 1024, 128 * 1024  # the linker script (the F405 
 
 _KAHAN = re.compile(
     r"T p = (\w+)\[a\]\[l - 1\]\[i\]\[0\] \* r\[0\], y, t;\n(\s*)for \(j = 1; j < (\w+); \+\+j\) p \+= \1\[a\]\[l - 1\]\[i\]\[j\] \* r\[j\];\n"
-    r"\s*y = p - comp;\n\s*t = s \+ y;\n\s*comp = \(t - s\) - y;\n\s*s = t;")
+    r"\s*y = p - comp;\n\s*t = s \+ y;\n\s*comp = \(t - s\) - y;\n\s*s = t;"
+)
 
 
 def plain_feedforward(source: str) -> str:
     """The exported source with the feedforward's plain running sum (one rounding per product,
     as export_c wrote it before the compensated sum) instead of Kahan's: a `run_embedded`
     ``transform`` for comparisons of the two."""
-    text, count = _KAHAN.subn(lambda m: f"(void)comp;\n{m.group(2)}for (j = 0; j < {m.group(3)}; ++j) "
-                                        f"s += {m.group(1)}[a][l - 1][i][j] * r[j];", source)
+    text, count = _KAHAN.subn(
+        lambda m: f"(void)comp;\n{m.group(2)}for (j = 0; j < {m.group(3)}; ++j) s += {m.group(1)}[a][l - 1][i][j] * r[j];", source
+    )
     if count == 0:
         raise AssertionError("plain_feedforward: the export's feedforward loop changed")
     return text
@@ -69,7 +71,9 @@ def missing_tools() -> list[str]:
 def _run(cmd, cwd=None, timeout=None, what="command"):
     res = subprocess.run([str(c) for c in cmd], cwd=cwd, capture_output=True, text=True, timeout=timeout)
     if res.returncode != 0:
-        raise RuntimeError(f"{what} failed ({res.returncode}): {' '.join(map(str, cmd))}\n{res.stdout[-4000:]}\n{res.stderr[-4000:]}")
+        raise RuntimeError(
+            f"{what} failed ({res.returncode}): {' '.join(map(str, cmd))}\n{res.stdout[-4000:]}\n{res.stderr[-4000:]}"
+        )
     return res
 
 
@@ -122,15 +126,18 @@ def crazyflie_controller(N: int = 800, stand_in: bool = False):
             out = designs(N=N, kinds=("ic",))
         except TypeError:
             out = designs(N=N)
-        items = [out.get("ic"), *out.values()] if isinstance(out, dict) else (list(out) if isinstance(out, (tuple, list)) else [out])
+        items = (
+            [out.get("ic"), *out.values()] if isinstance(out, dict) else (list(out) if isinstance(out, (tuple, list)) else [out])
+        )
         for item in items:
             ctrl = getattr(item, "controller", item)  # AxisDesigns(lateral, vertical, controller)
             if isinstance(ctrl, icjax.DecoupledController):
                 return ctrl, "icjax.quadrotor.designs(N=%d)['ic'] (the experiment's IC: defaults)" % N
     lateral, vertical = q.axis_problems(N=N)
     Q, R = q.AXIS_WEIGHTS
-    ctrl = icjax.decoupled([icjax.design_ic(lateral, low=(Q, 10 * R), safe=True),
-                            icjax.design_ic(vertical, low=(Q, 10 * R), safe=True)])
+    ctrl = icjax.decoupled(
+        [icjax.design_ic(lateral, low=(Q, 10 * R), safe=True), icjax.design_ic(vertical, low=(Q, 10 * R), safe=True)]
+    )
     return ctrl, "stand-in: safe IC per axis, low (Q, 10 R)"
 
 
@@ -269,9 +276,22 @@ def _bits(tokens, precision):
     return np.frombuffer(bytes.fromhex("".join(tokens)), dtype=big).astype(native).view(real)
 
 
-def run_embedded(ctrl, workdir, *, name: str = "emb_ctrl", precision: str = "float", count: int = 1000, seed: int = 1,
-                 points="auto", x_range=None, r_range=None, kinematic=None, qemu_timeout: float = 120.0,
-                 icount_shift: int = 3, transform=None) -> EmbeddedRun:
+def run_embedded(
+    ctrl,
+    workdir,
+    *,
+    name: str = "emb_ctrl",
+    precision: str = "float",
+    count: int = 1000,
+    seed: int = 1,
+    points="auto",
+    x_range=None,
+    r_range=None,
+    kinematic=None,
+    qemu_timeout: float = 120.0,
+    icount_shift: int = 3,
+    transform=None,
+) -> EmbeddedRun:
     """Export ``ctrl``, cross-compile the bench for the STM32F405, run it under QEMU, build and
     run it on the host (plain and with the dump of the vectors).
 
@@ -346,10 +366,24 @@ def run_embedded(ctrl, workdir, *, name: str = "emb_ctrl", precision: str = "flo
     _run([HOST_CC, "-DEMB_DUMP", *host_flags, "-o", workdir / "host_dump"], what="the host build (dump)")
     t_built = time.perf_counter()
 
-    qemu = [QEMU, "-machine", "netduinoplus2", "-nographic", "-monitor", "none", "-semihosting-config", "enable=on,target=native",
-            "-icount", f"shift={icount_shift}", "-kernel", elf_path]
+    qemu = [
+        QEMU,
+        "-machine",
+        "netduinoplus2",
+        "-nographic",
+        "-monitor",
+        "none",
+        "-semihosting-config",
+        "enable=on,target=native",
+        "-icount",
+        f"shift={icount_shift}",
+        "-kernel",
+        elf_path,
+    ]
     try:
-        res = subprocess.run([str(c) for c in qemu], capture_output=True, text=True, timeout=qemu_timeout, stdin=subprocess.DEVNULL)
+        res = subprocess.run(
+            [str(c) for c in qemu], capture_output=True, text=True, timeout=qemu_timeout, stdin=subprocess.DEVNULL
+        )
     except subprocess.TimeoutExpired as e:
         raise RuntimeError(f"QEMU did not finish in {qemu_timeout} s: {' '.join(map(str, qemu))}") from e
     t_qemu = time.perf_counter()
@@ -373,9 +407,27 @@ def run_embedded(ctrl, workdir, *, name: str = "emb_ctrl", precision: str = "flo
     u = _bits([t for v in V for t in v[3:]], precision).reshape(len(V), m)
     x = _bits([t for w in _words(dump_lines, "X") for t in w[1:]], precision).reshape(-1, n)
     preview = _bits([t for w in _words(dump_lines, "P") for t in w[1:]], precision).reshape(-1, N + 1, n)
-    return EmbeddedRun(name, n, m, N, precision, count, controller, elf, arm_lines, host_lines, arm_only, status, u, x, preview,
-                       {"build": t_built - t_start, "qemu": t_qemu - t_built, "host": t_host - t_qemu}, icount_shift,
-                       out["operation_counts"], out["data_bytes"])
+    return EmbeddedRun(
+        name,
+        n,
+        m,
+        N,
+        precision,
+        count,
+        controller,
+        elf,
+        arm_lines,
+        host_lines,
+        arm_only,
+        status,
+        u,
+        x,
+        preview,
+        {"build": t_built - t_start, "qemu": t_qemu - t_built, "host": t_host - t_qemu},
+        icount_shift,
+        out["operation_counts"],
+        out["data_bytes"],
+    )
 
 
 def jax_law(ctrl, x, preview, dtype=np.float32, batch=None, window: bool = False):
@@ -448,8 +500,13 @@ def compare(run: EmbeddedRun, ctrl, tol: float = 1e-5, max_status_mismatch: int 
     err = rel(run.u, u_jax)
     mismatch = np.flatnonzero(run.status != s_jax)
     worst = int(np.argmax(err))
-    report = {"max_rel_error": float(err.max()), "worst": worst, "status_mismatch": mismatch.tolist(),
-              "status_c": run.status[mismatch].tolist(), "status_jax": s_jax[mismatch].tolist()}
+    report = {
+        "max_rel_error": float(err.max()),
+        "worst": worst,
+        "status_mismatch": mismatch.tolist(),
+        "status_c": run.status[mismatch].tolist(),
+        "status_jax": s_jax[mismatch].tolist(),
+    }
     excused = np.zeros(run.count, bool)
     if tol64 is not None:
         if run.precision != "float" or not jax.config.jax_enable_x64:
@@ -458,18 +515,28 @@ def compare(run: EmbeddedRun, ctrl, tol: float = 1e-5, max_status_mismatch: int 
         e64, j64 = rel(run.u, u64), rel(u_jax, u64)
         ties = (e64 > tol64) & (j64 > tol64) & (err <= tol)
         excused = (err > tol) & (e64 <= tol64)
-        report.update(max_rel_error_64=float(e64.max()), max_rel_error_64_untied=float(e64[~ties].max(initial=0)),
-                      jax32_rel_error_64=float(j64.max()), ties=np.flatnonzero(ties).tolist(),
-                      jax32_excused=np.flatnonzero(excused).tolist())
+        report.update(
+            max_rel_error_64=float(e64.max()),
+            max_rel_error_64_untied=float(e64[~ties].max(initial=0)),
+            jax32_rel_error_64=float(j64.max()),
+            ties=np.flatnonzero(ties).tolist(),
+            jax32_excused=np.flatnonzero(excused).tolist(),
+        )
         bad = np.flatnonzero((e64 > tol64) & ~ties)
-        assert len(bad) == 0, (f"C float and JAX float64 differ by {e64[bad].max():.3g} of the bound at {len(bad)} vectors "
-                               f"(not float32 ties), e.g. {bad[:5].tolist()}")
-        assert ties.sum() <= max_ties, f"{int(ties.sum())} float32 ties (at most {max_ties}): {np.flatnonzero(ties)[:10].tolist()}"
+        assert len(bad) == 0, (
+            f"C float and JAX float64 differ by {e64[bad].max():.3g} of the bound at {len(bad)} vectors "
+            f"(not float32 ties), e.g. {bad[:5].tolist()}"
+        )
+        assert ties.sum() <= max_ties, (
+            f"{int(ties.sum())} float32 ties (at most {max_ties}): {np.flatnonzero(ties)[:10].tolist()}"
+        )
     bad = np.flatnonzero((err > tol) & ~excused)
     if len(bad):
         i = int(bad[np.argmax(err[bad])])
-        raise AssertionError(f"C and JAX ({dtype.__name__}) inputs differ by {err[i]:.3g} of the bound at {len(bad)} vectors, "
-                             f"e.g. {i}: C {run.u[i]}, JAX {u_jax[i]}, status C {run.status[i]} JAX {s_jax[i]}")
+        raise AssertionError(
+            f"C and JAX ({dtype.__name__}) inputs differ by {err[i]:.3g} of the bound at {len(bad)} vectors, "
+            f"e.g. {i}: C {run.u[i]}, JAX {u_jax[i]}, status C {run.status[i]} JAX {s_jax[i]}"
+        )
     assert len(mismatch) <= max_status_mismatch, f"status bits differ at {len(mismatch)} vectors: {report}"
     return report
 
