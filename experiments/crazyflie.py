@@ -39,6 +39,7 @@ if "jax" not in __import__("sys").modules:  # a script's choice: one JAX CPU dev
     os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
 
 import argparse  # noqa: E402
+import gc  # noqa: E402
 import json  # noqa: E402
 import shutil  # noqa: E402
 import subprocess  # noqa: E402
@@ -525,6 +526,9 @@ def mc_row(name, res, base=None, n_base=0):
         row["runs with e outside W"] = int(np.sum(ext["W"][:, 0] > 0))
         row["steps with e outside W"] = int(np.sum(ext["W"][:, 1]))
         row["max roll [deg]"] = float(np.max(ext["roll"]))
+        inside = ext["W"][:, 0] <= 0  # the guarantee's premise held all run long
+        violating = np.asarray(res.summary.violating())  # the tolerance of res.table()
+        row["violating runs with e inside W"] = int(np.sum(violating & inside))
     if base is not None and n_base:
         row["J / J_MPC"] = float(np.mean(np.asarray(res.summary.cost)[:n_base] / base[:n_base]))
     return row
@@ -554,6 +558,15 @@ def main(argv=None):
     )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument(
+        "--guarantee-runs",
+        type=int,
+        default=None,
+        help="only the Monte Carlo of the robust safe designs and IC nominal at this many runs "
+        "(monte_carlo_guarantee.{json,md}; checkpointed), then the report again",
+    )
+    ap.add_argument("--sweep-only", action="store_true", help="the preview sweep and the MPC's solve times again")
+    ap.add_argument("--report-only", action="store_true", help="write crazyflie.md again from results.json")
     args = ap.parse_args(argv)
     quick = args.quick
     runs = args.runs or (512 if quick else 100_000)
@@ -583,6 +596,16 @@ def main(argv=None):
         "acceleration": q.ACCELERATION,
         "W_half_widths": q.DISTURBANCE_HALF_WIDTHS,
     }
+    if args.sweep_only:
+        sweep_only(out, n_sweep, args.seed, meta)
+        return
+    if args.report_only:
+        write_report(out, json.loads((out / "results.json").read_text()))
+        return
+    if args.guarantee_runs:
+        guarantee_study(out, args.guarantee_runs, args.seed, meta)
+        write_report(out, json.loads((out / "results.json").read_text()))
+        return
     res = Results(out, meta)
     timing = {}
 
@@ -704,57 +727,10 @@ def main(argv=None):
     res.put("monte_carlo", rows, "monte_carlo.json")
     mc_figures(out, mc, mc_mpc)
 
-    # 7. preview sweep: robust safe JAX controllers (and IC nominal) at several N, MPC at its horizons
+    # 7. preview sweep: the robust safe JAX controllers at several N against MPC at its horizons
     t0 = time.perf_counter()
-    sweep = {"N": list(previews), "runs": n_sweep, "J": {}, "jax_us": {}, "c_ns": {}, "mpc_long_runs": n_long}
-    sweep_names = ["IC robust safe", "eIC robust safe", "LQR robust safe"]
-    xs_b, refs_s = x0p[: min(B_bench, 1024)], refs_b[: min(B_bench, 1024)]
-    for name in sweep_names:
-        kind = {"IC": "ic", "eIC": "eic", "LQR": "lqr"}[name.split()[0]]
-        sweep["J"][name], sweep["jax_us"][name], sweep["c_ns"][name] = [], [], []
-        for N in tqdm(previews, desc=f"preview sweep {name}"):
-            c = q.designs(N, kinds=(kind,))[kind].controller
-            r = icjax.monte_carlo(c, family, n_sweep, key=args.seed, plant=plant, output=q.output, progress=False)
-            sweep["J"][name].append(float(np.mean(r.summary.cost)))
-            sweep["jax_us"][name].append(jax_step_us(c, jax.vmap(q.output)(xs_b), refs_s, repeats=2))
-            if have_cc:
-                with tempfile.TemporaryDirectory() as tmp:
-                    sweep["c_ns"][name].append(c_step_ns(c, 5 if quick else 20, Path(tmp))["ns_median"])
-            res.put("preview", sweep, "preview.json")
-            jax.clear_caches()  # one compiled loop per preview length and kind: keep memory flat
-    sweep["mpc"] = {}
-    for N in horizons:
-        name = f"MPC N={N}"
-        if name in mc_mpc:
-            r = mc_mpc[name]
-            sweep["mpc"][name] = {"N": N, "runs": r.runs}
-    # the same first n_long runs for every controller, for J against N
-    sweep["J_first"] = {}
-    if n_long:
-        for name in sweep_names:
-            kind = {"IC": "ic", "eIC": "eic", "LQR": "lqr"}[name.split()[0]]
-            sweep["J_first"][name] = [
-                float(
-                    np.mean(
-                        icjax.monte_carlo(
-                            q.designs(N, kinds=(kind,))[kind].controller,
-                            family,
-                            n_long,
-                            key=args.seed,
-                            plant=plant,
-                            output=q.output,
-                            progress=False,
-                        ).summary.cost
-                    )
-                )
-                for N in previews
-            ]
-        sweep["J_first"]["MPC"] = {
-            N: float(np.mean(mc_mpc[f"MPC N={N}"].summary.cost[:n_long])) for N in horizons if f"MPC N={N}" in mc_mpc
-        }
-    sweep["mpc_solve_ms"] = mpc_ms
-    res.put("preview", sweep, "preview.json")
-    preview_figure(out, sweep, horizons)
+    mpc_J = {N: float(np.mean(mc_mpc[f"MPC N={N}"].summary.cost[:n_long])) for N in horizons if f"MPC N={N}" in mc_mpc}
+    preview_sweep(out, res, family, plant, x0p[:256], refs_b[:256], previews, n_sweep, n_long, args.seed, quick, mpc_J, mpc_ms)
     timing["preview sweep"] = time.perf_counter() - t0
 
     # 8. the report
@@ -841,6 +817,123 @@ def preview_figure(out: Path, sweep: dict, horizons):
     save_figure(fig, out / "preview.png")
 
 
+def preview_sweep(out, res, family, plant, x0p, refs, previews, runs, n_first, seed, quick, mpc_J, mpc_ms):
+    """J (``runs`` runs of the family on the vehicle, and their first ``n_first``: the MPC's runs)
+    and the compute per step (JAX batched, C on the host) of the robust safe designs against the
+    preview ``N``; ``mpc_J``, ``mpc_ms``: the MPC's mean J on its runs and its solve times by N."""
+    sweep = {"N": list(previews), "runs": runs, "J": {}, "J_first": {}, "jax_us": {}, "c_ns": {}, "mpc_long_runs": n_first}
+    y0 = jax.vmap(q.output)(x0p)
+    for name in ("IC robust safe", "eIC robust safe", "LQR robust safe"):
+        kind = {"IC": "ic", "eIC": "eic", "LQR": "lqr"}[name.split()[0]]
+        for key in ("J", "J_first", "jax_us", "c_ns"):
+            sweep[key][name] = []
+        for N in tqdm(previews, desc=f"preview sweep {name}"):
+            c = q.designs(N, kinds=(kind,))[kind].controller
+            cost = np.asarray(
+                icjax.monte_carlo(c, family, runs, key=seed, plant=plant, output=q.output, progress=False).summary.cost
+            )
+            sweep["J"][name].append(float(np.mean(cost)))
+            sweep["J_first"][name].append(float(np.mean(cost[:n_first])))
+            sweep["jax_us"][name].append(jax_step_us(c, y0, refs, repeats=2))
+            if shutil.which("cc"):
+                with tempfile.TemporaryDirectory() as tmp:
+                    sweep["c_ns"][name].append(c_step_ns(c, 5 if quick else 20, Path(tmp))["ns_median"])
+            res.put("preview", sweep, "preview.json")
+            del c
+            jax.clear_caches()  # one compiled loop per preview length and kind: keep memory flat
+            gc.collect()
+    sweep["J_first"]["MPC"] = mpc_J
+    sweep["mpc_solve_ms"] = mpc_ms
+    res.put("preview", sweep, "preview.json")
+    preview_figure(out, sweep, sorted(int(k) for k in mpc_ms) or [100])
+    return sweep
+
+
+def sweep_only(out: Path, runs: int, seed: int, meta: dict):
+    """The preview sweep and the MPC's solve times again, into the results of a finished study."""
+    res = Results(out, json.loads((out / "results.json").read_text()).get("meta", meta))
+    res.data.update({k: v for k, v in json.loads((out / "results.json").read_text()).items() if k != "meta"})
+    plant, family = q.cascade_plant(), family_of(False)
+    draw = jax.jit(jax.vmap(lambda i: family(jax.random.fold_in(jax.random.key(seed), i))))
+    x0p, refs, _ = draw(jnp.arange(256, dtype=jnp.int32))
+    mc = res.data["monte_carlo"]
+    n_first = res.data["meta"]["mpc_long_runs"]
+    horizons = (100, 200, 400, 800)
+    mpc_J = {N: mc[f"MPC N={N}"]["mean J"] for N in horizons[1:] if f"MPC N={N}" in mc}
+    mpc_ms = {}
+    for N in horizons:
+        m = q.mpc(N)
+        mpc_ms[N] = scen_solve_times(m, plant)
+        _SOLVE_CACHE.clear()  # keyed by id(): a later MPC may reuse this one's
+        m.clear_cache()
+        del m
+        gc.collect()
+    t0 = time.perf_counter()
+    preview_sweep(out, res, family, plant, x0p, refs, (25, 50, 100, 200, 400, 800), runs, n_first, seed, False, mpc_J, mpc_ms)
+    res.data.setdefault("timing", {})["preview sweep"] = time.perf_counter() - t0
+    res.put("timing", res.data["timing"])
+    write_report(out, res.data)
+
+
+GUARANTEE = ("IC robust safe", "eIC robust safe", "LQR robust safe", "IC nominal")
+
+
+def guarantee_study(out: Path, runs: int, seed: int, meta: dict) -> dict:
+    """The robust guarantee at scale: the robust safe designs and IC nominal (the contrast) on
+    ``runs`` runs of the study's family (the same runs as the main Monte Carlo, extended)."""
+    ctrls = {}
+    for variant in ("robust safe", "nominal"):
+        for kind, d in q.designs(M, **VARIANTS[variant]).items():
+            name = f"{KINDS[kind]} {variant}"
+            if name in GUARANTEE:
+                ctrls[name] = d.controller
+    family, plant, hk = family_of(False), q.cascade_plant(), hooks(q.disturbance_sets())
+    rows = {}
+    for name in GUARANTEE:
+        r = icjax.monte_carlo(
+            ctrls[name],
+            family,
+            runs,
+            key=seed,
+            plant=plant,
+            output=q.output,
+            summaries=hk,
+            checkpoint=out / "checkpoints" / f"guarantee_{runs}_{name.replace(' ', '_')}",
+        )
+        rows[name] = mc_row(name, r)
+        data = {"meta": {**meta, "command": meta["command"]}, "rows": rows}
+        (out / "monte_carlo_guarantee.json").write_text(json.dumps(data, indent=1, default=to_json))
+    header = [
+        "controller",
+        "runs",
+        "mean J",
+        "p99 J",
+        "runs violating X or U",
+        "max violation of X",
+        "runs with e outside W",
+        "steps with e outside W",
+        "violating runs with e inside W",
+        "runs with empty S(x)",
+        "max roll [deg]",
+        "seconds",
+    ]
+    md = [
+        f"# The robust guarantee on the vehicle: {runs} runs",
+        "",
+        f"`{meta['command']}`, {meta['machine']['date']}",
+        "",
+        "The study's family (5 waypoints anywhere in the workspace, walls included, 3 m/s, 2 m/s^2, at rest 0.5 s "
+        "before and 1 s after, gusts up to 1 m/s^2; key 0, so its first runs are the main Monte Carlo's), on the "
+        "nonlinear cascade.",
+        "",
+    ]
+    md += md_table(
+        header, [[r.get(h, np.nan) for h in header[:1]] + [r.get(h, np.nan) for h in header[1:]] for r in rows.values()]
+    )
+    (out / "monte_carlo_guarantee.md").write_text("\n".join(md) + "\n")
+    return rows
+
+
 def findings(data: dict) -> list:
     """Sentences computed from the results (the narrative lives in the docs and the README)."""
     mc, comp, sweep = data["monte_carlo"], data["compute"], data["preview"]
@@ -849,10 +942,12 @@ def findings(data: dict) -> list:
     out = []
     viol = {n: r["runs violating X or U"] for n, r in jax_rows.items()}
     out.append("- Runs violating X or U: " + ", ".join(f"{n} {v} of {jax_rows[n]['runs']}" for n, v in viol.items()) + ".")
+    full = max(r["runs"] for r in jax_rows.values())
+    safe_ok = {n: r for n, r in safe_ok.items() if r["runs"] == full}  # one set of runs: the means compare
     if safe_ok:
         best = min(safe_ok, key=lambda n: safe_ok[n]["mean J"])
         out.append(
-            f"- Lowest mean J without a violating run: **{best}** ({safe_ok[best]['mean J']:.4g}); "
+            f"- Lowest mean J without a violating run, over the {full} runs: **{best}** ({safe_ok[best]['mean J']:.4g}); "
             + ", ".join(f"{n} {r['mean J']:.4g}" for n, r in safe_ok.items() if n != best)
             + "."
         )
@@ -892,10 +987,15 @@ def write_report(out: Path, data: dict):
         "# The Crazyflie 2.x: IC as the outer loop of the cascade, on the nonlinear vehicle",
         "",
         f"Command: `{meta['command']}`  ",
+        *(
+            [f"The robust designs at scale: `{json.loads(g.read_text())['meta']['command']}`  "]
+            if (g := out / "monte_carlo_guarantee.json").exists()
+            else []
+        ),
+        "The preview sweep alone: the same command with `--sweep-only` (it reads results.json)  ",
         f"Machine: {meta['machine']['platform']}, {meta['machine']['cpus']} CPUs ({meta['devices']} JAX CPU devices), "
         f"JAX {meta['machine']['jax']}  ",
-        f"Date: {meta['machine']['date']}; total {data['timing']['total'] / 60:.1f} min "
-        f"({', '.join(f'{k} {v / 60:.1f}' for k, v in data['timing'].items() if k != 'total')} min)",
+        f"Date: {meta['machine']['date']}; {', '.join(f'{k} {v / 60:.1f}' for k, v in data.get('timing', {}).items())} min",
         "",
     ]
     header = [
@@ -941,6 +1041,9 @@ def write_report(out: Path, data: dict):
         "(`icjax.quadrotor.mpc`), median solve per step over the step and figure-eight loops.",
         "",
     ]
+    guarantee = out / "monte_carlo_guarantee.md"
+    if guarantee.exists():  # the robust designs at scale (--guarantee-runs)
+        lines += ["## " + guarantee.read_text().splitlines()[0].lstrip("# ")] + guarantee.read_text().splitlines()[1:] + [""]
     lines += ["## Findings (from the numbers above)", ""] + findings(data) + [""]
     lines += [
         "## Files",
