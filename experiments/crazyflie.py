@@ -65,7 +65,7 @@ from icjax import quadrotor as q  # noqa: E402
 from icjax.disturbances import outside, prediction_errors  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from reproduce_paper import machine, save_figure  # noqa: E402
+from reproduce_paper import machine, markdown_table, save_figure  # noqa: E402
 
 KINDS = {"ic": "IC", "eic": "eIC", "lqr": "LQR"}
 VARIANTS = {
@@ -97,9 +97,7 @@ def fmt(v, digits=4):
 
 
 def md_table(header, rows):
-    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + [
-        "| " + " | ".join(fmt(c) for c in r) + " |" for r in rows
-    ]
+    return markdown_table(header, rows, fmt)
 
 
 def to_json(o):

@@ -40,7 +40,7 @@ from icjax import plotting  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from reproduce_paper import machine, save_figure  # noqa: E402
+from reproduce_paper import machine, markdown_table, save_figure  # noqa: E402
 from systems import random_plant, weights  # noqa: E402
 
 KINDS = {"uniform": icjax.disturbances.uniform, "vertex": icjax.disturbances.vertex}
@@ -83,11 +83,7 @@ def controllers(problem, W, designs):
     return out
 
 
-def table(header, rows):
-    fmt = lambda v: f"{v:.4g}" if isinstance(v, float) else str(v)  # noqa: E731
-    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + [
-        "| " + " | ".join(fmt(c) for c in r) + " |" for r in rows
-    ]
+table = markdown_table
 
 
 def disturbed_tables(problem, W, ctrls, mpcs, out):

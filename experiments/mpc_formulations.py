@@ -33,7 +33,7 @@ import icjax  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from reproduce_paper import machine  # noqa: E402
+from reproduce_paper import machine, markdown_table  # noqa: E402
 from systems import integrator_chain, mpc_runs, random_plant  # noqa: E402
 
 #: name -> (MPC keyword arguments, at most this many of the runs: ProxSuite on the condensed form
@@ -163,10 +163,8 @@ def write(out: Path, runs: int, rows, report):
         f"`{report['meta']['command']}`, {report['meta']['machine']['date']}, {report['meta']['machine']['platform']}, "
         f"{report['meta']['machine']['cpus']} CPUs (shared: times are indicative, compare within a row).",
         "",
-        "| " + " | ".join(header) + " |",
-        "|" + "---|" * len(header),
+        *markdown_table(header, rows, str),
     ]
-    md += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
     md += [
         "",
         "Same starts, references (and disturbances) for every configuration; quadprog (Goldfarb-Idnani, exact) on "

@@ -28,7 +28,7 @@ import icjax  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from reproduce_paper import machine  # noqa: E402
+from reproduce_paper import machine, markdown_table  # noqa: E402
 from systems import integrator_chain, random_plant, weights  # noqa: E402
 
 
@@ -115,10 +115,8 @@ def main(argv=None):
     md = [
         f"# Nesting remedies: J over {runs} runs (MPC: first {n_mpc})",
         "",
-        "| " + " | ".join(header) + " |",
-        "|" + "---|" * len(header),
+        *markdown_table(header, rows, str),
     ]
-    md += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
     md += [
         "",
         "shrink: the natural low-gain weights (I, 10 R) with Omega_o scaled by lambda* to fit into Omega_v; "

@@ -72,14 +72,24 @@ class Results:
         (self.out / "results.json").write_text(json.dumps(self.data, indent=2, default=float))
 
 
+def short(v) -> str:
+    """A table cell: floats to 4 significant digits, anything else as ``str``."""
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def markdown_table(header, rows, fmt=short) -> list:
+    """The lines of a Markdown table (every experiment's reports)."""
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + [
+        "| " + " | ".join(fmt(c) for c in r) + " |" for r in rows
+    ]
+
+
 def write_table(out: Path, name: str, header: list, rows: list, title: str, notes: str = ""):
     with open(out / f"{name}.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(header)
         w.writerows(rows)
-    fmt = lambda v: f"{v:.4g}" if isinstance(v, float) else str(v)
-    lines = [f"## {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(fmt(v) for v in row) + " |" for row in rows]
+    lines = [f"## {title}", "", *markdown_table(header, rows)]
     (out / f"{name}.md").write_text("\n".join(lines) + ("\n\n" + notes if notes else "") + "\n")
 
 
