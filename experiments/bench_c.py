@@ -76,9 +76,12 @@ int main(void)
 """
 
 
-def c_step_ns(ctrl, precision: str, repeats: int, workdir: Path) -> dict:
+def c_step_ns(ctrl, precision: str, repeats: int, workdir: Path, harness: str = HARNESS) -> dict:
+    """``icjax.export_c`` as ``ctrl`` into ``workdir``, compiled (``cc -std=c99 -O2``) with a timing
+    ``harness`` (C source with ``%(repeats)d``, printing one mean time per call and repeat);
+    the median and minimum over the repeats [ns], the data size and the operation count."""
     out = icjax.export_c(ctrl, workdir, name="ctrl", precision=precision)
-    (workdir / "harness.c").write_text(HARNESS % {"repeats": repeats})
+    (workdir / "harness.c").write_text(harness % {"repeats": repeats})
     exe = workdir / "bench"
     subprocess.run(
         ["cc", "-std=c99", "-O2", str(out["source"]), str(workdir / "harness.c"), "-o", str(exe), "-lm"],

@@ -42,7 +42,6 @@ import argparse  # noqa: E402
 import gc  # noqa: E402
 import json  # noqa: E402
 import shutil  # noqa: E402
-import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
@@ -65,6 +64,7 @@ from icjax import quadrotor as q  # noqa: E402
 from icjax.disturbances import outside, prediction_errors  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_c  # noqa: E402
 from reproduce_paper import machine, markdown_table, save_figure  # noqa: E402
 
 KINDS = {"ic": "IC", "eic": "eIC", "lqr": "LQR"}
@@ -473,18 +473,8 @@ int main(void)
 
 
 def c_step_ns(ctrl, repeats: int, workdir: Path) -> dict:
-    """The generated C step (double) on the host: median over repeats of the mean time per call."""
-    info = icjax.export_c(ctrl, workdir, name="ctrl", precision="double")
-    (workdir / "harness.c").write_text(HARNESS % {"repeats": repeats})
-    exe = workdir / "bench"
-    subprocess.run(
-        ["cc", "-std=c99", "-O2", str(info["source"]), str(workdir / "harness.c"), "-o", str(exe), "-lm"],
-        check=True,
-        capture_output=True,
-        text=True,
-    )
-    t = np.array([float(v) for v in subprocess.run([str(exe)], check=True, capture_output=True, text=True).stdout.split()])
-    return {"ns_median": float(np.median(t)), "data_bytes": int(info["data_bytes"]), "operations": int(info["operations"])}
+    """The generated C step (double) on the host, the authors' step as the loop: `bench_c.c_step_ns`."""
+    return bench_c.c_step_ns(ctrl, "double", repeats, workdir, harness=HARNESS)
 
 
 # ------------------------------------------------------------------------------------------ Monte Carlo
@@ -624,25 +614,17 @@ def main(argv=None):
 
     # MPCs: icjax.MPC(problem) with its defaults, per N; the tightened one where W allows it
     mpcs, mpc_info = {}, {}
+
+    def choice(m):
+        return {"solver": m.solver, "formulation": m.formulation, "choice": m.choice, "warm_start": m.warm_start}
+
     for N in horizons:
-        m = q.mpc(N)
-        mpcs[f"MPC N={N}"] = m
-        mpc_info[f"MPC N={N}"] = {
-            "solver": m.solver,
-            "formulation": m.formulation,
-            "choice": m.choice,
-            "warm_start": m.warm_start,
-        }
+        mpcs[f"MPC N={N}"] = q.mpc(N)
+        mpc_info[f"MPC N={N}"] = choice(mpcs[f"MPC N={N}"])
     for N in (100, 800):
         try:
-            m = q.mpc(N, tighten=True)
-            mpcs[f"MPC tightened N={N}"] = m
-            mpc_info[f"MPC tightened N={N}"] = {
-                "solver": m.solver,
-                "formulation": m.formulation,
-                "choice": m.choice,
-                "warm_start": m.warm_start,
-            }
+            mpcs[f"MPC tightened N={N}"] = q.mpc(N, tighten=True)
+            mpc_info[f"MPC tightened N={N}"] = choice(mpcs[f"MPC tightened N={N}"])
         except ValueError as err:
             mpc_info[f"MPC tightened N={N}"] = {"infeasible": str(err)}
     res.put("mpc", mpc_info)
