@@ -2,10 +2,14 @@
 
     python experiments/crazyflie.py --out results/crazyflie [--runs 100000] [--mpc 100] [--mpc-long 20] [--quick]
 
-Two decoupled double integrators (lateral, vertical) at 100 Hz with an 800-step (8 s) preview,
-over the 1 kHz roll PID of ``icjax.quadrotor.cascade_plant`` (RK4, exact acceleration map, roll
-clip 30 deg), with the documented gusts (``icjax.quadrotor.gusts``: rms 0.3, tau 0.5 s, clipped
-at 1 m/s^2). Controllers (``icjax.quadrotor.designs``, weights and boxes documented there): IC,
+Two decoupled axes (lateral, vertical) at 100 Hz with an 800-step (8 s) preview, over the 1 kHz
+roll PID of ``icjax.quadrotor.cascade_plant`` (RK4, exact acceleration map, roll clip 30 deg),
+with the documented gusts (``icjax.quadrotor.gusts``: rms 0.3, tau 0.5 s, clipped at 1 m/s^2).
+Design model per axis (`MODEL`): the double integrator with its acceleration command as a
+state and the command's rate bounded (``icjax.quadrotor.rate_integrator``, ``RATE_LIMIT``), the
+loop closed by ``rate_plant``/``rate_output``; the plain double integrator's robust designs
+fail on this vehicle (the module docstring of ``icjax.quadrotor`` says why).
+Controllers (``icjax.quadrotor.designs``, weights and boxes documented there): IC,
 eIC and the saturated LQR, each nominal, safe (filter onto the nominal Omega_v) and robust safe
 (``problem.with_disturbance(W)``), and ``icjax.MPC`` with its defaults at N = 100, 200, 400, 800
 (``icjax.quadrotor.mpc``), nominal and constraint-tightened under W.
@@ -13,9 +17,9 @@ eIC and the saturated LQR, each nominal, safe (filter onto the nominal Omega_v) 
 In order, each file written as soon as its numbers exist:
 
 1. ``designs.json``: the designs (facets, scales, design time); ``sizing.md``/``.json`` and
-   ``mismatch.png``: W per axis from the one-step errors of the double integrators along closed
-   loops of the robust laws on the vehicle (``icjax.quadrotor.mismatch_box``: margin 1.5, plus the
-   gusts' bound), against the committed ``DISTURBANCE_HALF_WIDTHS``.
+   ``mismatch.png``: W per axis from the one-step errors of the design model along closed
+   loops of the robust laws (with and without their filter) on the vehicle (``icjax.quadrotor.mismatch_box``: margin 1.5, plus the
+   gusts' bound), against the committed ``RATE_HALF_WIDTHS``.
 2. ``eic.md``/``.json``: where eIC loses (one lateral axis, the linear model, the issue's weights):
    cost per branch of the chain law, and eIC's middle weights swept.
 3. ``scenarios.md``/``.json``, ``path_yz.png``, ``signals_step.png``, ``signals_eight.png``: the
@@ -24,7 +28,7 @@ In order, each file written as soon as its numbers exist:
    only), the generated C step (``icjax.export_c``, ``cc -O2``, host), the MPC's solves.
 5. ``preview.json``, ``preview.png``: J and compute against the preview length N.
 6. ``monte_carlo.json``, ``hist_J.png``: ``--runs`` random waypoint trajectories
-   (``icjax.references.waypoint_family``: 5 waypoints anywhere in the workspace, at rest 0.5 s
+   (``icjax.references.waypoint_family``: 5 waypoints up to 5 cm from the walls, at rest 0.5 s
    before and 1 s after, 3 m/s, 2 m/s^2) with gusts, every JAX controller on the same runs (with
    the runs whose one-step errors left W, and the largest roll); MPC on the first ``--mpc``
    (N = 100) and ``--mpc-long`` (N = 200, 400, 800) of them.
@@ -75,14 +79,51 @@ VARIANTS = {
 }
 M = 800
 DT = 0.01
+#: How far inside the walls the waypoints lie, per design model (`--model`): on the rate model a
+#: vehicle hovering closer than the robust Omega_v's reach at rest (1.99 m lateral, 1.22 m
+#: vertical) starts outside every robust design's domain, where nothing can be guaranteed against
+#: the gusts; the double integrator's study (committed first) put them anywhere, walls included.
+MARGINS = {"rate": 0.05, "double_integrator": 0.0}
 
 
-def family_of(quick: bool, **kw):
-    """The study's runs: waypoints anywhere in the workspace (walls included), at rest at both
-    ends, with gusts; x0 the vehicle hovering at the first waypoint."""
-    return icjax.references.waypoint_family(
-        M=M, dt=DT, x0="plant", gusts=True, hold=(0.5, 1.0), limits=(3.0, 2.0), margin=0.0, **kw
+def configure(model: str):
+    """The design model of every controller of the run (`icjax.quadrotor.vehicle_problems`):
+    ``"rate"``, the double integrator with the acceleration command as a state and its rate
+    bounded, closed around the vehicle by the command integrator (`rate_plant`, `rate_output`);
+    ``"double_integrator"``, the plain model around `cascade_plant` and `output`."""
+    global MODEL, PLANT, OUTPUT, MARGIN, NXA
+    MODEL = model
+    PLANT, OUTPUT = q.loop_of(model)
+    MARGIN = MARGINS[model]
+    NXA = 3 if model == "rate" else 2  # states per axis: (p, v, a) or (p, v)
+
+
+configure("double_integrator")
+
+
+def coords(r):
+    """A reference (M+1, 4) in the controllers' coordinates."""
+    return np.asarray(q.rate_reference(r)) if MODEL == "rate" else np.asarray(r)
+
+
+def start_state(x7):
+    """A vehicle state (7,) as the plant's state of the run."""
+    return np.asarray(q.rate_state(x7)) if MODEL == "rate" else np.asarray(x7)
+
+
+def pv_index() -> list:
+    """Where (y, v_y, z, v_z) sit in the controllers' state."""
+    return [0, 1, NXA, NXA + 1]
+
+
+def family_of(quick: bool, rate=None, **kw):
+    """The study's runs in the controllers' coordinates: waypoints up to `MARGIN` from the walls,
+    at rest at both ends, with gusts; x0 the vehicle hovering at the first waypoint (rate model:
+    no command yet; ``rate=False``: the same runs in the double integrators' coordinates)."""
+    family = icjax.references.waypoint_family(
+        M=M, dt=DT, x0="plant", gusts=True, hold=(0.5, 1.0), limits=(3.0, 2.0), margin=MARGIN, **kw
     )
+    return q.rate_family(family) if (MODEL == "rate" if rate is None else rate) else family
 
 
 def fmt(v, digits=4):
@@ -122,7 +163,7 @@ def all_designs(N=M):
     ctrls, times, info = {}, {}, {}
     for variant, kw in VARIANTS.items():
         t0 = time.perf_counter()
-        for kind, d in q.designs(N, **kw).items():
+        for kind, d in q.designs(N, model=MODEL, **kw).items():
             name = f"{KINDS[kind]} {variant}"
             ctrls[name] = d.controller
             info[name] = {
@@ -134,28 +175,35 @@ def all_designs(N=M):
 
 
 def axis_blocks():
-    A, B = q.double_integrator(DT)
+    A, B = q.rate_integrator(DT) if MODEL == "rate" else q.double_integrator(DT)
     return np.kron(np.eye(2), A), np.kron(np.eye(2), B)
 
 
 # ------------------------------------------------------------------------------------------ sizing
 def sizing(out: Path, res: Results, runs: int, seed: int):
     """W from the robust laws' loops (without the filter) on runs disjoint from the study's."""
-    laws = {f"{KINDS[k]} robust law": d.controller for k, d in q.designs(M, safe=False, robust=True).items()}
-    nominal = {f"{KINDS[k]} nominal": d.controller for k, d in q.designs(M, safe=False, robust=False).items()}
+    laws = {f"{KINDS[k]} robust law": d.controller for k, d in q.designs(M, safe=False, robust=True, model=MODEL).items()}
+    # on the rate model W must also cover the loops it is used in, the laws under their filter (the double
+    # integrator's study sized it from the laws alone: under the filter its mismatch is 0.07 m/s, see the docstring)
+    filtered = (
+        {f"{KINDS[k]} robust safe": d.controller for k, d in q.designs(M, safe=True, robust=True, model=MODEL).items()}
+        if MODEL == "rate"
+        else {}
+    )
+    nominal = {f"{KINDS[k]} nominal": d.controller for k, d in q.designs(M, safe=False, robust=False, model=MODEL).items()}
     family = family_of(False)
     key = seed + 1000  # runs disjoint from the study's (key = seed)
     errors = {}
-    for name, c in tqdm({**laws, **nominal}.items(), desc="sizing W (mismatch)"):
+    for name, c in tqdm({**laws, **filtered, **nominal}.items(), desc="sizing W (mismatch)"):
         errors[name] = q.mismatch(c, family, runs, key=key)
     peaks = {name: np.max(np.abs(e), axis=(0, 1)) for name, e in errors.items()}
-    top = np.max(np.stack([peaks[n] for n in laws]), axis=0)
+    top = np.max(np.stack([peaks[n] for n in {**laws, **filtered}]), axis=0)
     gust = q.gust_half_widths(1.0, DT)
     fitted = {
-        axis: icjax.disturbances.fit_box(top[None, 2 * i : 2 * i + 2], margin=1.5, extra=gust).box_bounds()[1]
+        axis: icjax.disturbances.fit_box(top[None, NXA * i : NXA * i + 2], margin=1.5, extra=gust).box_bounds()[1]
         for i, axis in enumerate(q.AXES)
     }
-    committed = {axis: np.asarray(q.DISTURBANCE_HALF_WIDTHS[axis]) for axis in q.AXES}
+    committed = {axis: q.disturbance_sets(model=MODEL)[axis].box_bounds()[1][:2] for axis in q.AXES}
     covered = {axis: bool(np.all(fitted[axis] <= committed[axis] + 1e-12)) for axis in q.AXES}
     quant = {name: np.percentile(np.abs(e), [99.0, 99.99], axis=(0, 1)) for name, e in errors.items()}
     data = {
@@ -170,13 +218,20 @@ def sizing(out: Path, res: Results, runs: int, seed: int):
         "p99": {n: v[0] for n, v in quant.items()},
         "p99.99": {n: v[1] for n, v in quant.items()},
     }
-    rows = [[name, *peaks[name], *quant[name][1]] for name in errors]
+    pv = pv_index()  # (y, v_y, z, v_z); the rate model's e is 0 on the commands
+    rows = [[name, *peaks[name][pv], *quant[name][1][pv]] for name in errors]
     md = [
-        "# Sizing W: one-step mismatch of the double integrators on the vehicle",
+        f"# Sizing W: one-step mismatch of the {'rate model' if MODEL == 'rate' else 'double integrators'} on the vehicle",
         "",
         f"{runs} runs per controller of the study's family (key {key}: disjoint from the Monte Carlo's), gusts "
-        "taken out exactly (`e - B w`). W per axis = 1.5 x the largest |e| over the robust laws (IC, eIC, LQR "
-        "designed for W, without the filter) + the gusts' bound B x 1 m/s^2 = (5e-5 m, 0.01 m/s).",
+        + (
+            "taken out exactly (`e - G w`), on the rate model (`icjax.quadrotor.rate_integrator`). W per axis = 1.5 x "
+            "the largest |e| over the robust laws (IC, eIC, LQR designed for W) with and without their filter + the "
+            "gusts' bound (dt^2/2, dt) x 1 m/s^2 = (5e-5 m, 0.01 m/s); W is zero on the command (known exactly)."
+            if MODEL == "rate"
+            else "taken out exactly (`e - B w`). W per axis = 1.5 x the largest |e| over the robust laws (IC, eIC, LQR "
+            "designed for W, without the filter) + the gusts' bound B x 1 m/s^2 = (5e-5 m, 0.01 m/s)."
+        ),
         "",
     ]
     md += md_table(
@@ -194,7 +249,12 @@ def sizing(out: Path, res: Results, runs: int, seed: int):
         rows,
     )
     md += [""] + md_table(
-        ["axis", "fitted half-widths (p [m], v [m/s])", "committed DISTURBANCE_HALF_WIDTHS", "covered"],
+        [
+            "axis",
+            "fitted half-widths (p [m], v [m/s])",
+            "committed " + ("RATE_HALF_WIDTHS" if MODEL == "rate" else "DISTURBANCE_HALF_WIDTHS"),
+            "covered",
+        ],
         [
             [a, f"({fitted[a][0]:.3g}, {fitted[a][1]:.3g})", f"({committed[a][0]:.3g}, {committed[a][1]:.3g})", covered[a]]
             for a in q.AXES
@@ -204,7 +264,7 @@ def sizing(out: Path, res: Results, runs: int, seed: int):
     res.put("sizing", data, "sizing.json")
     # the distribution of the velocity errors per axis, with W
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
-    for ax, i, axis in ((axes[0], 1, "lateral"), (axes[1], 3, "vertical")):
+    for ax, i, axis in ((axes[0], 1, "lateral"), (axes[1], pv_index()[3], "vertical")):
         lim = max(committed[axis][1], np.max(np.abs(np.concatenate([e[..., i].ravel() for e in errors.values()])))) * 1.1
         bins = np.linspace(-lim, lim, 121)
         for name, e in errors.items():
@@ -300,18 +360,28 @@ def thrust_roll_ref(u):
     return np.asarray(F), np.asarray(phi_ref)
 
 
-def scenarios(out: Path, res: Results, ctrls: dict, mpcs: dict):
-    plant = q.cascade_plant()
-    cases = {
-        "step": (icjax.references.crazyflie_step(M, DT), None),
-        "figure-eight": (icjax.references.figure_eight(M, DT), np.asarray(q.gusts(jax.random.key(5), M))),
+def scenario_cases() -> dict:
+    """The step and the figure-eight (with gusts) in the rate model's coordinates."""
+    return {
+        "step": (coords(icjax.references.crazyflie_step(M, DT)), None),
+        "figure-eight": (coords(icjax.references.figure_eight(M, DT)), np.asarray(q.gusts(jax.random.key(5), M))),
     }
+
+
+def commands(tr):
+    """The accelerations commanded at each step (M, 2): the rate model's command integrator after
+    it, or the double integrators' input."""
+    return np.asarray(tr.plant_x)[1:, 7:9] if MODEL == "rate" else np.asarray(tr.u)
+
+
+def scenarios(out: Path, res: Results, ctrls: dict, mpcs: dict):
+    cases = scenario_cases()
     problem = ctrls["IC nominal"]
     trajs, rows, data = {}, [], {}
-    x0 = np.asarray(q.hover_state())
+    x0 = start_state(q.hover_state())
     for case, (r, w) in cases.items():
         for name, c in tqdm({**ctrls, **mpcs}.items(), desc=f"scenario {case}"):
-            tr = icjax.simulate(c, x0, r, w=w, plant=plant, output=q.output)
+            tr = icjax.simulate(c, x0, r, w=w, plant=PLANT, output=OUTPUT)
             s = icjax.summarize(tr, r, problem)
             phi = np.degrees(np.abs(np.asarray(tr.plant_x)[:, 2]))
             st = np.asarray(getattr(tr, "solve_time", None)) if getattr(tr, "solve_time", None) is not None else None
@@ -376,10 +446,10 @@ def scenario_figures(out: Path, trajs: dict, cases: dict):
     for ax, case in zip(axes, cases):
         r = cases[case][0]
         ax.add_patch(plt.Rectangle((-2, -1.25), 4, 2.5, fill=False, ls="--", color="0.4", label="workspace X"))
-        ax.plot(r[:, 0], r[:, 2], "k:", lw=1.5, label="reference")
+        ax.plot(r[:, 0], r[:, 3], "k:", lw=1.5, label="reference")
         for n in names:
             x = np.asarray(trajs[(case, n)].x)
-            ax.plot(x[:, 0], x[:, 2], lw=1.1, label=n)
+            ax.plot(x[:, 0], x[:, 3], lw=1.1, label=n)
         ax.set_xlim(-2.2, 2.2)
         ax.set_ylim(-1.4, 1.4)
         ax.set_aspect("equal")
@@ -393,13 +463,13 @@ def scenario_figures(out: Path, trajs: dict, cases: dict):
         r = cases[case][0]
         fig, axes = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
         axes[0].plot(t, r[:, 0], "k:", lw=1.5, label="reference")
-        axes[1].plot(t, r[:, 2], "k:", lw=1.5)
+        axes[1].plot(t, r[:, 3], "k:", lw=1.5)
         for n in names:
             tr = trajs[(case, n)]
             x, px = np.asarray(tr.x), np.asarray(tr.plant_x)
-            F, _ = thrust_roll_ref(tr.u)
+            F, _ = thrust_roll_ref(commands(tr))
             (line,) = axes[0].plot(t, x[:, 0], lw=1, label=n)
-            axes[1].plot(t, x[:, 2], lw=1, color=line.get_color())
+            axes[1].plot(t, x[:, 3], lw=1, color=line.get_color())
             axes[2].plot(t, np.degrees(px[:, 2]), lw=1, color=line.get_color())
             axes[3].step(t[:-1], F, where="post", lw=1, color=line.get_color())
         for ax, lim in ((axes[0], 2.0), (axes[1], 1.25)):
@@ -443,24 +513,31 @@ HARNESS = r"""
 typedef ctrl_real T;
 #define M 800
 #define REPEATS %(repeats)d
-/* the authors' step on the design model (two double integrators at 0.01 s): y 1.5 m at 1 s, z -0.5 m at 2 s */
-static T ref_at(int k, int i) { if (k > M) return 0; if (i == 0) return k >= 100 ? (T)1.5 : 0; if (i == 2) return k >= 200 ? (T)-0.5 : 0; return 0; }
+/* the authors' step on the design model (NXA states per axis at 0.01 s: p, v and, on the rate model, the
+ * command a, whose change is the input): y 1.5 m at 1 s, z -0.5 m at 2 s */
+#define NXA %(nxa)d
+static T ref_at(int k, int i) { if (k > M) return 0; if (i == 0) return k >= 100 ? (T)1.5 : 0; if (i == NXA) return k >= 200 ? (T)-0.5 : 0; return 0; }
 int main(void)
 {
-    static T preview[(CTRL_NP + 1) * 4];
+    static T preview[(CTRL_NP + 1) * 2 * NXA];
     double times[REPEATS], sink = 0;
     int k, rep, l, i;
     for (rep = 0; rep < REPEATS; ++rep) {
-        T x[4] = {0, 0, 0, 0}, u[2];
+        T x[2 * NXA] = {0}, u[2];
         double ns = 0;
         for (k = 0; k < M; ++k) {
             struct timespec t0, t1;
-            for (l = 0; l <= CTRL_NP; ++l) for (i = 0; i < 4; ++i) preview[l * 4 + i] = ref_at(k + l, i);
+            for (l = 0; l <= CTRL_NP; ++l) for (i = 0; i < 2 * NXA; ++i) preview[l * 2 * NXA + i] = ref_at(k + l, i);
             clock_gettime(CLOCK_MONOTONIC, &t0);
             ctrl_step(x, preview, u);
             clock_gettime(CLOCK_MONOTONIC, &t1);
             ns += (t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec);
-            for (i = 0; i < 2; ++i) { x[2 * i] += (T)0.01 * x[2 * i + 1] + (T)5e-5 * u[i]; x[2 * i + 1] += (T)0.01 * u[i]; }
+            for (i = 0; i < 2; ++i) {
+                T a = NXA == 3 ? x[NXA * i + 2] + u[i] : u[i];
+                x[NXA * i] += (T)0.01 * x[NXA * i + 1] + (T)5e-5 * a;
+                x[NXA * i + 1] += (T)0.01 * a;
+                if (NXA == 3) x[NXA * i + NXA - 1] = a;
+            }
             sink += u[0];
         }
         times[rep] = ns / M;
@@ -474,24 +551,31 @@ int main(void)
 
 def c_step_ns(ctrl, repeats: int, workdir: Path) -> dict:
     """The generated C step (double) on the host, the authors' step as the loop: `bench_c.c_step_ns`."""
-    return bench_c.c_step_ns(ctrl, "double", repeats, workdir, harness=HARNESS)
+    return bench_c.c_step_ns(ctrl, "double", repeats, workdir, harness=HARNESS.replace("%(nxa)d", str(NXA)))
 
 
 # ------------------------------------------------------------------------------------------ Monte Carlo
-def hooks(W: dict):
-    """Per run: how far the one-step errors of the double integrators (gusts included, as W
-    includes them) left W (largest violation, steps outside), and the largest |roll|."""
-    A4, B4 = axis_blocks()
-    Wp = icjax.Polytope.product([W[a] for a in q.AXES])
+def hooks(W: dict, model=None):
+    """Per run: how far the one-step errors of the design model (gusts included, as W includes
+    them) left W (largest violation, steps outside), the largest |roll| and the most pivots."""
+    model = MODEL if model is None else model
+    A, B = q.rate_integrator(DT) if model == "rate" else q.double_integrator(DT)
+    A6, B6 = np.kron(np.eye(2), A), np.kron(np.eye(2), B)
+    # the rate model's W is flat (zero) on the commands, which the model predicts exactly: (p, v) only
+    pv = jnp.array([0, 1, 3, 4] if model == "rate" else [0, 1, 2, 3])
+    Wp = icjax.Polytope.product([icjax.Polytope.box(-W[a].box_bounds()[1][:2], W[a].box_bounds()[1][:2]) for a in q.AXES])
 
     def w_out(traj, ref):
-        v, n = outside(prediction_errors(traj.x, traj.u, A4, B4), Wp)
+        v, n = outside(prediction_errors(traj.x, traj.u, A6, B6)[..., pv], Wp)
         return jnp.stack([v, n.astype(v.dtype)])
 
     def roll(traj, ref):
         return jnp.degrees(jnp.max(jnp.abs(traj.plant_x[:, 2])))
 
-    return {"W": w_out, "roll": roll}
+    def pivots(traj, ref):  # the active set's pivots per step (every LP of the step together)
+        return jnp.asarray(0 if traj.pivots is None else jnp.max(traj.pivots), jnp.int32)
+
+    return {"W": w_out, "roll": roll, "pivots": pivots}
 
 
 def mc_row(name, res, base=None, n_base=0):
@@ -514,6 +598,7 @@ def mc_row(name, res, base=None, n_base=0):
         row["runs with e outside W"] = int(np.sum(ext["W"][:, 0] > 0))
         row["steps with e outside W"] = int(np.sum(ext["W"][:, 1]))
         row["max roll [deg]"] = float(np.max(ext["roll"]))
+        row["max pivots"] = int(np.max(ext["pivots"])) if "pivots" in ext else 0
         inside = ext["W"][:, 0] <= 0  # the guarantee's premise held all run long
         violating = np.asarray(res.summary.violating())  # the tolerance of res.table()
         row["violating runs with e inside W"] = int(np.sum(violating & inside))
@@ -544,6 +629,9 @@ def main(argv=None):
     ap.add_argument(
         "--sweep-runs", type=int, default=None, help="runs per preview length for the JAX controllers (default 2048, quick 256)"
     )
+    ap.add_argument(
+        "--bench-batch", type=int, default=None, help="closed loops per batch of the JAX step timing (default 4096, quick 512)"
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument(
@@ -553,9 +641,25 @@ def main(argv=None):
         help="only the Monte Carlo of the robust safe designs and IC nominal at this many runs "
         "(monte_carlo_guarantee.{json,md}; checkpointed), then the report again",
     )
+    ap.add_argument(
+        "--guarantee-runs-interpolating",
+        type=int,
+        default=None,
+        help="with --guarantee-runs: runs of IC and eIC (the active set on the rate model costs 40 min per 10^5 runs on 2 "
+        "cores; default the same)",
+    )
+    ap.add_argument(
+        "--model",
+        choices=q.MODELS,
+        default="double_integrator",
+        help="the design model per axis (icjax.quadrotor.vehicle_problems): the double integrator of the study "
+        "committed first (default, its results in results/crazyflie), or the rate model, whose robust designs hold "
+        "on the vehicle (results/crazyflie/rate)",
+    )
     ap.add_argument("--sweep-only", action="store_true", help="the preview sweep and the MPC's solve times again")
     ap.add_argument("--report-only", action="store_true", help="write crazyflie.md again from results.json")
     args = ap.parse_args(argv)
+    configure(args.model)
     quick = args.quick
     runs = args.runs or (512 if quick else 100_000)
     runs_others = args.runs_others or max(runs // 10, 1)
@@ -580,9 +684,14 @@ def main(argv=None):
         "sweep_runs": n_sweep,
         "seed": args.seed,
         "quick": quick,
-        "weights": {a: {k: [np.asarray(m).tolist() for m in v] for k, v in q.DESIGN_WEIGHTS[a].items()} for a in q.AXES},
+        "model": MODEL,
+        **({"rate_limit": q.RATE_LIMIT} if MODEL == "rate" else {}),
+        "waypoint_margin": MARGIN,
+        "weights": {
+            a: {k: [np.asarray(m).tolist() for m in v] for k, v in q._model_defaults(MODEL)["weights"][a].items()} for a in q.AXES
+        },
         "acceleration": q.ACCELERATION,
-        "W_half_widths": q.DISTURBANCE_HALF_WIDTHS,
+        "W_half_widths": q._model_defaults(MODEL)["half_widths"],
     }
     if args.sweep_only:
         sweep_only(out, n_sweep, args.seed, meta)
@@ -591,8 +700,9 @@ def main(argv=None):
         write_report(out, json.loads((out / "results.json").read_text()))
         return
     if args.guarantee_runs:
-        guarantee_study(out, args.guarantee_runs, args.seed, meta)
-        write_report(out, json.loads((out / "results.json").read_text()))
+        guarantee_study(out, args.guarantee_runs, args.seed, meta, args.guarantee_runs_interpolating)
+        if (out / "results.json").exists():
+            write_report(out, json.loads((out / "results.json").read_text()))
         return
     res = Results(out, meta)
     timing = {}
@@ -619,11 +729,11 @@ def main(argv=None):
         return {"solver": m.solver, "formulation": m.formulation, "choice": m.choice, "warm_start": m.warm_start}
 
     for N in horizons:
-        mpcs[f"MPC N={N}"] = q.mpc(N)
+        mpcs[f"MPC N={N}"] = q.mpc(N, model=MODEL)
         mpc_info[f"MPC N={N}"] = choice(mpcs[f"MPC N={N}"])
     for N in (100, 800):
         try:
-            mpcs[f"MPC tightened N={N}"] = q.mpc(N, tighten=True)
+            mpcs[f"MPC tightened N={N}"] = q.mpc(N, tighten=True, model=MODEL)
             mpc_info[f"MPC tightened N={N}"] = choice(mpcs[f"MPC tightened N={N}"])
         except ValueError as err:
             mpc_info[f"MPC tightened N={N}"] = {"infeasible": str(err)}
@@ -638,9 +748,9 @@ def main(argv=None):
     t0 = time.perf_counter()
     family = family_of(quick)
     draw = jax.jit(jax.vmap(lambda i: family(jax.random.fold_in(jax.random.key(args.seed), i))))
-    B_bench = 512 if quick else 4096
+    B_bench = args.bench_batch or (512 if quick else 4096)
     x0p, refs_b, _ = draw(jnp.arange(B_bench, dtype=jnp.int32))
-    y0 = jax.vmap(q.output)(x0p)
+    y0 = jax.vmap(OUTPUT)(x0p)
     compute = {"jax_batch": B_bench, "jax_us": {}, "c_ns": {}}
     for name, c in tqdm(ctrls.items(), desc="JAX step time"):
         compute["jax_us"][name] = jax_step_us(c, y0, refs_b)
@@ -654,12 +764,12 @@ def main(argv=None):
     timing["compute"] = time.perf_counter() - t0
 
     # 5. Monte Carlo, MPC first (on the first of the runs; the preview sweep uses it), the JAX controllers last
-    plant = q.cascade_plant()
+    plant = PLANT
     t0 = time.perf_counter()
     mc_mpc = {}
     for name, n in [("MPC N=100", n_mpc), ("MPC tightened N=100", n_mpc)] + [(f"MPC N={N}", n_long) for N in horizons[1:]]:
         if name in mpcs and n:
-            mc_mpc[name] = icjax.monte_carlo(mpcs[name], family, n, key=args.seed, plant=plant, output=q.output)
+            mc_mpc[name] = icjax.monte_carlo(mpcs[name], family, n, key=args.seed, plant=plant, output=OUTPUT)
             res.put("monte_carlo_mpc_partial", {k: mc_row(k, r) for k, r in mc_mpc.items()})
     timing["Monte Carlo (MPC)"] = time.perf_counter() - t0
     mpc_ms = {}  # the MPCs' solve per step on the step and figure-eight loops, then their QPs are dropped
@@ -675,7 +785,7 @@ def main(argv=None):
     # 6. Monte Carlo of the JAX controllers on the same runs (the robust safe ones and IC nominal on all
     #    `runs`, the others on the first `runs_others`), checkpointed: an interrupted run resumes
     t0 = time.perf_counter()
-    W = q.disturbance_sets()
+    W = q.disturbance_sets(model=MODEL)
     hk = hooks(W)
     mc = {}
     ckpt = out / "checkpoints"
@@ -689,7 +799,7 @@ def main(argv=None):
             n_runs,
             key=args.seed,
             plant=plant,
-            output=q.output,
+            output=OUTPUT,
             summaries=hk,
             checkpoint=None if quick else ckpt / name.replace(" ", "_"),
         )
@@ -729,13 +839,10 @@ def scen_solve_times(mpc, plant):
     if mpc is None:
         return None
     if id(mpc) not in _SOLVE_CACHE:
-        x0 = np.asarray(q.hover_state())
+        x0 = start_state(q.hover_state())
         times = []
-        for r, w in (
-            (icjax.references.crazyflie_step(M, DT), None),
-            (icjax.references.figure_eight(M, DT), np.asarray(q.gusts(jax.random.key(5), M))),
-        ):
-            times.append(np.asarray(mpc.simulate(x0, r, w=w, plant=plant, output=q.output).solve_time))
+        for r, w in scenario_cases().values():
+            times.append(np.asarray(mpc.simulate(x0, r, w=w, plant=plant, output=OUTPUT).solve_time))
         t = np.concatenate(times) * 1e3
         _SOLVE_CACHE[id(mpc)] = {"median": float(np.median(t)), "p99": float(np.percentile(t, 99)), "max": float(t.max())}
     return _SOLVE_CACHE[id(mpc)]
@@ -802,15 +909,15 @@ def preview_sweep(out, res, family, plant, x0p, refs, previews, runs, n_first, s
     and the compute per step (JAX batched, C on the host) of the robust safe designs against the
     preview ``N``; ``mpc_J``, ``mpc_ms``: the MPC's mean J on its runs and its solve times by N."""
     sweep = {"N": list(previews), "runs": runs, "J": {}, "J_first": {}, "jax_us": {}, "c_ns": {}, "mpc_long_runs": n_first}
-    y0 = jax.vmap(q.output)(x0p)
+    y0 = jax.vmap(OUTPUT)(x0p)
     for name in ("IC robust safe", "eIC robust safe", "LQR robust safe"):
         kind = {"IC": "ic", "eIC": "eic", "LQR": "lqr"}[name.split()[0]]
         for key in ("J", "J_first", "jax_us", "c_ns"):
             sweep[key][name] = []
         for N in tqdm(previews, desc=f"preview sweep {name}"):
-            c = q.designs(N, kinds=(kind,))[kind].controller
+            c = q.designs(N, kinds=(kind,), model=MODEL)[kind].controller
             cost = np.asarray(
-                icjax.monte_carlo(c, family, runs, key=seed, plant=plant, output=q.output, progress=False).summary.cost
+                icjax.monte_carlo(c, family, runs, key=seed, plant=plant, output=OUTPUT, progress=False).summary.cost
             )
             sweep["J"][name].append(float(np.mean(cost)))
             sweep["J_first"][name].append(float(np.mean(cost[:n_first])))
@@ -833,7 +940,7 @@ def sweep_only(out: Path, runs: int, seed: int, meta: dict):
     """The preview sweep and the MPC's solve times again, into the results of a finished study."""
     res = Results(out, json.loads((out / "results.json").read_text()).get("meta", meta))
     res.data.update({k: v for k, v in json.loads((out / "results.json").read_text()).items() if k != "meta"})
-    plant, family = q.cascade_plant(), family_of(False)
+    plant, family = PLANT, family_of(False)
     draw = jax.jit(jax.vmap(lambda i: family(jax.random.fold_in(jax.random.key(seed), i))))
     x0p, refs, _ = draw(jnp.arange(256, dtype=jnp.int32))
     mc = res.data["monte_carlo"]
@@ -842,7 +949,7 @@ def sweep_only(out: Path, runs: int, seed: int, meta: dict):
     mpc_J = {N: mc[f"MPC N={N}"]["mean J"] for N in horizons[1:] if f"MPC N={N}" in mc}
     mpc_ms = {}
     for N in horizons:
-        m = q.mpc(N)
+        m = q.mpc(N, model=MODEL)
         mpc_ms[N] = scen_solve_times(m, plant)
         _SOLVE_CACHE.clear()  # keyed by id(): a later MPC may reuse this one's
         m.clear_cache()
@@ -855,30 +962,51 @@ def sweep_only(out: Path, runs: int, seed: int, meta: dict):
     write_report(out, res.data)
 
 
-GUARANTEE = ("IC robust safe", "eIC robust safe", "LQR robust safe", "IC nominal")
+def guarantee_names() -> tuple:
+    """The guarantee study's controllers: the robust safe designs and a nominal one for contrast
+    (on the rate model, also the plain double integrator's robust safe LQR on the same runs)."""
+    if MODEL == "rate":
+        return (
+            "LQR robust safe",
+            "LQR nominal",
+            "LQR robust safe (double integrator)",
+            "IC robust safe",
+            "eIC robust safe",
+            "IC nominal",
+        )
+    return ("IC robust safe", "eIC robust safe", "LQR robust safe", "IC nominal")
 
 
-def guarantee_study(out: Path, runs: int, seed: int, meta: dict) -> dict:
-    """The robust guarantee at scale: the robust safe designs and IC nominal (the contrast) on
-    ``runs`` runs of the study's family (the same runs as the main Monte Carlo, extended)."""
+def guarantee_study(out: Path, runs: int, seed: int, meta: dict, runs_interpolating=None) -> dict:
+    """The robust guarantee at scale: the robust safe designs and a nominal one (the contrast) on
+    ``runs`` runs of the study's family (the same runs as the main Monte Carlo, extended); IC and
+    eIC on ``runs_interpolating`` of them (default ``runs``)."""
+    names = guarantee_names()
     ctrls = {}
     for variant in ("robust safe", "nominal"):
-        for kind, d in q.designs(M, **VARIANTS[variant]).items():
+        for kind, d in q.designs(M, model=MODEL, **VARIANTS[variant]).items():
             name = f"{KINDS[kind]} {variant}"
-            if name in GUARANTEE:
+            if name in names:
                 ctrls[name] = d.controller
-    family, plant, hk = family_of(False), q.cascade_plant(), hooks(q.disturbance_sets())
+    loops = {name: (family_of(False), PLANT, OUTPUT, hooks(q.disturbance_sets(model=MODEL))) for name in names}
+    di = "double_integrator"
+    if f"LQR robust safe ({di.replace('_', ' ')})" in names:  # the same runs in the double integrators' coordinates
+        name = f"LQR robust safe ({di.replace('_', ' ')})"
+        ctrls[name] = q.designs(M, kinds=("lqr",), model=di)["lqr"].controller
+        loops[name] = (family_of(False, rate=False), *q.loop_of(di), hooks(q.disturbance_sets(model=di), di))
     rows = {}
-    for name in GUARANTEE:
+    for name in names:
+        family, plant, output, hk = loops[name]
+        n_runs = runs_interpolating if (runs_interpolating and name.split()[0] in ("IC", "eIC")) else runs
         r = icjax.monte_carlo(
             ctrls[name],
             family,
-            runs,
+            n_runs,
             key=seed,
             plant=plant,
-            output=q.output,
+            output=output,
             summaries=hk,
-            checkpoint=out / "checkpoints" / f"guarantee_{runs}_{name.replace(' ', '_')}",
+            checkpoint=out / "checkpoints" / f"guarantee_{n_runs}_{name.replace(' ', '_').replace('(', '').replace(')', '')}",
         )
         rows[name] = mc_row(name, r)
         data = {"meta": {**meta, "command": meta["command"]}, "rows": rows}
@@ -895,16 +1023,31 @@ def guarantee_study(out: Path, runs: int, seed: int, meta: dict) -> dict:
         "violating runs with e inside W",
         "runs with empty S(x)",
         "max roll [deg]",
+        "max pivots",
         "seconds",
     ]
     md = [
-        f"# The robust guarantee on the vehicle: {runs} runs",
+        f"# The robust guarantee on the vehicle: {runs} runs"
+        + (f" ({runs_interpolating} of IC and eIC)" if runs_interpolating else ""),
         "",
         f"`{meta['command']}`, {meta['machine']['date']}",
         "",
-        "The study's family (5 waypoints anywhere in the workspace, walls included, 3 m/s, 2 m/s^2, at rest 0.5 s "
-        "before and 1 s after, gusts up to 1 m/s^2; key 0, so its first runs are the main Monte Carlo's), on the "
-        "nonlinear cascade.",
+        "The study's family ("
+        + (
+            "5 waypoints up to 5 cm from the walls"
+            if MODEL == "rate"
+            else "5 waypoints anywhere in the workspace, walls included"
+        )
+        + ", 3 m/s, 2 m/s^2, at rest 0.5 s before and 1 s after, gusts up to 1 m/s^2; key 0, so its first runs are the "
+        f"main Monte Carlo's), on the nonlinear cascade; the designs on the {MODEL.replace('_', ' ')} model"
+        + (
+            " (the row marked double integrator: the plain model's design on the same runs, its own W). J: cost (1) on the "
+            "rate model's coordinates (`icjax.quadrotor.RATE_COST`; the double integrator's row on its own, "
+            "`VEHICLE_COST`: they differ by the rate term and one step of the command). Max pivots: the most pivots of "
+            "the active set in one step, the two axes' LPs together (the C step's worst case counts 32 per LP)."
+            if MODEL == "rate"
+            else "."
+        ),
         "",
     ]
     md += md_table(
@@ -954,7 +1097,11 @@ def findings(data: dict) -> list:
     out.append(
         "- Runs whose one-step mismatch left W (robust safe): "
         + ", ".join(f"{n} {v}" for n, v in outside.items())
-        + ": the guarantee holds where e stays in W; beyond it the margin of the sets did the rest."
+        + (
+            ": none, the guarantee's premise held on every run."
+            if not any(outside.values())
+            else ": the guarantee holds where e stays in W; beyond it the margin of the sets did the rest."
+        )
     )
     return out
 
@@ -1012,9 +1159,11 @@ def write_report(out: Path, data: dict):
         )
     lines += ["## The table", ""] + md_table(header, rows) + [""]
     lines += [
-        "J: cost (1) of the run on the vehicle's outputs, Q = diag(1, 0.05), R = 2e-3 per axis. J / J_MPC: mean over "
-        "the MPC's runs (the first of the same runs). Runs with e outside W: runs where the one-step error of the double "
-        "integrators (the cascade's mismatch plus the gust) left the robust designs' W at least once: there the "
+        "J: cost (1) of the run on the rate model's coordinates (y, v_y, a_y, z, v_z, a_z: positions, speeds and the "
+        "commanded accelerations, references 0 on the commands), Q = diag(1, 0.05, 2e-3), R = 1e-3 on the commands' "
+        "change, per axis (`icjax.quadrotor.RATE_COST`). J / J_MPC: mean over "
+        "the MPC's runs (the first of the same runs). Runs with e outside W: runs where the one-step error of the design "
+        "model (the cascade's mismatch plus the gust) left the robust designs' W at least once: there the "
         "robust guarantee's premise failed and only the sets' margin kept X. JAX batched: one controller step of "
         f"a batch of {comp['jax_batch']} closed loops on the design model (CPU). C step: the generated double-precision "
         "C on the host (`cc -O2`), the authors' step. MPC: `icjax.MPC` per axis with its defaults "
@@ -1041,7 +1190,7 @@ def write_report(out: Path, data: dict):
         "signals_eight.png": "The figure-eight (one gust draw): position, roll and thrust",
         "preview.png": "J and compute per step against the preview length N",
         "hist_J.png": "J over the Monte Carlo runs, and against MPC on its runs",
-        "mismatch.png": "The one-step mismatch of the double integrators on the vehicle, with W",
+        "mismatch.png": f"The one-step mismatch of the {'rate model' if MODEL == 'rate' else 'double integrators'} on the vehicle, with W",
     }
     lines += [f"![{text}]({name})\n" for name, text in figures.items() if (out / name).exists()]
     (out / "crazyflie.md").write_text("\n".join(lines) + "\n")

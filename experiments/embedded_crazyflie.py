@@ -5,8 +5,11 @@ accuracy against the JAX law.
     python experiments/embedded_crazyflie.py --out results/crazyflie [--count 1000]
 
 The controllers: the stand-in of tests/embedded/harness.py (`crazyflie_controller`: safe IC
-per axis at N = 800, low-gain weights (Q, 10 R)) and the experiment's IC
-(`icjax.quadrotor.designs`, its decoupled combination) where it exists. Each is exported in float (`icjax.export_c`),
+per axis at N = 800, low-gain weights (Q, 10 R)), the double integrator's robust safe IC of the
+first study (`icjax.quadrotor.designs(model="double_integrator")`) and the rate model's robust
+safe saturated LQR, the one the second study flies (`crazyflie_controller()`; the rate model's
+IC needs more than 16 kB of stack and 117 % of the period at its pivot cap: not on this bench).
+Each is exported in float (`icjax.export_c`),
 cross-compiled with ``arm-none-eabi-gcc -std=c99 -O2 -mcpu=cortex-m4 -mthumb
 -mfpu=fpv4-sp-d16 -mfloat-abi=hard -Wall -Wextra -Werror -pedantic`` and run by the embedded
 bench of the tests (tests/embedded: startup code, linker script, the on-device generator of the
@@ -16,8 +19,7 @@ runs the export with the plain running feedforward sum (before the compensated o
 accuracy comparison. Writes ``embedded.md`` and ``embedded.json`` (only those two files).
 
 The crazyflie experiment can call `measure(controller)` with its own controller (the numbers
-as a dict) and `write(runs, out, meta)`. Runs the stand-in design of the tests and, where
-``icjax.quadrotor.designs`` exists, the experiment's IC (its defaults: safe, robust).
+as a dict) and `write(runs, out, meta)`.
 """
 
 from __future__ import annotations
@@ -306,10 +308,17 @@ def main():
     ap.add_argument("--count", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
-    controllers = [harness.crazyflie_controller(N=800, stand_in=True)]
-    theirs = harness.crazyflie_controller(N=800)
-    if theirs[1] != controllers[0][1]:
-        controllers.append(theirs)
+    from icjax import quadrotor as q
+
+    controllers = [
+        harness.crazyflie_controller(N=800, stand_in=True),
+        # the double integrator's robust safe IC of the study committed first (results/crazyflie/crazyflie.md)
+        (
+            q.designs(800, kinds=("ic",), model="double_integrator")["ic"].controller,
+            "icjax.quadrotor.designs(N=800, model='double_integrator')['ic'] (the first study's robust safe IC)",
+        ),
+        harness.crazyflie_controller(N=800),  # the rate model's robust safe saturated LQR: the one to fly
+    ]
     runs = [measure(ctrl, count=args.count, seed=args.seed, source=source) for ctrl, source in controllers]
     meta = {**machine(), "command": " ".join(["python", "experiments/embedded_crazyflie.py", *sys.argv[1:]])}
     write(runs, args.out, meta)

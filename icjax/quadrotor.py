@@ -26,12 +26,31 @@ held over the millisecond.
 Plant state, ``x = (y, z, phi, v_y, v_z, omega, i_phi)`` (7,): positions [m], roll [rad],
 velocities [m/s], roll rate [rad/s] and the roll PID's integral of the error [rad s].
 
-The designs of the vehicle (`designs`, `vehicle_problems`, `mpc`): per axis a double
-integrator at 0.01 s with the workspace ``|y| <= 2``, ``|z| <= 1.25`` m, ``|v| <= 5`` m/s, the
-cost `VEHICLE_COST` and acceleration boxes that the roll clip can realise on both axes at
-once (`ACCELERATION`, `realizable_lateral`); robust designs take the disturbance sets
-`disturbance_sets` (`DISTURBANCE_HALF_WIDTHS`: the measured one-step mismatch of the cascade
-against the double integrator, `mismatch_box`, plus the gusts' bound, `gust_half_widths`).
+The designs of the vehicle (`designs`, `vehicle_problems`, `mpc`) come in two design models
+per axis (``model=``), both at 0.01 s with the workspace ``|y| <= 2``, ``|z| <= 1.25`` m,
+``|v| <= 5`` m/s and acceleration boxes that the roll clip can realise on both axes at once
+(`ACCELERATION`, `realizable_lateral`):
+
+* ``"rate"`` (the default, what the vehicle flies): `rate_integrator`, the double integrator
+  with its acceleration command as a third state ``(p, v, a)``, driven by the command's change
+  per step ``d``, ``|d| <= RATE_LIMIT`` (0.3 m/s^2 per step); the vehicle's side of the
+  interface integrates ``d`` (`rate_plant`, `rate_output`, `rate_state`, `rate_reference`,
+  `rate_family`). Cost `RATE_COST`, weights `RATE_DESIGN_WEIGHTS`, disturbances
+  `RATE_HALF_WIDTHS`.
+* ``"double_integrator"`` (the plain model, `double_integrator`): the command is the
+  acceleration itself, cost `VEHICLE_COST`, weights `DESIGN_WEIGHTS`, disturbances
+  `DISTURBANCE_HALF_WIDTHS`; with `cascade_plant` and `output` directly.
+
+Why the rate model: a safety filter on the plain double integrator may switch the command from
+one end of its box to the other in one step where it brakes near a wall; the roll loop needs at
+least ~56 ms for that swing (torque limit), and the model's one-step error then reaches
+~0.07 m/s, beyond the 0.039 m/s per step that the whole acceleration box can reject: no robust
+set of that model covers its own filter's loops (``results/crazyflie``: 34 of 10^5 runs left X).
+With the command's rate bounded in the model, every input the filter can choose is one the
+roll loop follows (measured one-step error at most 0.004 m/s, inside ``W``).
+
+Robust designs take the disturbance sets `disturbance_sets`: the measured one-step mismatch of
+the cascade against the model (`mismatch_box`) plus the gusts' bound (`gust_half_widths`).
 """
 
 from __future__ import annotations
@@ -61,12 +80,23 @@ __all__ = [
     "hover_state",
     "gusts",
     "double_integrator",
+    "rate_integrator",
+    "rate_plant",
+    "rate_output",
+    "rate_state",
+    "rate_reference",
+    "rate_family",
+    "MODELS",
     "axis_problems",
     "AXIS_WEIGHTS",
     "VEHICLE_COST",
     "ACCELERATION",
     "DESIGN_WEIGHTS",
     "DISTURBANCE_HALF_WIDTHS",
+    "RATE_LIMIT",
+    "RATE_COST",
+    "RATE_DESIGN_WEIGHTS",
+    "RATE_HALF_WIDTHS",
     "realizable_lateral",
     "gust_half_widths",
     "disturbance_sets",
@@ -74,6 +104,8 @@ __all__ = [
     "AxisDesigns",
     "designs",
     "mpc",
+    "gust_input",
+    "loop_of",
     "mismatch",
     "mismatch_box",
 ]
@@ -309,6 +341,76 @@ def double_integrator(dt: float = 0.01):
     return np.array([[1.0, dt], [0.0, 1.0]]), np.array([[dt**2 / 2.0], [dt]])
 
 
+def rate_integrator(dt: float = 0.01):
+    """One axis with its acceleration command as a state: ``x = (p_k, v_k, a_{k-1})``, input
+    the command's change ``d_k`` (the command over step ``k`` is ``a_k = a_{k-1} + d_k``, held)::
+
+        p+ = p + dt v + dt^2/2 (a + d),   v+ = v + dt (a + d),   a+ = a + d,
+
+    ``A = [[1, dt, dt^2/2], [0, 1, dt], [0, 0, 1]]``, ``B = [dt^2/2, dt, 1]'`` (NumPy). A box on
+    ``d`` is a rate limit on the command; a box on the third state bounds the command itself.
+    The double integrator's ``x+ = A2 x + B2 a_k`` is its first two rows."""
+    if not dt > 0:
+        raise ValueError(f"dt must be > 0, got {dt!r}")
+    A = np.array([[1.0, dt, dt**2 / 2.0], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+    return A, np.array([[dt**2 / 2.0], [dt], [1.0]])
+
+
+def rate_plant(plant=None):
+    """The vehicle with the command integrator of the rate model: ``plant(x (9,), d (2,), w) ->
+    x_next (9,)`` on ``x = (vehicle state (7,), a_y, a_z)`` (the commands of the last step):
+    ``a = x[7:9] + d`` is sent to ``plant`` (default `cascade_plant`) and kept. Pure JAX."""
+    plant = cascade_plant() if plant is None else plant
+
+    def commanded(x, d, w=None):
+        x, d = jnp.asarray(x), jnp.asarray(d)
+        a = x[7:9] + d
+        return jnp.concatenate([plant(x[:7], a, w), a])
+
+    return commanded
+
+
+def rate_output(x):
+    """The rate model's controller state ``(y, v_y, a_y, z, v_z, a_z)`` of a `rate_plant` state
+    ``x`` (``(..., 9)``): the vehicle's positions and speeds and the commands of the last step."""
+    x = jnp.asarray(x)
+    return jnp.stack([x[..., 0], x[..., 3], x[..., 7], x[..., 1], x[..., 4], x[..., 8]], axis=-1)
+
+
+def rate_state(x, a=None):
+    """A vehicle state ``x`` (``(..., 7)``) with last commands ``a`` (``(..., 2)``, default 0:
+    hovering) appended: a `rate_plant` state ``(..., 9)``."""
+    x = jnp.asarray(x)
+    a = jnp.zeros(x.shape[:-1] + (2,), x.dtype) if a is None else jnp.broadcast_to(jnp.asarray(a, x.dtype), x.shape[:-1] + (2,))
+    return jnp.concatenate([x, a], axis=-1)
+
+
+def rate_reference(r):
+    """A reference ``(..., M+1, 4)`` in ``(y, v_y, z, v_z)`` as the rate model's ``(y, v_y, 0, z,
+    v_z, 0)``: the commands' reference is 0, so that cost (1) weighs the commanded acceleration as
+    the double integrator's ``R`` does (`RATE_COST`)."""
+    r = jnp.asarray(r)
+    if r.shape[-1] != 4:
+        raise ValueError(f"r must have 4 columns (y, v_y, z, v_z), got shape {r.shape}")
+    z = jnp.zeros(r.shape[:-1] + (1,), r.dtype)
+    return jnp.concatenate([r[..., :2], z, r[..., 2:], z], axis=-1)
+
+
+def rate_family(family):
+    """A `icjax.monte_carlo` family of the double integrators' coordinates (e.g.
+    `icjax.references.waypoint_family` with ``x0="plant"``) for the rate model: ``x0`` through
+    `rate_state` (at rest: no command yet), the reference through `rate_reference`, gusts as
+    they are."""
+
+    def drawn(key):
+        out = family(key)
+        x0, r = out[0], out[1]
+        x0 = rate_state(x0) if jnp.shape(x0)[-1] == 7 else rate_reference(x0[None])[0]
+        return (x0, rate_reference(r), *out[2:])
+
+    return drawn
+
+
 #: The axes' weights: ``Q = diag(1, 0.1)``, ``R = 0.01`` (position [m], speed [m/s], acceleration
 #: [m/s^2]). As a continuous LQR of ``p'' = a``: ``K = (sqrt(q1/r), sqrt(q2/r + 2 sqrt(q1/r)))
 #: = (10, 5.48)``, poles at ``w = (q1/r)^(1/4) = 3.2`` rad/s with damping ``0.87``: a 1.5 m step
@@ -385,6 +487,65 @@ DESIGN_WEIGHTS = {
 DISTURBANCE_HALF_WIDTHS = {"lateral": (1.5e-4, 0.024), "vertical": (1.0e-4, 0.015)}
 
 
+#: The rate model's bound on the command's change per step, ``|d| <= 0.3`` m/s^2 (30 m/s^3):
+#: the lateral box's full swing of 7.8 m/s^2 then takes at least 26 steps (0.26 s), against the
+#: roll loop's 56 ms at its torque limit, so the roll follows every command the designs can give.
+#: The one-step mismatch grows with the rate the designs use (IC's LP takes the bound where it
+#: interpolates): measured on 128 vehicle runs, IC's largest lateral error was 0.0076, 0.0058 and
+#: 0.0036 m/s at 1, 0.5 and 0.3 m/s^2 per step, of which only the last fits a W whose robust
+#: Omega_v still reaches the walls (the saturated LQR's: 0.0012 at any of them).
+RATE_LIMIT = 0.3
+
+#: The rate model's cost (1) per axis on ``(p, v, a)`` and ``d``: ``Q = diag(1, 0.05, 2e-3)``,
+#: ``R = 1e-3``. With the commands' reference 0 (`rate_reference`) the first three terms are the
+#: double integrator's `VEHICLE_COST` (its ``R = 2e-3`` on the acceleration, one step later); the
+#: last weighs the rate (measured: J is within 2 % for ``R`` from 1e-5 to 1e-2).
+RATE_COST = (np.diag([1.0, 0.05, 2e-3]), np.array([[1e-3]]))
+
+#: The rate model's weights per axis: ``high`` = `RATE_COST`; ``low`` (``Omega_v``: the domain
+#: and the safe set) ``(diag(1, 0.03, 0.1), 100)``, chosen on the linear model for the largest
+#: robust sets under `RATE_HALF_WIDTHS` that reach the walls (at rest, ``Omega_v`` holds
+#: ``|y| <= 1.99`` and ``|z| <= 1.22`` m) and the lowest J of the safe saturated LQR on 512
+#: vehicle runs (``experiments/crazyflie.py`` reports the sets); ``mid`` (eIC's ``Omega_s``).
+RATE_DESIGN_WEIGHTS = {
+    axis: {
+        "high": RATE_COST,
+        "mid": (np.diag([1.0, 0.05, 2e-3]), np.array([[1e-2]])),
+        "low": (np.diag([1.0, 0.03, 0.1]), np.array([[100.0]])),
+    }
+    for axis in ("lateral", "vertical")
+}
+
+#: Half-widths ``(p [m], v [m/s])`` of the rate model's boxes ``W`` per axis (zero on the
+#: command, which the controller knows exactly): the one-step mismatch of the cascade against
+#: `rate_integrator` (`mismatch_box`, ``experiments/crazyflie.py``: its largest value over the
+#: sizing runs times 1.5) plus the gusts' bound (`gust_half_widths` of 1 m/s^2: ``(5e-5, 0.01)``).
+RATE_HALF_WIDTHS = {"lateral": (1.2e-4, 0.017), "vertical": (1.0e-4, 0.015)}
+
+#: The design models of `vehicle_problems` (see the module's docstring).
+MODELS = ("rate", "double_integrator")
+
+
+def _check_model(model: str) -> str:
+    if model not in MODELS:
+        raise ValueError(f"model must be one of {MODELS}, got {model!r}")
+    return model
+
+
+def _model_defaults(model: str) -> dict:
+    """The cost, the weights and the disturbance half-widths of a design model."""
+    if _check_model(model) == "rate":
+        return dict(cost=RATE_COST, weights=RATE_DESIGN_WEIGHTS, half_widths=RATE_HALF_WIDTHS)
+    return dict(cost=VEHICLE_COST, weights=DESIGN_WEIGHTS, half_widths=DISTURBANCE_HALF_WIDTHS)
+
+
+def gust_input(model: str = "rate", dt: float = 0.01) -> np.ndarray:
+    """How a gust acceleration enters one axis of ``model`` over a step: the column
+    ``(dt^2/2, dt)`` (``"double_integrator"``, its ``B``) or ``(dt^2/2, dt, 0)`` (``"rate"``)."""
+    col = [dt**2 / 2.0, dt] + ([0.0] if _check_model(model) == "rate" else [])
+    return np.array(col)[:, None]
+
+
 def realizable_lateral(vertical_min: float, params: CrazyflieParams = CrazyflieParams()) -> float:
     """The largest lateral acceleration the roll clip realises for every vertical command
     ``a_z >= vertical_min``: ``tan(roll_max) (g + vertical_min)`` [m/s^2] (`thrust_and_roll`:
@@ -402,55 +563,62 @@ def gust_half_widths(bound=1.0, dt: float = 0.01) -> np.ndarray:
     return np.array([dt**2 / 2.0, dt]) * float(bound)
 
 
-def disturbance_sets(half_widths=None) -> dict:
-    """``{"lateral": W, "vertical": W}``: the boxes ``|w_i| <= h_i`` of ``half_widths`` (default
-    `DISTURBANCE_HALF_WIDTHS`)."""
-    half_widths = DISTURBANCE_HALF_WIDTHS if half_widths is None else half_widths
+def disturbance_sets(half_widths=None, model: str = "rate") -> dict:
+    """``{"lateral": W, "vertical": W}``: the boxes ``|w_i| <= h_i`` of ``half_widths``
+    ``{axis: (p, v)}`` (default: the model's, `RATE_HALF_WIDTHS` or `DISTURBANCE_HALF_WIDTHS`);
+    the rate model's boxes are flat (zero) on the command."""
+    half_widths = _model_defaults(model)["half_widths"] if half_widths is None else half_widths
     out = {}
     for axis in AXES:
         h = np.asarray(half_widths[axis], dtype=float)
         if h.shape != (2,) or not np.all(h >= 0):
             raise ValueError(f"half_widths[{axis!r}] must be two half-widths >= 0 (p, v), got {half_widths[axis]!r}")
+        h = np.append(h, 0.0) if model == "rate" else h
         out[axis] = Polytope.box(-h, h)
     return out
 
 
-def vehicle_problems(N: int = 800, W=None, acceleration=None, dt: float = 0.01, tail: str = "hold") -> tuple:
-    """The two axes' `TrackingProblem` (lateral, vertical) of the designs: `double_integrator`,
-    ``|y| <= 2``, ``|z| <= 1.25`` m, ``|v| <= 5`` m/s, `ACCELERATION`, `VEHICLE_COST`, horizon
-    ``N``. ``W``: None (nominal), ``"fitted"`` (`disturbance_sets`) or ``{axis: Polytope}``.
+def vehicle_problems(
+    N: int = 800, W=None, acceleration=None, dt: float = 0.01, tail: str = "hold", model: str = "rate", rate: float = RATE_LIMIT
+) -> tuple:
+    """The two axes' `TrackingProblem` (lateral, vertical) of the designs, horizon ``N``:
+    ``|y| <= 2``, ``|z| <= 1.25`` m, ``|v| <= 5`` m/s and the commands in `ACCELERATION`.
+
+    ``model="rate"``: `rate_integrator` on ``(p, v, a)``, the command's box a box on ``a``, the
+    input its change ``|d| <= rate`` (`RATE_LIMIT`), cost `RATE_COST`.
+    ``model="double_integrator"``: `double_integrator` on ``(p, v)``, the input the command in
+    its box, cost `VEHICLE_COST`.
+    ``W``: None (nominal), ``"fitted"`` (the model's `disturbance_sets`) or ``{axis: Polytope}``.
     ``tail="hold"``: the laws read the reference as held at its last sample (the vehicle hovers
     where the run ends); the paper's ``"zero"`` would pull it towards the origin over the last
     second of every run (`icjax.TrackingProblem`)."""
+    defaults = _model_defaults(model)
     acceleration = ACCELERATION if acceleration is None else acceleration
     if isinstance(W, str):
         if W != "fitted":
             raise ValueError(f"W must be None, 'fitted' or {{axis: Polytope}}, got {W!r}")
-        W = disturbance_sets()
-    A, B = double_integrator(dt)
+        W = disturbance_sets(model=model)
+    if not rate > 0:
+        raise ValueError(f"rate must be > 0 (m/s^2 per step), got {rate!r}")
+    A, B = rate_integrator(dt) if model == "rate" else double_integrator(dt)
     out = []
     for axis, p in zip(AXES, (2.0, 1.25)):
         lo, hi = (float(a) for a in acceleration[axis])
         if not lo < 0 < hi:
             raise ValueError(f"acceleration[{axis!r}] must be (lower < 0 < upper), got {acceleration[axis]!r}")
-        out.append(
-            TrackingProblem(
-                A,
-                B,
-                Polytope.box([-p, -5.0], [p, 5.0]),
-                Polytope.box([lo], [hi]),
-                *VEHICLE_COST,
-                horizon=N,
-                W=None if W is None else W[axis],
-                tail=tail,
-            )
-        )
+        if model == "rate":
+            X, U = Polytope.box([-p, -5.0, lo], [p, 5.0, hi]), Polytope.box([-float(rate)], [float(rate)])
+        else:
+            X, U = Polytope.box([-p, -5.0], [p, 5.0]), Polytope.box([lo], [hi])
+        out.append(TrackingProblem(A, B, X, U, *defaults["cost"], horizon=N, W=None if W is None else W[axis], tail=tail))
     return tuple(out)
 
 
 class AxisDesigns(NamedTuple):
     """One kind's design of the vehicle: the per-axis controllers and their `icjax.decoupled`
-    combination (state ``(y, v_y, z, v_z)``, input ``(a_y, a_z)``), what `icjax.export_c` takes."""
+    combination (state ``(y, v_y, a_y, z, v_z, a_z)``, input the commands' changes, for the rate
+    model; ``(y, v_y, z, v_z)`` and the commands for the double integrator), what
+    `icjax.export_c` takes."""
 
     lateral: object
     vertical: object
@@ -465,7 +633,7 @@ def _key(*arrays) -> bytes:
     return b"|".join(np.ascontiguousarray(np.asarray(a, dtype=float)).tobytes() for a in arrays)
 
 
-def _axis_design(kind: str, problem: TrackingProblem, weights: dict, safe: bool):
+def _axis_design(kind: str, problem: TrackingProblem, weights: dict, safe: bool, solver: str = "auto"):
     """``kind``'s design of one axis; the structure (sets, cells, filter) is discovered once per
     problem, weights and safety and re-assembled for other horizons (the horizon only enters the
     feedforward, so the result equals a fresh design at that horizon)."""
@@ -476,6 +644,7 @@ def _axis_design(kind: str, problem: TrackingProblem, weights: dict, safe: bool)
     key = (
         kind,
         bool(safe),
+        solver if kind != "lqr" else "",
         _key(
             problem.A,
             problem.B,
@@ -492,9 +661,9 @@ def _axis_design(kind: str, problem: TrackingProblem, weights: dict, safe: bool)
     if key not in _DISCOVERED:
         w = {n: weights[n] for n in names}
         if kind == "ic":
-            ctrl = _design.design_ic(problem, high=w["high"], low=w["low"], safe=safe)
+            ctrl = _design.design_ic(problem, high=w["high"], low=w["low"], safe=safe, solver=solver)
         elif kind == "eic":
-            ctrl = _design.design_eic(problem, high=w["high"], mid=w["mid"], low=w["low"], safe=safe)
+            ctrl = _design.design_eic(problem, high=w["high"], mid=w["mid"], low=w["low"], safe=safe, solver=solver)
         else:
             ctrl = _design.design_lqr(problem, law=w["high"], low=w["low"], safe=safe)
         if len(_DISCOVERED) >= 64:
@@ -509,7 +678,17 @@ def _axis_design(kind: str, problem: TrackingProblem, weights: dict, safe: bool)
     )
 
 
-def designs(N: int = 800, kinds=_KINDS, safe: bool = True, robust: bool = True, W=None, weights=None, tail: str = "hold") -> dict:
+def designs(
+    N: int = 800,
+    kinds=_KINDS,
+    safe: bool = True,
+    robust: bool = True,
+    W=None,
+    weights=None,
+    tail: str = "hold",
+    model: str = "rate",
+    solver=None,
+) -> dict:
     """The vehicle's controllers of ``experiments/crazyflie.py``: per kind, both axes and their
     decoupled combination.
 
@@ -525,12 +704,23 @@ def designs(N: int = 800, kinds=_KINDS, safe: bool = True, robust: bool = True, 
     robust : bool
         Design on ``problem.with_disturbance(W)``: robust invariant sets and filter.
     W : dict, optional
-        ``{"lateral": Polytope, "vertical": Polytope}``; default `disturbance_sets` (the fitted
-        `DISTURBANCE_HALF_WIDTHS`). Ignored unless ``robust``.
+        ``{"lateral": Polytope, "vertical": Polytope}``; default the model's `disturbance_sets`
+        (`RATE_HALF_WIDTHS` or `DISTURBANCE_HALF_WIDTHS`). Ignored unless ``robust``.
     weights : dict, optional
-        ``{axis: {"high": (Q, R), "mid": ..., "low": ...}}``; default `DESIGN_WEIGHTS`.
+        ``{axis: {"high": (Q, R), "mid": ..., "low": ...}}``; default the model's
+        (`RATE_DESIGN_WEIGHTS` or `DESIGN_WEIGHTS`).
     tail : {"hold", "zero"}
         The reference past its end (`vehicle_problems`).
+    model : {"rate", "double_integrator"}
+        The design model per axis (`vehicle_problems`). Close the loop of a ``"rate"`` design
+        with ``plant=rate_plant(), output=rate_output`` (and `rate_family`, `rate_reference`,
+        `rate_state` for its runs), a ``"double_integrator"`` one with `cascade_plant`, `output`.
+    solver : {"closed_form", "active_set", "auto"}, optional
+        How IC and eIC solve their LP (`icjax.design_ic`). Default: ``"active_set"`` on the
+        rate model, whose 3-D sets (300-430 facets) give the closed form 5,000-7,600 facets of
+        the Minkowski sum with up to 800 cells each: 0.6-1.8 GB of tables per axis, past any
+        flight controller's flash (and a study's memory); ``"auto"`` (the
+        closed form) on the double integrator.
 
     Returns
     -------
@@ -543,57 +733,78 @@ def designs(N: int = 800, kinds=_KINDS, safe: bool = True, robust: bool = True, 
     bad = [k for k in kinds if k not in _KINDS]
     if bad or not kinds:
         raise ValueError(f"kinds must be a non-empty sequence of {_KINDS}, got {kinds!r}")
-    weights = DESIGN_WEIGHTS if weights is None else weights
-    problems = vehicle_problems(N, W=(W if W is not None else disturbance_sets()) if robust else None, tail=tail)
+    weights = _model_defaults(model)["weights"] if weights is None else weights
+    solver = ("active_set" if model == "rate" else "auto") if solver is None else solver
+    problems = vehicle_problems(
+        N, W=(W if W is not None else disturbance_sets(model=model)) if robust else None, tail=tail, model=model
+    )
     from ._decoupled import decoupled
 
     out = {}
     for kind in kinds:
-        parts = [_axis_design(kind, p, weights[axis], safe) for axis, p in zip(AXES, problems)]
+        parts = [_axis_design(kind, p, weights[axis], safe, solver) for axis, p in zip(AXES, problems)]
         out[kind] = AxisDesigns(parts[0], parts[1], decoupled(parts))
     return out
 
 
-def mpc(N: int = 800, tighten: bool = False, W=None, **options):
+def mpc(N: int = 800, tighten: bool = False, W=None, model: str = "rate", **options):
     """The MPC of the vehicle's axes as one (`icjax.decoupled` of ``icjax.MPC`` per axis, which is
     the MPC of their block-diagonal problem), horizon ``N``, `icjax.MPC`'s defaults unless
-    ``options`` say otherwise; ``tighten``: constraint-tightened under ``W`` (default
-    `disturbance_sets`)."""
+    ``options`` say otherwise; ``tighten``: constraint-tightened under ``W`` (default the
+    model's `disturbance_sets`); ``model`` as in `vehicle_problems`."""
     from ._decoupled import decoupled
     from ._mpc import MPC
 
-    problems = vehicle_problems(N, W=(W if W is not None else disturbance_sets()) if tighten else None)
+    problems = vehicle_problems(N, W=(W if W is not None else disturbance_sets(model=model)) if tighten else None, model=model)
     return decoupled([MPC(p, tighten=tighten, **options) for p in problems])
 
 
-def mismatch(controller, family, runs: int, key=0, plant=None, block: int = 256):
-    """One-step errors of the double integrators along closed loops of ``controller`` around the
-    cascade, gusts taken out: per step ``e_k = y_{k+1} - A y_k - B u_k - B w_k`` (controller
-    coordinates, ``(runs, M, 4)``, NumPy).
+def _model_of(controller) -> str:
+    """The design model of a vehicle controller, from its state's size (6: rate, 4: double integrator)."""
+    n = int(np.shape(controller.B)[0])
+    if n not in (4, 6):
+        raise ValueError(f"controller: a vehicle controller has 4 (double integrator) or 6 (rate model) states, got {n}")
+    return "rate" if n == 6 else "double_integrator"
 
-    ``family`` as for `icjax.monte_carlo` (run ``i`` is ``family(fold_in(key(key), i))``), with
-    ``x0`` the plant's state and optionally gusts ``w (M, 2)``; ``plant`` defaults to
-    `cascade_plant`. The gust's own part ``B w_k`` is exact (`gust_half_widths`), so what is left
-    is the model's mismatch, whatever the gust did to the loop. Runs are simulated in blocks of
-    ``block``.
+
+def loop_of(model: str = "rate", plant=None) -> tuple:
+    """``(plant, output)`` that close a ``model`` design's loop around the vehicle (``plant``:
+    default `cascade_plant`): `rate_plant` and `rate_output`, or the plant and `output`."""
+    plant = cascade_plant() if plant is None else plant
+    return (rate_plant(plant), rate_output) if _check_model(model) == "rate" else (plant, output)
+
+
+def mismatch(controller, family, runs: int, key=0, plant=None, block: int = 256):
+    """One-step errors of the design model along closed loops of ``controller`` around the
+    cascade, gusts taken out: per step ``e_k = y_{k+1} - A y_k - B u_k - G w_k`` (controller
+    coordinates, ``(runs, M, n)``, NumPy; ``G`` the gusts' columns, `gust_input`).
+
+    ``family`` as for `icjax.monte_carlo` (run ``i`` is ``family(fold_in(key(key), i))``), in the
+    controller's coordinates (`rate_family` for a rate-model design), with ``x0`` the plant's
+    state and optionally gusts ``w (M, 2)``; ``plant`` is the vehicle (default `cascade_plant`;
+    the model's loop is closed by `loop_of`). The gust's own part ``G w_k`` is exact
+    (`gust_half_widths`), so what is left is the model's mismatch, whatever the gust did to the
+    loop. Runs are simulated in blocks of ``block``.
     """
     from ._online import simulate_batch
     from .disturbances import prediction_errors
 
-    plant = cascade_plant() if plant is None else plant
+    model = _model_of(controller)
+    plant, out_map = loop_of(model, plant)
     k = jax.random.key(key) if isinstance(key, int) else key
     draw = jax.jit(jax.vmap(lambda i: family(jax.random.fold_in(k, i))))
     A, B = np.asarray(controller.A), np.asarray(controller.B)
+    G = np.kron(np.eye(2), gust_input(model))
     out = []
     for start in range(0, int(runs), int(block)):
         idx = jnp.arange(start, min(int(runs), start + int(block)), dtype=jnp.int32)
         drawn = draw(idx)
         x0, r = drawn[0], drawn[1]
         w = drawn[2] if len(drawn) == 3 else None
-        tr = simulate_batch(controller, x0, r, w=w, plant=plant, output=output)
+        tr = simulate_batch(controller, x0, r, w=w, plant=plant, output=out_map)
         e = prediction_errors(np.asarray(tr.x), np.asarray(tr.u), A, B)
         if w is not None:
-            e = e - np.asarray(w) @ B.T
+            e = e - np.asarray(w) @ G.T
         out.append(e)
     return np.concatenate(out)
 
@@ -602,20 +813,29 @@ def mismatch_box(controllers, family, runs: int, key=0, margin: float = 1.5, gus
     """Per axis, the box ``W`` that covers the cascade's one-step mismatch with a margin, plus gusts.
 
     `mismatch` along ``runs`` closed loops of every controller in ``controllers`` (the same
-    runs for each); per axis ``(p, v)``, `icjax.disturbances.fit_box` with ``margin`` over all
-    of them and ``extra = gust_half_widths(gust_bound)`` (0 or None: no gust term).
+    runs for each, one design model for all); per axis ``(p, v)``,
+    `icjax.disturbances.fit_box` with ``margin`` over all of them and ``extra =
+    gust_half_widths(gust_bound)`` (0 or None: no gust term); the rate model's box is flat on
+    the command (`disturbance_sets`).
 
     Returns
     -------
     (W, errors_max)
         ``{"lateral": Polytope, "vertical": Polytope}`` and the largest measured ``|e|`` per
-        controller (``{name: (4,)}`` for a dict of controllers, else by position), before the margin.
+        controller (``{name: (n,)}`` for a dict of controllers, else by position), before the margin.
     """
     from .disturbances import fit_box
 
     named = controllers if isinstance(controllers, dict) else dict(enumerate(controllers))
+    models = {_model_of(c) for c in named.values()}
+    if len(models) != 1:
+        raise ValueError(f"controllers: one design model for all, got {sorted(models)}")
+    model = models.pop()
     peaks = {name: np.max(np.abs(mismatch(c, family, runs, key, plant)), axis=(0, 1)) for name, c in named.items()}
     top = np.max(np.stack(list(peaks.values())), axis=0)
     extra = None if not gust_bound else gust_half_widths(gust_bound)
-    W = {axis: fit_box(top[None, 2 * i : 2 * i + 2], margin=margin, extra=extra) for i, axis in enumerate(AXES)}
-    return W, peaks
+    d = 3 if model == "rate" else 2  # each axis's (p, v) are its first two states
+    half = {
+        axis: fit_box(top[None, d * i : d * i + 2], margin=margin, extra=extra).box_bounds()[1] for i, axis in enumerate(AXES)
+    }
+    return disturbance_sets(half, model=model), peaks

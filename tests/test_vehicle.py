@@ -81,72 +81,132 @@ def test_acceleration_boxes_are_realized_by_the_cascade():
         q.realizable_lateral(-20.0)
 
 
-#: the study's family (experiments/crazyflie.py): 5 waypoints anywhere in the workspace, walls
-#: included, 3 m/s and 2 m/s^2, at rest 0.5 s before and 1 s after, gusts up to 1 m/s^2
-FAMILY = dict(M=800, x0="plant", gusts=True, hold=(0.5, 1.0), limits=(3.0, 2.0), margin=0.0)
+def test_rate_model_is_the_double_integrator_with_its_command_as_a_state():
+    """rate_integrator's first two rows are the double integrator driven by a + d; rate_plant is
+    the cascade driven by the integrated command; the adapters put the commands where the rate
+    model's state has them, and the reference of the commands is 0."""
+    A3, B3 = q.rate_integrator(0.01)
+    A2, B2 = q.double_integrator(0.01)
+    x, d = np.array([0.3, -1.2, 0.7]), 0.4
+    nxt = A3 @ x + B3[:, 0] * d
+    np.testing.assert_allclose(nxt[:2], A2 @ x[:2] + B2[:, 0] * (x[2] + d), atol=1e-15)
+    assert nxt[2] == x[2] + d
+    casc, rate = q.cascade_plant(), q.rate_plant()
+    x7 = np.asarray(q.hover_state(0.5, -0.2)) + np.array([0, 0, 0.05, 0.3, -0.1, 0.2, 0.0])
+    x9 = np.asarray(q.rate_state(x7, [1.0, -0.5]))
+    dd, w = np.array([0.3, -0.2]), np.array([0.1, 0.05])
+    got = np.asarray(rate(x9, dd, w))
+    np.testing.assert_array_equal(got[:7], np.asarray(casc(x7, np.array([1.3, -0.7]), w)))
+    np.testing.assert_array_equal(got[7:], [1.3, -0.7])
+    np.testing.assert_array_equal(np.asarray(q.rate_output(x9)), [x7[0], x7[3], 1.0, x7[1], x7[4], -0.5])
+    r4 = np.arange(12.0).reshape(3, 4)
+    r6 = np.asarray(q.rate_reference(r4))
+    np.testing.assert_array_equal(r6[:, [0, 1, 3, 4]], r4)
+    assert not r6[:, [2, 5]].any()
+    fam = q.rate_family(icjax.references.waypoint_family(M=50, x0="plant", gusts=True))
+    x0, r, w = fam(jax.random.key(2))
+    assert x0.shape == (9,) and r.shape == (51, 6) and w.shape == (50, 2) and not np.asarray(x0[7:]).any()
+    np.testing.assert_array_equal(np.asarray(q.rate_output(x0)), np.asarray(r[0]))  # at rest on the reference
+    lat, ver = q.vehicle_problems(100)
+    assert lat.n == 3 and np.allclose(lat.U.box_bounds()[1], q.RATE_LIMIT)
+    np.testing.assert_allclose(ver.X.box_bounds()[0], [-1.25, -5.0, q.ACCELERATION["vertical"][0]])
+    assert q.vehicle_problems(100, model="double_integrator")[0].n == 2
+    with pytest.raises(ValueError, match="model must be one of"):
+        q.vehicle_problems(100, model="quadratic")
+    with pytest.raises(ValueError, match="rate must be > 0"):
+        q.vehicle_problems(100, rate=0.0)
+    with pytest.raises(ValueError, match="r must have 4 columns"):
+        q.rate_reference(np.zeros((3, 6)))
+
+
+#: the study's family (experiments/crazyflie.py): 5 waypoints up to 5 cm from the walls, 3 m/s
+#: and 2 m/s^2, at rest 0.5 s before and 1 s after, gusts up to 1 m/s^2
+FAMILY = dict(M=800, x0="plant", gusts=True, hold=(0.5, 1.0), limits=(3.0, 2.0), margin=0.05)
+
+
+def _pv_box(W):
+    """The (p, v) part of an axis's W (the rate model's W is zero on the command)."""
+    h = W.box_bounds()[1][:2]
+    return icjax.Polytope.box(-h, h)
 
 
 @pytest.fixture(scope="module")
 def vehicle_runs():
     """256 runs of the study's family closed around the nonlinear cascade by IC with the 8-second
-    preview, robust safe and nominal, on the same runs."""
+    preview, on the rate model robust safe and nominal, and on the plain double integrator robust
+    safe, on the same runs."""
     family = icjax.references.waypoint_family(**FAMILY)
     draw = jax.jit(jax.vmap(lambda i: family(jax.random.fold_in(jax.random.key(0), i))))
     x0, r, w = draw(jnp.arange(256, dtype=jnp.int32))
-    plant = q.cascade_plant()
     out = {}
-    for name, robust, safe in (("robust safe", True, True), ("nominal", False, False)):
-        ctrl = q.designs(800, kinds=("ic",), safe=safe, robust=robust)["ic"].controller
-        out[name] = (ctrl, icjax.simulate_batch(ctrl, x0, r, w=w, plant=plant, output=q.output))
+    for name, robust, safe, model in (
+        ("robust safe", True, True, "rate"),
+        ("nominal", False, False, "rate"),
+        ("double integrator robust safe", True, True, "double_integrator"),
+    ):
+        ctrl = q.designs(800, kinds=("ic",), safe=safe, robust=robust, model=model)["ic"].controller
+        plant, output = q.loop_of(model)
+        x0_, r_ = (q.rate_state(x0), q.rate_reference(r)) if model == "rate" else (x0, r)
+        out[name] = (ctrl, icjax.simulate_batch(ctrl, x0_, r_, w=w, plant=plant, output=output))
     return out, np.asarray(r), np.asarray(w)
+
+
+def _outside_W(ctrl, tr, model):
+    """Per run, the steps whose one-step error of the design model (gusts included) left W."""
+    pv = [0, 1, 3, 4] if model == "rate" else [0, 1, 2, 3]
+    Wp = icjax.Polytope.product([_pv_box(q.disturbance_sets(model=model)[a]) for a in q.AXES])
+    e = prediction_errors(np.asarray(tr.x), np.asarray(tr.u), np.asarray(ctrl.A), np.asarray(ctrl.B))
+    return np.asarray(outside(e[..., pv], Wp)[1])
 
 
 @pytest.mark.slow
 def test_robust_safe_ic_holds_on_the_vehicle_and_nominal_does_not(vehicle_runs):
     out, r, w = vehicle_runs
-    problems = q.vehicle_problems(800)
-    X = icjax.Polytope.product([p.X for p in problems])
-    U = icjax.Polytope.product([p.U for p in problems])
     viol = {}
     for name, (_, tr) in out.items():
+        model = "double_integrator" if name.startswith("double") else "rate"
+        problems = q.vehicle_problems(800, model=model)
+        X = icjax.Polytope.product([p.X for p in problems])
+        U = icjax.Polytope.product([p.U for p in problems])
         x, u = np.asarray(tr.x), np.asarray(tr.u)
-        assert np.all(np.isfinite(x)) and np.asarray(tr.plant_x).shape == (256, 801, 7)
+        assert np.all(np.isfinite(x)) and np.asarray(tr.plant_x).shape == (256, 801, 9 if model == "rate" else 7)
         vx = np.max(x @ np.asarray(X.F).T - np.asarray(X.g), axis=(1, 2))
         vu = np.max(u @ np.asarray(U.F).T - np.asarray(U.g), axis=(1, 2))
         viol[name] = int(np.sum((vx > 1e-9) | (vu > 1e-9)))
         print(name, "runs violating X or U:", viol[name], "of 256; largest", float(max(vx.max(), vu.max())))
     assert viol["robust safe"] == 0
     assert viol["nominal"] > 0  # the same runs leave the workspace without the robust design
-    # The guarantee's premise is that the vehicle's one-step mismatch plus the gust stays in W.
-    # Where it did, the state never left the robust safe set (S_W(x) never empty); where the
-    # filter's braking at a wall swung the roll command faster than the roll loop follows, the
-    # mismatch left W (experiments/crazyflie.py counts those runs) and only margin remains.
+    # The guarantee's premise: every run starts in the domain (S_W(x_0) non-empty) and the
+    # vehicle's one-step mismatch plus the gust stays in W. On the rate model both hold on every
+    # run and step, so S_W(x) is never empty.
     ctrl, tr = out["robust safe"]
-    A4, B4 = np.asarray(ctrl.A), np.asarray(ctrl.B)
-    Wp = icjax.Polytope.product([q.disturbance_sets()[a] for a in q.AXES])
-    _, n_out = outside(prediction_errors(np.asarray(tr.x), np.asarray(tr.u), A4, B4), Wp)
-    inside = np.asarray(n_out) == 0
-    empty = np.any((np.asarray(tr.status) & int(icjax.Status.EMPTY)) != 0, axis=1)
-    print("robust safe: runs with e outside W", int(np.sum(~inside)), "runs with S_W(x) empty", int(np.sum(empty)))
-    assert np.sum(inside) >= 0.8 * inside.size
-    assert not np.any(empty[inside])
+    assert not np.any(_outside_W(ctrl, tr, "rate"))
+    assert not np.any((np.asarray(tr.status) & int(icjax.Status.EMPTY)) != 0)
+    # On the plain double integrator the filter's braking swings the roll command faster than the
+    # roll loop follows: the mismatch leaves that model's W on some of the same runs.
+    ctrl_di, tr_di = out["double integrator robust safe"]
+    n_di = int(np.sum(_outside_W(ctrl_di, tr_di, "double_integrator") > 0))
+    print("double integrator robust safe: runs with e outside W", n_di)
+    assert n_di > 0
 
 
 @pytest.mark.slow
 def test_mismatch_removes_the_gusts_exactly(vehicle_runs):
-    """q.mismatch = the prediction errors less B w: on a plant that is the double integrators
-    driven by the command plus the gust it is 0 (so on the cascade it is the model's mismatch)."""
+    """q.mismatch = the prediction errors less G w: on a plant that is the rate model driven by
+    the command's change plus the gust it is 0 (so on the cascade it is the model's mismatch)."""
     ctrl = vehicle_runs[0]["robust safe"][0]
-    A4, B4 = np.asarray(ctrl.A), np.asarray(ctrl.B)
-    idx = jnp.array([0, 3, 1, 4])  # where q.output reads (y, v_y, z, v_z) in the 7-state
+    A2, B2 = q.double_integrator(0.01)
+    A4, B4 = np.kron(np.eye(2), A2), np.kron(np.eye(2), B2)
+    idx = jnp.array([0, 3, 1, 4])  # where (y, v_y, z, v_z) sit in the vehicle's 7-state
 
-    def ideal(x, u, w):  # the design model with the gust as an extra acceleration, in the vehicle's state
-        return x.at[idx].set(A4 @ q.output(x) + B4 @ (u + w))
+    def ideal(x, a, w):  # the double integrators driven by the command plus the gust, in the vehicle's state
+        return x.at[idx].set(A4 @ x[idx] + B4 @ (a + w))
 
-    family = icjax.references.waypoint_family(M=300, x0="plant", gusts=True, hold=(0.5, 1.0), limits=(3.0, 2.0))
-    e = q.mismatch(ctrl, family, 8, key=1, plant=ideal, block=4)
-    assert e.shape == (8, 300, 4)
+    family = q.rate_family(icjax.references.waypoint_family(M=300, x0="plant", gusts=True, hold=(0.5, 1.0), limits=(3.0, 2.0)))
+    e = q.mismatch(ctrl, family, 8, key=1, plant=ideal, block=4)  # closed through rate_plant(ideal)
+    assert e.shape == (8, 300, 6)
     assert np.max(np.abs(e)) < 1e-12
     e_cascade = q.mismatch(ctrl, family, 8, key=1, block=4)  # the real vehicle: a mismatch, inside W
-    hw = np.concatenate([q.DISTURBANCE_HALF_WIDTHS[a] for a in q.AXES]) - np.tile(q.gust_half_widths(), 2)
-    assert 0 < np.max(np.abs(e_cascade)) and np.all(np.max(np.abs(e_cascade), axis=(0, 1)) <= hw)
+    hw = np.concatenate([q.RATE_HALF_WIDTHS[a] for a in q.AXES]) - np.tile(q.gust_half_widths(), 2)
+    peak = np.max(np.abs(e_cascade), axis=(0, 1))
+    assert 0 < peak.max() and np.all(peak[[0, 1, 3, 4]] <= hw) and np.all(peak[[2, 5]] == 0)

@@ -90,7 +90,8 @@ def _table(name: str, a, dims: str) -> str:
 
 @dataclass(frozen=True)
 class Kinematic:
-    """A block ``(p, v)`` of a double integrator sampled at ``dt``: `test_main.c` draws its
+    """A block ``(p, v)`` of a double integrator sampled at ``dt``, or ``(p, v, a)`` of the rate
+    model (`icjax.quadrotor.rate_integrator`; the command's reference is 0): `test_main.c` draws its
     references as smooth trajectories (minimum-jerk segments through random waypoints, with
     holds; sines) inside ``|p| <= half_width``, within ``|v| <= speed`` and ``|a| <= accel``,
     ``v`` the derivative of ``p``, segments of at least ``min_duration`` s, and one family in
@@ -113,26 +114,19 @@ def crazyflie_axes(limits=(4.0, 3.0), workspace=(2.0, 1.25), margin=0.25, dt=0.0
 
 
 def crazyflie_controller(N: int = 800, stand_in: bool = False):
-    """The Crazyflie's two axes as one `icjax.decoupled` controller (lateral, vertical; n = 4,
-    m = 2): the experiment's designs where ``icjax.quadrotor.designs`` exists (its decoupled
-    combination), else the stand-in: the safe IC per axis of `icjax.quadrotor.axis_problems`
-    with the low-gain weights ``(Q, 10 R)`` of ``AXIS_WEIGHTS`` (as tests/axes.py), also with
-    ``stand_in=True``. ``(controller, source)``, ``source`` naming which."""
+    """The Crazyflie's two axes as one `icjax.decoupled` controller (lateral, vertical, m = 2):
+    the one the experiment flies, the robust safe saturated LQR of ``icjax.quadrotor.designs`` on
+    the rate model (n = 6); with ``stand_in=True`` the safe IC per axis of
+    `icjax.quadrotor.axis_problems` (double integrators, n = 4) with the low-gain weights
+    ``(Q, 10 R)`` of ``AXIS_WEIGHTS`` (as tests/axes.py). The rate model's IC solves its LP by the
+    active set, whose C step needs more than the probe's 16 kB of stack (the firmware's
+    stabilizer task has 1800 B) and 117 % of the period at its pivot cap: not flown here.
+    ``(controller, source)``, ``source`` naming which."""
     from icjax import quadrotor as q
 
-    designs = getattr(q, "designs", None)
-    if designs is not None and not stand_in:
-        try:
-            out = designs(N=N, kinds=("ic",))
-        except TypeError:
-            out = designs(N=N)
-        items = (
-            [out.get("ic"), *out.values()] if isinstance(out, dict) else (list(out) if isinstance(out, (tuple, list)) else [out])
-        )
-        for item in items:
-            ctrl = getattr(item, "controller", item)  # AxisDesigns(lateral, vertical, controller)
-            if isinstance(ctrl, icjax.DecoupledController):
-                return ctrl, "icjax.quadrotor.designs(N=%d)['ic'] (the experiment's IC: defaults)" % N
+    if not stand_in:
+        ctrl = q.designs(N=N, kinds=("lqr",))["lqr"].controller
+        return ctrl, "icjax.quadrotor.designs(N=%d)['lqr'] (the experiment's robust safe saturated LQR, rate model)" % N
     lateral, vertical = q.axis_problems(N=N)
     Q, R = q.AXIS_WEIGHTS
     ctrl = icjax.decoupled(
@@ -182,8 +176,8 @@ def write_config(path, name, n, count, seed, x_range, r_range, points, blocks=No
     if not (len(points) == len(kinematic) == len(blocks)):
         raise ValueError(f"write_config: {len(blocks)} blocks, {len(points)} point sets, {len(kinematic)} kinematic entries")
     for sl, k in zip(blocks, kinematic):
-        if k is not None and sl.stop - sl.start != 2:
-            raise ValueError(f"a Kinematic block is (p, v): block {sl} has {sl.stop - sl.start} states")
+        if k is not None and sl.stop - sl.start not in (2, 3):
+            raise ValueError(f"a Kinematic block is (p, v) or (p, v, a): block {sl} has {sl.stop - sl.start} states")
     starts = np.concatenate([[0], np.cumsum([len(P) for P in points])[:-1]]).astype(int)
     allp = np.concatenate(points) if sum(len(P) for P in points) else np.zeros((1, n))
     kin = np.array([k.row() if k is not None else (0.0,) * 5 for k in kinematic], float)

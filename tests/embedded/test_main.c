@@ -199,7 +199,7 @@ static float waypoint(float w, float half)  /* the next waypoint: a quarter of t
     return below(4) == 0 ? w : between(-half, half);
 }
 
-/* Block b = (p, v), kin = (dt, half-width, speed, acceleration, min_T): smooth references
+/* Block b = (p, v) or (p, v, a), kin = (dt, half-width, speed, acceleration, min_T): smooth references
  * inside |p| <= half-width within the speed and acceleration limits, v the derivative of p:
  * 0-2 minimum-jerk segments through random waypoints (the window starts inside a segment),
  * 3 a sine, 4 hover (constant p, v = 0); 5 the experiment's step (p jumps at a random sample,
@@ -208,7 +208,9 @@ static void kinematic_preview(int b, int shape)
 {
     const float *kin = EMB_KIN[b];
     float dt = kin[0], half = kin[1], p = 0, v = 0;
-    int l, off = EMB_BLOCK_OFF[b];
+    int l, j, off = EMB_BLOCK_OFF[b];
+    for (l = 0; l <= EMB_NP; ++l)  /* a block (p, v, a) of the rate model: the command's reference is 0 */
+        for (j = 2; j < EMB_BLOCK_DIM[b]; ++j) preview[l * EMB_NX + off + j] = 0;
     if (b == 0) preview_last = below(4) == 0 ? (int)below(EMB_NP + 1) : EMB_NP;
     if (shape <= 2) {
         float w0 = between(-half, half), w1 = waypoint(w0, half), d = w1 > w0 ? w1 - w0 : w0 - w1;
