@@ -206,10 +206,11 @@ def _section(d: dict) -> str:
         for q in d["parts"]
     )
     cyc = b["cycles_per_op"]
+    nx = sum(q["n"] for q in d["parts"])
     ties = ", ".join(f"vector {i}: C {v['c']:.2e}, float32 JAX {v['jax32']:.2e}" for i, v in a["tie_errors"].items()) or "none"
     return f"""## {d["controller"]}
 
-{parts}. One `icjax.decoupled` step over x (4), preview (801 x 4), u (2), `precision="float"`,
+{parts}. One `icjax.decoupled` step over x ({nx}), preview (801 x {nx}), u (2), `precision="float"`,
 compiled with `{c["command"]}`. {d["seconds"]:.0f} s.
 
 ### Footprint (`arm-none-eabi-size -A`, `icjax.embedded.footprint`)
