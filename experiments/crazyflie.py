@@ -994,6 +994,9 @@ def guarantee_study(out: Path, runs: int, seed: int, meta: dict, runs_interpolat
         name = f"LQR robust safe ({di.replace('_', ' ')})"
         ctrls[name] = q.designs(M, kinds=("lqr",), model=di)["lqr"].controller
         loops[name] = (family_of(False, rate=False), *q.loop_of(di), hooks(q.disturbance_sets(model=di), di))
+    # a study resumed from its checkpoints keeps the computing time of the call that ran its runs
+    path = out / "monte_carlo_guarantee.json"
+    before = json.loads(path.read_text())["rows"] if path.exists() else {}
     rows = {}
     for name in names:
         family, plant, output, hk = loops[name]
@@ -1009,6 +1012,8 @@ def guarantee_study(out: Path, runs: int, seed: int, meta: dict, runs_interpolat
             checkpoint=out / "checkpoints" / f"guarantee_{n_runs}_{name.replace(' ', '_').replace('(', '').replace(')', '')}",
         )
         rows[name] = mc_row(name, r)
+        if before.get(name, {}).get("runs") == r.runs:
+            rows[name]["seconds"] = max(rows[name]["seconds"], before[name]["seconds"])
         data = {"meta": {**meta, "command": meta["command"]}, "rows": rows}
         (out / "monte_carlo_guarantee.json").write_text(json.dumps(data, indent=1, default=to_json))
     header = [
