@@ -777,6 +777,7 @@ def main(argv=None):
         st = scen_solve_times(mpcs.get(f"MPC N={N}"), plant) if f"MPC N={N}" in mpcs else None
         if st is not None:
             mpc_ms[N] = st
+    res.put("mpc_solve_ms", mpc_ms)
     for m in mpcs.values():
         m.clear_cache()
     del mpcs
@@ -1064,7 +1065,7 @@ def guarantee_study(out: Path, runs: int, seed: int, meta: dict, runs_interpolat
 
 def findings(data: dict) -> list:
     """Sentences computed from the results (the narrative lives in the docs and the README)."""
-    mc, comp, sweep = data["monte_carlo"], data["compute"], data["preview"]
+    mc, comp, sweep = data["monte_carlo"], data["compute"], data.get("preview", {})
     jax_rows = {n: r for n, r in mc.items() if not n.startswith("MPC")}
     safe_ok = {n: r for n, r in jax_rows.items() if r["runs violating X or U"] == 0}
     out = []
@@ -1087,7 +1088,7 @@ def findings(data: dict) -> list:
                 + ", ".join(f"{k} {r.get(key, float('nan')):.3g}" for k, r in jax_rows.items() if "robust safe" in k)
                 + "."
             )
-    ms = sweep.get("mpc_solve_ms", {})
+    ms = sweep.get("mpc_solve_ms") or data.get("mpc_solve_ms", {})
     m800 = ms.get(800, ms.get("800"))
     if m800:
         c = comp["c_ns"].get("IC robust safe", {}).get("ns_median")
@@ -1113,8 +1114,8 @@ def findings(data: dict) -> list:
 
 def write_report(out: Path, data: dict):
     meta, mc, comp, scen = data["meta"], data["monte_carlo"], data["compute"], data["scenarios"]
-    sweep = data["preview"]
-    mpc_ms = sweep.get("mpc_solve_ms", {})
+    sweep = data.get("preview", {})  # absent where the preview sweep did not run (yet)
+    mpc_ms = sweep.get("mpc_solve_ms") or data.get("mpc_solve_ms", {})
     lines = [
         "# The Crazyflie 2.x: IC as the outer loop of the cascade, on the nonlinear vehicle",
         "",
