@@ -111,9 +111,10 @@ def start_state(x7):
     return np.asarray(q.rate_state(x7)) if MODEL == "rate" else np.asarray(x7)
 
 
-def pv_index() -> list:
-    """Where (y, v_y, z, v_z) sit in the controllers' state."""
-    return [0, 1, NXA, NXA + 1]
+def pv_index(model=None) -> list:
+    """Where (y, v_y, z, v_z) sit in the controllers' state of ``model`` (default the run's)."""
+    n = q.axis_model(MODEL if model is None else model)[0].shape[0]
+    return [0, 1, n, n + 1]
 
 
 def family_of(quick: bool, rate=None, **kw):
@@ -174,8 +175,9 @@ def all_designs(N=M):
     return ctrls, times, info
 
 
-def axis_blocks():
-    A, B = q.rate_integrator(DT) if MODEL == "rate" else q.double_integrator(DT)
+def axis_blocks(model=None):
+    """``(A, B)`` of both axes of ``model`` (default the run's), block-diagonal."""
+    A, B = q.axis_model(MODEL if model is None else model, DT)
     return np.kron(np.eye(2), A), np.kron(np.eye(2), B)
 
 
@@ -559,11 +561,11 @@ def hooks(W: dict, model=None):
     """Per run: how far the one-step errors of the design model (gusts included, as W includes
     them) left W (largest violation, steps outside), the largest |roll| and the most pivots."""
     model = MODEL if model is None else model
-    A, B = q.rate_integrator(DT) if model == "rate" else q.double_integrator(DT)
-    A6, B6 = np.kron(np.eye(2), A), np.kron(np.eye(2), B)
+    A6, B6 = axis_blocks(model)
     # the rate model's W is flat (zero) on the commands, which the model predicts exactly: (p, v) only
-    pv = jnp.array([0, 1, 3, 4] if model == "rate" else [0, 1, 2, 3])
-    Wp = icjax.Polytope.product([icjax.Polytope.box(-W[a].box_bounds()[1][:2], W[a].box_bounds()[1][:2]) for a in q.AXES])
+    pv = jnp.array(pv_index(model))
+    half = [W[a].box_bounds()[1][:2] for a in q.AXES]
+    Wp = icjax.Polytope.product([icjax.Polytope.box(-h, h) for h in half])
 
     def w_out(traj, ref):
         v, n = outside(prediction_errors(traj.x, traj.u, A6, B6)[..., pv], Wp)

@@ -104,6 +104,7 @@ __all__ = [
     "AxisDesigns",
     "designs",
     "mpc",
+    "axis_model",
     "gust_input",
     "loop_of",
     "mismatch",
@@ -539,6 +540,11 @@ def _model_defaults(model: str) -> dict:
     return dict(cost=VEHICLE_COST, weights=DESIGN_WEIGHTS, half_widths=DISTURBANCE_HALF_WIDTHS)
 
 
+def axis_model(model: str = "rate", dt: float = 0.01) -> tuple:
+    """``(A, B)`` of one axis of ``model``: `rate_integrator` or `double_integrator`."""
+    return rate_integrator(dt) if _check_model(model) == "rate" else double_integrator(dt)
+
+
 def gust_input(model: str = "rate", dt: float = 0.01) -> np.ndarray:
     """How a gust acceleration enters one axis of ``model`` over a step: the column
     ``(dt^2/2, dt)`` (``"double_integrator"``, its ``B``) or ``(dt^2/2, dt, 0)`` (``"rate"``)."""
@@ -600,7 +606,7 @@ def vehicle_problems(
         W = disturbance_sets(model=model)
     if not rate > 0:
         raise ValueError(f"rate must be > 0 (m/s^2 per step), got {rate!r}")
-    A, B = rate_integrator(dt) if model == "rate" else double_integrator(dt)
+    A, B = axis_model(model, dt)
     out = []
     for axis, p in zip(AXES, (2.0, 1.25)):
         lo, hi = (float(a) for a in acceleration[axis])
@@ -834,7 +840,7 @@ def mismatch_box(controllers, family, runs: int, key=0, margin: float = 1.5, gus
     peaks = {name: np.max(np.abs(mismatch(c, family, runs, key, plant)), axis=(0, 1)) for name, c in named.items()}
     top = np.max(np.stack(list(peaks.values())), axis=0)
     extra = None if not gust_bound else gust_half_widths(gust_bound)
-    d = 3 if model == "rate" else 2  # each axis's (p, v) are its first two states
+    d = axis_model(model)[0].shape[0]  # states per axis; each axis's (p, v) are its first two
     half = {
         axis: fit_box(top[None, d * i : d * i + 2], margin=margin, extra=extra).box_bounds()[1] for i, axis in enumerate(AXES)
     }
