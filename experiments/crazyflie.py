@@ -651,6 +651,13 @@ def main(argv=None):
         "cores; default the same)",
     )
     ap.add_argument(
+        "--guarantee-runs-contrast",
+        type=int,
+        default=None,
+        help="with --guarantee-runs: runs of the nominal IC (the contrast, which only has to show that it leaves X; "
+        "default the same as IC's)",
+    )
+    ap.add_argument(
         "--model",
         choices=q.MODELS,
         default="double_integrator",
@@ -702,7 +709,9 @@ def main(argv=None):
         write_report(out, json.loads((out / "results.json").read_text()))
         return
     if args.guarantee_runs:
-        guarantee_study(out, args.guarantee_runs, args.seed, meta, args.guarantee_runs_interpolating)
+        guarantee_study(
+            out, args.guarantee_runs, args.seed, meta, args.guarantee_runs_interpolating, args.guarantee_runs_contrast
+        )
         if (out / "results.json").exists():
             write_report(out, json.loads((out / "results.json").read_text()))
         return
@@ -980,10 +989,11 @@ def guarantee_names() -> tuple:
     return ("IC robust safe", "eIC robust safe", "LQR robust safe", "IC nominal")
 
 
-def guarantee_study(out: Path, runs: int, seed: int, meta: dict, runs_interpolating=None) -> dict:
+def guarantee_study(out: Path, runs: int, seed: int, meta: dict, runs_interpolating=None, runs_contrast=None) -> dict:
     """The robust guarantee at scale: the robust safe designs and a nominal one (the contrast) on
     ``runs`` runs of the study's family (the same runs as the main Monte Carlo, extended); IC and
-    eIC on ``runs_interpolating`` of them (default ``runs``)."""
+    eIC on the first ``runs_interpolating`` of them (default ``runs``), the nominal IC on the first
+    ``runs_contrast`` (default IC's)."""
     names = guarantee_names()
     ctrls = {}
     for variant in ("robust safe", "nominal"):
@@ -1004,6 +1014,8 @@ def guarantee_study(out: Path, runs: int, seed: int, meta: dict, runs_interpolat
     for name in names:
         family, plant, output, hk = loops[name]
         n_runs = runs_interpolating if (runs_interpolating and name.split()[0] in ("IC", "eIC")) else runs
+        if runs_contrast and name == "IC nominal":
+            n_runs = runs_contrast
         r = icjax.monte_carlo(
             ctrls[name],
             family,

@@ -73,9 +73,7 @@ def check_run(run, ctrl, tol=1e-5, tol64=None, max_ties=0):
     assert run.elf.ram + run.stack_bytes <= harness.RAM_BYTES, (run.elf, run.stack_bytes)
     assert run.stack_bytes < run.arm_only["STACK"][1], "the step's stack reached the bottom of the probe"
     if run.precision == "float":  # no soft-float calls: the compiler's bound covers the whole step
-        # (up to 32 B over it, one basic exception frame of 8 words: the rate model's LQR measured 64 B
-        # against GCC's 32 B, its frames 24 + 8 B, in the disassembly too; the cause is not known)
-        assert run.controller.external_calls == () and run.stack_bytes <= run.controller.stack + 32, run.controller
+        assert run.controller.external_calls == () and run.stack_bytes <= run.controller.stack, run.controller
     report = harness.compare(run, ctrl, tol=tol, tol64=tol64, max_ties=max_ties)
     print(
         f"  C vs JAX: max |u_C - u_JAX| / bound = {report['max_rel_error']:.3g}"

@@ -346,7 +346,7 @@ int main(void)
 #if defined(__arm__)
         {
             volatile uint32_t *w;
-            for (w = floor; w < sp - 16; ++w) *w = PAINT;  /* below this frame: unused */
+            for (w = floor; w < sp; ++w) *w = PAINT;  /* below main's frame: the step's alone (the loop itself runs in registers) */
         }
         c0 = DWT_CYCCNT;
         t0 = SYST_CVR;
