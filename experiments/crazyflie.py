@@ -117,14 +117,15 @@ def pv_index(model=None) -> list:
     return [0, 1, n, n + 1]
 
 
-def family_of(quick: bool, rate=None, **kw):
+def family_of(quick: bool, rate=None, command="acceleration", **kw):
     """The study's runs in the controllers' coordinates: waypoints up to `MARGIN` from the walls,
     at rest at both ends, with gusts; x0 the vehicle hovering at the first waypoint (rate model:
-    no command yet; ``rate=False``: the same runs in the double integrators' coordinates)."""
+    no command yet, the commands' reference ``command`` (`quadrotor.rate_reference`);
+    ``rate=False``: the same runs in the double integrators' coordinates)."""
     family = icjax.references.waypoint_family(
         M=M, dt=DT, x0="plant", gusts=True, hold=(0.5, 1.0), limits=(3.0, 2.0), margin=MARGIN, **kw
     )
-    return q.rate_family(family) if (MODEL == "rate" if rate is None else rate) else family
+    return q.rate_family(family, command) if (MODEL == "rate" if rate is None else rate) else family
 
 
 def fmt(v, digits=4):
@@ -985,8 +986,14 @@ def guarantee_names() -> tuple:
             "IC robust safe",
             "eIC robust safe",
             "IC nominal",
+            ZERO_COMMAND,
         )
     return ("IC robust safe", "eIC robust safe", "LQR robust safe", "IC nominal")
+
+
+#: the guarantee study's contrast on the rate model: the nominal IC on the same runs with the
+#: commands' reference 0 (`quadrotor.rate_reference(command="zero")`), not a trajectory of the model
+ZERO_COMMAND = "IC nominal (command reference 0)"
 
 
 def guarantee_study(out: Path, runs: int, seed: int, meta: dict, runs_interpolating=None, runs_contrast=None) -> dict:
@@ -1007,6 +1014,9 @@ def guarantee_study(out: Path, runs: int, seed: int, meta: dict, runs_interpolat
         name = f"LQR robust safe ({di.replace('_', ' ')})"
         ctrls[name] = q.designs(M, kinds=("lqr",), model=di)["lqr"].controller
         loops[name] = (family_of(False, rate=False), *q.loop_of(di), hooks(q.disturbance_sets(model=di), di))
+    if ZERO_COMMAND in names:
+        ctrls[ZERO_COMMAND] = ctrls["IC nominal"]
+        loops[ZERO_COMMAND] = (family_of(False, command="zero"), *loops["IC nominal"][1:])
     # a study resumed from its checkpoints keeps the computing time of the call that ran its runs
     path = out / "monte_carlo_guarantee.json"
     before = json.loads(path.read_text())["rows"] if path.exists() else {}
@@ -1014,7 +1024,7 @@ def guarantee_study(out: Path, runs: int, seed: int, meta: dict, runs_interpolat
     for name in names:
         family, plant, output, hk = loops[name]
         n_runs = runs_interpolating if (runs_interpolating and name.split()[0] in ("IC", "eIC")) else runs
-        if runs_contrast and name == "IC nominal":
+        if runs_contrast and name in ("IC nominal", ZERO_COMMAND):
             n_runs = runs_contrast
         r = icjax.monte_carlo(
             ctrls[name],
@@ -1061,9 +1071,12 @@ def guarantee_study(out: Path, runs: int, seed: int, meta: dict, runs_interpolat
         + ", 3 m/s, 2 m/s^2, at rest 0.5 s before and 1 s after, gusts up to 1 m/s^2; key 0, so its first runs are the "
         f"main Monte Carlo's), on the nonlinear cascade; the designs on the {MODEL.replace('_', ' ')} model"
         + (
-            " (the row marked double integrator: the plain model's design on the same runs, its own W). J: cost (1) on the "
-            "rate model's coordinates (`icjax.quadrotor.RATE_COST`; the double integrator's row on its own, "
-            "`VEHICLE_COST`: they differ by the rate term and one step of the command). Max pivots: the most pivots of "
+            " (the row marked double integrator: the plain model's design on the same runs, its own W; the row marked "
+            "command reference 0: the nominal IC on the same runs with the commands' reference 0, "
+            "`quadrotor.rate_reference(command=\"zero\")`, not a trajectory of the model). J: cost (1) on the "
+            "rate model's coordinates (`icjax.quadrotor.RATE_COST`, the commands' reference the reference's acceleration; "
+            "the double integrator's row on its own, `VEHICLE_COST`, which weighs the command itself, and the zero "
+            "command's row on its reference: neither compares with the others). Max pivots: the most pivots of "
             "the active set in one step, the two axes' LPs together (the C step's worst case counts 32 per LP)."
             if MODEL == "rate"
             else "."
@@ -1180,7 +1193,7 @@ def write_report(out: Path, data: dict):
     lines += ["## The table", ""] + md_table(header, rows) + [""]
     lines += [
         "J: cost (1) of the run on the rate model's coordinates (y, v_y, a_y, z, v_z, a_z: positions, speeds and the "
-        "commanded accelerations, references 0 on the commands), Q = diag(1, 0.05, 2e-3), R = 1e-3 on the commands' "
+        "commanded accelerations, the commands' reference the reference's own acceleration), Q = diag(1, 0.05, 2e-3), R = 1e-3 on the commands' "
         "change, per axis (`icjax.quadrotor.RATE_COST`). J / J_MPC: mean over "
         "the MPC's runs (the first of the same runs). Runs with e outside W: runs where the one-step error of the design "
         "model (the cascade's mismatch plus the gust) left the robust designs' W at least once: there the "

@@ -386,28 +386,49 @@ def rate_state(x, a=None):
     return jnp.concatenate([x, a], axis=-1)
 
 
-def rate_reference(r):
-    """A reference ``(..., M+1, 4)`` in ``(y, v_y, z, v_z)`` as the rate model's ``(y, v_y, 0, z,
-    v_z, 0)``: the commands' reference is 0, so that cost (1) weighs the commanded acceleration as
-    the double integrator's ``R`` does (`RATE_COST`)."""
+def rate_reference(r, dt: float = 0.01, command: str = "acceleration"):
+    """A reference ``(..., M+1, 4)`` in ``(y, v_y, z, v_z)`` as the rate model's ``(y, v_y, a_y, z,
+    v_z, a_z)``.
+
+    ``command="acceleration"`` (the default): the commands' reference is the reference's own
+    acceleration, as the model's state holds it (the command of the step before):
+    ``a_k = (v_k - v_{k-1}) / dt``, ``a_0 = a_1``. A reference sampled from a smooth trajectory
+    is then a trajectory of `rate_integrator` with ``d_k = a_{k+1} - a_k``: exactly in ``v`` and
+    ``a``, and in ``p`` to the trapezoid rule's ``dt^3 |jerk| / 12`` (``p_{k+1} - p_k = dt (v_k +
+    v_{k+1}) / 2``); cost (1) weighs the command's deviation from that feedforward.
+    ``command="zero"``: the commands' reference 0 (cost (1) then weighs the command itself). That reference is not a trajectory of
+    the model wherever it accelerates: its error in ``a`` is the reference's acceleration (up to
+    2 m/s^2 in the study's family), which leaves the high gain's set, so IC interpolates towards
+    its slow low gain and its tracking LP is infeasible in about a tenth of the steps (measured on
+    16 of the vehicle study's runs on the linear model, nominal designs: mean J 498 against the
+    LQR's 0.47; with the default reference IC, eIC and the LQR all 1.6e-4, IC at ``c = 0`` on
+    every step)."""
     r = jnp.asarray(r)
-    if r.shape[-1] != 4:
-        raise ValueError(f"r must have 4 columns (y, v_y, z, v_z), got shape {r.shape}")
-    z = jnp.zeros(r.shape[:-1] + (1,), r.dtype)
-    return jnp.concatenate([r[..., :2], z, r[..., 2:], z], axis=-1)
+    if r.shape[-1] != 4 or r.ndim < 2:
+        raise ValueError(f"r must have shape (..., M+1, 4) with columns (y, v_y, z, v_z), got shape {r.shape}")
+    if command not in ("acceleration", "zero"):
+        raise ValueError(f"command must be 'acceleration' or 'zero', got {command!r}")
+    if not dt > 0:
+        raise ValueError(f"dt must be > 0, got {dt}")
+    v = r[..., [1, 3]]
+    a = jnp.diff(v, axis=-2) / dt
+    a = jnp.concatenate([a[..., :1, :], a], axis=-2) if a.shape[-2] else jnp.zeros_like(v)
+    if command == "zero":
+        a = jnp.zeros_like(a)
+    return jnp.concatenate([r[..., :2], a[..., :1], r[..., 2:], a[..., 1:]], axis=-1)
 
 
-def rate_family(family):
+def rate_family(family, command: str = "acceleration"):
     """A `icjax.monte_carlo` family of the double integrators' coordinates (e.g.
     `icjax.references.waypoint_family` with ``x0="plant"``) for the rate model: ``x0`` through
-    `rate_state` (at rest: no command yet), the reference through `rate_reference`, gusts as
-    they are."""
+    `rate_state` (at rest: no command yet), the reference through `rate_reference` (its
+    ``command``), gusts as they are."""
 
     def drawn(key):
         out = family(key)
         x0, r = out[0], out[1]
-        x0 = rate_state(x0) if jnp.shape(x0)[-1] == 7 else rate_reference(x0[None])[0]
-        return (x0, rate_reference(r), *out[2:])
+        x0 = rate_state(x0) if jnp.shape(x0)[-1] == 7 else rate_reference(x0[None], command="zero")[0]
+        return (x0, rate_reference(r, command=command), *out[2:])
 
     return drawn
 
@@ -498,9 +519,9 @@ DISTURBANCE_HALF_WIDTHS = {"lateral": (1.5e-4, 0.024), "vertical": (1.0e-4, 0.01
 RATE_LIMIT = 0.3
 
 #: The rate model's cost (1) per axis on ``(p, v, a)`` and ``d``: ``Q = diag(1, 0.05, 2e-3)``,
-#: ``R = 1e-3``. With the commands' reference 0 (`rate_reference`) the first three terms are the
-#: double integrator's `VEHICLE_COST` (its ``R = 2e-3`` on the acceleration, one step later); the
-#: last weighs the rate (measured: J is within 2 % for ``R`` from 1e-5 to 1e-2).
+#: ``R = 1e-3``: the first three terms are the double integrator's `VEHICLE_COST` with its
+#: ``R = 2e-3`` on the command's deviation from the reference's acceleration (`rate_reference`;
+#: one step later), the last weighs the rate.
 RATE_COST = (np.diag([1.0, 0.05, 2e-3]), np.array([[1e-3]]))
 
 #: The rate model's weights per axis: ``high`` = `RATE_COST`; ``low`` (``Omega_v``: the domain

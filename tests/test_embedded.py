@@ -131,7 +131,8 @@ def test_crazyflie_two_axes_on_stm32f405(tmp_path):
     vectors) but at ties of the optimum that float32 resolves the other way (the float32 JAX
     law too; at most 1 % of the vectors), and of the float32 JAX law but where that law's own
     rounding is the larger (harness.compare); the status bits equal; the step's stack a few
-    hundred bytes (the firmware's stabilizer task has 1800 B in all)."""
+    hundred bytes (the firmware's stabilizer task has 1800 B in all). The commands' reference
+    is the reference's acceleration (icjax.quadrotor.rate_reference)."""
     ctrl, source = harness.crazyflie_controller(N=800)
     print(f"\n  design: {source}")
     axes = harness.crazyflie_axes()
@@ -143,9 +144,13 @@ def test_crazyflie_two_axes_on_stm32f405(tmp_path):
     live = ~np.all(run.preview == 0, axis=2)  # (count, N + 1)
     for (sl, part), axis in zip(harness.blocks_of(ctrl), axes):
         p, v = (run.preview[:, :, sl.start + i].astype(float) for i in (0, 1))
-        assert not np.any(run.preview[:, :, sl.start + 2 : sl.stop])  # the commands' reference is 0
-        assert np.all(np.abs(p) <= axis.half_width * (1 + 1e-6)) and np.all(np.abs(v) <= axis.speed * (1 + 1e-6))
+        # the commands' reference: the reference's acceleration (icjax.quadrotor.rate_reference)
+        a = run.preview[:, :, sl.start + 2].astype(float)
         both = live[:, 1:] & live[:, :-1]
+        np.testing.assert_allclose(a[:, 1:][both], (np.diff(v, axis=1) / axis.dt)[both], rtol=1e-4, atol=1e-3)
+        np.testing.assert_array_equal(a[:, 0], a[:, 1])
+        assert np.all(np.abs(a[:, 1:][both]) <= axis.accel * (1 + 1e-3))
+        assert np.all(np.abs(p) <= axis.half_width * (1 + 1e-6)) and np.all(np.abs(v) <= axis.speed * (1 + 1e-6))
         assert np.all(np.abs(np.diff(v, axis=1))[both] <= axis.accel * axis.dt * (1 + 1e-3))
         moving = np.mean(np.any(np.abs(v) > 0.1, axis=1))
         assert 0.3 < moving < 0.9, moving  # trajectories, holds and steps

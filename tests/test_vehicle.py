@@ -102,11 +102,30 @@ def test_rate_model_is_the_double_integrator_with_its_command_as_a_state():
     r4 = np.arange(12.0).reshape(3, 4)
     r6 = np.asarray(q.rate_reference(r4))
     np.testing.assert_array_equal(r6[:, [0, 1, 3, 4]], r4)
-    assert not r6[:, [2, 5]].any()
+    np.testing.assert_allclose(r6[:, [2, 5]], 400.0)  # (v_k - v_k-1) / dt, a_0 = a_1
+    assert not np.asarray(q.rate_reference(r4, command="zero"))[:, [2, 5]].any()
+    # A smooth reference so encoded is a trajectory of the rate model (to dt^3 |jerk| / 12 in p, exactly in
+    # v and a), the zero command's is not (its speed's step is dt a_k)
+    _, r_smooth = icjax.references.waypoint_family(M=400, limits=(3.0, 2.0))(jax.random.key(5))
+    A3, B3 = (np.asarray(m) for m in q.rate_integrator(0.01))
+    for command, p_tol, v_res in (("acceleration", 2e-5, 1e-12), ("zero", 1e-3, 1e-3)):
+        rc = np.asarray(q.rate_reference(r_smooth, command=command))
+        res = []
+        for sl in (slice(0, 3), slice(3, 6)):
+            x = rc[:, sl]
+            d = np.diff(x[:, 2])[:, None]  # the command's change
+            res.append(np.abs(x[1:] - x[:-1] @ A3.T - d @ B3.T).max(axis=0))
+        res = np.max(res, axis=0)
+        if command == "acceleration":
+            assert res[0] <= p_tol and res[1] <= v_res and res[2] <= 1e-12, res
+        else:
+            assert res[1] > v_res, res
     fam = q.rate_family(icjax.references.waypoint_family(M=50, x0="plant", gusts=True))
     x0, r, w = fam(jax.random.key(2))
     assert x0.shape == (9,) and r.shape == (51, 6) and w.shape == (50, 2) and not np.asarray(x0[7:]).any()
-    np.testing.assert_array_equal(np.asarray(q.rate_output(x0)), np.asarray(r[0]))  # at rest on the reference
+    y0 = np.asarray(q.rate_output(x0))
+    np.testing.assert_array_equal(y0[[0, 1, 3, 4]], np.asarray(r[0])[[0, 1, 3, 4]])  # at rest on the reference,
+    assert not y0[[2, 5]].any()  # no command yet (the reference's a_0 = a_1: its first step's acceleration)
     lat, ver = q.vehicle_problems(100)
     assert lat.n == 3 and np.allclose(lat.U.box_bounds()[1], q.RATE_LIMIT)
     np.testing.assert_allclose(ver.X.box_bounds()[0], [-1.25, -5.0, q.ACCELERATION["vertical"][0]])
@@ -115,7 +134,7 @@ def test_rate_model_is_the_double_integrator_with_its_command_as_a_state():
         q.vehicle_problems(100, model="quadratic")
     with pytest.raises(ValueError, match="rate must be > 0"):
         q.vehicle_problems(100, rate=0.0)
-    with pytest.raises(ValueError, match="r must have 4 columns"):
+    with pytest.raises(ValueError, match="r must have shape"):
         q.rate_reference(np.zeros((3, 6)))
 
 
@@ -133,20 +152,22 @@ def _pv_box(W):
 @pytest.fixture(scope="module")
 def vehicle_runs():
     """256 runs of the study's family closed around the nonlinear cascade by IC with the 8-second
-    preview, on the rate model robust safe and nominal, and on the plain double integrator robust
-    safe, on the same runs."""
+    preview, on the rate model robust safe, and robust safe and nominal with the commands'
+    reference 0 (not a trajectory of the model), and on the plain double integrator robust safe,
+    on the same runs."""
     family = icjax.references.waypoint_family(**FAMILY)
     draw = jax.jit(jax.vmap(lambda i: family(jax.random.fold_in(jax.random.key(0), i))))
     x0, r, w = draw(jnp.arange(256, dtype=jnp.int32))
     out = {}
-    for name, robust, safe, model in (
-        ("robust safe", True, True, "rate"),
-        ("nominal", False, False, "rate"),
-        ("double integrator robust safe", True, True, "double_integrator"),
+    for name, robust, safe, model, command in (
+        ("robust safe", True, True, "rate", "acceleration"),
+        ("robust safe, command reference 0", True, True, "rate", "zero"),
+        ("nominal, command reference 0", False, False, "rate", "zero"),
+        ("double integrator robust safe", True, True, "double_integrator", None),
     ):
         ctrl = q.designs(800, kinds=("ic",), safe=safe, robust=robust, model=model)["ic"].controller
         plant, output = q.loop_of(model)
-        x0_, r_ = (q.rate_state(x0), q.rate_reference(r)) if model == "rate" else (x0, r)
+        x0_, r_ = (q.rate_state(x0), q.rate_reference(r, command=command)) if model == "rate" else (x0, r)
         out[name] = (ctrl, icjax.simulate_batch(ctrl, x0_, r_, w=w, plant=plant, output=output))
     return out, np.asarray(r), np.asarray(w)
 
@@ -175,7 +196,11 @@ def test_robust_safe_ic_holds_on_the_vehicle_and_nominal_does_not(vehicle_runs):
         viol[name] = int(np.sum((vx > 1e-9) | (vu > 1e-9)))
         print(name, "runs violating X or U:", viol[name], "of 256; largest", float(max(vx.max(), vu.max())))
     assert viol["robust safe"] == 0
-    assert viol["nominal"] > 0  # the same runs leave the workspace without the robust design
+    # With the commands' reference 0 the reference is not a trajectory of the model (where it
+    # accelerates): the published (nominal) IC leaves the workspace on these runs, the robust safe
+    # IC fed the same reference does not.
+    assert viol["robust safe, command reference 0"] == 0
+    assert viol["nominal, command reference 0"] > 0
     # The guarantee's premise: every run starts in the domain (S_W(x_0) non-empty) and the
     # vehicle's one-step mismatch plus the gust stays in W. On the rate model both hold on every
     # run and step, so S_W(x) is never empty.
@@ -188,6 +213,32 @@ def test_robust_safe_ic_holds_on_the_vehicle_and_nominal_does_not(vehicle_runs):
     n_di = int(np.sum(_outside_W(ctrl_di, tr_di, "double_integrator") > 0))
     print("double integrator robust safe: runs with e outside W", n_di)
     assert n_di > 0
+
+
+@pytest.mark.slow
+def test_ic_tracks_on_the_rate_model_when_the_reference_is_its_trajectory():
+    """On the linear rate model (nominal designs, no gusts) with the commands' reference the
+    reference's acceleration, IC never leaves its high gain (c = 0 on every step) and its cost is
+    the LQR's; with the commands' reference 0 the reference is not a trajectory of the model, IC
+    interpolates and its tracking LP is infeasible on some steps, at many times the LQR's cost."""
+    family = icjax.references.waypoint_family(M=800, hold=(0.5, 1.0), limits=(3.0, 2.0), margin=0.05)
+    r4 = jax.vmap(lambda i: family(jax.random.fold_in(jax.random.key(0), i)))(jnp.arange(4))[1]
+    x0 = q.rate_reference(r4[:, :1], command="zero")[:, 0]  # at rest, no command yet
+    ds = q.designs(800, kinds=("ic", "lqr"), safe=False, robust=False)
+    J, c, infeasible = {}, {}, {}
+    for command in ("acceleration", "zero"):
+        refs = q.rate_reference(r4, command=command)
+        for kind, d in ds.items():
+            ctrl = d.controller
+            tr = icjax.simulate_batch(ctrl, x0, refs)
+            J[command, kind] = np.asarray(jax.vmap(lambda x, u, r: icjax.tracking_cost(x, u, r, ctrl.Q, ctrl.R))(tr.x, tr.u, refs))
+            c[command, kind] = np.asarray(tr.c)
+            infeasible[command, kind] = np.mean((np.asarray(tr.status) & int(icjax.Status.INFEASIBLE)) != 0)
+    print({k: float(v.mean()) for k, v in J.items()}, infeasible)
+    assert not np.any(c["acceleration", "ic"]) and infeasible["acceleration", "ic"] == 0
+    np.testing.assert_allclose(J["acceleration", "ic"], J["acceleration", "lqr"], rtol=1e-9)
+    assert np.mean(c["zero", "ic"] > 0) > 0.2 and infeasible["zero", "ic"] > 0  # measured: 33 %, 0.9 % of the steps
+    assert np.all(J["zero", "ic"] > 10 * J["zero", "lqr"])
 
 
 @pytest.mark.slow

@@ -209,8 +209,6 @@ static void kinematic_preview(int b, int shape)
     const float *kin = EMB_KIN[b];
     float dt = kin[0], half = kin[1], p = 0, v = 0;
     int l, j, off = EMB_BLOCK_OFF[b];
-    for (l = 0; l <= EMB_NP; ++l)  /* a block (p, v, a) of the rate model: the command's reference is 0 */
-        for (j = 2; j < EMB_BLOCK_DIM[b]; ++j) preview[l * EMB_NX + off + j] = 0;
     if (b == 0) preview_last = below(4) == 0 ? (int)below(EMB_NP + 1) : EMB_NP;
     if (shape <= 2) {
         float w0 = between(-half, half), w1 = waypoint(w0, half), d = w1 > w0 ? w1 - w0 : w0 - w1;
@@ -251,6 +249,12 @@ static void kinematic_preview(int b, int shape)
             preview[l * EMB_NX + off + 1] = 0;
         }
     }
+    for (l = EMB_NP; l >= 0; --l)  /* a block (p, v, a) of the rate model: the command's reference is the */
+        for (j = 2; j < EMB_BLOCK_DIM[b]; ++j) {  /* reference's acceleration, (v_l - v_l-1) / dt, a_0 = a_1 */
+            int k = l > 0 ? l : 1;  /* (quadrotor.rate_reference) */
+            preview[l * EMB_NX + off + j] =
+                (emb_real)((float)(preview[k * EMB_NX + off + 1] - preview[(k - 1) * EMB_NX + off + 1]) / dt);
+        }
 }
 
 static void make_preview(void)
