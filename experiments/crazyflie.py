@@ -1026,18 +1026,13 @@ def guarantee_study(out: Path, runs: int, seed: int, meta: dict, runs_interpolat
         n_runs = runs_interpolating if (runs_interpolating and name.split()[0] in ("IC", "eIC")) else runs
         if runs_contrast and name in ("IC nominal", ZERO_COMMAND):
             n_runs = runs_contrast
+        checkpoint = out / "checkpoints" / f"guarantee_{n_runs}_{name.replace(' ', '_').replace('(', '').replace(')', '')}"
+        resumed = checkpoint.exists()
         r = icjax.monte_carlo(
-            ctrls[name],
-            family,
-            n_runs,
-            key=seed,
-            plant=plant,
-            output=output,
-            summaries=hk,
-            checkpoint=out / "checkpoints" / f"guarantee_{n_runs}_{name.replace(' ', '_').replace('(', '').replace(')', '')}",
+            ctrls[name], family, n_runs, key=seed, plant=plant, output=output, summaries=hk, checkpoint=checkpoint
         )
         rows[name] = mc_row(name, r)
-        if before.get(name, {}).get("runs") == r.runs:
+        if resumed and before.get(name, {}).get("runs") == r.runs:
             rows[name]["seconds"] = max(rows[name]["seconds"], before[name]["seconds"])
         data = {"meta": {**meta, "command": meta["command"]}, "rows": rows}
         (out / "monte_carlo_guarantee.json").write_text(json.dumps(data, indent=1, default=to_json))
@@ -1155,7 +1150,8 @@ def write_report(out: Path, data: dict):
         "The preview sweep alone: the same command with `--sweep-only` (it reads results.json)  ",
         f"Machine: {meta['machine']['platform']}, {meta['machine']['cpus']} CPUs ({meta['devices']} JAX CPU devices), "
         f"JAX {meta['machine']['jax']}  ",
-        f"Date: {meta['machine']['date']}; {', '.join(f'{k} {v / 60:.1f}' for k, v in data.get('timing', {}).items())} min",
+        f"Date: {meta['machine']['date']}"
+        + (f"; {', '.join(f'{k} {v / 60:.1f}' for k, v in data['timing'].items())} min" if data.get("timing") else ""),
         "",
     ]
     header = [

@@ -513,7 +513,8 @@ DISTURBANCE_HALF_WIDTHS = {"lateral": (1.5e-4, 0.024), "vertical": (1.0e-4, 0.01
 #: the lateral box's full swing of 7.8 m/s^2 then takes at least 26 steps (0.26 s), against the
 #: roll loop's 56 ms at its torque limit, so the roll follows every command the designs can give.
 #: The one-step mismatch grows with the rate the designs use (IC's LP takes the bound where it
-#: interpolates): measured on 128 vehicle runs, IC's largest lateral error was 0.0076, 0.0058 and
+#: interpolates): measured on 128 vehicle runs (with the commands' reference 0, where IC
+#: interpolated far more than it does now: `rate_reference`), IC's largest lateral error was 0.0076, 0.0058 and
 #: 0.0036 m/s at 1, 0.5 and 0.3 m/s^2 per step, of which only the last fits a W whose robust
 #: Omega_v still reaches the walls (the saturated LQR's: 0.0012 at any of them).
 RATE_LIMIT = 0.3
@@ -528,7 +529,8 @@ RATE_COST = (np.diag([1.0, 0.05, 2e-3]), np.array([[1e-3]]))
 #: and the safe set) ``(diag(1, 0.03, 0.1), 100)``, chosen on the linear model for the largest
 #: robust sets under `RATE_HALF_WIDTHS` that reach the walls (at rest, ``Omega_v`` holds
 #: ``|y| <= 1.99`` and ``|z| <= 1.22`` m) and the lowest J of the safe saturated LQR on 512
-#: vehicle runs (``experiments/crazyflie.py`` reports the sets); ``mid`` (eIC's ``Omega_s``).
+#: vehicle runs, with the commands' reference 0 (``experiments/crazyflie.py`` reports the sets);
+#: ``mid`` (eIC's ``Omega_s``).
 RATE_DESIGN_WEIGHTS = {
     axis: {
         "high": RATE_COST,
