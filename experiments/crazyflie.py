@@ -1068,7 +1068,7 @@ def guarantee_study(out: Path, runs: int, seed: int, meta: dict, runs_interpolat
         + (
             " (the row marked double integrator: the plain model's design on the same runs, its own W; the row marked "
             "command reference 0: the nominal IC on the same runs with the commands' reference 0, "
-            "`quadrotor.rate_reference(command=\"zero\")`, not a trajectory of the model). J: cost (1) on the "
+            '`quadrotor.rate_reference(command="zero")`, not a trajectory of the model). J: cost (1) on the '
             "rate model's coordinates (`icjax.quadrotor.RATE_COST`, the commands' reference the reference's acceleration; "
             "the double integrator's row on its own, `VEHICLE_COST`, which weighs the command itself, and the zero "
             "command's row on its reference: neither compares with the others). Max pivots: the most pivots of "

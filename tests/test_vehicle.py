@@ -231,7 +231,8 @@ def test_ic_tracks_on_the_rate_model_when_the_reference_is_its_trajectory():
         for kind, d in ds.items():
             ctrl = d.controller
             tr = icjax.simulate_batch(ctrl, x0, refs)
-            J[command, kind] = np.asarray(jax.vmap(lambda x, u, r: icjax.tracking_cost(x, u, r, ctrl.Q, ctrl.R))(tr.x, tr.u, refs))
+            cost = jax.vmap(icjax.tracking_cost, in_axes=(0, 0, 0, None, None))
+            J[command, kind] = np.asarray(cost(tr.x, tr.u, refs, ctrl.Q, ctrl.R))
             c[command, kind] = np.asarray(tr.c)
             infeasible[command, kind] = np.mean((np.asarray(tr.status) & int(icjax.Status.INFEASIBLE)) != 0)
     print({k: float(v.mean()) for k, v in J.items()}, infeasible)
