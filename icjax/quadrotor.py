@@ -396,8 +396,8 @@ def rate_reference(r, dt: float = 0.01, command: str = "acceleration"):
     is then a trajectory of `rate_integrator` with ``d_k = a_{k+1} - a_k``: exactly in ``v`` and
     ``a``, and in ``p`` to the trapezoid rule's ``dt^3 |jerk| / 12`` (``p_{k+1} - p_k = dt (v_k +
     v_{k+1}) / 2``); cost (1) weighs the command's deviation from that feedforward.
-    ``command="zero"``: the commands' reference 0 (cost (1) then weighs the command itself). That reference is not a trajectory of
-    the model wherever it accelerates: its error in ``a`` is the reference's acceleration (up to
+    ``command="zero"``: the commands' reference 0 (cost (1) then weighs the command itself).
+    That reference is not a trajectory of the model wherever it accelerates: its error in ``a`` is the reference's acceleration (up to
     2 m/s^2 in the study's family), which leaves the high gain's set, so IC interpolates towards
     its slow low gain and its tracking LP is infeasible in about a tenth of the steps (measured on
     16 of the vehicle study's runs on the linear model, nominal designs: mean J 498 against the
@@ -411,10 +411,11 @@ def rate_reference(r, dt: float = 0.01, command: str = "acceleration"):
     if not dt > 0:
         raise ValueError(f"dt must be > 0, got {dt}")
     v = r[..., [1, 3]]
-    a = jnp.diff(v, axis=-2) / dt
-    a = jnp.concatenate([a[..., :1, :], a], axis=-2) if a.shape[-2] else jnp.zeros_like(v)
-    if command == "zero":
-        a = jnp.zeros_like(a)
+    if command == "zero" or v.shape[-2] < 2:  # a single sample has no acceleration to read
+        a = jnp.zeros_like(v)
+    else:
+        a = jnp.diff(v, axis=-2) / dt
+        a = jnp.concatenate([a[..., :1, :], a], axis=-2)
     return jnp.concatenate([r[..., :2], a[..., :1], r[..., 2:], a[..., 1:]], axis=-1)
 
 
