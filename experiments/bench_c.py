@@ -27,9 +27,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import icjax  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from reproduce_paper import machine, step_latency  # noqa: E402
+from icjax.reporting import c_step_ns, machine, step_latency  # noqa: E402
 
 HARNESS = r"""
 #define _POSIX_C_SOURCE 199309L
@@ -76,29 +74,6 @@ int main(void)
 """
 
 
-def c_step_ns(ctrl, precision: str, repeats: int, workdir: Path, harness: str = HARNESS) -> dict:
-    """``icjax.export_c`` as ``ctrl`` into ``workdir``, compiled (``cc -std=c99 -O2``) with a timing
-    ``harness`` (C source with ``%(repeats)d``, printing one mean time per call and repeat);
-    the median and minimum over the repeats [ns], the data size and the operation count."""
-    out = icjax.export_c(ctrl, workdir, name="ctrl", precision=precision)
-    (workdir / "harness.c").write_text(harness % {"repeats": repeats})
-    exe = workdir / "bench"
-    subprocess.run(
-        ["cc", "-std=c99", "-O2", str(out["source"]), str(workdir / "harness.c"), "-o", str(exe), "-lm"],
-        check=True,
-        capture_output=True,
-        text=True,
-    )
-    res = subprocess.run([str(exe)], check=True, capture_output=True, text=True)
-    t = np.array([float(v) for v in res.stdout.split()])
-    return {
-        "ns_median": float(np.median(t)),
-        "ns_min": float(t.min()),
-        "data_bytes": out["data_bytes"],
-        "operations": out["operations"],
-    }
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("results"))
@@ -119,7 +94,7 @@ def main(argv=None):
                 for precision in ("double", "float"):
                     work = Path(tmp) / f"{len(rows)}-{precision}"
                     work.mkdir()
-                    row[precision] = c_step_ns(ctrl, precision, repeats, work)
+                    row[precision] = c_step_ns(ctrl, precision, repeats, work, HARNESS)
                 row["jax_step_us"] = float(np.median(step_latency(ctrl, r)) * 1e6)
                 rows.append(row)
                 print(row, flush=True)

@@ -36,9 +36,7 @@ import numpy as np  # noqa: E402
 from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
 import icjax  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from reproduce_paper import machine, step_latency  # noqa: E402
+from icjax.reporting import machine, step_latency  # noqa: E402
 
 BATCHES = (1, 64, 1024, 8192)
 
@@ -104,8 +102,7 @@ def measure(quick: bool, sharded: bool) -> dict:
 
 def scaling_plants(quick: bool):
     """The paper's example, integrator chains (nest="shrink") and the issue's random plant, n = 2 .. 8."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from systems import integrator_chain, random_plant, weights
+    from icjax.examples import integrator_chain, random_plant, weights
 
     yield "paper example", icjax.paper_problem(), {}, np.eye(2)[0], 150
     for n in (3, 4) if quick else (3, 4, 5, 6, 8):

@@ -135,8 +135,7 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=Path("results"))
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args(argv)
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from reproduce_paper import machine
+    from icjax.reporting import machine
 
     sizes = (2 * 8192,) if args.quick else (16 * 8192,)
     rows = []

@@ -14,6 +14,7 @@ Prints and writes ``bench_versions.md``/``.json``: median M steps/s per version 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import io
 import json
 import os
@@ -38,10 +39,11 @@ def import_old(ref: str, folder: Path):
     blob = subprocess.run(["git", "-C", str(ROOT), "archive", ref, "icjax"], check=True, capture_output=True).stdout
     tarfile.open(fileobj=io.BytesIO(blob)).extractall(folder)
     (folder / "icjax").rename(folder / "icjax_old")
-    sys.path.insert(0, str(folder))
-    import icjax_old
-
-    return icjax_old
+    spec = importlib.util.spec_from_file_location("icjax_old", folder / "icjax_old" / "__init__.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["icjax_old"] = module  # its relative imports resolve through the package name
+    spec.loader.exec_module(module)
+    return module
 
 
 def workload(m, batch: int) -> dict:
@@ -72,8 +74,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=12, help="timed calls per version and configuration")
     ap.add_argument("--batch", type=int, default=8192)
     args = ap.parse_args(argv)
-    sys.path.insert(0, str(ROOT))
-    import icjax
+    import icjax  # the working tree's (installed editable, as the README's commands do)
 
     with tempfile.TemporaryDirectory() as tmp:
         versions = {"old": workload(import_old(args.ref, Path(tmp)), args.batch), "new": workload(icjax, args.batch)}

@@ -66,10 +66,8 @@ from tqdm.auto import tqdm  # noqa: E402
 import icjax  # noqa: E402
 from icjax import quadrotor as q  # noqa: E402
 from icjax.disturbances import outside, prediction_errors  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import bench_c  # noqa: E402
-from reproduce_paper import machine, markdown_table, save_figure  # noqa: E402
+from icjax.reporting import Results, machine, markdown_table, save_figure  # noqa: E402
+from icjax.reporting import c_step_ns as host_c_step_ns  # noqa: E402
 
 KINDS = {"ic": "IC", "eic": "eIC", "lqr": "LQR"}
 VARIANTS = {
@@ -146,17 +144,6 @@ def md_table(header, rows):
 def to_json(o):
     """numpy scalars and arrays as JSON numbers and lists."""
     return np.asarray(o).tolist()
-
-
-class Results:
-    def __init__(self, out: Path, meta: dict):
-        self.out, self.data = out, {"meta": meta}
-
-    def put(self, key, value, file=None):
-        self.data[key] = value
-        if file:
-            (self.out / file).write_text(json.dumps(value, indent=1, default=to_json))
-        (self.out / "results.json").write_text(json.dumps(self.data, indent=1, default=to_json))
 
 
 # ------------------------------------------------------------------------------------------ designs
@@ -553,8 +540,8 @@ int main(void)
 
 
 def c_step_ns(ctrl, repeats: int, workdir: Path) -> dict:
-    """The generated C step (double) on the host, the authors' step as the loop: `bench_c.c_step_ns`."""
-    return bench_c.c_step_ns(ctrl, "double", repeats, workdir, harness=HARNESS.replace("%(nxa)d", str(NXA)))
+    """The generated C step (double) on the host, the authors' step as the loop: `icjax.reporting.c_step_ns`."""
+    return host_c_step_ns(ctrl, "double", repeats, workdir, HARNESS.replace("%(nxa)d", str(NXA)))
 
 
 # ------------------------------------------------------------------------------------------ Monte Carlo
@@ -716,7 +703,7 @@ def main(argv=None):
         if (out / "results.json").exists():
             write_report(out, json.loads((out / "results.json").read_text()))
         return
-    res = Results(out, meta)
+    res = Results(out, meta, indent=1)
     timing = {}
 
     # 1. designs and W
@@ -951,7 +938,7 @@ def preview_sweep(out, res, family, plant, x0p, refs, previews, runs, n_first, s
 
 def sweep_only(out: Path, runs: int, seed: int, meta: dict):
     """The preview sweep and the MPC's solve times again, into the results of a finished study."""
-    res = Results(out, json.loads((out / "results.json").read_text()).get("meta", meta))
+    res = Results(out, json.loads((out / "results.json").read_text()).get("meta", meta), indent=1)
     res.data.update({k: v for k, v in json.loads((out / "results.json").read_text()).items() if k != "meta"})
     plant, family = PLANT, family_of(False)
     draw = jax.jit(jax.vmap(lambda i: family(jax.random.fold_in(jax.random.key(seed), i))))

@@ -37,11 +37,8 @@ import numpy as np  # noqa: E402
 
 import icjax  # noqa: E402
 from icjax import plotting  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from reproduce_paper import machine, markdown_table, save_figure  # noqa: E402
-from systems import random_plant, weights  # noqa: E402
+from icjax.examples import random_plant, weights  # noqa: E402
+from icjax.reporting import machine, markdown_table, save_figure  # noqa: E402
 
 KINDS = {"uniform": icjax.disturbances.uniform, "vertex": icjax.disturbances.vertex}
 

@@ -4,7 +4,7 @@ accuracy against the JAX law.
 
     python experiments/embedded_crazyflie.py --out results/crazyflie [--count 1000]
 
-The controllers: the stand-in of tests/embedded/harness.py (`crazyflie_controller`: safe IC
+The controllers: the stand-in of icjax/_qemu (`crazyflie_controller`: safe IC
 per axis at N = 800, low-gain weights (Q, 10 R)), the double integrator's robust safe IC of the
 first study (`icjax.quadrotor.designs(model="double_integrator")`) and the rate model's robust
 safe saturated LQR, the one the second study flies (`crazyflie_controller()`; the rate model's
@@ -12,7 +12,7 @@ IC needs more than 16 kB of stack and 117 % of the period at its pivot cap: not 
 Each is exported in float (`icjax.export_c`),
 cross-compiled with ``arm-none-eabi-gcc -std=c99 -O2 -mcpu=cortex-m4 -mthumb
 -mfpu=fpv4-sp-d16 -mfloat-abi=hard -Wall -Wextra -Werror -pedantic`` and run by the embedded
-bench of the tests (tests/embedded: startup code, linker script, the on-device generator of the
+bench of the tests (icjax/_qemu: startup code, linker script, the on-device generator of the
 (x, preview) vectors) under ``qemu-system-arm -machine netduinoplus2``, against the same C
 built for the host and the JAX law (float32 and float64) on the same vectors. The same bench
 runs the export with the plain running feedforward sum (before the compensated one) for the
@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import tempfile
 import time
@@ -40,11 +39,8 @@ import numpy as np  # noqa: E402
 import icjax  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tests"))
-from embedded import harness  # noqa: E402
-
-sys.path.insert(0, str(ROOT / "experiments"))
-from reproduce_paper import machine as base_machine  # noqa: E402
+from icjax import _qemu as harness  # noqa: E402  (the QEMU bench)
+from icjax.reporting import machine as base_machine  # noqa: E402
 
 CLOCK_HZ, PERIOD_S = 168e6, 0.01  # the Crazyflie 2.x's STM32F405; the position loop at 100 Hz
 TASK_STACK = 3 * 150 * 4  # bytes: STABILIZER_TASK_STACKSIZE = 3 * configMINIMAL_STACK_SIZE words (see SOURCES)
@@ -60,21 +56,15 @@ SOURCES = {
 }
 
 
-def _version(cmd) -> str:
-    try:
-        return subprocess.run(cmd, capture_output=True, text=True).stdout.splitlines()[0].strip()
-    except (OSError, IndexError):
-        return "unavailable"
-
-
 def machine() -> dict:
-    """`reproduce_paper.machine` and the toolchain's versions."""
-    return {
-        **base_machine(),
-        "arm-none-eabi-gcc": _version([harness.ARM_CC, "--version"]),
-        "qemu-system-arm": _version([harness.QEMU, "--version"]),
-        "host cc": _version([harness.HOST_CC, "--version"]),
-    }
+    """`icjax.reporting.machine` with the toolchain's versions."""
+    return base_machine(
+        {
+            "arm-none-eabi-gcc": [harness.ARM_CC, "--version"],
+            "qemu-system-arm": [harness.QEMU, "--version"],
+            "host cc": [harness.HOST_CC, "--version"],
+        }
+    )
 
 
 def measure(ctrl, out=None, count: int = 1000, seed: int = 1, source: str = "given", name: str = "crazyflie") -> dict:
@@ -108,7 +98,7 @@ def measure(ctrl, out=None, count: int = 1000, seed: int = 1, source: str = "giv
             n=int(np.shape(p.B)[0]),
             m=int(np.shape(p.B)[1]),
             N=int(p.horizon),
-            facets=[int(np.shape(q.normals)[0]) for q in p.pairs if hasattr(q, "normals")],
+            facets=[d["facets"] for d in (q.describe() for q in p.pairs) if "facets" in d],  # the closed form's
             filter_rows=int(np.shape(p.safety.G)[0]) if p.safety is not None else 0,
         )
         for p in ctrl.parts
@@ -275,7 +265,7 @@ def write(runs: list, out, meta: dict):
 `{m["command"]}` on {m["date"]} ({m["platform"]}, {m["cpus"]} CPUs; {m["arm-none-eabi-gcc"]}; {m["qemu-system-arm"]};
 host {m["host cc"]}; JAX {m["jax"]}).
 
-The bench (tests/embedded: startup code, linker script, on-device generator) runs each
+The bench (icjax/_qemu: startup code, linker script, on-device generator) runs each
 controller's exported step under `qemu-system-arm -machine netduinoplus2` (semihosting) on 1000
 (x, preview) vectors generated on the device: per axis, smooth references (minimum-jerk
 segments through random waypoints with holds, sines) within the workspace less 0.25 m, 4 m/s

@@ -46,9 +46,7 @@ def _plants(quick: bool):
     import numpy as np
 
     import icjax
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from systems import random_plant, weights
+    from icjax.examples import random_plant, weights
 
     paper = icjax.paper_problem()
     yield (
@@ -93,9 +91,7 @@ def study(args, out: Path) -> dict:
 
     import icjax
     from icjax import plotting
-
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from reproduce_paper import machine, save_figure
+    from icjax.reporting import machine, save_figure
 
     lead = jax.process_index() == 0
     report = {

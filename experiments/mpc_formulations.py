@@ -30,11 +30,8 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 import icjax  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from reproduce_paper import machine, markdown_table  # noqa: E402
-from systems import integrator_chain, mpc_runs, random_plant  # noqa: E402
+from icjax.examples import integrator_chain, mpc_runs, random_plant  # noqa: E402
+from icjax.reporting import machine, markdown_table  # noqa: E402
 
 #: name -> (MPC keyword arguments, at most this many of the runs: ProxSuite on the condensed form
 #: spends up to 100 outer and 1500 inner iterations on every failing step, up to minutes each on

@@ -25,11 +25,8 @@ jax.config.update("jax_enable_x64", True)  # a script, not the library: experime
 import numpy as np  # noqa: E402
 
 import icjax  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from reproduce_paper import machine, markdown_table  # noqa: E402
-from systems import integrator_chain, random_plant, weights  # noqa: E402
+from icjax.examples import integrator_chain, random_plant, weights  # noqa: E402
+from icjax.reporting import machine, markdown_table  # noqa: E402
 
 
 def plants(quick: bool):

@@ -13,11 +13,7 @@ written as soon as its numbers exist, so an interrupted run keeps what it finish
 from __future__ import annotations
 
 import argparse
-import csv
-import datetime
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -35,6 +31,7 @@ from tqdm import tqdm  # noqa: E402
 
 import icjax  # noqa: E402
 from icjax import plotting  # noqa: E402
+from icjax.reporting import Results, machine, save_figure, step_latency, write_table  # noqa: E402
 
 PAPER_TABLE1 = {  # Table I of the paper: J of MPC, IC, eIC
     "sine": {"MPC": 313.0, "IC": 313.0, "eIC": 342.0},
@@ -48,49 +45,6 @@ PAPER_TABLE2 = {  # Table II (GUROBI block): total [s] of 100 simulations, longe
 }
 #: MPC solvers of Table II: the default first (its percentages are the base), then each backend
 MPC_BACKENDS = ["auto", "proxsuite", "daqp", "piqp", "quadprog", "osqp", "clarabel", "highs"]
-
-
-def machine() -> dict:
-    return {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpus": os.cpu_count(),
-        "python": sys.version.split()[0],
-        "jax": jax.__version__,
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-    }
-
-
-class Results:
-    """Everything measured so far, rewritten to ``results.json`` after every addition."""
-
-    def __init__(self, out: Path, meta: dict):
-        self.out, self.data = out, {"meta": meta}
-
-    def put(self, key, value):
-        self.data[key] = value
-        (self.out / "results.json").write_text(json.dumps(self.data, indent=2, default=float))
-
-
-def short(v) -> str:
-    """A table cell: floats to 4 significant digits, anything else as ``str``."""
-    return f"{v:.4g}" if isinstance(v, float) else str(v)
-
-
-def markdown_table(header, rows, fmt=short) -> list:
-    """The lines of a Markdown table (every experiment's reports)."""
-    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + [
-        "| " + " | ".join(fmt(c) for c in r) + " |" for r in rows
-    ]
-
-
-def write_table(out: Path, name: str, header: list, rows: list, title: str, notes: str = ""):
-    with open(out / f"{name}.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(header)
-        w.writerows(rows)
-    lines = [f"## {title}", "", *markdown_table(header, rows)]
-    (out / f"{name}.md").write_text("\n".join(lines) + ("\n\n" + notes if notes else "") + "\n")
 
 
 def design(problem):
@@ -178,13 +132,6 @@ def table1(problem, ctrls, mpc, refs, out, results):
     return trajs
 
 
-def save_figure(fig, path, dpi: int = 150) -> None:
-    """Lay out, write as PNG and close (the experiments' figures)."""
-    fig.tight_layout()
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
-
-
 def figures(problem, ctrls, trajs, refs, out):
     eic = ctrls["eIC"]
     fig, ax = plt.subplots(figsize=(6, 4.5))
@@ -222,25 +169,6 @@ def _time_runs(run, repeats: int, budget_s: float):
         if tr.solve_time is not None:
             longest = max(longest, float(np.max(tr.solve_time)))
     return done, time.perf_counter() - t0, longest
-
-
-def step_latency(ctrl, r, dtype=np.float64) -> np.ndarray:
-    """Latencies of one jitted ``icjax.step`` called from Python along ``r`` (dispatch included),
-    as on hardware; the first pass warms up the dispatch caches, the second is timed. The
-    controller is closed over (compiled in as constants), as a deployed loop would do."""
-    step = jax.jit(lambda state, x: icjax.step(ctrl, state, x))
-    A, B = np.asarray(ctrl.A, dtype), np.asarray(ctrl.B, dtype)
-    times = []
-    for rep in range(2):
-        state, x = icjax.init(ctrl, r.astype(dtype)), np.zeros(A.shape[0], dtype)
-        for _ in range(len(r) - 1):
-            t0 = time.perf_counter()
-            u, state, _ = step(state, x)
-            u = np.asarray(u)
-            if rep:
-                times.append(time.perf_counter() - t0)
-            x = A @ x + B @ u
-    return np.asarray(times)
 
 
 def _solver_label(problem, solver: str) -> str:

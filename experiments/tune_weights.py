@@ -35,9 +35,7 @@ import numpy as np  # noqa: E402
 
 import icjax  # noqa: E402
 from icjax import tuning  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from reproduce_paper import machine, save_figure  # noqa: E402
+from icjax.reporting import machine, save_figure  # noqa: E402
 
 FAMILIES = ("sine", "step", "triangle")
 

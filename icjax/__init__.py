@@ -7,16 +7,16 @@ Design (offline, NumPy/SciPy discovery + JAX assembly): `design_ic`, `design_eic
 `tracking_cost` (eq. (1)), `summarize`. Tuning by gradient: `icjax.tuning`. Plant models of
 your own in every closed loop (``plant=``, ``output=``), one controller per axis
 (`decoupled`), the Crazyflie cascade (`icjax.quadrotor`), C code (`export_c`) and its
-footprint on a Cortex-M (`icjax.embedded`).
+footprint on a Cortex-M (`icjax.embedded`). Example plants beyond the paper's: `icjax.examples`;
+what studies report (machine, tables, figures, timings): `icjax.reporting`.
 """
 
 # quadrotor and embedded cost ~4 ms and ~3 ms of import (measured; `import icjax` ~2 s, JAX)
-from . import disturbances, embedded, quadrotor, references
+from . import disturbances, embedded, examples, quadrotor, references, reporting
 from ._controllers import Controller, EICController, HostController, ICController, JaxController, SaturatedLQR
 from ._decoupled import DecoupledController, decoupled
 from ._design import design_eic, design_ic, design_lqr, redesign, stack
 from ._export_c import export_c
-from ._interpolation import ClosedFormError
 from ._lp_loop import LPController
 from ._lqr import TrackingLQR, dlqr, feedforward, tracking_lqr
 from ._monte_carlo import CheckpointWarning, MonteCarloResult, monte_carlo
@@ -30,6 +30,7 @@ from ._summary import RunSummary, summarize
 from ._sweep import sweep
 from ._trajectory import Status, Trajectory, tracking_cost
 from ._version import __version__ as __version__
+from .pairs import ClosedFormError
 
 __all__ = [
     # problem
@@ -88,4 +89,6 @@ __all__ = [
     "disturbances",
     "quadrotor",
     "embedded",
+    "examples",
+    "reporting",
 ]

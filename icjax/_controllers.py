@@ -44,8 +44,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._active_set import ActiveSetPair, cold_memory, solve_pair_active_set
-from ._interpolation import InterpolationPair, solve_pair
 from ._linalg import matvec
 from ._lqr import TrackingLQR, feedforwards
 from ._polytope import Polytope
@@ -53,6 +51,7 @@ from ._safety import SafetyFilter, apply_filter
 from ._structure import Structure
 from ._trajectory import STATUS_DTYPE, Status
 from ._validate import tolerance
+from .pairs import Pair, PairResult
 
 __all__ = [
     "Controller",
@@ -198,7 +197,7 @@ class DesignedController(JaxController):
     sets
         the invariant sets of ``SET_NAMES`` (outer to inner), unit rows, maybe padded.
     pairs
-        the `InterpolationPair` between consecutive sets (interpolating kinds).
+        the `icjax.pairs.Pair` between consecutive sets (interpolating kinds).
     safety
         the `SafetyFilter` onto ``S(x)`` (safe variants), else None.
     w_vertices
@@ -253,11 +252,9 @@ class DesignedController(JaxController):
         for the closed form)."""
         n = np.shape(self.A)[-1]
         return tuple(
-            cold_memory(
-                pair, np.shape(self.sets[i].g)[-1], np.shape(self.sets[i + 1].g)[-1], n, jnp.asarray(self.sets[i].g).dtype
+            pair.initial_memory(
+                np.shape(self.sets[i].g)[-1], np.shape(self.sets[i + 1].g)[-1], n, jnp.asarray(self.sets[i].g).dtype
             )
-            if isinstance(pair, ActiveSetPair)
-            else None
             for i, pair in enumerate(self.pairs)
         )
 
@@ -305,23 +302,10 @@ def _offsets(i: int, x, r):
     return (jnp.zeros_like(x) if i == 0 else r), r
 
 
-class _PairResult(NamedTuple):
-    c: jax.Array
-    z: jax.Array
-    feasible: jax.Array
-    maxed: jax.Array
-    memory: object
-    pivots: jax.Array
-
-
-def _solve(ctrl, i: int, x, r, memory) -> _PairResult:
-    """Pair ``i`` by its own solver: the closed form, or the warm-started active set."""
-    pair, (po, io) = ctrl.pairs[i], _offsets(i, x, r)
-    if isinstance(pair, ActiveSetPair):
-        s = solve_pair_active_set(pair, ctrl.sets[i], po, ctrl.sets[i + 1], io, x, memory)
-        return _PairResult(s.c, s.z, s.feasible, s.maxed, s.memory, s.pivots)
-    s = solve_pair(pair, x, po, io)
-    return _PairResult(s.c, s.z, s.feasible, jnp.zeros((), bool), memory, jnp.zeros((), jnp.int32))
+def _solve(ctrl, i: int, x, r, memory) -> PairResult:
+    """Pair ``i`` by its own solve (`icjax.pairs.Pair.solve`)."""
+    po, io = _offsets(i, x, r)
+    return ctrl.pairs[i].solve(ctrl.sets[i], po, ctrl.sets[i + 1], io, x, memory)
 
 
 def _chain(ctrl: "_Interpolating", x, r, memory):
@@ -381,7 +365,7 @@ class ICController(_Interpolating):
 
     @property
     def pair(self):
-        """The `InterpolationPair` (closed form) or `ActiveSetPair` of LP (24)-(27)."""
+        """The `icjax.pairs.Pair` of LP (24)-(27) (closed form or active set)."""
         return self.pairs[0]
 
 
@@ -403,11 +387,11 @@ class EICController(_Interpolating):
         return self._law("mid")
 
     @property
-    def pair_low_mid(self) -> InterpolationPair:
+    def pair_low_mid(self) -> Pair:
         return self.pairs[0]
 
     @property
-    def pair_mid_high(self) -> InterpolationPair:
+    def pair_mid_high(self) -> Pair:
         return self.pairs[1]
 
 

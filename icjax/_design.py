@@ -34,16 +34,16 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import QhullError
 
-from ._active_set import MAX_PIVOTS, ActiveSetPair, independent_rows
 from ._controllers import DesignedController, EICController, ICController, InputBox, JaxController, SaturatedLQR
 from ._decoupled import DecoupledController
-from ._interpolation import ClosedFormError, assemble_pair, discover_pair, step_flops
 from ._lqr import design_gain, tracking_lqr
 from ._polytope import Polytope, _linprog
 from ._problem import PAPER_WEIGHTS, TrackingProblem, disturbance_vertices, paper_problem
 from ._safety import assemble_filter, discover_filter
 from ._sets import assemble_set, assemble_vertices, max_invariant_set, set_structure, vertex_rows
 from ._structure import Structure
+from .pairs import METHODS, ClosedFormError
+from .pairs.closed_form import step_flops
 
 __all__ = [
     "discover",
@@ -95,7 +95,7 @@ def fit_scale(F, g, V, xp=np):
 
 
 NESTS = ("shrink", "check")
-SOLVERS = ("auto", "closed_form", "active_set")
+SOLVERS = ("auto", *METHODS)  # "closed_form", "active_set" (icjax.pairs)
 
 
 def _purify(F: np.ndarray, g: np.ndarray, x: np.ndarray, tol: float = 1e-9) -> np.ndarray:
@@ -214,10 +214,11 @@ def _invariant_sets(kind, problem: TrackingProblem, weights: dict) -> list:
 
 
 def _discover(kind, problem: TrackingProblem, sets: list, flt, nest: str, solver: str) -> Structure:
-    """`discover` on the sets found, for ``solver`` in ``{"closed_form", "active_set"}``."""
-    closed_form = len(sets) > 1 and solver == "closed_form"
+    """`discover` on the sets found, for ``solver`` a name of `icjax.pairs.METHODS`."""
+    method = METHODS[solver]
+    every_vertex = len(sets) > 1 and method.needs_vertices
     try:
-        found = [set_structure(S, vertices=closed_form) for S in sets]
+        found = [set_structure(S, vertices=every_vertex) for S in sets]
     except QhullError as err:  # the vertex enumeration (halfspace intersection) of a set
         raise ClosedFormError(
             f"closed form: Qhull failed enumerating the vertices of an invariant set "
@@ -227,17 +228,13 @@ def _discover(kind, problem: TrackingProblem, sets: list, flt, nest: str, solver
     for i in range(1, len(sets)):  # each set nested into the previous one (itself maybe shrunk)
         st, V = found[i]
         outer = Polytope(sets[i - 1].F, scales[-1] * sets[i - 1].g)
-        if not closed_form:  # the inner set's vertices that attain its support along the outer rows
+        if not every_vertex:  # the inner set's vertices that attain its support along the outer rows
             V = _support_vertices(sets[i], np.asarray(sets[i - 1].F))
             st = dataclasses.replace(st, vertex_rows=vertex_rows(sets[i], V), vertex_valid=np.ones(len(V), bool))
         scales.append(_nest(outer, V, kind.SET_NAMES[i], kind.SET_NAMES[i - 1], nest))
         structures.append(dataclasses.replace(st, shrink=np.asarray(scales[-1] < 1.0)))
         vertices.append(scales[-1] * V)
-        if closed_form:
-            pairs.append(discover_pair(vertices[i - 1], vertices[i]))
-        else:
-            n = problem.n
-            pairs.append(ActiveSetPair(init_rows=independent_rows(sets[i - 1].F), max_pivots=MAX_PIVOTS * (n + 1)))
+        pairs.append(method.discover(vertices[i - 1], vertices[i], outer))
     return Structure(
         sets=tuple(structures),
         pairs=tuple(pairs),
@@ -260,12 +257,7 @@ def assemble(kind, structure: Structure, plant: dict, weights: dict, horizon: in
             lam = jnp.where(structure.sets[i].shrink, fit_scale(sets[i - 1].F, sets[i - 1].g, V[i], jnp), 1.0)
             sets[i], V[i] = Polytope(sets[i].F, lam * sets[i].g), lam * V[i]
             scales.append(lam)
-    pairs = [
-        dataclasses.replace(ps, init_inv=jnp.linalg.inv(sets[i].F[ps.init_rows]))
-        if isinstance(ps, ActiveSetPair)
-        else assemble_pair(ps, V[i], V[i + 1])
-        for i, ps in enumerate(structure.pairs)
-    ]
+    pairs = [ps.assemble(sets[i], V[i], V[i + 1]) for i, ps in enumerate(structure.pairs)]
     safety = None if structure.filter is None else assemble_filter(structure.filter, A, B, sets[0], U, WV)
     return kind(
         A=jnp.asarray(A),
@@ -432,8 +424,8 @@ def design_ic(
         the robust ``Omega_v`` alone), or raise (``"check"``).
     solver : {"auto", "closed_form", "active_set"}
         How the online law solves LP (24)-(27): the closed form over the precomputed facets of
-        the Minkowski sum and their cells (``_interpolation``), or the warm-started dual
-        simplex (``_active_set``), which needs no vertex enumeration at design time (nesting
+        the Minkowski sum and their cells (`icjax.pairs.closed_form`), or the warm-started dual
+        simplex (`icjax.pairs.active_set`), which needs no vertex enumeration at design time (nesting
         by support LPs). ``"auto"``: the closed form up to ``n = 3``, at ``n = 4`` while it is cheap
         per step (at most ``AUTO_MAX_FLOPS``, `step_flops`), the active set otherwise.
         The closed form raises `ClosedFormError` (a ``ValueError``) when Qhull fails on

@@ -49,10 +49,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from ._active_set import ActiveSetPair
 from ._controllers import JaxController
 from ._decoupled import DecoupledController
 from ._lqr import gains_of
+from .pairs import OPERATION_KINDS, operations
 
 __all__ = ["export_c", "operation_count", "operation_counts", "OPERATION_KINDS"]
 
@@ -148,7 +148,7 @@ static int solve_pair(int p, const T x[NX], const T po[NX], const T io[NX], T *c
 
 #if NPAIRS > 0 && ACTIVE_SET
 /* The same optimum by the dual simplex method from the cold basis {c >= 0} + INIT rows, at
- * most MAXPIV pivots (icjax/_active_set.py): rows of A y <= b are the outer set's, the inner
+ * most MAXPIV pivots (icjax/pairs/active_set.py): rows of A y <= b are the outer set's, the inner
  * set's (both padded to NS rows with 0'x <= 1), c >= 0 and c <= 1. Returns 1 optimal, 0
  * infeasible, -1 the pivot limit. The state of the loop: 0 running, 1 optimal, 2 infeasible,
  * 3 the pivot limit. */
@@ -454,99 +454,36 @@ def _array(name: str, a, ctype: str, precision: str) -> tuple[str, int]:
     return f"static const {ctype} {name}{dims} = {_braces(a, precision)};\n", size
 
 
-def _padded_pairs(ctrl: JaxController):
-    """The pairs' arrays padded to a common facet and cell count (padding is inert)."""
-    J = max(np.shape(p.normals)[0] for p in ctrl.pairs)
-    C = max(np.shape(p.cell_valid)[1] for p in ctrl.pairs)
-    n = np.shape(ctrl.A)[0]
-
-    def pad(a, shape, fill=0):
-        a = np.asarray(a)
-        out = np.full(shape + a.shape[len(shape) :], fill, dtype=a.dtype)
-        out[tuple(slice(0, s) for s in a.shape[: len(shape)])] = a
-        return out
-
-    out = dict(
-        NORMALS=np.stack([pad(p.normals, (J,)) for p in ctrl.pairs]),
-        H_OUTER=np.stack([pad(p.h_outer, (J,)) for p in ctrl.pairs]),
-        H_INNER=np.stack([pad(p.h_inner, (J,)) for p in ctrl.pairs]),
-        TOL_SCALE=np.asarray([np.asarray(p.tol_scale) for p in ctrl.pairs]),
-        CELL_PINV=np.stack([pad(p.cell_pinv, (J, C)) for p in ctrl.pairs]),
-        CELL_MAP=np.stack([pad(p.cell_map, (J, C)) for p in ctrl.pairs]),
-        CELL_VALID=np.stack([pad(p.cell_valid, (J, C), False) for p in ctrl.pairs]).astype(np.uint8),
-    )
-    assert out["CELL_PINV"].shape[-2:] == (n + 1, n + 2)
-    return out, J, C
-
-
-OPERATION_KINDS = ("mul", "add", "div", "cmp")
-"""The kinds `operation_counts` counts: multiplications, additions and subtractions,
-divisions, comparisons (of reals: ``<``, ``>``, the tests of ``|a|``, min and max)."""
-
-
-def _ops(mul=0, add=0, div=0, cmp=0) -> np.ndarray:
-    return np.array([mul, add, div, cmp], dtype=np.int64)
-
-
-def _closed_form_pair(n: int, J: int, C: int) -> np.ndarray:
-    """One ``solve_pair`` of the closed form: J facets, C cells per facet."""
-    facet = _ops(mul=2 * n, add=4 * n + 3)
-    ops = _ops(mul=1)  # tol
-    ops = ops + J * (facet + _ops(div=1, cmp=2))  # the coefficient: ratios and their maximum
-    ops = ops + _ops(cmp=2)  # the clip to [0, 1]
-    ops = ops + J * (facet + _ops(mul=1, add=1, cmp=1))  # feasibility, facets recomputed
-    ops = ops + n * _ops(mul=2, add=3) + _ops(add=1)  # the right-hand side
-    if C > 1:  # the cell of the active facet: weights, their minimum, the best cell
-        ops = ops + C * ((n + 1) * _ops(mul=n + 2, add=n + 2, cmp=1) + _ops(cmp=1))
-    return ops + n * _ops(mul=n + 3, add=n + 3, cmp=1)  # the decomposition z
-
-
-def _active_set_pair(n: int, NS: int, max_pivots: int) -> np.ndarray:
-    """One ``solve_pair`` of the dual simplex: NS rows per set, at most ``max_pivots`` pivots
-    (every pass counted with its Sherman-Morrison update, the costlier of its two ends)."""
-    n1, NR = n + 1, 2 * NS + 2
-    ops = NS * _ops(mul=3 * n, add=3 * n + 4)  # the rows of the LP
-    ops = ops + _ops(cmp=2 * NR) + _ops(cmp=2 * NR * n1) + _ops(mul=1, add=2)  # scales, tol
-    ops = ops + n * _ops(mul=1, add=n) + n * n * _ops(mul=1, add=1)  # the cost, the cold inverse
-    per_pass = (
-        n1 * n1 * _ops(mul=1, add=1)  # the vertex
-        + NR * _ops(mul=n1, add=n1 + 1, cmp=2)  # slacks, the most violated row
-        + n1 * (n1 * _ops(mul=2, add=2) + _ops(cmp=1))  # direction, reduced costs
-        + n1 * _ops(div=1, cmp=2)  # the ratio test
-        + n1 * _ops(mul=1, add=2, div=1, cmp=3)  # its ties
-        + n1 * (n1 * _ops(mul=1, add=1) + _ops(add=1))  # Sherman-Morrison: w
-        + n1 * n1 * _ops(mul=1, add=1, div=1)
-    )  # and the rank-one update
-    ops = ops + (max_pivots + 1) * per_pass
-    return ops + 2 * n1 * (n1 * _ops(mul=1, add=1) + _ops(add=1)) + _ops(cmp=2 + n)  # refinement, clip
+def _pair_kind(ctrl):
+    """The one `icjax.pairs.Pair` kind of ``ctrl``'s pairs (the C step is generated for one)."""
+    kinds = {type(p) for p in ctrl.pairs}
+    if len(kinds) != 1:
+        raise ValueError(f"export_c: the pairs of one controller must be of one kind, got {sorted(k.__name__ for k in kinds)}")
+    return kinds.pop()
 
 
 def _counts(ctrl) -> np.ndarray:
     n, m = np.shape(ctrl.B)
     N, L = ctrl.horizon, len(ctrl.laws)
-    ops = L * m * N * _ops(mul=n, add=n + 3)  # the feedforward: n products per sample, Kahan's sum
+    ops = L * m * N * operations(mul=n, add=n + 3)  # the feedforward: n products per sample, Kahan's sum
     if ctrl.pairs:
-        blend = m * (n * _ops(mul=2, add=3) + _ops(mul=2, add=4))
-        if isinstance(ctrl.pairs[0], ActiveSetPair):
-            NS = max(np.shape(S.g)[0] for S in ctrl.sets)
-            pair = _active_set_pair(n, NS, ctrl.pairs[0].max_pivots)
-        else:
-            _, J, C = _padded_pairs(ctrl)
-            pair = _closed_form_pair(n, J, C)
-        ops = ops + len(ctrl.pairs) * (pair + blend)  # every pair is solved, and blended
+        blend = m * (n * operations(mul=2, add=3) + operations(mul=2, add=4))
+        ops = ops + len(ctrl.pairs) * (_pair_kind(ctrl).c_operations(ctrl) + blend)  # every pair is solved, and blended
     else:
-        ops = ops + m * _ops(mul=n, add=n + 1)  # K x + l
-    ops = ops + m * _ops(mul=1, add=3, cmp=6)  # the clip onto U and its flag
+        ops = ops + m * operations(mul=n, add=n + 1)  # K x + l
+    ops = ops + m * operations(mul=1, add=3, cmp=6)  # the clip onto U and its flag
     if ctrl.safety is not None:
         p = np.shape(ctrl.safety.G)[0]
         T = np.shape(ctrl.safety.cand_rows)[0]
-        ops = ops + p * _ops(mul=n, add=n + 1, cmp=2) + _ops(mul=1, add=1)  # h = h0 - H x, tol
+        ops = ops + p * operations(mul=n, add=n + 1, cmp=2) + operations(mul=1, add=1)  # h = h0 - H x, tol
         if m == 1:  # the interval, h recomputed
-            ops = ops + p * _ops(mul=n, add=n + 1, div=1, cmp=3) + _ops(add=1, cmp=4)
+            ops = ops + p * operations(mul=n, add=n + 1, div=1, cmp=3) + operations(add=1, cmp=4)
         else:  # u itself and every candidate active set
-            cand = m * m * _ops(mul=3, add=2) + p * _ops(mul=m, add=m + 1, cmp=1) + _ops(mul=m, add=2 * m, cmp=1)
+            cand = (
+                m * m * operations(mul=3, add=2) + p * operations(mul=m, add=m + 1, cmp=1) + operations(mul=m, add=2 * m, cmp=1)
+            )
             ops = ops + (T + 1) * cand
-        ops = ops + m * _ops(add=1, cmp=2)  # the change flag
+        ops = ops + m * operations(add=1, cmp=2)  # the change flag
     return ops
 
 
@@ -635,27 +572,14 @@ class _Code:
             "LOWER": np.asarray(ctrl.box.lower),
             "UPPER": np.asarray(ctrl.box.upper),
         }
-        J = C = 0
-        active_set = bool(ctrl.pairs) and isinstance(ctrl.pairs[0], ActiveSetPair)
         NS = max(np.shape(S.g)[0] for S in ctrl.sets)
-        if active_set:
-
-            def pad_rows(S):
-                F, g = np.asarray(S.F), np.asarray(S.g)
-                return np.vstack([F, np.zeros((NS - len(g), n))]), np.concatenate([g, np.ones(NS - len(g))])
-
-            padded = [pad_rows(S) for S in ctrl.sets]
-            data.update(
-                SETF=np.stack([F for F, _ in padded]),
-                SETG=np.stack([g for _, g in padded]),
-                INIT=np.stack([np.asarray(p.init_rows, np.int32) for p in ctrl.pairs]),
-                INITINV=np.stack([np.asarray(p.init_inv) for p in ctrl.pairs]),
-            )
-        elif ctrl.pairs:
-            pairs, J, C = _padded_pairs(ctrl)
-            if C == 1:  # one cell per facet: no selection, no weights needed
-                del pairs["CELL_PINV"], pairs["CELL_VALID"]
-            data.update(pairs)
+        ctypes = {"CAND_ROWS": "int"}
+        pair_defines = {"NJ": 1, "NC": 1, "ACTIVE_SET": 0}
+        if ctrl.pairs:
+            pair_data, pair_ctypes, found = _pair_kind(ctrl).c_data(ctrl)
+            data.update(pair_data)
+            ctypes.update(pair_ctypes)
+            pair_defines.update(found)
         Tc = 0
         if ctrl.safety is not None:
             f = ctrl.safety
@@ -670,7 +594,7 @@ class _Code:
                 )
         arrays, size = [], 0
         for key, value in data.items():
-            ctype = "unsigned char" if key == "CELL_VALID" else ("int" if key in ("CAND_ROWS", "INIT") else "T")
+            ctype = ctypes.get(key, "T")
             text, nbytes = _array(key, value, ctype, precision)
             arrays.append(text)
             size += nbytes
@@ -681,19 +605,17 @@ class _Code:
             f"{k}: Q = {np.asarray(q).tolist()}, R = {np.asarray(r).tolist()}" for k, (q, r) in ctrl.weights.items()
         )
         facets = ", ".join(f"{s}: {P.n_facets}" for s, P in zip(ctrl.SET_NAMES, ctrl.sets))
-        pair_facets = ", ".join(("active set" if isinstance(p, ActiveSetPair) else str(p.n_facets)) for p in ctrl.pairs) or "none"
+        pairs = "; ".join(", ".join(f"{k} {v}" for k, v in p.describe().items()) for p in ctrl.pairs) or "none"
         flt = f"rows {np.shape(ctrl.safety.G)[0]}, candidates {Tc}" if ctrl.safe else "none"
         self.kind = f"{type(ctrl).__name__}{' (safe)' if ctrl.safe else ''}"
         self.details = (
-            f"Weights: {weights}.\n"
-            f"Invariant sets (facets): {facets}; interpolation pairs (Minkowski facets): {pair_facets};\n"
-            f"  cells per facet: {C or '-'}; safety filter: {flt}.\n"
+            f"Weights: {weights}.\nInvariant sets (facets): {facets}; interpolation pairs: {pairs};\n  safety filter: {flt}.\n"
         )
         self.defines = (
             f"#define NX {n}\n#define NU {m}\n#define NP {N}\n#define NLAWS {len(ctrl.laws)}\n"
-            f"#define NPAIRS {len(ctrl.pairs)}\n#define NJ {J or 1}\n#define NC {C or 1}\n#define SAFE {int(ctrl.safe)}\n"
-            f"#define ACTIVE_SET {int(active_set)}\n#define NS {NS}\n"
-            + (f"#define MAXPIV {ctrl.pairs[0].max_pivots}\n" if active_set else "")
+            f"#define NPAIRS {len(ctrl.pairs)}\n#define NJ {pair_defines['NJ']}\n#define NC {pair_defines['NC']}\n"
+            f"#define SAFE {int(ctrl.safe)}\n#define ACTIVE_SET {pair_defines['ACTIVE_SET']}\n#define NS {NS}\n"
+            + "".join(f"#define {k} {v}\n" for k, v in pair_defines.items() if k not in ("NJ", "NC", "ACTIVE_SET"))
             + (f"#define NF {np.shape(ctrl.safety.G)[0]}\n#define NT {Tc}\n" if ctrl.safe else "")
         )
         eps = "DBL_EPSILON" if precision == "double" else "FLT_EPSILON"

@@ -18,8 +18,6 @@ from typing import Optional
 import jax
 import numpy as np
 
-from ._active_set import ActiveSetPair
-from ._interpolation import PairStructure
 from ._safety import FilterStructure
 from ._sets import SetStructure
 
@@ -52,11 +50,8 @@ class Structure:
         for i, s in enumerate(self.sets):
             out[f"set{i}.rows"] = int(np.shape(s.base)[0])
             out[f"set{i}.vertices"] = int(np.shape(s.vertex_rows)[0])
-        for i, p in enumerate(self.pairs):
-            if isinstance(p, ActiveSetPair):
-                continue  # nothing to pad: the solve reads the sets' rows
-            out[f"pair{i}.facets"] = int(np.shape(p.facet_edges)[0])
-            out[f"pair{i}.cells"] = int(np.shape(p.cell_columns)[1])
+        for i, p in enumerate(self.pairs):  # a `PairPlan` names its own sizes
+            out.update({f"pair{i}.{name}": size for name, size in p.sizes().items()})
         if self.filter is not None:
             out["filter.candidates"] = int(np.shape(self.filter.cand_rows)[0])
         return out
@@ -80,27 +75,13 @@ class Structure:
             )
         pairs = []
         for i, ps in enumerate(self.pairs):
-            if isinstance(ps, ActiveSetPair):  # its rows index the outer set, whose padding comes last
-                pairs.append(ps)
-                continue
-            J, C = sizes[f"pair{i}.facets"], sizes[f"pair{i}.cells"]
             old, new = np.shape(self.sets[i].vertex_rows)[0], sizes[f"set{i}.vertices"]
 
             def restack(idx, old=old, new=new):  # indices of the inner set's vertices move up with the outer padding
                 idx = np.asarray(idx)
                 return np.where(idx >= old, idx + (new - old), idx).astype(np.int32)
 
-            pairs.append(
-                PairStructure(
-                    facet_edges=_pad(restack(ps.facet_edges), (J,), 0),
-                    facet_outer=_pad(ps.facet_outer, (J,), 0),
-                    facet_inner=_pad(restack(ps.facet_inner), (J,), 0),
-                    facet_sign=_pad(ps.facet_sign, (J,), 1),
-                    facet_valid=_pad(ps.facet_valid, (J,), False),
-                    cell_columns=_pad(restack(ps.cell_columns), (J, C), 0),
-                    cell_valid=_pad(ps.cell_valid, (J, C), False),
-                )
-            )
+            pairs.append(ps.pad({name: sizes[f"pair{i}.{name}"] for name in ps.sizes()}, restack))
         f = self.filter
         if f is not None:
             T = sizes["filter.candidates"]
@@ -125,24 +106,11 @@ class Structure:
             sets.append((frozenset(r for r, ok in zip(rows, valid) if ok), bool(np.asarray(s.shrink))))
         pairs = []
         for i, ps in enumerate(self.pairs):
-            if isinstance(ps, ActiveSetPair):
-                pairs.append("active set")
-                continue
             names = vertex_names[i] + vertex_names[i + 1]  # unpadded vertex names, stacked
             n_outer = np.shape(self.sets[i].vertex_rows)[0]
             real = np.flatnonzero(np.asarray(self.sets[i].vertex_valid)).tolist()
             real += (n_outer + np.flatnonzero(np.asarray(self.sets[i + 1].vertex_valid))).tolist()
-            name = dict(zip(real, names))
-            facets = []
-            for j in np.flatnonzero(np.asarray(ps.facet_valid)):
-                verts = {*np.asarray(ps.facet_edges[j]).ravel().tolist(), int(ps.facet_outer[j]), int(ps.facet_inner[j])}
-                cells = frozenset(
-                    frozenset(name[int(v)] for v in cols)
-                    for cols, ok in zip(np.asarray(ps.cell_columns[j]), np.asarray(ps.cell_valid[j]))
-                    if ok
-                )
-                facets.append((frozenset(name[v] for v in verts), cells))
-            pairs.append(frozenset(facets))
+            pairs.append(ps.key(dict(zip(real, names)).__getitem__))
         filt = None
         if self.filter is not None:
             labels = [("U", i) for i in range(n_input_rows)] + row_names[0]

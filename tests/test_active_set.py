@@ -11,7 +11,8 @@ import pytest
 
 import icjax
 from icjax._lp_loop import solve_pair_lp
-from systems import integrator_chain, random_plant, weights
+from icjax.examples import integrator_chain, random_plant, weights
+from lp_reference import BAND, agrees, pair_lp_margin
 
 P = icjax.paper_problem()
 
@@ -54,18 +55,21 @@ def test_active_set_equals_highs(n):
     x, r, scale = samples(ctrl.domain, 600, rng)
     dec = jax.jit(jax.vmap(lambda x, r: icjax.interpolate(ctrl, x, r)))(jnp.asarray(x), jnp.asarray(r))
     outer, inner = ctrl.sets
-    counts = {"feasible": 0, "infeasible": 0, "boundary": 0}
+    counts = {"feasible": 0, "infeasible": 0, "boundary": 0, "undecided": 0}
     for i in range(len(x)):
         ref = solve_pair_lp(outer, inner, x[i], np.zeros(n), r[i])
         feasible = bool(dec.feasible[i])
-        assert feasible == (ref is not None), (i, scale[i])
-        if ref is None:
-            counts["infeasible"] += 1
+        assert agrees(feasible, ref, outer, inner, x[i], np.zeros(n), r[i]), (i, scale[i], feasible)
+        counts["undecided"] += feasible != (ref is not None)  # on the boundary to rounding
+        counts["infeasible"] += not feasible and ref is None
+        if not feasible:
             continue
-        counts["feasible"] += 1
-        counts["boundary"] += scale[i] == 1.0
+        # a feasible answer, even one HiGHS rounds the other way, must come with a valid decomposition
+        counts["feasible"] += ref is not None
+        counts["boundary"] += ref is not None and scale[i] == 1.0
         c = float(dec.c[i])
-        assert abs(c - ref[0]) <= 1e-9, (i, c, ref[0])
+        if ref is not None:
+            assert abs(c - ref[0]) <= 1e-9, (i, c, ref[0])
         # the decomposition: x = c outer + (1 - c) inner, outer in Omega_v, inner - r in Omega_o
         recon = c * np.asarray(dec.outer[i]) + (1 - c) * np.asarray(dec.inner[i])
         np.testing.assert_allclose(recon, x[i], atol=1e-9)
@@ -74,6 +78,20 @@ def test_active_set_equals_highs(n):
         if c < 1 - 1e-9:
             assert inner.violation(np.asarray(dec.inner[i]) - r[i]) <= 1e-9
     assert counts["feasible"] > 100 and counts["infeasible"] > 50 and counts["boundary"] > 20, counts
+    assert counts["undecided"] <= 0.05 * len(x), counts  # disagreements are rare (rounding), not a rule
+
+
+def test_feasibility_margin_separates_inside_boundary_and_outside():
+    """The margin that may excuse a disagreement (tests/lp_reference.py) is inside the band only
+    for a start on the domain's boundary: at 0.7 and 1.3 times the distance to it, it decides."""
+    ctrl = icjax.design_ic(P, solver="active_set")
+    outer, inner = ctrl.sets
+    x, r, _ = samples(ctrl.domain, 40, np.random.default_rng(0))
+    F, g = np.asarray(ctrl.domain.F), np.asarray(ctrl.domain.g)
+    for xi in x[:10]:
+        on = xi / np.max(F @ xi / g)  # exactly on a facet, up to rounding
+        t = [pair_lp_margin(outer, inner, s * on, np.zeros(2), np.zeros(2)) for s in (0.7, 1.0, 1.3)]
+        assert t[0] < -BAND and abs(t[1]) <= BAND and t[2] > BAND, t
 
 
 @pytest.mark.slow
@@ -93,8 +111,8 @@ def test_both_lps_of_eic_equal_highs():
         feasible = 0
         for k in range(len(x)):
             ref = solve_pair_lp(outer, inner, x[k], po(r[k]), io(r[k]))
-            assert bool(sol.feasible[k]) == (ref is not None), (i, k)
-            if ref is not None:
+            assert agrees(bool(sol.feasible[k]), ref, outer, inner, x[k], po(r[k]), io(r[k])), (i, k)
+            if ref is not None and bool(sol.feasible[k]):
                 feasible += 1
                 assert abs(float(sol.c[k]) - ref[0]) <= 1e-9, (i, k, float(sol.c[k]), ref[0])
         assert 50 < feasible < len(x), (i, feasible)  # both outcomes exercised
@@ -213,7 +231,7 @@ def test_auto_keeps_the_closed_form_only_while_it_is_cheap():
     """``"auto"`` at n = 4: the 4-chain's closed form pads every step to its largest facet's cells
     (above the flop budget), so the active set is chosen; the triple integrator keeps the closed form (n <= 3 always does)."""
     from icjax._design import AUTO_MAX_FLOPS
-    from icjax._interpolation import step_flops
+    from icjax.pairs.closed_form import step_flops
 
     low3, low4 = (np.eye(3), 10.0 * np.eye(1)), (np.eye(4), 10.0 * np.eye(1))
     cf4 = icjax.design_ic(integrator_chain(4), low=low4, solver="closed_form")
@@ -226,7 +244,7 @@ def test_auto_keeps_the_closed_form_only_while_it_is_cheap():
 def test_closed_form_failure_is_a_clear_error():
     """Qhull failing (here on flat sets, as it does on the ill-conditioned vertex sets of large
     plants) surfaces as ClosedFormError, a ValueError that says what failed, not a QhullError."""
-    from icjax._interpolation import discover_pair
+    from icjax.pairs.closed_form import discover_pair
 
     rng = np.random.default_rng(0)
     flat = np.hstack([rng.standard_normal((12, 2)), np.zeros((12, 1))])  # in the plane x3 = 0

@@ -9,7 +9,7 @@ import pytest
 
 import icjax
 from axes import axis_controllers
-from systems import random_plant, weights
+from icjax.examples import random_plant, weights
 
 P = icjax.paper_problem()
 

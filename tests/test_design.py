@@ -9,7 +9,7 @@ import pytest
 
 import icjax
 from icjax import tuning
-from systems import random_plant, weights
+from icjax.examples import random_plant, weights
 
 W = icjax.PAPER_WEIGHTS
 PROBLEM = icjax.paper_problem()

@@ -13,7 +13,7 @@ import icjax
 from icjax._design import auto_low
 from icjax._lqr import design_gain
 from icjax._safety import apply_filter
-from systems import integrator_chain, random_plant, weights
+from icjax.examples import integrator_chain, random_plant, weights
 
 P = icjax.paper_problem()
 W = icjax.Polytope.box([-0.05, -0.05], [0.05, 0.05])

@@ -2,9 +2,9 @@
 single-precision FPU) emulated by QEMU (machine netduinoplus2), against the same C on the host
 and the JAX law.
 
-``tests/embedded/test_main.c`` generates 1000 (x, preview) vectors on the device (an integer
+``icjax/_qemu/test_main.c`` generates 1000 (x, preview) vectors on the device (an integer
 PRNG and +, -, *, /: no stored vectors, no libm), calls ``NAME_step`` on each and prints the
-inputs and status bits as hex bit patterns; ``tests/embedded/harness.py`` exports, builds
+inputs and status bits as hex bit patterns; ``icjax/_qemu`` exports, builds
 (``arm-none-eabi-gcc -std=c99 -O2 -mcpu=cortex-m4 -mthumb -mfpu=fpv4-sp-d16 -mfloat-abi=hard
 -Wall -Wextra -Werror -pedantic``; host ``cc -std=c99 -O2 -Wall -Wextra -Werror -pedantic``),
 runs and parses. Claims:
@@ -42,8 +42,8 @@ import numpy as np
 import pytest
 
 import icjax
-from embedded import harness  # tests/embedded/harness.py
-from systems import random_plant, weights
+from icjax import _qemu as harness  # the QEMU bench (icjax/_qemu)
+from icjax.examples import random_plant, weights
 
 MISSING = harness.missing_tools()
 

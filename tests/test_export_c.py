@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import icjax
-from systems import random_plant, weights
+from icjax.examples import random_plant, weights
 
 CC = shutil.which("cc")
 pytestmark = pytest.mark.skipif(CC is None, reason="no C compiler on this machine")
@@ -248,9 +248,10 @@ def test_operation_counts_by_kind(decoupled_parts, tmp_path):
 def test_c_float_feedforward_is_compensated(tmp_path):
     """float at N = 800 (the Crazyflie's lateral axis, the saturated LQR): where the input is
     not clipped, the C input is within 2e-6 of the bound of the float64 law of the same float32
-    vectors (Kahan's sum: 2.4e-7 measured); the plain running sum (tests/embedded/harness.py's
+    vectors (Kahan's sum: 2.4e-7 measured); the plain running sum (icjax/_qemu's
     plain_feedforward, the export before the compensation) is off by several times that (7.6e-6)."""
     from embedded.harness import plain_feedforward
+
     from icjax import quadrotor as q
 
     lateral, _ = q.axis_problems(N=800)

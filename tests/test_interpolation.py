@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 import icjax
-from icjax._interpolation import solve_pair as _solve_pair
 from icjax._linalg import cast
 from icjax._lp_loop import solve_pair_lp
-from systems import random_plant, weights
+from icjax.examples import random_plant, weights
+from icjax.pairs.closed_form import solve_pair as _solve_pair
+from lp_reference import agrees
 
 
 @pytest.fixture(scope="module")
@@ -48,9 +49,9 @@ def check_against_highs(x, r, outer, inner, outer_off, inner_off, decompose):
     for i in range(len(x)):
         ref = solve_pair_lp(outer, inner, x[i], outer_off(r[i]), inner_off(r[i]))
         c, z, feasible = float(dec.c[i]), np.asarray(dec.z[i]), bool(dec.feasible[i])
-        assert feasible == (ref is not None), f"feasibility disagrees at sample {i}"
-        if ref is None:
-            n_infeasible += 1
+        assert agrees(feasible, ref, outer, inner, x[i], outer_off(r[i]), inner_off(r[i])), f"feasibility disagrees at sample {i}"
+        if ref is None or not feasible:
+            n_infeasible += ref is None
             assert np.all(np.isfinite(z)) and np.isfinite(c)
             continue
         n_feasible += 1

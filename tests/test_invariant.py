@@ -9,7 +9,7 @@ from scipy.optimize import linprog
 import icjax
 from icjax._lqr import design_gain
 from icjax._sets import assemble_set, set_structure
-from systems import random_plant, weights
+from icjax.examples import random_plant, weights
 
 
 def _cases():

@@ -14,7 +14,7 @@ import pytest
 import icjax
 import icjax.quadrotor
 from icjax import MPC
-from systems import integrator_chain, mpc_runs, random_plant
+from icjax.examples import integrator_chain, mpc_runs, random_plant
 
 
 def costs(traj, refs, problem) -> np.ndarray:

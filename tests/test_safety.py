@@ -13,7 +13,7 @@ import qpsolvers
 
 import icjax
 from icjax._safety import apply_filter
-from systems import random_plant, weights
+from icjax.examples import random_plant, weights
 
 COUNT = 1000
 

@@ -13,7 +13,7 @@ import pytest
 import icjax
 from icjax import quadrotor as q
 from icjax.disturbances import fit_box, outside, prediction_errors
-from systems import random_plant, weights
+from icjax.examples import random_plant, weights
 
 P = q.CrazyflieParams()
 

@@ -1,56 +1,72 @@
-"""Small test plants other than the paper's example (n = 3, 4; one or two inputs)."""
+"""Example plants beyond the paper's (`icjax.paper_problem`), as the tests, the experiments and
+the guide use them: random plants of any size (``random_plant(3, 1, 1)`` is "the 3-D plant"),
+chains of integrators, a pair of design weights for them, and feasible MPC set-ups.
+
+Examples
+--------
+>>> p = icjax.examples.integrator_chain(3)
+>>> (p.n, p.m, p.horizon)
+(3, 1, 30)
+>>> high, low = icjax.examples.weights(p)
+>>> ic = icjax.design_ic(p, high=high, low=low)
+"""
 
 import numpy as np
 
-import icjax
+from ._mpc import MPC
+from ._polytope import Polytope
+from ._problem import TrackingProblem
+from .references import random_references
+
+__all__ = ["random_plant", "integrator_chain", "weights", "mpc_runs"]
 
 
-def random_plant(n: int, m: int = 1, seed: int = 0) -> icjax.TrackingProblem:
+def random_plant(n: int, m: int = 1, seed: int = 0) -> TrackingProblem:
     """A random, slightly unstable plant (spectral radius 1.02), boxes on x and u."""
     rng = np.random.default_rng(seed)
     A = 0.9 * np.eye(n) + 0.2 * rng.standard_normal((n, n))
     A /= max(abs(np.linalg.eigvals(A))) / 1.02
     B = rng.standard_normal((n, m))
-    return icjax.TrackingProblem(
+    return TrackingProblem(
         A=A,
         B=B,
-        X=icjax.Polytope.box(-5.0 * np.ones(n), 5.0 * np.ones(n)),
-        U=icjax.Polytope.box(-np.ones(m), np.ones(m)),
+        X=Polytope.box(-5.0 * np.ones(n), 5.0 * np.ones(n)),
+        U=Polytope.box(-np.ones(m), np.ones(m)),
         Q=np.eye(n),
         R=np.eye(m),
         horizon=30,
     )
 
 
-def weights(problem: icjax.TrackingProblem):
+def weights(problem: TrackingProblem):
     """High-gain ``(Q, R)`` and a low-gain pair that enlarges the invariant set."""
     n, m = problem.n, problem.m
     return (np.eye(n), 0.1 * np.eye(m)), (0.1 * np.eye(n), 10.0 * np.eye(m))
 
 
-def integrator_chain(order: int, dt: float = 1.0) -> icjax.TrackingProblem:
+def integrator_chain(order: int, dt: float = 1.0) -> TrackingProblem:
     """``x_i+ = x_i + dt x_{i+1}``, ``x_n+ = x_n + dt u``: a chain of ``order`` discrete integrators
     (``dt = 1``: ``x+ = (I + N) x + e_n u``), ``|x_i| <= 5``, ``|u| <= 1``, ``Q = I``, ``R = 1``
     (natural low-gain weights ``(I, 10)`` do not nest)."""
     A = np.eye(order) + dt * np.eye(order, k=1)
     B = np.zeros((order, 1))
     B[-1] = dt
-    box = icjax.Polytope.box(-5.0 * np.ones(order), 5.0 * np.ones(order))
-    return icjax.TrackingProblem(A, B, box, icjax.Polytope.box([-1.0], [1.0]), np.eye(order), np.eye(1), horizon=30)
+    box = Polytope.box(-5.0 * np.ones(order), 5.0 * np.ones(order))
+    return TrackingProblem(A, B, box, Polytope.box([-1.0], [1.0]), np.eye(order), np.eye(1), horizon=30)
 
 
-def mpc_runs(problem: icjax.TrackingProblem, count: int, M: int, seed: int = 0, mpc=None, max_tries: int = 20):
+def mpc_runs(problem: TrackingProblem, count: int, M: int, seed: int = 0, mpc=None, max_tries: int = 20):
     """``count`` closed-loop set-ups ``(x0s (count, n), references (count, M+1, n))`` for MPC tests:
     references along the first state (the paper's shapes, scaled into ``0.7 X``), starts with
     ``|x_i| <= 2 (0.3)^i`` (position, then smaller higher derivatives), kept only where the first
     QP of ``mpc`` (default: quadprog on the condensed form) is feasible."""
     rng = np.random.default_rng(seed)
-    mpc = mpc or icjax.MPC(problem, solver="quadprog", formulation="condensed")
+    mpc = mpc or MPC(problem, solver="quadprog", formulation="condensed")
     n = problem.n
-    inner = icjax.Polytope(problem.X.F, 0.7 * problem.X.g)
+    inner = Polytope(problem.X.F, 0.7 * problem.X.g)
     x0s, refs = [], []
     for _ in range(max_tries):
-        cand, _ = icjax.references.random_references(
+        cand, _ = random_references(
             rng, 2 * count, N=M, domain=inner, direction=np.eye(n)[0], amplitude=(0.5, 4.0), level=(-2.0, 2.0)
         )
         for r in cand:

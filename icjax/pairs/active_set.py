@@ -52,9 +52,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._linalg import matvec
-from ._polytope import Polytope
-from ._validate import tolerance
+from .._linalg import matvec
+from .._polytope import Polytope
+from .._validate import tolerance
+from ._protocol import Method, Pair, PairPlan, PairResult, operations
 
 __all__ = ["ActiveSetPair", "ActiveSetMemory", "ActiveSetSolution", "solve_pair_active_set", "independent_rows", "MAX_PIVOTS"]
 
@@ -65,7 +66,7 @@ _EPS = 1e-10  # the objective perturbation
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class ActiveSetPair:
+class ActiveSetPair(Pair, PairPlan):
     """The active-set solve of the pair between sets ``i`` and ``i + 1`` of a controller's chain.
 
     Attributes
@@ -81,6 +82,74 @@ class ActiveSetPair:
     init_rows: np.ndarray
     init_inv: np.ndarray = None
     max_pivots: int = dataclasses.field(default=0, metadata=dict(static=True))
+
+    SOLVER = "active_set"
+
+    # ------------------------------------------------------------------ as a plan (`Structure`)
+    def sizes(self) -> dict:
+        return {}  # nothing to pad: the solve reads the sets' rows
+
+    def pad(self, sizes: dict, restack) -> "ActiveSetPair":
+        return self  # its rows index the outer set, whose padding comes last
+
+    def key(self, name):
+        return "active set"
+
+    def assemble(self, outer, V_outer, V_inner) -> "ActiveSetPair":
+        return dataclasses.replace(self, init_inv=jnp.linalg.inv(outer.F[self.init_rows]))
+
+    # ------------------------------------------------------------------ online
+    def initial_memory(self, outer_rows, inner_rows, n, dtype):
+        return cold_memory(self, outer_rows, inner_rows, n, dtype)
+
+    def solve(self, outer, outer_offset, inner, inner_offset, x, memory) -> PairResult:
+        s = solve_pair_active_set(self, outer, outer_offset, inner, inner_offset, x, memory)
+        return PairResult(s.c, s.z, s.feasible, s.maxed, s.memory, s.pivots)
+
+    def describe(self) -> dict:
+        return {"solver": self.SOLVER, "max_pivots": int(self.max_pivots)}
+
+    # ------------------------------------------------------------------ C export
+    @classmethod
+    def c_data(cls, ctrl):
+        """Every set's rows padded to the largest (``0'x <= 1``), the cold bases and their inverses."""
+        n = np.shape(ctrl.A)[0]
+        NS = max(np.shape(S.g)[0] for S in ctrl.sets)
+
+        def pad_rows(S):
+            F, g = np.asarray(S.F), np.asarray(S.g)
+            return np.vstack([F, np.zeros((NS - len(g), n))]), np.concatenate([g, np.ones(NS - len(g))])
+
+        padded = [pad_rows(S) for S in ctrl.sets]
+        data = dict(
+            SETF=np.stack([F for F, _ in padded]),
+            SETG=np.stack([g for _, g in padded]),
+            INIT=np.stack([np.asarray(p.init_rows, np.int32) for p in ctrl.pairs]),
+            INITINV=np.stack([np.asarray(p.init_inv) for p in ctrl.pairs]),
+        )
+        return data, {"INIT": "int"}, {"NJ": 1, "NC": 1, "ACTIVE_SET": 1, "MAXPIV": ctrl.pairs[0].max_pivots}
+
+    @classmethod
+    def c_operations(cls, ctrl) -> np.ndarray:
+        """One ``solve_pair`` of the C dual simplex: NS rows per set, at most ``max_pivots``
+        pivots (every pass counted with its Sherman-Morrison update, the costlier of its two ends)."""
+        n = np.shape(ctrl.A)[0]
+        NS = max(np.shape(S.g)[0] for S in ctrl.sets)
+        n1, NR = n + 1, 2 * NS + 2
+        ops = NS * operations(mul=3 * n, add=3 * n + 4)  # the rows of the LP
+        ops = ops + operations(cmp=2 * NR) + operations(cmp=2 * NR * n1) + operations(mul=1, add=2)  # scales, tol
+        ops = ops + n * operations(mul=1, add=n) + n * n * operations(mul=1, add=1)  # the cost, the cold inverse
+        per_pass = (
+            n1 * n1 * operations(mul=1, add=1)  # the vertex
+            + NR * operations(mul=n1, add=n1 + 1, cmp=2)  # slacks, the most violated row
+            + n1 * (n1 * operations(mul=2, add=2) + operations(cmp=1))  # direction, reduced costs
+            + n1 * operations(div=1, cmp=2)  # the ratio test
+            + n1 * operations(mul=1, add=2, div=1, cmp=3)  # its ties
+            + n1 * (n1 * operations(mul=1, add=1) + operations(add=1))  # Sherman-Morrison: w
+            + n1 * n1 * operations(mul=1, add=1, div=1)
+        )  # and the rank-one update
+        ops = ops + (ctrl.pairs[0].max_pivots + 1) * per_pass
+        return ops + 2 * n1 * (n1 * operations(mul=1, add=1) + operations(add=1)) + operations(cmp=2 + n)  # refinement, clip
 
 
 class ActiveSetMemory(NamedTuple):
@@ -294,3 +363,13 @@ def solve_pair_active_set(
     z = jnp.where(c > 0.0, y[:n], jnp.zeros_like(x))
     memory = ActiveSetMemory(basis=B, inverse=inv, column=A_c[1][B], valid=optimal)
     return ActiveSetSolution(c=c, z=z, feasible=optimal, memory=memory, pivots=piv, maxed=maxed)
+
+
+def _discover(V_outer, V_inner, outer) -> ActiveSetPair:
+    """The cold basis's rows of the (unscaled) outer set; the pivot cap ``MAX_PIVOTS (n + 1)``."""
+    F = np.asarray(outer.F)
+    return ActiveSetPair(init_rows=independent_rows(F), max_pivots=MAX_PIVOTS * (F.shape[1] + 1))
+
+
+#: discovery of the active set: no vertex enumeration (the inner set's support vertices only)
+METHOD = Method(needs_vertices=False, discover=_discover)

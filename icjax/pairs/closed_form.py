@@ -48,8 +48,9 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import ConvexHull, Delaunay, QhullError
 
-from ._linalg import matvec
-from ._validate import tolerance
+from .._linalg import matvec
+from .._validate import tolerance
+from ._protocol import Method, Pair, PairPlan, PairResult, operations
 
 __all__ = [
     "ClosedFormError",
@@ -72,7 +73,7 @@ class ClosedFormError(ValueError):
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class PairStructure:
+class PairStructure(PairPlan):
     """Facets and cells of an interpolation pair as (padded) int arrays over stacked vertices.
 
     Attributes
@@ -101,10 +102,51 @@ class PairStructure:
     cell_columns: np.ndarray
     cell_valid: np.ndarray
 
+    def sizes(self) -> dict:
+        return {"facets": int(np.shape(self.facet_edges)[0]), "cells": int(np.shape(self.cell_columns)[1])}
+
+    def pad(self, sizes: dict, restack) -> "PairStructure":
+        J, C = sizes["facets"], sizes["cells"]
+        return PairStructure(
+            facet_edges=_pad(restack(self.facet_edges), (J,), 0),
+            facet_outer=_pad(self.facet_outer, (J,), 0),
+            facet_inner=_pad(restack(self.facet_inner), (J,), 0),
+            facet_sign=_pad(self.facet_sign, (J,), 1),
+            facet_valid=_pad(self.facet_valid, (J,), False),
+            cell_columns=_pad(restack(self.cell_columns), (J, C), 0),
+            cell_valid=_pad(self.cell_valid, (J, C), False),
+        )
+
+    def key(self, name):
+        """The facets as sets of named vertices, each with its cells (sets of named vertices)."""
+        facets = []
+        for j in np.flatnonzero(np.asarray(self.facet_valid)):
+            verts = {*np.asarray(self.facet_edges[j]).ravel().tolist(), int(self.facet_outer[j]), int(self.facet_inner[j])}
+            cells = frozenset(
+                frozenset(name(int(v)) for v in cols)
+                for cols, ok in zip(np.asarray(self.cell_columns[j]), np.asarray(self.cell_valid[j]))
+                if ok
+            )
+            facets.append((frozenset(name(v) for v in verts), cells))
+        return frozenset(facets)
+
+    def assemble(self, outer, V_outer, V_inner) -> "InterpolationPair":
+        return assemble_pair(self, V_outer, V_inner)
+
+
+def _pad(a, shape, fill):
+    """``a`` padded with ``fill`` at the end of its leading axes up to ``shape``."""
+    a = np.asarray(a)
+    if any(s < t for s, t in zip(shape, a.shape)):
+        raise ValueError(f"cannot pad an array of shape {a.shape} down to {shape}")
+    out = np.full(tuple(shape) + a.shape[len(shape) :], fill, dtype=a.dtype)
+    out[tuple(slice(0, t) for t in a.shape[: len(shape)])] = a
+    return out
+
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class InterpolationPair:
+class InterpolationPair(Pair):
     """Online data for interpolating between ``P`` (outer, ``c = 1``) and ``O`` (inner, ``c = 0``).
 
     Attributes
@@ -141,6 +183,55 @@ class InterpolationPair:
     @property
     def n_cells(self) -> int:
         return self.cell_valid.shape[-1]
+
+    SOLVER = "closed_form"
+
+    def initial_memory(self, outer_rows, inner_rows, n, dtype):
+        return None
+
+    def solve(self, outer, outer_offset, inner, inner_offset, x, memory) -> PairResult:
+        s = solve_pair(self, x, outer_offset, inner_offset)
+        return PairResult(s.c, s.z, s.feasible, jnp.zeros((), bool), memory, jnp.zeros((), jnp.int32))
+
+    def describe(self) -> dict:
+        return {"solver": self.SOLVER, "facets": self.n_facets, "cells": int(self.n_cells)}
+
+    @classmethod
+    def c_data(cls, ctrl):
+        """The pairs' arrays padded to a common facet and cell count (padding is inert); with
+        one cell per facet, no cell selection (no weights needed)."""
+        J = max(np.shape(p.normals)[0] for p in ctrl.pairs)
+        C = max(np.shape(p.cell_valid)[1] for p in ctrl.pairs)
+        n = np.shape(ctrl.A)[0]
+        data = dict(
+            NORMALS=np.stack([_pad(p.normals, (J,), 0) for p in ctrl.pairs]),
+            H_OUTER=np.stack([_pad(p.h_outer, (J,), 0) for p in ctrl.pairs]),
+            H_INNER=np.stack([_pad(p.h_inner, (J,), 0) for p in ctrl.pairs]),
+            TOL_SCALE=np.asarray([np.asarray(p.tol_scale) for p in ctrl.pairs]),
+            CELL_PINV=np.stack([_pad(p.cell_pinv, (J, C), 0) for p in ctrl.pairs]),
+            CELL_MAP=np.stack([_pad(p.cell_map, (J, C), 0) for p in ctrl.pairs]),
+            CELL_VALID=np.stack([_pad(p.cell_valid, (J, C), False) for p in ctrl.pairs]).astype(np.uint8),
+        )
+        assert data["CELL_PINV"].shape[-2:] == (n + 1, n + 2)
+        if C == 1:
+            del data["CELL_PINV"], data["CELL_VALID"]
+        return data, {"CELL_VALID": "unsigned char"}, {"NJ": J, "NC": C, "ACTIVE_SET": 0}
+
+    @classmethod
+    def c_operations(cls, ctrl) -> np.ndarray:
+        """One ``solve_pair`` of the C closed form: J facets, C cells per facet (padded)."""
+        n = np.shape(ctrl.A)[0]
+        J = max(np.shape(p.normals)[0] for p in ctrl.pairs)
+        C = max(np.shape(p.cell_valid)[1] for p in ctrl.pairs)
+        facet = operations(mul=2 * n, add=4 * n + 3)
+        ops = operations(mul=1)  # tol
+        ops = ops + J * (facet + operations(div=1, cmp=2))  # the coefficient: ratios and their maximum
+        ops = ops + operations(cmp=2)  # the clip to [0, 1]
+        ops = ops + J * (facet + operations(mul=1, add=1, cmp=1))  # feasibility, facets recomputed
+        ops = ops + n * operations(mul=2, add=3) + operations(add=1)  # the right-hand side
+        if C > 1:  # the cell of the active facet: weights, their minimum, the best cell
+            ops = ops + C * ((n + 1) * operations(mul=n + 2, add=n + 2, cmp=1) + operations(cmp=1))
+        return ops + n * operations(mul=n + 3, add=n + 3, cmp=1)  # the decomposition z
 
 
 def cofactor_normal(D, xp=jnp):
@@ -369,3 +460,7 @@ def solve_pair(pair: InterpolationPair, x, outer_offset, inner_offset) -> PairSo
     # c = 0: nothing on the outer side (x - inner_offset in O, the high-gain region).
     z = jnp.where(c > 0.0, z_face, jnp.zeros_like(x))
     return PairSolution(c=c, z=z, feasible=feasible)
+
+
+#: discovery of the closed form: every vertex of both sets, then `discover_pair`
+METHOD = Method(needs_vertices=True, discover=lambda V_outer, V_inner, outer: discover_pair(V_outer, V_inner))

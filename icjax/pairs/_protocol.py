@@ -1,0 +1,115 @@
+"""The interpolation-pair protocol: what every solve of LP (24)-(27) provides.
+
+A controller's chain of sets ``S_0 > S_1 > ... > S_L`` has one *pair* between neighbours: the
+LP ``min c  s.t.  x in c (S_i + p) + (1 - c)(S_{i+1} + o)`` (IC: LP (24)-(27); eIC: (32)-(35)
+and (38)-(41)). A pair kind is two objects:
+
+* a `PairPlan`, what discovery records in a `Structure` (offline, NumPy: plain int arrays, or
+  nothing but static sizes): its sizes, how to pad them to a common size (so that designs stack
+  for ``vmap``), a canonical key (order and padding aside), and its assembly from the two sets;
+* a `Pair`, the assembled online data (a pytree of arrays): the pure-JAX solve, its memory
+  between steps (warm starts), and what the C exporter needs (its arrays and ``#define``s and
+  the worst-case operation count of one solve, counted from the same C).
+
+Everything outside this package (``_structure``, ``_design``, ``_controllers``, the C exporter)
+reads pairs through these methods only, so a new kind is a new module here and an entry of
+`METHODS`, with no change elsewhere. Kinds do not mix within one controller (the C step is
+generated for one kind).
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Any, Callable, ClassVar, NamedTuple
+
+import jax
+import numpy as np
+
+__all__ = ["Pair", "PairPlan", "PairResult", "Method", "operations", "OPERATION_KINDS"]
+
+OPERATION_KINDS = ("mul", "add", "div", "cmp")
+"""The kinds of `icjax.operation_counts`: multiplications, additions and subtractions,
+divisions, comparisons (of reals: ``<``, ``>``, the tests of ``|a|``, min and max)."""
+
+
+def operations(mul: int = 0, add: int = 0, div: int = 0, cmp: int = 0) -> np.ndarray:
+    """An operation count by kind (`OPERATION_KINDS`) as an int array (counts add)."""
+    return np.array([mul, add, div, cmp], dtype=np.int64)
+
+
+class PairResult(NamedTuple):
+    """One solve: ``x = z + (x - z)`` with ``z = c x_outer`` (``x_outer`` in ``S_i + p``) and
+    ``x - z = (1 - c) x_inner`` (``x_inner`` in ``S_{i+1} + o``), ``c`` the smallest feasible
+    coefficient; ``feasible`` False when ``x`` is outside ``conv(S_i + p, S_{i+1} + o)`` (``c``
+    and ``z`` still finite), ``maxed`` when a capped solve stopped before deciding, the memory
+    for the next step and the pivots taken (0 for a non-iterative solve)."""
+
+    c: jax.Array
+    z: jax.Array
+    feasible: jax.Array
+    maxed: jax.Array
+    memory: Any
+    pivots: jax.Array
+
+
+class Pair(abc.ABC):
+    """The assembled online data of one pair (a pytree; the solve is pure JAX)."""
+
+    #: The ``solver=`` name of the kind (`METHODS`).
+    SOLVER: ClassVar[str] = ""
+
+    @abc.abstractmethod
+    def initial_memory(self, outer_rows: int, inner_rows: int, n: int, dtype):
+        """The memory of the first step (None for a solve without memory)."""
+
+    @abc.abstractmethod
+    def solve(self, outer, outer_offset, inner, inner_offset, x, memory) -> PairResult:
+        """The LP at ``x`` with the sets ``outer``, ``inner`` (`Polytope`, unit rows) shifted by
+        their offsets; the pair's arrays have the dtype of ``x``."""
+
+    @abc.abstractmethod
+    def describe(self) -> dict:
+        """Sizes a reader wants (offline): ``{"solver": ..., ...}``, e.g. the facet count."""
+
+    # ------------------------------------------------------------------ C export
+    @classmethod
+    @abc.abstractmethod
+    def c_data(cls, ctrl) -> tuple[dict, dict, dict]:
+        """For the C step of ``ctrl`` (whose pairs are all of this kind): its arrays
+        ``{NAME: array}``, their C types ``{NAME: "int" | "unsigned char"}`` (default ``T``),
+        and its ``#define``s ``{NAME: value}`` (``ACTIVE_SET``, ``NJ``, ``NC``, ...)."""
+
+    @classmethod
+    @abc.abstractmethod
+    def c_operations(cls, ctrl) -> np.ndarray:
+        """Worst-case operations (`operations`) of one pair's solve in the C step of ``ctrl``."""
+
+
+class PairPlan(abc.ABC):
+    """What discovery records for one pair in a `Structure` (offline data: int arrays)."""
+
+    @abc.abstractmethod
+    def sizes(self) -> dict:
+        """``{name: size}`` of the arrays that `pad` can grow (may be empty)."""
+
+    @abc.abstractmethod
+    def pad(self, sizes: dict, restack: Callable) -> "PairPlan":
+        """The plan padded (inert entries) to ``sizes``; ``restack(idx)`` maps stacked vertex
+        indices (outer set's, then the inner's) to those of the padded sets."""
+
+    @abc.abstractmethod
+    def key(self, name: Callable):
+        """A hashable key that ignores order and padding; ``name(v)`` names stacked vertex ``v``."""
+
+    @abc.abstractmethod
+    def assemble(self, outer, V_outer, V_inner) -> Pair:
+        """The `Pair` from the assembled outer set and the vertices of both (pure JAX)."""
+
+
+class Method(NamedTuple):
+    """A pair kind as discovery sees it: whether it needs every vertex of the sets (else only
+    the inner set's support vertices along the outer rows, for nesting), and
+    ``discover(V_outer, V_inner, outer) -> PairPlan``."""
+
+    needs_vertices: bool
+    discover: Callable
