@@ -36,12 +36,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
-from tqdm.auto import tqdm
 
+from ._cache import LRU, Same
 from ._controllers import HostController, JaxController
 from ._online import _CHUNK as BLOCK
 from ._online import rollout
 from ._plant import check_plant
+from ._progress import progress_bar as tqdm
 from ._summary import RunSummary, summarize
 
 try:
@@ -161,48 +162,30 @@ def _family_block(family, key):
     return block
 
 
-_COMPILED: dict = {}  # a few compiled studies, so that a repeated or resumed study does not recompile
+_COMPILED = LRU(4)  # a few compiled studies, so that a repeated or resumed study does not recompile
+_PROBES = LRU(4)  # a resumed study does not recompile its family's draws
 
 
 def _cached_device_chunk(controller, family, key, chunk: int, mesh: Mesh, hooks: dict, dtype, plant=None, output=None):
-    """`_device_chunk`, kept for the last few (controller, family, plant, ...) by identity. The
-    entry holds the objects themselves, so their ids cannot be reused while it exists."""
+    """`_device_chunk`, kept for the last few (controller, family, plant, ...): the objects by
+    identity (`icjax._cache.Same`), the key's data, sizes and devices by value."""
     ident = (
-        id(controller),
-        id(family),
+        Same(controller),
+        Same(family),
         np.asarray(jax.random.key_data(key)).tobytes(),
         chunk,
         tuple(d.id for d in mesh.devices.flat),
-        tuple((k, id(f)) for k, f in hooks.items()),
+        tuple((k, Same(f)) for k, f in hooks.items()),
         str(dtype),
-        id(plant),
-        id(output),
+        Same(plant),
+        Same(output),
     )
-    if ident not in _COMPILED:
-        if len(_COMPILED) >= 4:
-            _COMPILED.pop(next(iter(_COMPILED)))
-        _COMPILED[ident] = (
-            controller,
-            family,
-            hooks,
-            plant,
-            output,
-            _device_chunk(controller, family, key, chunk, mesh, hooks, dtype, plant, output),
-        )
-    return _COMPILED[ident][-1]
-
-
-_PROBES: dict = {}  # id(family) -> (family, jitted draws): a resumed study does not recompile its family
+    return _COMPILED.get(ident, lambda: _device_chunk(controller, family, key, chunk, mesh, hooks, dtype, plant, output))
 
 
 def _probe(family):
     """Jitted ``(key, idx) -> family(fold_in(key, i)) for i in idx``, for the fingerprint."""
-    if id(family) not in _PROBES:
-        if len(_PROBES) >= 4:
-            _PROBES.pop(next(iter(_PROBES)))
-        draws = jax.jit(jax.vmap(lambda k, i: family(jax.random.fold_in(k, i)), in_axes=(None, 0)))
-        _PROBES[id(family)] = (family, draws)  # the family itself kept: its id cannot be reused
-    return _PROBES[id(family)][1]
+    return _PROBES.get(Same(family), lambda: jax.jit(jax.vmap(lambda k, i: family(jax.random.fold_in(k, i)), in_axes=(None, 0))))
 
 
 def _device_chunk(controller, family, key, chunk: int, mesh: Mesh, hooks: dict, dtype, plant=None, output=None):

@@ -35,6 +35,7 @@ from typing import NamedTuple, Optional
 import jax
 import numpy as np
 
+from ._cache import LRU, Same
 from ._controllers import HostController
 from ._lqr import design_gain
 from ._plant import check_plant, identity
@@ -212,7 +213,7 @@ class MPC(HostController):
         self._xc, self._uc = self._constraints(problem, self.horizon, self.tighten)
         self._qps: dict = {}
         _LIVE.add(self)
-        self._plants: dict = {}  # (plant, output) -> their compiled batch functions
+        self._plants = LRU(4)  # (plant, output) -> their compiled batch functions
         self._pred: Optional[Prediction] = None
         self.formulation, self.choice = self._choose_formulation(formulation)
         self.solver = AUTO_SOLVER[self.formulation] if solver == "auto" else solver
@@ -444,8 +445,8 @@ class MPC(HostController):
     def _compiled(self, plant, output):
         """``(advance, observe)``: the plant and the output over a batch, jitted once per pair of
         functions and called in float64 (the host loop's precision)."""
-        key = (plant, output)
-        if key not in self._plants:
+
+        def compile_pair():
             with jax.enable_x64(True):
                 step = jax.jit(jax.vmap(plant))
                 observe = jax.jit(jax.vmap(identity if output is None else output))
@@ -458,10 +459,9 @@ class MPC(HostController):
                 with jax.enable_x64(True):
                     return np.asarray(observe(x), dtype=float)
 
-            if len(self._plants) >= 4:
-                self._plants.pop(next(iter(self._plants)))
-            self._plants[key] = (advance, outputs)
-        return self._plants[key]
+            return advance, outputs
+
+        return self._plants.get((Same(plant), Same(output)), compile_pair)
 
     def _apply(self, k, u, ok, fallback):
         """The input to apply and its status bits. Failure: the documented fallback."""

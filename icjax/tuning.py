@@ -26,10 +26,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from tqdm.auto import tqdm
 
 from ._design import design, pad, redesign
 from ._online import simulate_batch
+from ._progress import progress_bar as tqdm
 from ._structure import structure_changed
 from ._summary import RunSummary, summarize
 from ._trajectory import tracking_cost

@@ -92,6 +92,7 @@ def check_run(run, ctrl, tol=1e-5, tol64=None, max_ties=0):
     return report
 
 
+@pytest.mark.slow  # QEMU: the quick loop runs no emulator
 def test_safe_paper_ic_on_stm32f405(paper_ic, tmp_path):
     """The safe IC of the paper's example in float: the headline case."""
     run = harness.run_embedded(paper_ic, tmp_path, name="ic", count=1000)
@@ -100,6 +101,7 @@ def test_safe_paper_ic_on_stm32f405(paper_ic, tmp_path):
     assert np.any(run.status & icjax.Status.FILTERED)
 
 
+@pytest.mark.slow
 def test_safe_paper_ic_double_on_stm32f405(paper_ic, tmp_path):
     """double on the single-precision FPU (software double): still the host's bits, and the
     float64 JAX law to 1e-9."""
