@@ -21,6 +21,7 @@ from ._lp_loop import LPController
 from ._lqr import TrackingLQR, dlqr, feedforward, tracking_lqr
 from ._monte_carlo import CheckpointWarning, MonteCarloResult, monte_carlo
 from ._mpc import MPC, MPCSolveError
+from ._mpc_settings import MPCSettings
 from ._online import ControllerState, StepInfo, init, interpolate, simulate, simulate_batch, step
 from ._polytope import Polytope
 from ._problem import PAPER_WEIGHTS, TrackingProblem, paper_problem
@@ -63,6 +64,7 @@ __all__ = [
     "decoupled",
     "DecoupledController",
     "MPC",
+    "MPCSettings",
     "MPCSolveError",
     "LPController",
     # online

@@ -38,18 +38,17 @@ import numpy as np
 from ._cache import LRU, Same
 from ._controllers import HostController
 from ._lqr import design_gain
+from ._mpc_settings import SOLVERS, MPCSettings
 from ._plant import check_plant, identity
 from ._problem import TrackingProblem, disturbance_vertices
 from ._qp import Constraints, QPVectors, shift, tightening
-from ._qp_backends import BACKENDS, WarmStart, make_backend
+from ._qp_backends import WarmStart, make_backend
 from ._qp_condensed import CondensedQP, Prediction
 from ._qp_sparse import SparseQP
 from ._trajectory import Status, Trajectory
 
 __all__ = ["MPC", "MPCSolveError", "QPData", "decoupled_mpc"]
 
-_WARM_STARTS = ("auto", "shift", "shift_primal", "none")
-_FORMULATIONS = ("auto", "condensed", "sparse")
 
 #: ``formulation="auto"`` condenses only while the condensed QP is small and well conditioned:
 #: at most this many variables ``N m`` with a shrinking horizon (one dense QP per horizon length
@@ -156,7 +155,7 @@ class MPC(HostController):
     """
 
     #: the accepted ``solver=`` names
-    SOLVERS = ("auto",) + BACKENDS
+    SOLVERS = SOLVERS
 
     def __init__(
         self,
@@ -176,7 +175,7 @@ class MPC(HostController):
     ):
         if not isinstance(problem, TrackingProblem):
             raise ValueError(f"problem must be an icjax.TrackingProblem, got {type(problem).__name__}")
-        self._options = dict(
+        self.settings = MPCSettings(
             solver=solver,
             horizon=horizon,
             shrinking=shrinking,
@@ -189,24 +188,8 @@ class MPC(HostController):
             u_tol=u_tol,
             dense_backend=dense_backend,
             tighten=tighten,
-        )
-        if solver not in self.SOLVERS:
-            raise ValueError(f"solver must be one of {self.SOLVERS}, got {solver!r}")
-        if formulation not in _FORMULATIONS:
-            raise ValueError(f"formulation must be one of {_FORMULATIONS}, got {formulation!r}")
-        if warm_start not in _WARM_STARTS:
-            raise ValueError(f"warm_start must be one of {_WARM_STARTS}, got {warm_start!r}")
-        if on_failure not in ("fallback", "raise"):
-            raise ValueError(f"on_failure must be 'fallback' or 'raise', got {on_failure!r}")
-        if dense_backend not in ("PrimalDualLDLT", "PrimalLDLT", "Automatic"):
-            raise ValueError(f"dense_backend must be 'PrimalDualLDLT', 'PrimalLDLT' or 'Automatic', got {dense_backend!r}")
+        )  # every option checked there, once
         N = problem.horizon if horizon is None else horizon
-        if isinstance(N, bool) or int(N) != N or N < 1:
-            raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
-        if not (0 < tol < 1):
-            raise ValueError(f"tol must be in (0, 1) (a relative tolerance), got {tol!r}")
-        if isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 1:
-            raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
         self.problem, self.horizon, self.shrinking = problem, int(N), bool(shrinking)
         self.on_failure, self.u_tol, self.tol = on_failure, float(u_tol), float(tol)
         self.tighten = bool(tighten)
@@ -592,7 +575,7 @@ def decoupled_mpc(mpcs) -> MPC:
     constraints are per axis), so its optimum is theirs; on a coupled plant (``plant=``) every
     axis then sees the same measured state at every step, as one loop must."""
     mpcs = list(mpcs)
-    options = [m._options for m in mpcs]
+    options = [m.settings.as_dict() for m in mpcs]
     if any(o != options[0] for o in options[1:]):
         differ = sorted(k for k in options[0] if any(o[k] != options[0][k] for o in options[1:]))
         raise ValueError(f"decoupled MPCs must share their options; they differ in {', '.join(differ)}")
