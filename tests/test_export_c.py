@@ -250,9 +250,8 @@ def test_c_float_feedforward_is_compensated(tmp_path):
     not clipped, the C input is within 2e-6 of the bound of the float64 law of the same float32
     vectors (Kahan's sum: 2.4e-7 measured); the plain running sum (icjax/_qemu's
     plain_feedforward, the export before the compensation) is off by several times that (7.6e-6)."""
-    from embedded.harness import plain_feedforward
-
     from icjax import quadrotor as q
+    from icjax._qemu import plain_feedforward
 
     lateral, _ = q.axis_problems(N=800)
     Q, R = q.AXIS_WEIGHTS

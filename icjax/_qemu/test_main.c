@@ -1,7 +1,7 @@
 /* The embedded test of an exported controller (icjax.export_c), for the STM32F405 of the
  * Crazyflie (Cortex-M4F, single-precision FPU) under QEMU and for the host, from one source.
  *
- * Generic over the controller: "embedded_config.h" (written by tests/embedded/harness.py)
+ * Generic over the controller: "embedded_config.h" (written by icjax/_qemu)
  * includes the generated NAME.h and defines EMB_STEP (NAME_step), EMB_NX, EMB_NU, EMB_NP, the
  * real type emb_real, EMB_COUNT vectors, EMB_SEED, the EMB_NB blocks of the state (one, or one
  * per part of an icjax.decoupled controller: EMB_BLOCK_OFF, EMB_BLOCK_DIM) and float tables:
