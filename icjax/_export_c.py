@@ -262,11 +262,15 @@ class _Code:
             + (f"#define NF {np.shape(ctrl.safety.G)[0]}\n#define NT {Tc}\n" if ctrl.safe else "")
         )
         eps = "DBL_EPSILON" if precision == "double" else "FLT_EPSILON"
-        self.body = "\n".join(arrays) + "\n" + (
-            _TEMPLATE.replace("@NAME@", name)
-            .replace("@EPS@", eps)
-            .replace("@HUGE@", "HUGE_VAL")
-            .replace("@STATUS@", _status_macros("ST_"))
+        self.body = (
+            "\n".join(arrays)
+            + "\n"
+            + (
+                _TEMPLATE.replace("@NAME@", name)
+                .replace("@EPS@", eps)
+                .replace("@HUGE@", "HUGE_VAL")
+                .replace("@STATUS@", _status_macros("ST_"))
+            )
         )
 
 
