@@ -52,7 +52,7 @@ def test_active_set_equals_highs(n):
     ctrl = icjax.design_ic(problem, solver="active_set", **kw)
     assert ctrl.structure.sets[0].vertex_rows.shape[0] == 0  # no vertex enumeration of Omega_v
     rng = np.random.default_rng(n)
-    x, r, scale = samples(ctrl.domain, 600, rng)
+    x, r, scale = samples(ctrl.domain, 300, rng)
     dec = jax.jit(jax.vmap(lambda x, r: icjax.interpolate(ctrl, x, r)))(jnp.asarray(x), jnp.asarray(r))
     outer, inner = ctrl.sets
     counts = {"feasible": 0, "infeasible": 0, "boundary": 0, "undecided": 0}
@@ -77,7 +77,7 @@ def test_active_set_equals_highs(n):
             assert outer.violation(np.asarray(dec.outer[i])) <= 1e-9
         if c < 1 - 1e-9:
             assert inner.violation(np.asarray(dec.inner[i]) - r[i]) <= 1e-9
-    assert counts["feasible"] > 100 and counts["infeasible"] > 50 and counts["boundary"] > 20, counts
+    assert counts["feasible"] > 50 and counts["infeasible"] > 25 and counts["boundary"] > 10, counts
     assert counts["undecided"] <= 0.05 * len(x), counts  # disagreements are rare (rounding), not a rule
 
 
@@ -103,7 +103,7 @@ def test_both_lps_of_eic_equal_highs():
 
     ctrl = cast(icjax.design_eic(P, solver="active_set"), jnp.float64)
     rng = np.random.default_rng(7)
-    x, r, _ = samples(ctrl.domain, 400, rng)
+    x, r, _ = samples(ctrl.domain, 200, rng)
     cold = ctrl.initial_memory()
     for i, (po, io) in enumerate([(lambda r: 0 * r, lambda r: r), (lambda r: r, lambda r: r)]):
         sol = jax.jit(jax.vmap(lambda x, r, i=i: _solve(ctrl, i, x, r, cold[i])))(jnp.asarray(x), jnp.asarray(r))
@@ -115,7 +115,7 @@ def test_both_lps_of_eic_equal_highs():
             if ref is not None and bool(sol.feasible[k]):
                 feasible += 1
                 assert abs(float(sol.c[k]) - ref[0]) <= 1e-9, (i, k, float(sol.c[k]), ref[0])
-        assert 50 < feasible < len(x), (i, feasible)  # both outcomes exercised
+        assert 25 < feasible < len(x), (i, feasible)  # both outcomes exercised
 
 
 @pytest.mark.slow

@@ -127,8 +127,9 @@ def test_formulations_agree(plant, tighten):
 def test_horizon_800_disturbed():
     """N = 800 on the Crazyflie axis (double integrator at 0.01 s, |p| <= 2, |v| <= 5, |a| <= 5),
     1000 steps of a disturbed closed loop (vertex-switching gusts of +-1 m/s^2), shrinking: the
-    default (sparse form, by size) solves every step, and its J is DAQP's exact condensed one to
-    1e-6."""
+    default (sparse form, by size) solves every step, and the input it applies equals DAQP's exact
+    condensed solve of the same QP to 1e-6 at 23 of its states (N_k from 800 down to 1). (The
+    exact loop itself took 94 s: DAQP sets up a new 800-variable workspace at every length.)"""
     A, B = icjax.quadrotor.double_integrator(0.01)
     problem = icjax.TrackingProblem(
         A,
@@ -148,10 +149,15 @@ def test_horizon_800_disturbed():
     assert default.formulation == "sparse" and "N m = 800" in default.choice
     tr = default.simulate(np.zeros(2), r, w=w)
     assert not tr.qp_failed.any()
-    exact = MPC(problem, solver="daqp", formulation="condensed").simulate(np.zeros(2), r, w=w)
-    assert not exact.qp_failed.any()
-    J, J0 = (float(icjax.tracking_cost(a.x, a.u, r, problem.Q, problem.R)) for a in (tr, exact))
-    assert abs(J - J0) <= 1e-6 * J0, (J, J0)
+    exact = MPC(problem, solver="daqp", formulation="condensed")
+    steps = [0, 1, 50, 100, 150, 199, 200, 201, *range(250, 1000, 50)]  # N_k = 800 on the first 201
+    for k in steps:
+        u, sol = default.solve_qp(np.asarray(tr.x)[k], r, k)
+        u_exact, sol_exact = exact.solve_qp(np.asarray(tr.x)[k], r, k)
+        assert sol.ok and sol_exact.ok, k
+        np.testing.assert_allclose(np.asarray(tr.u)[k], u_exact[0], atol=1e-6, err_msg=f"step {k}")
+        np.testing.assert_allclose(u[0], u_exact[0], atol=1e-6, err_msg=f"step {k}")
+    assert len(steps) == 23
     # the constraints hold (the gusts are small enough for this loop; MPC is nominal here)
     assert np.all(np.abs(tr.u) <= 5 + 1e-7)
 

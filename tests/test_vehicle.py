@@ -181,6 +181,7 @@ def _outside_W(ctrl, tr, model):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("vehicle_runs")  # one worker builds the fixture once (--dist loadgroup)
 def test_robust_safe_ic_holds_on_the_vehicle_and_nominal_does_not(vehicle_runs):
     out, r, w = vehicle_runs
     viol = {}
@@ -243,6 +244,7 @@ def test_ic_tracks_on_the_rate_model_when_the_reference_is_its_trajectory():
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("vehicle_runs")
 def test_mismatch_removes_the_gusts_exactly(vehicle_runs):
     """q.mismatch = the prediction errors less G w: on a plant that is the rate model driven by
     the command's change plus the gust it is 0 (so on the cascade it is the model's mismatch)."""
