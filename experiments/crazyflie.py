@@ -5,10 +5,12 @@
 Two decoupled axes (lateral, vertical) at 100 Hz with an 800-step (8 s) preview, over the 1 kHz
 roll PID of ``icjax.quadrotor.cascade_plant`` (RK4, exact acceleration map, roll clip 30 deg),
 with the documented gusts (``icjax.quadrotor.gusts``: rms 0.3, tau 0.5 s, clipped at 1 m/s^2).
-Design model per axis (`MODEL`): the double integrator with its acceleration command as a
-state and the command's rate bounded (``icjax.quadrotor.rate_integrator``, ``RATE_LIMIT``), the
-loop closed by ``rate_plant``/``rate_output``; the plain double integrator's robust designs
-fail on this vehicle (the module docstring of ``icjax.quadrotor`` says why).
+Design model per axis (``--model``, an ``icjax.quadrotor.DesignModel``): ``rate``, the double
+integrator with its acceleration command as a state and the command's rate bounded
+(``icjax.quadrotor.rate_integrator``, ``RATE_LIMIT``), the loop closed by
+``rate_plant``/``rate_output``; or the plain double integrator (the default, the study committed
+first), whose robust designs fail on this vehicle (the module docstring of ``icjax.quadrotor``
+says why).
 Controllers (``icjax.quadrotor.designs``, weights and boxes documented there): IC,
 eIC and the saturated LQR, each nominal, safe (filter onto the nominal Omega_v) and robust safe
 (``problem.with_disturbance(W)``), and ``icjax.MPC`` with its defaults at N = 100, 200, 400, 800
@@ -50,6 +52,7 @@ import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import NamedTuple  # noqa: E402
 
 import jax  # noqa: E402
 
@@ -64,6 +67,7 @@ import numpy as np  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
 import icjax  # noqa: E402
+from icjax import plotting  # noqa: E402
 from icjax import quadrotor as q  # noqa: E402
 from icjax.disturbances import outside, prediction_errors  # noqa: E402
 from icjax.reporting import Results, machine, markdown_table, save_figure  # noqa: E402
@@ -77,53 +81,126 @@ VARIANTS = {
 }
 M = 800
 DT = 0.01
-#: How far inside the walls the waypoints lie, per design model (`--model`): on the rate model a
-#: vehicle hovering closer than the robust Omega_v's reach at rest (1.99 m lateral, 1.22 m
-#: vertical) starts outside every robust design's domain, where nothing can be guaranteed against
-#: the gusts; the double integrator's study (committed first) put them anywhere, walls included.
-MARGINS = {"rate": 0.05, "double_integrator": 0.0}
 
 
-def configure(model: str):
-    """The design model of every controller of the run (`icjax.quadrotor.vehicle_problems`):
-    ``"rate"``, the double integrator with the acceleration command as a state and its rate
-    bounded, closed around the vehicle by the command integrator (`rate_plant`, `rate_output`);
+class Study(NamedTuple):
+    """The run's settings, one immutable value built from ``--model`` (`study_of`) and passed to
+    whatever needs them."""
+
+    #: every controller's design model (`icjax.quadrotor.vehicle_problems`)
+    model: q.DesignModel
+    #: how far inside the walls the waypoints lie [m]
+    margin: float
+    #: the closed loop's plant around the vehicle and its output, the controllers' state (``model.loop``)
+    plant: object
+    output: object
+    #: whether W must also cover the robust laws under their filter (`sizing`)
+    fit_filtered: bool
+    #: the guarantee study's controllers (`guarantee_study`)
+    guarantee: tuple
+    #: ``(key, value)`` pairs the run's meta data adds for this model
+    meta: tuple
+
+
+#: the guarantee study's contrast on the rate model: the nominal IC on the same runs with the
+#: commands' reference 0 (`quadrotor.rate_reference(command="zero")`), not a trajectory of the model
+ZERO_COMMAND = "IC nominal (command reference 0)"
+
+#: Per design model (`--model`). ``margin``: on the rate model a vehicle hovering closer to the
+#: walls than the robust Omega_v's reach at rest (1.99 m lateral, 1.22 m vertical) starts outside
+#: every robust design's domain, where nothing can be guaranteed against the gusts; the double
+#: integrator's study (committed first) put the waypoints anywhere, walls included.
+#: ``fit_filtered``: on the rate model W must also cover the loops it is used in, the laws under
+#: their filter (the double integrator's study sized it from the laws alone: under the filter
+#: its mismatch is 0.07 m/s, see the docstring). ``guarantee``: the robust safe designs and a
+#: nominal one for contrast (on the rate model, also the plain double integrator's robust safe
+#: LQR on the same runs, and the nominal IC with the commands' reference 0).
+STUDIES = {
+    "rate": dict(
+        margin=0.05,
+        fit_filtered=True,
+        guarantee=(
+            "LQR robust safe",
+            "LQR nominal",
+            "LQR robust safe (double integrator)",
+            "IC robust safe",
+            "eIC robust safe",
+            "IC nominal",
+            ZERO_COMMAND,
+        ),
+        meta=(("rate_limit", q.RATE_LIMIT),),
+    ),
+    "double_integrator": dict(
+        margin=0.0,
+        fit_filtered=False,
+        guarantee=("IC robust safe", "eIC robust safe", "LQR robust safe", "IC nominal"),
+        meta=(),
+    ),
+}
+
+#: The report's texts that differ per design model.
+TEXTS = {
+    "rate": dict(
+        mismatch_of="rate model",
+        cost="J: cost (1) of the run on the rate model's coordinates (y, v_y, a_y, z, v_z, a_z: positions, speeds and the "
+        "commanded accelerations, the commands' reference the reference's own acceleration), Q = diag(1, 0.05, 2e-3), "
+        "R = 1e-3 on the commands' change, per axis (`icjax.quadrotor.RATE_COST`).",
+        error_of="design model",
+        sizing="taken out exactly (`e - G w`), on the rate model (`icjax.quadrotor.rate_integrator`). W per axis = 1.5 x "
+        "the largest |e| over the robust laws (IC, eIC, LQR designed for W) with and without their filter + the "
+        "gusts' bound (dt^2/2, dt) x 1 m/s^2 = (5e-5 m, 0.01 m/s); W is zero on the command (known exactly).",
+        committed="RATE_HALF_WIDTHS",
+        family="5 waypoints up to 5 cm from the walls",
+        guarantee=" (the row marked double integrator: the plain model's design on the same runs, its own W; the row marked "
+        "command reference 0: the nominal IC on the same runs with the commands' reference 0, "
+        '`quadrotor.rate_reference(command="zero")`, not a trajectory of the model). J: cost (1) on the '
+        "rate model's coordinates (`icjax.quadrotor.RATE_COST`, the commands' reference the reference's acceleration; "
+        "the double integrator's row on its own, `VEHICLE_COST`, which weighs the command itself, and the zero "
+        "command's row on its reference: neither compares with the others). Max pivots: the most pivots of "
+        "the active set in one step, the two axes' LPs together (the C step's worst case counts 32 per LP).",
+    ),
+    "double_integrator": dict(
+        mismatch_of="double integrators",
+        cost="J: cost (1) of the run on the vehicle's outputs, Q = diag(1, 0.05), R = 2e-3 per axis.",
+        error_of="double integrators",
+        sizing="taken out exactly (`e - B w`). W per axis = 1.5 x the largest |e| over the robust laws (IC, eIC, LQR "
+        "designed for W, without the filter) + the gusts' bound B x 1 m/s^2 = (5e-5 m, 0.01 m/s).",
+        committed="DISTURBANCE_HALF_WIDTHS",
+        family="5 waypoints anywhere in the workspace, walls included",
+        guarantee=".",
+    ),
+}
+
+
+def study_of(model="double_integrator") -> Study:
+    """The run's `Study` of ``model`` (a `icjax.quadrotor.DesignModel` or its name): ``"rate"``,
+    the double integrator with the acceleration command as a state and its rate bounded, closed
+    around the vehicle by the command integrator (`rate_plant`, `rate_output`);
     ``"double_integrator"``, the plain model around `cascade_plant` and `output`."""
-    global MODEL, PLANT, OUTPUT, MARGIN, NXA
-    MODEL = model
-    PLANT, OUTPUT = q.loop_of(model)
-    MARGIN = MARGINS[model]
-    NXA = 3 if model == "rate" else 2  # states per axis: (p, v, a) or (p, v)
+    model = q.design_model(model, DT)
+    plant, output = q.loop_of(model)
+    return Study(model, plant=plant, output=output, **STUDIES[model.name])
 
 
-configure("double_integrator")
-
-
-def coords(r):
+def coords(study: Study, r):
     """A reference (M+1, 4) in the controllers' coordinates."""
-    return np.asarray(q.rate_reference(r)) if MODEL == "rate" else np.asarray(r)
+    return np.asarray(study.model.reference(r))
 
 
-def start_state(x7):
+def start_state(study: Study, x7):
     """A vehicle state (7,) as the plant's state of the run."""
-    return np.asarray(q.rate_state(x7)) if MODEL == "rate" else np.asarray(x7)
+    return np.asarray(study.model.state(x7))
 
 
-def pv_index(model=None) -> list:
-    """Where (y, v_y, z, v_z) sit in the controllers' state of ``model`` (default the run's)."""
-    n = q.axis_model(MODEL if model is None else model)[0].shape[0]
-    return [0, 1, n, n + 1]
-
-
-def family_of(quick: bool, rate=None, command="acceleration", **kw):
-    """The study's runs in the controllers' coordinates: waypoints up to `MARGIN` from the walls,
-    at rest at both ends, with gusts; x0 the vehicle hovering at the first waypoint (rate model:
-    no command yet, the commands' reference ``command`` (`quadrotor.rate_reference`);
-    ``rate=False``: the same runs in the double integrators' coordinates)."""
+def family_of(study: Study, command="acceleration", model=None, **kw):
+    """The study's runs in the controllers' coordinates of ``model`` (default the study's):
+    waypoints up to ``study.margin`` from the walls, at rest at both ends, with gusts; x0 the vehicle
+    hovering at the first waypoint (rate model: no command yet, the commands' reference
+    ``command``, `quadrotor.rate_reference`)."""
     family = icjax.references.waypoint_family(
-        M=M, dt=DT, x0="plant", gusts=True, hold=(0.5, 1.0), limits=(3.0, 2.0), margin=MARGIN, **kw
+        M=M, dt=DT, x0="plant", gusts=True, hold=(0.5, 1.0), limits=(3.0, 2.0), margin=study.margin, **kw
     )
-    return q.rate_family(family, command) if (MODEL == "rate" if rate is None else rate) else family
+    return (study.model if model is None else model).family(family, command)
 
 
 def fmt(v, digits=4):
@@ -147,12 +224,12 @@ def to_json(o):
 
 
 # ------------------------------------------------------------------------------------------ designs
-def all_designs(N=M):
+def all_designs(model: q.DesignModel, N=M):
     """``{"IC robust safe": controller, ...}`` (decoupled, both axes) and the design times."""
     ctrls, times, info = {}, {}, {}
     for variant, kw in VARIANTS.items():
         t0 = time.perf_counter()
-        for kind, d in q.designs(N, model=MODEL, **kw).items():
+        for kind, d in q.designs(N, model=model, **kw).items():
             name = f"{KINDS[kind]} {variant}"
             ctrls[name] = d.controller
             info[name] = {
@@ -163,37 +240,33 @@ def all_designs(N=M):
     return ctrls, times, info
 
 
-def axis_blocks(model=None):
-    """``(A, B)`` of both axes of ``model`` (default the run's), block-diagonal."""
-    A, B = q.axis_model(MODEL if model is None else model, DT)
-    return np.kron(np.eye(2), A), np.kron(np.eye(2), B)
+def axis_blocks(model: q.DesignModel):
+    """``(A, B)`` of both axes of ``model``, block-diagonal."""
+    return np.kron(np.eye(2), model.A), np.kron(np.eye(2), model.B)
 
 
 # ------------------------------------------------------------------------------------------ sizing
-def sizing(out: Path, res: Results, runs: int, seed: int):
-    """W from the robust laws' loops (without the filter) on runs disjoint from the study's."""
-    laws = {f"{KINDS[k]} robust law": d.controller for k, d in q.designs(M, safe=False, robust=True, model=MODEL).items()}
-    # on the rate model W must also cover the loops it is used in, the laws under their filter (the double
-    # integrator's study sized it from the laws alone: under the filter its mismatch is 0.07 m/s, see the docstring)
+def sizing(out: Path, res: Results, study: Study, runs: int, seed: int):
+    """W from the robust laws' loops (without the filter; with it too where ``study.fit_filtered``)
+    on runs disjoint from the study's (`icjax.quadrotor.mismatch_box`), the nominal laws' for contrast."""
+    model = study.model
+    laws = {f"{KINDS[k]} robust law": d.controller for k, d in q.designs(M, safe=False, robust=True, model=model).items()}
     filtered = (
-        {f"{KINDS[k]} robust safe": d.controller for k, d in q.designs(M, safe=True, robust=True, model=MODEL).items()}
-        if MODEL == "rate"
+        {f"{KINDS[k]} robust safe": d.controller for k, d in q.designs(M, safe=True, robust=True, model=model).items()}
+        if study.fit_filtered
         else {}
     )
-    nominal = {f"{KINDS[k]} nominal": d.controller for k, d in q.designs(M, safe=False, robust=False, model=MODEL).items()}
-    family = family_of(False)
+    nominal = {f"{KINDS[k]} nominal": d.controller for k, d in q.designs(M, safe=False, robust=False, model=model).items()}
+    family = family_of(study)
     key = seed + 1000  # runs disjoint from the study's (key = seed)
-    errors = {}
-    for name, c in tqdm({**laws, **filtered, **nominal}.items(), desc="sizing W (mismatch)"):
-        errors[name] = q.mismatch(c, family, runs, key=key)
+    fit = q.mismatch_box({**laws, **filtered}, family, runs, key=key, margin=1.5, gust_bound=1.0, model=model, errors=True)
+    errors = dict(fit.errors)
+    for name, c in tqdm(nominal.items(), desc="sizing W (mismatch of the nominal laws)"):
+        errors[name] = q.mismatch(c, family, runs, key=key, model=model)
     peaks = {name: np.max(np.abs(e), axis=(0, 1)) for name, e in errors.items()}
-    top = np.max(np.stack([peaks[n] for n in {**laws, **filtered}]), axis=0)
     gust = q.gust_half_widths(1.0, DT)
-    fitted = {
-        axis: icjax.disturbances.fit_box(top[None, NXA * i : NXA * i + 2], margin=1.5, extra=gust).box_bounds()[1]
-        for i, axis in enumerate(q.AXES)
-    }
-    committed = {axis: q.disturbance_sets(model=MODEL)[axis].box_bounds()[1][:2] for axis in q.AXES}
+    fitted = fit.half_widths
+    committed = {axis: q.disturbance_sets(model=model)[axis].box_bounds()[1][:2] for axis in q.AXES}
     covered = {axis: bool(np.all(fitted[axis] <= committed[axis] + 1e-12)) for axis in q.AXES}
     quant = {name: np.percentile(np.abs(e), [99.0, 99.99], axis=(0, 1)) for name, e in errors.items()}
     data = {
@@ -208,20 +281,13 @@ def sizing(out: Path, res: Results, runs: int, seed: int):
         "p99": {n: v[0] for n, v in quant.items()},
         "p99.99": {n: v[1] for n, v in quant.items()},
     }
-    pv = pv_index()  # (y, v_y, z, v_z); the rate model's e is 0 on the commands
+    pv = model.pv_index()  # (y, v_y, z, v_z); the rate model's e is 0 on the commands
     rows = [[name, *peaks[name][pv], *quant[name][1][pv]] for name in errors]
+    text = TEXTS[model.name]
     md = [
-        f"# Sizing W: one-step mismatch of the {'rate model' if MODEL == 'rate' else 'double integrators'} on the vehicle",
+        f"# Sizing W: one-step mismatch of the {text['mismatch_of']} on the vehicle",
         "",
-        f"{runs} runs per controller of the study's family (key {key}: disjoint from the Monte Carlo's), gusts "
-        + (
-            "taken out exactly (`e - G w`), on the rate model (`icjax.quadrotor.rate_integrator`). W per axis = 1.5 x "
-            "the largest |e| over the robust laws (IC, eIC, LQR designed for W) with and without their filter + the "
-            "gusts' bound (dt^2/2, dt) x 1 m/s^2 = (5e-5 m, 0.01 m/s); W is zero on the command (known exactly)."
-            if MODEL == "rate"
-            else "taken out exactly (`e - B w`). W per axis = 1.5 x the largest |e| over the robust laws (IC, eIC, LQR "
-            "designed for W, without the filter) + the gusts' bound B x 1 m/s^2 = (5e-5 m, 0.01 m/s)."
-        ),
+        f"{runs} runs per controller of the study's family (key {key}: disjoint from the Monte Carlo's), gusts " + text["sizing"],
         "",
     ]
     md += md_table(
@@ -242,7 +308,7 @@ def sizing(out: Path, res: Results, runs: int, seed: int):
         [
             "axis",
             "fitted half-widths (p [m], v [m/s])",
-            "committed " + ("RATE_HALF_WIDTHS" if MODEL == "rate" else "DISTURBANCE_HALF_WIDTHS"),
+            "committed " + text["committed"],
             "covered",
         ],
         [
@@ -254,7 +320,7 @@ def sizing(out: Path, res: Results, runs: int, seed: int):
     res.put("sizing", data, "sizing.json")
     # the distribution of the velocity errors per axis, with W
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
-    for ax, i, axis in ((axes[0], 1, "lateral"), (axes[1], pv_index()[3], "vertical")):
+    for ax, i, axis in ((axes[0], 1, "lateral"), (axes[1], pv[3], "vertical")):
         lim = max(committed[axis][1], np.max(np.abs(np.concatenate([e[..., i].ravel() for e in errors.values()])))) * 1.1
         bins = np.linspace(-lim, lim, 121)
         for name, e in errors.items():
@@ -350,28 +416,28 @@ def thrust_roll_ref(u):
     return np.asarray(F), np.asarray(phi_ref)
 
 
-def scenario_cases() -> dict:
-    """The step and the figure-eight (with gusts) in the rate model's coordinates."""
+def scenario_cases(study: Study) -> dict:
+    """The step and the figure-eight (with gusts) in the controllers' coordinates."""
     return {
-        "step": (coords(icjax.references.crazyflie_step(M, DT)), None),
-        "figure-eight": (coords(icjax.references.figure_eight(M, DT)), np.asarray(q.gusts(jax.random.key(5), M))),
+        "step": (coords(study, icjax.references.crazyflie_step(M, DT)), None),
+        "figure-eight": (coords(study, icjax.references.figure_eight(M, DT)), np.asarray(q.gusts(jax.random.key(5), M))),
     }
 
 
-def commands(tr):
+def commands(study: Study, tr):
     """The accelerations commanded at each step (M, 2): the rate model's command integrator after
     it, or the double integrators' input."""
-    return np.asarray(tr.plant_x)[1:, 7:9] if MODEL == "rate" else np.asarray(tr.u)
+    return np.asarray(tr.plant_x)[1:, 7:9] if study.model.name == "rate" else np.asarray(tr.u)
 
 
-def scenarios(out: Path, res: Results, ctrls: dict, mpcs: dict):
-    cases = scenario_cases()
+def scenarios(out: Path, res: Results, study: Study, ctrls: dict, mpcs: dict):
+    cases = scenario_cases(study)
     problem = ctrls["IC nominal"]
     trajs, rows, data = {}, [], {}
-    x0 = start_state(q.hover_state())
+    x0 = start_state(study, q.hover_state())
     for case, (r, w) in cases.items():
         for name, c in tqdm({**ctrls, **mpcs}.items(), desc=f"scenario {case}"):
-            tr = icjax.simulate(c, x0, r, w=w, plant=PLANT, output=OUTPUT)
+            tr = icjax.simulate(c, x0, r, w=w, plant=study.plant, output=study.output)
             s = icjax.summarize(tr, r, problem)
             phi = np.degrees(np.abs(np.asarray(tr.plant_x)[:, 2]))
             st = np.asarray(getattr(tr, "solve_time", None)) if getattr(tr, "solve_time", None) is not None else None
@@ -423,14 +489,14 @@ def scenarios(out: Path, res: Results, ctrls: dict, mpcs: dict):
     )
     (out / "scenarios.md").write_text("\n".join(md) + "\n")
     res.put("scenarios", data, "scenarios.json")
-    scenario_figures(out, trajs, cases)
+    scenario_figures(out, study, trajs, cases)
     return data
 
 
 FIG_CONTROLLERS = ("IC robust safe", "eIC robust safe", "LQR robust safe", "IC nominal", "MPC N=800")
 
 
-def scenario_figures(out: Path, trajs: dict, cases: dict):
+def scenario_figures(out: Path, study: Study, trajs: dict, cases: dict):
     names = [n for n in FIG_CONTROLLERS if any(k[1] == n for k in trajs)]
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.6))
     for ax, case in zip(axes, cases):
@@ -457,7 +523,7 @@ def scenario_figures(out: Path, trajs: dict, cases: dict):
         for n in names:
             tr = trajs[(case, n)]
             x, px = np.asarray(tr.x), np.asarray(tr.plant_x)
-            F, _ = thrust_roll_ref(commands(tr))
+            F, _ = thrust_roll_ref(commands(study, tr))
             (line,) = axes[0].plot(t, x[:, 0], lw=1, label=n)
             axes[1].plot(t, x[:, 3], lw=1, color=line.get_color())
             axes[2].plot(t, np.degrees(px[:, 2]), lw=1, color=line.get_color())
@@ -539,19 +605,19 @@ int main(void)
 """
 
 
-def c_step_ns(ctrl, repeats: int, workdir: Path) -> dict:
-    """The generated C step (double) on the host, the authors' step as the loop: `icjax.reporting.c_step_ns`."""
-    return host_c_step_ns(ctrl, "double", repeats, workdir, HARNESS.replace("%(nxa)d", str(NXA)))
+def c_step_ns(ctrl, model: q.DesignModel, repeats: int, workdir: Path) -> dict:
+    """The generated C step (double) on the host, the authors' step on ``model`` as the loop:
+    `icjax.reporting.c_step_ns`."""
+    return host_c_step_ns(ctrl, "double", repeats, workdir, HARNESS.replace("%(nxa)d", str(model.n)))
 
 
 # ------------------------------------------------------------------------------------------ Monte Carlo
-def hooks(W: dict, model=None):
+def hooks(W: dict, model: q.DesignModel):
     """Per run: how far the one-step errors of the design model (gusts included, as W includes
     them) left W (largest violation, steps outside), the largest |roll| and the most pivots."""
-    model = MODEL if model is None else model
     A6, B6 = axis_blocks(model)
     # the rate model's W is flat (zero) on the commands, which the model predicts exactly: (p, v) only
-    pv = jnp.array(pv_index(model))
+    pv = jnp.array(model.pv_index())
     half = [W[a].box_bounds()[1][:2] for a in q.AXES]
     Wp = icjax.Polytope.product([icjax.Polytope.box(-h, h) for h in half])
 
@@ -622,6 +688,20 @@ def main(argv=None):
     ap.add_argument(
         "--bench-batch", type=int, default=None, help="closed loops per batch of the JAX step timing (default 4096, quick 512)"
     )
+    ap.add_argument(
+        "--horizons",
+        type=int,
+        nargs="+",
+        default=None,
+        help="the MPCs' horizons N (default 100 200 400 800; the tightened MPC at those of 100 and 800 among them)",
+    )
+    ap.add_argument(
+        "--previews",
+        type=int,
+        nargs="+",
+        default=None,
+        help="the preview sweep's lengths N (default 25 50 100 200 400 800, quick 50 800)",
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument(
@@ -656,7 +736,8 @@ def main(argv=None):
     ap.add_argument("--sweep-only", action="store_true", help="the preview sweep and the MPC's solve times again")
     ap.add_argument("--report-only", action="store_true", help="write crazyflie.md again from results.json")
     args = ap.parse_args(argv)
-    configure(args.model)
+    study = study_of(args.model)
+    model = study.model
     quick = args.quick
     runs = args.runs or (512 if quick else 100_000)
     runs_others = args.runs_others or max(runs // 10, 1)
@@ -664,8 +745,8 @@ def main(argv=None):
     n_long = args.mpc_long if args.mpc_long is not None else (1 if quick else 20)
     n_size = args.sizing_runs or (64 if quick else 1024)
     n_sweep = args.sweep_runs or (256 if quick else 2048)
-    horizons = (100, 200, 400, 800)
-    previews = (25, 50, 100, 200, 400, 800) if not quick else (50, 800)
+    horizons = tuple(args.horizons or (100, 200, 400, 800))
+    previews = tuple(args.previews or ((25, 50, 100, 200, 400, 800) if not quick else (50, 800)))
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -681,36 +762,34 @@ def main(argv=None):
         "sweep_runs": n_sweep,
         "seed": args.seed,
         "quick": quick,
-        "model": MODEL,
-        **({"rate_limit": q.RATE_LIMIT} if MODEL == "rate" else {}),
-        "waypoint_margin": MARGIN,
-        "weights": {
-            a: {k: [np.asarray(m).tolist() for m in v] for k, v in q._model_defaults(MODEL)["weights"][a].items()} for a in q.AXES
-        },
+        "model": model.name,
+        **dict(study.meta),
+        "waypoint_margin": study.margin,
+        "weights": {a: {k: [np.asarray(m).tolist() for m in v] for k, v in model.weights[a].items()} for a in q.AXES},
         "acceleration": q.ACCELERATION,
-        "W_half_widths": q._model_defaults(MODEL)["half_widths"],
+        "W_half_widths": model.half_widths,
     }
     if args.sweep_only:
-        sweep_only(out, n_sweep, args.seed, meta)
+        sweep_only(out, study, n_sweep, args.seed, meta)
         return
     if args.report_only:
-        write_report(out, json.loads((out / "results.json").read_text()))
+        write_report(out, study, json.loads((out / "results.json").read_text()))
         return
     if args.guarantee_runs:
         guarantee_study(
-            out, args.guarantee_runs, args.seed, meta, args.guarantee_runs_interpolating, args.guarantee_runs_contrast
+            out, study, args.guarantee_runs, args.seed, meta, args.guarantee_runs_interpolating, args.guarantee_runs_contrast
         )
         if (out / "results.json").exists():
-            write_report(out, json.loads((out / "results.json").read_text()))
+            write_report(out, study, json.loads((out / "results.json").read_text()))
         return
     res = Results(out, meta, indent=1)
     timing = {}
 
     # 1. designs and W
     t0 = time.perf_counter()
-    ctrls, design_times, design_info = all_designs()
+    ctrls, design_times, design_info = all_designs(model)
     res.put("designs", {"seconds": design_times, "sets": design_info}, "designs.json")
-    size = sizing(out, res, n_size, args.seed)
+    size = sizing(out, res, study, n_size, args.seed)
     timing["designs + sizing"] = time.perf_counter() - t0
     print(
         f"designs {design_times}; W fitted {size['fitted']} committed {size['committed']} covered {size['covered']}", flush=True
@@ -728,11 +807,11 @@ def main(argv=None):
         return {"solver": m.solver, "formulation": m.formulation, "choice": m.choice, "warm_start": m.warm_start}
 
     for N in horizons:
-        mpcs[f"MPC N={N}"] = q.mpc(N, model=MODEL)
+        mpcs[f"MPC N={N}"] = q.mpc(N, model=model)
         mpc_info[f"MPC N={N}"] = choice(mpcs[f"MPC N={N}"])
-    for N in (100, 800):
+    for N in (n for n in (100, 800) if n in horizons):
         try:
-            mpcs[f"MPC tightened N={N}"] = q.mpc(N, tighten=True, model=MODEL)
+            mpcs[f"MPC tightened N={N}"] = q.mpc(N, tighten=True, model=model)
             mpc_info[f"MPC tightened N={N}"] = choice(mpcs[f"MPC tightened N={N}"])
         except ValueError as err:
             mpc_info[f"MPC tightened N={N}"] = {"infeasible": str(err)}
@@ -740,16 +819,16 @@ def main(argv=None):
 
     # 3. scenarios
     t0 = time.perf_counter()
-    scenarios(out, res, ctrls, {k: v for k, v in mpcs.items() if quick is False or k in ("MPC N=100", "MPC N=800")})
+    scenarios(out, res, study, ctrls, {k: v for k, v in mpcs.items() if quick is False or k in ("MPC N=100", "MPC N=800")})
     timing["scenarios"] = time.perf_counter() - t0
 
     # 4. compute per step: JAX batched (controller + linear model), C on the host
     t0 = time.perf_counter()
-    family = family_of(quick)
+    family = family_of(study)
     draw = jax.jit(jax.vmap(lambda i: family(jax.random.fold_in(jax.random.key(args.seed), i))))
     B_bench = args.bench_batch or (512 if quick else 4096)
     x0p, refs_b, _ = draw(jnp.arange(B_bench, dtype=jnp.int32))
-    y0 = jax.vmap(OUTPUT)(x0p)
+    y0 = jax.vmap(study.output)(x0p)
     compute = {"jax_batch": B_bench, "jax_us": {}, "c_ns": {}}
     for name, c in tqdm(ctrls.items(), desc="JAX step time"):
         compute["jax_us"][name] = jax_step_us(c, y0, refs_b)
@@ -758,22 +837,23 @@ def main(argv=None):
         with tempfile.TemporaryDirectory() as tmp:
             for name in tqdm([n for n in ctrls if n.endswith("robust safe") or n == "IC nominal"], desc="C step time"):
                 work = Path(tmp) / name.replace(" ", "_")
-                compute["c_ns"][name] = c_step_ns(ctrls[name], 5 if quick else 50, work)
+                compute["c_ns"][name] = c_step_ns(ctrls[name], model, 5 if quick else 50, work)
     res.put("compute", compute, "compute.json")
     timing["compute"] = time.perf_counter() - t0
 
     # 5. Monte Carlo, MPC first (on the first of the runs; the preview sweep uses it), the JAX controllers last
-    plant = PLANT
+    plant = study.plant
     t0 = time.perf_counter()
     mc_mpc = {}
-    for name, n in [("MPC N=100", n_mpc), ("MPC tightened N=100", n_mpc)] + [(f"MPC N={N}", n_long) for N in horizons[1:]]:
+    long = [(f"MPC N={N}", n_long) for N in horizons if N != 100]
+    for name, n in [("MPC N=100", n_mpc), ("MPC tightened N=100", n_mpc)] + long:
         if name in mpcs and n:
-            mc_mpc[name] = icjax.monte_carlo(mpcs[name], family, n, key=args.seed, plant=plant, output=OUTPUT)
+            mc_mpc[name] = icjax.monte_carlo(mpcs[name], family, n, key=args.seed, plant=plant, output=study.output)
             res.put("monte_carlo_mpc_partial", {k: mc_row(k, r) for k, r in mc_mpc.items()})
     timing["Monte Carlo (MPC)"] = time.perf_counter() - t0
     mpc_ms = {}  # the MPCs' solve per step on the step and figure-eight loops, then their QPs are dropped
     for N in horizons:
-        st = scen_solve_times(mpcs.get(f"MPC N={N}"), plant) if f"MPC N={N}" in mpcs else None
+        st = scen_solve_times(study, mpcs.get(f"MPC N={N}")) if f"MPC N={N}" in mpcs else None
         if st is not None:
             mpc_ms[N] = st
     res.put("mpc_solve_ms", mpc_ms)
@@ -785,8 +865,8 @@ def main(argv=None):
     # 6. Monte Carlo of the JAX controllers on the same runs (the robust safe ones and IC nominal on all
     #    `runs`, the others on the first `runs_others`), checkpointed: an interrupted run resumes
     t0 = time.perf_counter()
-    W = q.disturbance_sets(model=MODEL)
-    hk = hooks(W)
+    W = q.disturbance_sets(model=model)
+    hk = hooks(W, model)
     mc = {}
     ckpt = out / "checkpoints"
     order = sorted(ctrls, key=lambda n: (not n.endswith("robust safe"), n != "IC nominal"))  # the guarantee first
@@ -799,7 +879,7 @@ def main(argv=None):
             n_runs,
             key=args.seed,
             plant=plant,
-            output=OUTPUT,
+            output=study.output,
             summaries=hk,
             checkpoint=None if quick else ckpt / name.replace(" ", "_"),
         )
@@ -820,45 +900,40 @@ def main(argv=None):
     # 7. preview sweep: the robust safe JAX controllers at several N against MPC at its horizons
     t0 = time.perf_counter()
     mpc_J = {N: float(np.mean(mc_mpc[f"MPC N={N}"].summary.cost[:n_long])) for N in horizons if f"MPC N={N}" in mc_mpc}
-    preview_sweep(out, res, family, plant, x0p[:256], refs_b[:256], previews, n_sweep, n_long, args.seed, quick, mpc_J, mpc_ms)
+    preview_sweep(out, res, study, family, x0p[:256], refs_b[:256], previews, n_sweep, n_long, args.seed, quick, mpc_J, mpc_ms)
     timing["preview sweep"] = time.perf_counter() - t0
 
     # 8. the report
     timing["total"] = time.perf_counter() - t_start
     res.put("timing", timing)
-    write_report(out, res.data)
+    write_report(out, study, res.data)
     print((out / "crazyflie.md").read_text())
 
 
-_SOLVE_CACHE: dict = {}
-
-
-def scen_solve_times(mpc, plant):
+def scen_solve_times(study: Study, mpc):
     """Median and p99 of the MPC's per-step solve times over the step and the figure-eight
-    closed loops (milliseconds), from one run of each (cached by the object)."""
+    closed loops on the study's plant (milliseconds), from one run of each."""
     if mpc is None:
         return None
-    if id(mpc) not in _SOLVE_CACHE:
-        x0 = start_state(q.hover_state())
-        times = []
-        for r, w in scenario_cases().values():
-            times.append(np.asarray(mpc.simulate(x0, r, w=w, plant=plant, output=OUTPUT).solve_time))
-        t = np.concatenate(times) * 1e3
-        _SOLVE_CACHE[id(mpc)] = {"median": float(np.median(t)), "p99": float(np.percentile(t, 99)), "max": float(t.max())}
-    return _SOLVE_CACHE[id(mpc)]
+    x0 = start_state(study, q.hover_state())
+    times = []
+    for r, w in scenario_cases(study).values():
+        times.append(np.asarray(mpc.simulate(x0, r, w=w, plant=study.plant, output=study.output).solve_time))
+    t = np.concatenate(times) * 1e3
+    return {"median": float(np.median(t)), "p99": float(np.percentile(t, 99)), "max": float(t.max())}
 
 
 def mc_figures(out: Path, mc: dict, mc_mpc: dict):
     fig, axes = plt.subplots(1, 2, figsize=(12, 4))
     J = {n: np.asarray(r.summary.cost) for n, r in mc.items() if "safe" in n}
     hi = np.percentile(np.concatenate(list(J.values())), 99.5)
-    icjax.plotting.plot_histograms(
+    plotting.plot_histograms(
         J, axes[0], bins=np.linspace(0, hi, 80), title="J over the Monte Carlo runs (safe variants)", fontsize="x-small"
     )
     if "MPC N=100" in mc_mpc:
         base = np.asarray(mc_mpc["MPC N=100"].summary.cost)
         ratios = {n: np.asarray(r.summary.cost)[: len(base)] / base for n, r in mc.items() if "robust safe" in n}
-        icjax.plotting.plot_histograms(
+        plotting.plot_histograms(
             ratios,
             axes[1],
             bins=30,
@@ -904,27 +979,27 @@ def preview_figure(out: Path, sweep: dict, horizons):
     save_figure(fig, out / "preview.png")
 
 
-def preview_sweep(out, res, family, plant, x0p, refs, previews, runs, n_first, seed, quick, mpc_J, mpc_ms):
+def preview_sweep(out, res, study: Study, family, x0p, refs, previews, runs, n_first, seed, quick, mpc_J, mpc_ms):
     """J (``runs`` runs of the family on the vehicle, and their first ``n_first``: the MPC's runs)
     and the compute per step (JAX batched, C on the host) of the robust safe designs against the
     preview ``N``; ``mpc_J``, ``mpc_ms``: the MPC's mean J on its runs and its solve times by N."""
     sweep = {"N": list(previews), "runs": runs, "J": {}, "J_first": {}, "jax_us": {}, "c_ns": {}, "mpc_long_runs": n_first}
-    y0 = jax.vmap(OUTPUT)(x0p)
+    y0 = jax.vmap(study.output)(x0p)
     for name in ("IC robust safe", "eIC robust safe", "LQR robust safe"):
         kind = {"IC": "ic", "eIC": "eic", "LQR": "lqr"}[name.split()[0]]
         for key in ("J", "J_first", "jax_us", "c_ns"):
             sweep[key][name] = []
         for N in tqdm(previews, desc=f"preview sweep {name}"):
-            c = q.designs(N, kinds=(kind,), model=MODEL)[kind].controller
+            c = q.designs(N, kinds=(kind,), model=study.model)[kind].controller
             cost = np.asarray(
-                icjax.monte_carlo(c, family, runs, key=seed, plant=plant, output=OUTPUT, progress=False).summary.cost
+                icjax.monte_carlo(c, family, runs, key=seed, plant=study.plant, output=study.output, progress=False).summary.cost
             )
             sweep["J"][name].append(float(np.mean(cost)))
             sweep["J_first"][name].append(float(np.mean(cost[:n_first])))
             sweep["jax_us"][name].append(jax_step_us(c, y0, refs, repeats=2))
             if shutil.which("cc"):
                 with tempfile.TemporaryDirectory() as tmp:
-                    sweep["c_ns"][name].append(c_step_ns(c, 5 if quick else 20, Path(tmp))["ns_median"])
+                    sweep["c_ns"][name].append(c_step_ns(c, study.model, 5 if quick else 20, Path(tmp))["ns_median"])
             res.put("preview", sweep, "preview.json")
             del c
             jax.clear_caches()  # one compiled loop per preview length and kind: keep memory flat
@@ -936,11 +1011,11 @@ def preview_sweep(out, res, family, plant, x0p, refs, previews, runs, n_first, s
     return sweep
 
 
-def sweep_only(out: Path, runs: int, seed: int, meta: dict):
+def sweep_only(out: Path, study: Study, runs: int, seed: int, meta: dict):
     """The preview sweep and the MPC's solve times again, into the results of a finished study."""
     res = Results(out, json.loads((out / "results.json").read_text()).get("meta", meta), indent=1)
     res.data.update({k: v for k, v in json.loads((out / "results.json").read_text()).items() if k != "meta"})
-    plant, family = PLANT, family_of(False)
+    family = family_of(study)
     draw = jax.jit(jax.vmap(lambda i: family(jax.random.fold_in(jax.random.key(seed), i))))
     x0p, refs, _ = draw(jnp.arange(256, dtype=jnp.int32))
     mc = res.data["monte_carlo"]
@@ -949,61 +1024,41 @@ def sweep_only(out: Path, runs: int, seed: int, meta: dict):
     mpc_J = {N: mc[f"MPC N={N}"]["mean J"] for N in horizons[1:] if f"MPC N={N}" in mc}
     mpc_ms = {}
     for N in horizons:
-        m = q.mpc(N, model=MODEL)
-        mpc_ms[N] = scen_solve_times(m, plant)
-        _SOLVE_CACHE.clear()  # keyed by id(): a later MPC may reuse this one's
+        m = q.mpc(N, model=study.model)
+        mpc_ms[N] = scen_solve_times(study, m)
         m.clear_cache()
         del m
         gc.collect()
     t0 = time.perf_counter()
-    preview_sweep(out, res, family, plant, x0p, refs, (25, 50, 100, 200, 400, 800), runs, n_first, seed, False, mpc_J, mpc_ms)
+    preview_sweep(out, res, study, family, x0p, refs, (25, 50, 100, 200, 400, 800), runs, n_first, seed, False, mpc_J, mpc_ms)
     res.data.setdefault("timing", {})["preview sweep"] = time.perf_counter() - t0
     res.put("timing", res.data["timing"])
-    write_report(out, res.data)
+    write_report(out, study, res.data)
 
 
-def guarantee_names() -> tuple:
-    """The guarantee study's controllers: the robust safe designs and a nominal one for contrast
-    (on the rate model, also the plain double integrator's robust safe LQR on the same runs)."""
-    if MODEL == "rate":
-        return (
-            "LQR robust safe",
-            "LQR nominal",
-            "LQR robust safe (double integrator)",
-            "IC robust safe",
-            "eIC robust safe",
-            "IC nominal",
-            ZERO_COMMAND,
-        )
-    return ("IC robust safe", "eIC robust safe", "LQR robust safe", "IC nominal")
-
-
-#: the guarantee study's contrast on the rate model: the nominal IC on the same runs with the
-#: commands' reference 0 (`quadrotor.rate_reference(command="zero")`), not a trajectory of the model
-ZERO_COMMAND = "IC nominal (command reference 0)"
-
-
-def guarantee_study(out: Path, runs: int, seed: int, meta: dict, runs_interpolating=None, runs_contrast=None) -> dict:
-    """The robust guarantee at scale: the robust safe designs and a nominal one (the contrast) on
-    ``runs`` runs of the study's family (the same runs as the main Monte Carlo, extended); IC and
-    eIC on the first ``runs_interpolating`` of them (default ``runs``), the nominal IC on the first
-    ``runs_contrast`` (default IC's)."""
-    names = guarantee_names()
+def guarantee_study(
+    out: Path, study: Study, runs: int, seed: int, meta: dict, runs_interpolating=None, runs_contrast=None
+) -> dict:
+    """The robust guarantee at scale: ``study.guarantee``, the robust safe designs and a nominal
+    one (the contrast), on ``runs`` runs of the study's family (the same runs as the main Monte
+    Carlo, extended); IC and eIC on the first ``runs_interpolating`` of them (default ``runs``),
+    the nominal IC on the first ``runs_contrast`` (default IC's)."""
+    model, names = study.model, study.guarantee
     ctrls = {}
     for variant in ("robust safe", "nominal"):
-        for kind, d in q.designs(M, model=MODEL, **VARIANTS[variant]).items():
+        for kind, d in q.designs(M, model=model, **VARIANTS[variant]).items():
             name = f"{KINDS[kind]} {variant}"
             if name in names:
                 ctrls[name] = d.controller
-    loops = {name: (family_of(False), PLANT, OUTPUT, hooks(q.disturbance_sets(model=MODEL))) for name in names}
-    di = "double_integrator"
-    if f"LQR robust safe ({di.replace('_', ' ')})" in names:  # the same runs in the double integrators' coordinates
-        name = f"LQR robust safe ({di.replace('_', ' ')})"
+    loops = {name: (family_of(study), study.plant, study.output, hooks(q.disturbance_sets(model=model), model)) for name in names}
+    di = q.DOUBLE_INTEGRATOR_MODEL
+    if f"LQR robust safe ({di.name.replace('_', ' ')})" in names:  # the same runs in the double integrators' coordinates
+        name = f"LQR robust safe ({di.name.replace('_', ' ')})"
         ctrls[name] = q.designs(M, kinds=("lqr",), model=di)["lqr"].controller
-        loops[name] = (family_of(False, rate=False), *q.loop_of(di), hooks(q.disturbance_sets(model=di), di))
+        loops[name] = (family_of(study, model=di), *q.loop_of(di), hooks(q.disturbance_sets(model=di), di))
     if ZERO_COMMAND in names:
         ctrls[ZERO_COMMAND] = ctrls["IC nominal"]
-        loops[ZERO_COMMAND] = (family_of(False, command="zero"), *loops["IC nominal"][1:])
+        loops[ZERO_COMMAND] = (family_of(study, command="zero"), *loops["IC nominal"][1:])
     # a study resumed from its checkpoints keeps the computing time of the call that ran its runs
     path = out / "monte_carlo_guarantee.json"
     before = json.loads(path.read_text())["rows"] if path.exists() else {}
@@ -1045,24 +1100,10 @@ def guarantee_study(out: Path, runs: int, seed: int, meta: dict, runs_interpolat
         f"`{meta['command']}`, {meta['machine']['date']}",
         "",
         "The study's family ("
-        + (
-            "5 waypoints up to 5 cm from the walls"
-            if MODEL == "rate"
-            else "5 waypoints anywhere in the workspace, walls included"
-        )
+        + TEXTS[model.name]["family"]
         + ", 3 m/s, 2 m/s^2, at rest 0.5 s before and 1 s after, gusts up to 1 m/s^2; key 0, so its first runs are the "
-        f"main Monte Carlo's), on the nonlinear cascade; the designs on the {MODEL.replace('_', ' ')} model"
-        + (
-            " (the row marked double integrator: the plain model's design on the same runs, its own W; the row marked "
-            "command reference 0: the nominal IC on the same runs with the commands' reference 0, "
-            '`quadrotor.rate_reference(command="zero")`, not a trajectory of the model). J: cost (1) on the '
-            "rate model's coordinates (`icjax.quadrotor.RATE_COST`, the commands' reference the reference's acceleration; "
-            "the double integrator's row on its own, `VEHICLE_COST`, which weighs the command itself, and the zero "
-            "command's row on its reference: neither compares with the others). Max pivots: the most pivots of "
-            "the active set in one step, the two axes' LPs together (the C step's worst case counts 32 per LP)."
-            if MODEL == "rate"
-            else "."
-        ),
+        f"main Monte Carlo's), on the nonlinear cascade; the designs on the {model.name.replace('_', ' ')} model"
+        + TEXTS[model.name]["guarantee"],
         "",
     ]
     md += md_table(
@@ -1121,7 +1162,8 @@ def findings(data: dict) -> list:
     return out
 
 
-def write_report(out: Path, data: dict):
+def write_report(out: Path, study: Study, data: dict):
+    text = TEXTS[study.model.name]
     meta, mc, comp, scen = data["meta"], data["monte_carlo"], data["compute"], data["scenarios"]
     sweep = data.get("preview", {})  # absent where the preview sweep did not run (yet)
     mpc_ms = sweep.get("mpc_solve_ms") or data.get("mpc_solve_ms", {})
@@ -1175,11 +1217,9 @@ def write_report(out: Path, data: dict):
         )
     lines += ["## The table", ""] + md_table(header, rows) + [""]
     lines += [
-        "J: cost (1) of the run on the rate model's coordinates (y, v_y, a_y, z, v_z, a_z: positions, speeds and the "
-        "commanded accelerations, the commands' reference the reference's own acceleration), Q = diag(1, 0.05, 2e-3), R = 1e-3 on the commands' "
-        "change, per axis (`icjax.quadrotor.RATE_COST`). J / J_MPC: mean over "
-        "the MPC's runs (the first of the same runs). Runs with e outside W: runs where the one-step error of the design "
-        "model (the cascade's mismatch plus the gust) left the robust designs' W at least once: there the "
+        text["cost"] + " J / J_MPC: mean over "
+        "the MPC's runs (the first of the same runs). Runs with e outside W: runs where the one-step error of the "
+        f"{text['error_of']} (the cascade's mismatch plus the gust) left the robust designs' W at least once: there the "
         "robust guarantee's premise failed and only the sets' margin kept X. JAX batched: one controller step of "
         f"a batch of {comp['jax_batch']} closed loops on the design model (CPU). C step: the generated double-precision "
         "C on the host (`cc -O2`), the authors' step. MPC: `icjax.MPC` per axis with its defaults "
@@ -1206,7 +1246,7 @@ def write_report(out: Path, data: dict):
         "signals_eight.png": "The figure-eight (one gust draw): position, roll and thrust",
         "preview.png": "J and compute per step against the preview length N",
         "hist_J.png": "J over the Monte Carlo runs, and against MPC on its runs",
-        "mismatch.png": f"The one-step mismatch of the {'rate model' if MODEL == 'rate' else 'double integrators'} on the vehicle, with W",
+        "mismatch.png": f"The one-step mismatch of the {text['mismatch_of']} on the vehicle, with W",
     }
     lines += [f"![{text}]({name})\n" for name, text in figures.items() if (out / name).exists()]
     (out / "crazyflie.md").write_text("\n".join(lines) + "\n")

@@ -87,6 +87,12 @@ __all__ = [
     "rate_reference",
     "rate_family",
     "MODELS",
+    "DesignModel",
+    "design_model",
+    "rate_model",
+    "double_integrator_model",
+    "RATE_MODEL",
+    "DOUBLE_INTEGRATOR_MODEL",
     "axis_problems",
     "AXIS_WEIGHTS",
     "VEHICLE_COST",
@@ -109,6 +115,7 @@ __all__ = [
     "loop_of",
     "mismatch",
     "mismatch_box",
+    "MismatchFit",
 ]
 
 #: Order of the plant state ``x``.
@@ -547,33 +554,190 @@ RATE_DESIGN_WEIGHTS = {
 #: sizing runs times 1.5) plus the gusts' bound (`gust_half_widths` of 1 m/s^2: ``(5e-5, 0.01)``).
 RATE_HALF_WIDTHS = {"lateral": (1.2e-4, 0.017), "vertical": (1.0e-4, 0.015)}
 
-#: The design models of `vehicle_problems` (see the module's docstring).
-MODELS = ("rate", "double_integrator")
+
+def _identity_family(family, command: str = "acceleration"):
+    return family
 
 
-def _check_model(model: str) -> str:
-    if model not in MODELS:
-        raise ValueError(f"model must be one of {MODELS}, got {model!r}")
-    return model
+def _identity_reference(r, dt: float = 0.01, command: str = "acceleration"):
+    return jnp.asarray(r)
 
 
-def _model_defaults(model: str) -> dict:
-    """The cost, the weights and the disturbance half-widths of a design model."""
-    if _check_model(model) == "rate":
-        return dict(cost=RATE_COST, weights=RATE_DESIGN_WEIGHTS, half_widths=RATE_HALF_WIDTHS)
-    return dict(cost=VEHICLE_COST, weights=DESIGN_WEIGHTS, half_widths=DISTURBANCE_HALF_WIDTHS)
+def _identity_loop(plant):
+    return plant, output
 
 
-def axis_model(model: str = "rate", dt: float = 0.01) -> tuple:
-    """``(A, B)`` of one axis of ``model``: `rate_integrator` or `double_integrator`."""
-    return rate_integrator(dt) if _check_model(model) == "rate" else double_integrator(dt)
+def _identity_state(x):
+    return jnp.asarray(x)
 
 
-def gust_input(model: str = "rate", dt: float = 0.01) -> np.ndarray:
+def _rate_loop(plant):
+    return rate_plant(plant), rate_output
+
+
+def _rate_constraints(position: float, speed: float, acceleration: tuple, rate: float) -> tuple:
+    """``X`` on ``(p, v, a)`` with the command's box on ``a``; ``U`` the change ``|d| <= rate``."""
+    lo, hi = acceleration
+    return Polytope.box([-position, -speed, lo], [position, speed, hi]), Polytope.box([-float(rate)], [float(rate)])
+
+
+def _double_integrator_constraints(position: float, speed: float, acceleration: tuple, rate: float) -> tuple:
+    """``X`` on ``(p, v)``; ``U`` the command's box (no rate bound: ``rate`` is not used)."""
+    lo, hi = acceleration
+    return Polytope.box([-position, -speed], [position, speed]), Polytope.box([lo], [hi])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class DesignModel:
+    """A design model of the vehicle's axes: what the designs are computed on, and how their loop
+    is closed around the vehicle. One value per model (`RATE_MODEL`, `DOUBLE_INTEGRATOR_MODEL`);
+    every function of this module that takes ``model=`` takes such a value, or its ``name``
+    (``"rate"``, ``"double_integrator"``) as an alias.
+
+    Attributes
+    ----------
+    name
+        What the model is called (the alias).
+    A, B
+        One axis ``x+ = A x + B u`` at ``dt``; its first two states are ``(p, v)``.
+    gust
+        ``(n_axis, 1)``: how a gust acceleration held over a step enters the axis (``G``).
+    cost
+        ``(Q, R)`` of cost (1) per axis.
+    weights
+        ``{axis: {"high": (Q, R), "mid": ..., "low": ...}}``: the designs' weights.
+    half_widths
+        ``{axis: (p, v)}``: the half-widths of the boxes ``W`` of the robust designs.
+    solver
+        How IC and eIC solve their LP by default (`icjax.design_ic`).
+    constraints
+        ``constraints(position, speed, (lo, hi), rate) -> (X, U)`` of one axis.
+    loop
+        ``loop(plant) -> (plant, output)``: the closed loop's plant and output around the
+        vehicle ``plant(x (7,), a (2,), w)`` (e.g. `cascade_plant`).
+    state
+        A vehicle state ``(..., 7)`` as the loop's plant state (at rest: no command yet).
+    reference
+        ``reference(r, dt, command)``: a reference ``(..., M+1, 4)`` in ``(y, v_y, z, v_z)`` in the
+        controllers' coordinates.
+    family
+        ``family(f, command)``: a `icjax.monte_carlo` family in ``(y, v_y, z, v_z)`` (``x0`` the
+        vehicle's state) in the controllers' coordinates.
+    dt
+        The step [s].
+    """
+
+    name: str
+    A: np.ndarray
+    B: np.ndarray
+    gust: np.ndarray
+    cost: tuple
+    weights: dict
+    half_widths: dict
+    solver: str
+    constraints: object
+    loop: object
+    state: object
+    reference: object
+    family: object
+    dt: float = 0.01
+
+    @property
+    def n(self) -> int:
+        """States per axis."""
+        return int(np.shape(self.A)[0])
+
+    def pv_index(self) -> list:
+        """Where ``(y, v_y, z, v_z)`` sit in the two axes' state ``(lateral, vertical)``."""
+        return [0, 1, self.n, self.n + 1]
+
+    def __repr__(self) -> str:
+        return f"DesignModel({self.name!r}, n={self.n}, dt={self.dt})"
+
+
+def rate_model(dt: float = 0.01) -> DesignModel:
+    """The rate model (the default, what the vehicle flies): `rate_integrator` on ``(p, v, a)``,
+    the command's change per step the input; `RATE_COST`, `RATE_DESIGN_WEIGHTS`,
+    `RATE_HALF_WIDTHS`; closed around the vehicle by `rate_plant`, `rate_output`, `rate_state`,
+    `rate_reference`, `rate_family`; IC and eIC by the active set (the closed form's tables of
+    its 3-D sets are 0.6-1.8 GB per axis)."""
+    A, B = rate_integrator(dt)
+    return DesignModel(
+        name="rate",
+        A=A,
+        B=B,
+        gust=np.array([[dt**2 / 2.0], [dt], [0.0]]),
+        cost=RATE_COST,
+        weights=RATE_DESIGN_WEIGHTS,
+        half_widths=RATE_HALF_WIDTHS,
+        solver="active_set",
+        constraints=_rate_constraints,
+        loop=_rate_loop,
+        state=rate_state,
+        reference=rate_reference,
+        family=rate_family,
+        dt=dt,
+    )
+
+
+def double_integrator_model(dt: float = 0.01) -> DesignModel:
+    """The plain model: `double_integrator` on ``(p, v)``, the acceleration command the input;
+    `VEHICLE_COST`, `DESIGN_WEIGHTS`, `DISTURBANCE_HALF_WIDTHS`; `cascade_plant` and `output`
+    directly; IC and eIC by ``solver="auto"`` (the closed form)."""
+    A, B = double_integrator(dt)
+    return DesignModel(
+        name="double_integrator",
+        A=A,
+        B=B,
+        gust=np.array([[dt**2 / 2.0], [dt]]),
+        cost=VEHICLE_COST,
+        weights=DESIGN_WEIGHTS,
+        half_widths=DISTURBANCE_HALF_WIDTHS,
+        solver="auto",
+        constraints=_double_integrator_constraints,
+        loop=_identity_loop,
+        state=_identity_state,
+        reference=_identity_reference,
+        family=_identity_family,
+        dt=dt,
+    )
+
+
+#: The two design models of the vehicle (see the module's docstring)
+RATE_MODEL = rate_model()
+DOUBLE_INTEGRATOR_MODEL = double_integrator_model()
+_MODEL_FACTORIES = {"rate": rate_model, "double_integrator": double_integrator_model}
+
+#: The names of the design models (aliases of `RATE_MODEL` and `DOUBLE_INTEGRATOR_MODEL`).
+MODELS = tuple(_MODEL_FACTORIES)
+
+
+def design_model(model="rate", dt=None) -> DesignModel:
+    """The `DesignModel` of ``model``: a `DesignModel` itself, or a name of `MODELS` (at
+    ``dt``, default 0.01 s). A value's own ``dt`` is kept (a different ``dt`` is an error)."""
+    if isinstance(model, DesignModel):
+        if dt is not None and float(dt) != model.dt:
+            raise ValueError(f"dt: the design model {model!r} is at dt = {model.dt}, got dt={dt!r}")
+        return model
+    if not isinstance(model, str) or model not in _MODEL_FACTORIES:
+        raise ValueError(f"model must be one of {MODELS} or a DesignModel, got {model!r}")
+    if dt is None or float(dt) == 0.01:
+        return RATE_MODEL if model == "rate" else DOUBLE_INTEGRATOR_MODEL
+    if not dt > 0:
+        raise ValueError(f"dt must be > 0, got {dt!r}")
+    return _MODEL_FACTORIES[model](float(dt))
+
+
+def axis_model(model="rate", dt=None) -> tuple:
+    """``(A, B)`` of one axis of ``model`` (a `DesignModel` or its name)."""
+    m = design_model(model, dt)
+    return m.A, m.B
+
+
+def gust_input(model="rate", dt=None) -> np.ndarray:
     """How a gust acceleration enters one axis of ``model`` over a step: the column
     ``(dt^2/2, dt)`` (``"double_integrator"``, its ``B``) or ``(dt^2/2, dt, 0)`` (``"rate"``)."""
-    col = [dt**2 / 2.0, dt] + ([0.0] if _check_model(model) == "rate" else [])
-    return np.array(col)[:, None]
+    return design_model(model, dt).gust
 
 
 def realizable_lateral(vertical_min: float, params: CrazyflieParams = CrazyflieParams()) -> float:
@@ -593,36 +757,38 @@ def gust_half_widths(bound=1.0, dt: float = 0.01) -> np.ndarray:
     return np.array([dt**2 / 2.0, dt]) * float(bound)
 
 
-def disturbance_sets(half_widths=None, model: str = "rate") -> dict:
+def disturbance_sets(half_widths=None, model="rate") -> dict:
     """``{"lateral": W, "vertical": W}``: the boxes ``|w_i| <= h_i`` of ``half_widths``
-    ``{axis: (p, v)}`` (default: the model's, `RATE_HALF_WIDTHS` or `DISTURBANCE_HALF_WIDTHS`);
-    the rate model's boxes are flat (zero) on the command."""
-    half_widths = _model_defaults(model)["half_widths"] if half_widths is None else half_widths
+    ``{axis: (p, v)}`` (default: the model's, `RATE_HALF_WIDTHS` or `DISTURBANCE_HALF_WIDTHS`),
+    on the axis's ``(p, v)`` and flat (zero) on its other states (the rate model's command,
+    which the controller knows exactly)."""
+    model = design_model(model)
+    half_widths = model.half_widths if half_widths is None else half_widths
     out = {}
     for axis in AXES:
         h = np.asarray(half_widths[axis], dtype=float)
         if h.shape != (2,) or not np.all(h >= 0):
             raise ValueError(f"half_widths[{axis!r}] must be two half-widths >= 0 (p, v), got {half_widths[axis]!r}")
-        h = np.append(h, 0.0) if model == "rate" else h
+        h = np.concatenate([h, np.zeros(model.n - 2)])
         out[axis] = Polytope.box(-h, h)
     return out
 
 
 def vehicle_problems(
-    N: int = 800, W=None, acceleration=None, dt: float = 0.01, tail: str = "hold", model: str = "rate", rate: float = RATE_LIMIT
+    N: int = 800, W=None, acceleration=None, dt=None, tail: str = "hold", model="rate", rate: float = RATE_LIMIT
 ) -> tuple:
     """The two axes' `TrackingProblem` (lateral, vertical) of the designs, horizon ``N``:
     ``|y| <= 2``, ``|z| <= 1.25`` m, ``|v| <= 5`` m/s and the commands in `ACCELERATION`.
 
-    ``model="rate"``: `rate_integrator` on ``(p, v, a)``, the command's box a box on ``a``, the
-    input its change ``|d| <= rate`` (`RATE_LIMIT`), cost `RATE_COST`.
-    ``model="double_integrator"``: `double_integrator` on ``(p, v)``, the input the command in
-    its box, cost `VEHICLE_COST`.
+    ``model`` (a `DesignModel` or its name, at ``dt``): ``"rate"``, `rate_integrator` on
+    ``(p, v, a)``, the command's box a box on ``a``, the input its change ``|d| <= rate``
+    (`RATE_LIMIT`), cost `RATE_COST`; ``"double_integrator"``, `double_integrator` on ``(p, v)``,
+    the input the command in its box, cost `VEHICLE_COST`.
     ``W``: None (nominal), ``"fitted"`` (the model's `disturbance_sets`) or ``{axis: Polytope}``.
     ``tail="hold"``: the laws read the reference as held at its last sample (the vehicle hovers
     where the run ends); the paper's ``"zero"`` would pull it towards the origin over the last
     second of every run (`icjax.TrackingProblem`)."""
-    defaults = _model_defaults(model)
+    model = design_model(model, dt)
     acceleration = ACCELERATION if acceleration is None else acceleration
     if isinstance(W, str):
         if W != "fitted":
@@ -630,17 +796,13 @@ def vehicle_problems(
         W = disturbance_sets(model=model)
     if not rate > 0:
         raise ValueError(f"rate must be > 0 (m/s^2 per step), got {rate!r}")
-    A, B = axis_model(model, dt)
     out = []
     for axis, p in zip(AXES, (2.0, 1.25)):
         lo, hi = (float(a) for a in acceleration[axis])
         if not lo < 0 < hi:
             raise ValueError(f"acceleration[{axis!r}] must be (lower < 0 < upper), got {acceleration[axis]!r}")
-        if model == "rate":
-            X, U = Polytope.box([-p, -5.0, lo], [p, 5.0, hi]), Polytope.box([-float(rate)], [float(rate)])
-        else:
-            X, U = Polytope.box([-p, -5.0], [p, 5.0]), Polytope.box([lo], [hi])
-        out.append(TrackingProblem(A, B, X, U, *defaults["cost"], horizon=N, W=None if W is None else W[axis], tail=tail))
+        X, U = model.constraints(p, 5.0, (lo, hi), rate)
+        out.append(TrackingProblem(model.A, model.B, X, U, *model.cost, horizon=N, W=None if W is None else W[axis], tail=tail))
     return tuple(out)
 
 
@@ -716,7 +878,7 @@ def designs(
     W=None,
     weights=None,
     tail: str = "hold",
-    model: str = "rate",
+    model="rate",
     solver=None,
 ) -> dict:
     """The vehicle's controllers of ``experiments/crazyflie.py``: per kind, both axes and their
@@ -741,13 +903,13 @@ def designs(
         (`RATE_DESIGN_WEIGHTS` or `DESIGN_WEIGHTS`).
     tail : {"hold", "zero"}
         The reference past its end (`vehicle_problems`).
-    model : {"rate", "double_integrator"}
-        The design model per axis (`vehicle_problems`). Close the loop of a ``"rate"`` design
-        with ``plant=rate_plant(), output=rate_output`` (and `rate_family`, `rate_reference`,
-        `rate_state` for its runs), a ``"double_integrator"`` one with `cascade_plant`, `output`.
+    model : DesignModel or {"rate", "double_integrator"}
+        The design model per axis (`vehicle_problems`). Close the loop with ``model.loop(plant)``
+        (`loop_of`; for the rate model ``plant=rate_plant(), output=rate_output``) and draw its
+        runs with ``model.family``, ``model.reference``, ``model.state``.
     solver : {"closed_form", "active_set", "auto"}, optional
-        How IC and eIC solve their LP (`icjax.design_ic`). Default: ``"active_set"`` on the
-        rate model, whose 3-D sets (300-430 facets) give the closed form 5,000-7,600 facets of
+        How IC and eIC solve their LP (`icjax.design_ic`). Default: the model's ``solver``,
+        ``"active_set"`` on the rate model, whose 3-D sets (300-430 facets) give the closed form 5,000-7,600 facets of
         the Minkowski sum with up to 800 cells each: 0.6-1.8 GB of tables per axis, past any
         flight controller's flash (and a study's memory); ``"auto"`` (the
         closed form) on the double integrator.
@@ -763,8 +925,9 @@ def designs(
     bad = [k for k in kinds if k not in _KINDS]
     if bad or not kinds:
         raise ValueError(f"kinds must be a non-empty sequence of {_KINDS}, got {kinds!r}")
-    weights = _model_defaults(model)["weights"] if weights is None else weights
-    solver = ("active_set" if model == "rate" else "auto") if solver is None else solver
+    model = design_model(model)
+    weights = model.weights if weights is None else weights
+    solver = model.solver if solver is None else solver
     problems = vehicle_problems(
         N, W=(W if W is not None else disturbance_sets(model=model)) if robust else None, tail=tail, model=model
     )
@@ -777,7 +940,7 @@ def designs(
     return out
 
 
-def mpc(N: int = 800, tighten: bool = False, W=None, model: str = "rate", **options):
+def mpc(N: int = 800, tighten: bool = False, W=None, model="rate", **options):
     """The MPC of the vehicle's axes as one (`icjax.decoupled` of ``icjax.MPC`` per axis, which is
     the MPC of their block-diagonal problem), horizon ``N``, `icjax.MPC`'s defaults unless
     ``options`` say otherwise; ``tighten``: constraint-tightened under ``W`` (default the
@@ -789,22 +952,24 @@ def mpc(N: int = 800, tighten: bool = False, W=None, model: str = "rate", **opti
     return decoupled([MPC(p, tighten=tighten, **options) for p in problems])
 
 
-def _model_of(controller) -> str:
-    """The design model of a vehicle controller, from its state's size (6: rate, 4: double integrator)."""
+def _check_size(controller, model: DesignModel, name: str = "controller"):
     n = int(np.shape(controller.B)[0])
-    if n not in (4, 6):
-        raise ValueError(f"controller: a vehicle controller has 4 (double integrator) or 6 (rate model) states, got {n}")
-    return "rate" if n == 6 else "double_integrator"
+    if n != 2 * model.n:
+        raise ValueError(
+            f"{name}: a controller of the {model.name!r} design model has {2 * model.n} states (two axes), got {n}; "
+            "pass the controller's own design model as model="
+        )
 
 
-def loop_of(model: str = "rate", plant=None) -> tuple:
+def loop_of(model="rate", plant=None) -> tuple:
     """``(plant, output)`` that close a ``model`` design's loop around the vehicle (``plant``:
-    default `cascade_plant`): `rate_plant` and `rate_output`, or the plant and `output`."""
+    default `cascade_plant`): ``model.loop(plant)``, for the rate model `rate_plant` and
+    `rate_output`, for the double integrator the plant and `output`."""
     plant = cascade_plant() if plant is None else plant
-    return (rate_plant(plant), rate_output) if _check_model(model) == "rate" else (plant, output)
+    return design_model(model).loop(plant)
 
 
-def mismatch(controller, family, runs: int, key=0, plant=None, block: int = 256):
+def mismatch(controller, family, runs: int, key=0, plant=None, block: int = 256, model="rate"):
     """One-step errors of the design model along closed loops of ``controller`` around the
     cascade, gusts taken out: per step ``e_k = y_{k+1} - A y_k - B u_k - G w_k`` (controller
     coordinates, ``(runs, M, n)``, NumPy; ``G`` the gusts' columns, `gust_input`).
@@ -814,17 +979,19 @@ def mismatch(controller, family, runs: int, key=0, plant=None, block: int = 256)
     state and optionally gusts ``w (M, 2)``; ``plant`` is the vehicle (default `cascade_plant`;
     the model's loop is closed by `loop_of`). The gust's own part ``G w_k`` is exact
     (`gust_half_widths`), so what is left is the model's mismatch, whatever the gust did to the
-    loop. Runs are simulated in blocks of ``block``.
+    loop. Runs are simulated in blocks of ``block``. ``model``: the controller's `DesignModel`
+    (or its name); a controller of another size is refused.
     """
     from ._online import simulate_batch
     from .disturbances import prediction_errors
 
-    model = _model_of(controller)
+    model = design_model(model)
+    _check_size(controller, model)
     plant, out_map = loop_of(model, plant)
     k = jax.random.key(key) if isinstance(key, int) else key
     draw = jax.jit(jax.vmap(lambda i: family(jax.random.fold_in(k, i))))
     A, B = np.asarray(controller.A), np.asarray(controller.B)
-    G = np.kron(np.eye(2), gust_input(model))
+    G = np.kron(np.eye(2), model.gust)
     out = []
     for start in range(0, int(runs), int(block)):
         idx = jnp.arange(start, min(int(runs), start + int(block)), dtype=jnp.int32)
@@ -839,11 +1006,26 @@ def mismatch(controller, family, runs: int, key=0, plant=None, block: int = 256)
     return np.concatenate(out)
 
 
-def mismatch_box(controllers, family, runs: int, key=0, margin: float = 1.5, gust_bound=1.0, plant=None) -> tuple:
+class MismatchFit(NamedTuple):
+    """What `mismatch_box` measured and fitted (``errors=True``)."""
+
+    #: ``{"lateral": Polytope, "vertical": Polytope}``: the fitted boxes (`disturbance_sets`).
+    W: dict
+    #: ``{axis: (p, v)}``: the fitted half-widths of ``W`` (margin and gust term included).
+    half_widths: dict
+    #: ``{name: (n,)}``: the largest measured ``|e|`` per controller, before the margin.
+    peaks: dict
+    #: ``{name: (runs, M, n)}``: the one-step errors they were fitted from (`mismatch`).
+    errors: dict
+
+
+def mismatch_box(
+    controllers, family, runs: int, key=0, margin: float = 1.5, gust_bound=1.0, plant=None, model="rate", errors: bool = False
+):
     """Per axis, the box ``W`` that covers the cascade's one-step mismatch with a margin, plus gusts.
 
     `mismatch` along ``runs`` closed loops of every controller in ``controllers`` (the same
-    runs for each, one design model for all); per axis ``(p, v)``,
+    runs for each, all of the design model ``model``); per axis ``(p, v)``,
     `icjax.disturbances.fit_box` with ``margin`` over all of them and ``extra =
     gust_half_widths(gust_bound)`` (0 or None: no gust term); the rate model's box is flat on
     the command (`disturbance_sets`).
@@ -853,19 +1035,29 @@ def mismatch_box(controllers, family, runs: int, key=0, margin: float = 1.5, gus
     (W, errors_max)
         ``{"lateral": Polytope, "vertical": Polytope}`` and the largest measured ``|e|`` per
         controller (``{name: (n,)}`` for a dict of controllers, else by position), before the margin.
+    MismatchFit
+        With ``errors=True``: ``W``, its fitted half-widths, the peaks and the errors themselves
+        (``(runs, M, n)`` per controller, NumPy).
     """
     from .disturbances import fit_box
 
     named = controllers if isinstance(controllers, dict) else dict(enumerate(controllers))
-    models = {_model_of(c) for c in named.values()}
-    if len(models) != 1:
-        raise ValueError(f"controllers: one design model for all, got {sorted(models)}")
-    model = models.pop()
-    peaks = {name: np.max(np.abs(mismatch(c, family, runs, key, plant)), axis=(0, 1)) for name, c in named.items()}
+    model = design_model(model)
+    for name, c in named.items():
+        _check_size(c, model, f"controllers[{name!r}]")
+    measured = {}
+    peaks = {}
+    for name, c in named.items():
+        e = mismatch(c, family, runs, key, plant, model=model)
+        peaks[name] = np.max(np.abs(e), axis=(0, 1))
+        if errors:
+            measured[name] = e
+        del e
     top = np.max(np.stack(list(peaks.values())), axis=0)
-    extra = None if not gust_bound else gust_half_widths(gust_bound)
-    d = axis_model(model)[0].shape[0]  # states per axis; each axis's (p, v) are its first two
+    extra = None if not gust_bound else gust_half_widths(gust_bound, model.dt)
+    d = model.n  # states per axis; each axis's (p, v) are its first two
     half = {
         axis: fit_box(top[None, d * i : d * i + 2], margin=margin, extra=extra).box_bounds()[1] for i, axis in enumerate(AXES)
     }
-    return disturbance_sets(half, model=model), peaks
+    W = disturbance_sets(half, model=model)
+    return MismatchFit(W, half, peaks, measured) if errors else (W, peaks)

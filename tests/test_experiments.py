@@ -4,6 +4,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -55,3 +56,40 @@ def test_monte_carlo_quick(tmp_path):
     assert {r["controller"] for r in rows.values()} == {"IC", "IC safe", "MPC"}
     for name in ("hist_J_paper.png", "hist_ratio_paper.png", "monte_carlo.md", "runs_sample.npz"):
         assert (tmp_path / name).stat().st_size > 0
+
+
+def test_crazyflie_study_is_a_value():
+    """The script's settings are one immutable value per design model, no module state."""
+    from icjax import quadrotor as q
+
+    cf = load("crazyflie")
+    for name in ("MODEL", "PLANT", "OUTPUT", "MARGIN", "NXA", "configure"):
+        assert not hasattr(cf, name), name
+    rate, di = cf.study_of("rate"), cf.study_of(q.DOUBLE_INTEGRATOR_MODEL)
+    assert rate.model is q.RATE_MODEL and rate.output is q.rate_output and rate.margin == 0.05 and rate.fit_filtered
+    assert di.model is q.DOUBLE_INTEGRATOR_MODEL and di.output is q.output and di.margin == 0.0 and not di.fit_filtered
+    assert dict(rate.meta) == {"rate_limit": q.RATE_LIMIT} and dict(di.meta) == {}
+    with pytest.raises(AttributeError):
+        rate.margin = 0.0
+    r = np.zeros((5, 4))
+    assert cf.coords(rate, r).shape == (5, 6) and cf.coords(di, r).shape == (5, 4)
+    assert cf.start_state(rate, q.hover_state()).shape == (9,) and cf.start_state(di, q.hover_state()).shape == (7,)
+
+
+def test_mismatch_box_returns_what_it_fitted():
+    """mismatch_box(errors=True): W, its half-widths, the peaks and the errors they came from."""
+    import icjax
+    from icjax import quadrotor as q
+    from icjax.disturbances import fit_box
+
+    ctrl = q.designs(20, kinds=("lqr",), safe=False, robust=False, model="double_integrator")["lqr"].controller
+    family = icjax.references.waypoint_family(M=50, x0="plant", gusts=True, hold=(0.1, 0.1), limits=(3.0, 2.0))
+    fit = q.mismatch_box({"lqr": ctrl}, family, 4, key=3, model="double_integrator", errors=True)
+    assert isinstance(fit, q.MismatchFit) and fit.errors["lqr"].shape == (4, 50, 4)
+    np.testing.assert_array_equal(fit.peaks["lqr"], np.max(np.abs(fit.errors["lqr"]), axis=(0, 1)))
+    for i, axis in enumerate(q.AXES):
+        half = fit_box(fit.peaks["lqr"][None, 2 * i : 2 * i + 2], margin=1.5, extra=q.gust_half_widths()).box_bounds()[1]
+        np.testing.assert_array_equal(fit.half_widths[axis], half)
+        np.testing.assert_allclose(fit.W[axis].box_bounds()[1], half, rtol=1e-12)
+    with pytest.raises(ValueError, match="design model"):
+        q.mismatch_box([ctrl], family, 1, model="rate")  # a double integrator's controller is refused
