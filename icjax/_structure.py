@@ -20,18 +20,9 @@ import numpy as np
 
 from ._safety import FilterStructure
 from ._sets import SetStructure
+from .pairs._protocol import pad_leading as _pad
 
 __all__ = ["Structure", "structure_changed"]
-
-
-def _pad(a, shape, fill):
-    """``a`` padded with ``fill`` at the end of its leading axes up to ``shape``."""
-    a = np.asarray(a)
-    if any(s < t for s, t in zip(shape, a.shape)):
-        raise ValueError(f"cannot pad an array of shape {a.shape} down to {shape}")
-    out = np.full(tuple(shape) + a.shape[len(shape) :], fill, dtype=a.dtype)
-    out[tuple(slice(0, t) for t in a.shape[: len(shape)])] = a
-    return out
 
 
 @jax.tree_util.register_dataclass

@@ -25,11 +25,22 @@ from typing import Any, Callable, ClassVar, NamedTuple
 import jax
 import numpy as np
 
-__all__ = ["Pair", "PairPlan", "PairResult", "Method", "operations", "OPERATION_KINDS"]
+__all__ = ["Pair", "PairPlan", "PairResult", "Method", "operations", "OPERATION_KINDS", "pad_leading"]
 
 OPERATION_KINDS = ("mul", "add", "div", "cmp")
 """The kinds of `icjax.operation_counts`: multiplications, additions and subtractions,
 divisions, comparisons (of reals: ``<``, ``>``, the tests of ``|a|``, min and max)."""
+
+
+def pad_leading(a, shape, fill):
+    """``a`` padded with ``fill`` at the end of its leading axes up to ``shape`` (offline padding
+    of structures and pairs: the padding is inert by its ``valid`` flags)."""
+    a = np.asarray(a)
+    if any(s < t for s, t in zip(shape, a.shape)):
+        raise ValueError(f"cannot pad an array of shape {a.shape} down to {shape}")
+    out = np.full(tuple(shape) + a.shape[len(shape) :], fill, dtype=a.dtype)
+    out[tuple(slice(0, t) for t in a.shape[: len(shape)])] = a
+    return out
 
 
 def operations(mul: int = 0, add: int = 0, div: int = 0, cmp: int = 0) -> np.ndarray:

@@ -51,6 +51,7 @@ from scipy.spatial import ConvexHull, Delaunay, QhullError
 from .._linalg import matvec
 from .._validate import tolerance
 from ._protocol import Method, Pair, PairPlan, PairResult, operations
+from ._protocol import pad_leading as _pad
 
 __all__ = [
     "ClosedFormError",
@@ -132,16 +133,6 @@ class PairStructure(PairPlan):
 
     def assemble(self, outer, V_outer, V_inner) -> "InterpolationPair":
         return assemble_pair(self, V_outer, V_inner)
-
-
-def _pad(a, shape, fill):
-    """``a`` padded with ``fill`` at the end of its leading axes up to ``shape``."""
-    a = np.asarray(a)
-    if any(s < t for s, t in zip(shape, a.shape)):
-        raise ValueError(f"cannot pad an array of shape {a.shape} down to {shape}")
-    out = np.full(tuple(shape) + a.shape[len(shape) :], fill, dtype=a.dtype)
-    out[tuple(slice(0, t) for t in a.shape[: len(shape)])] = a
-    return out
 
 
 @jax.tree_util.register_dataclass
