@@ -20,8 +20,6 @@ from ._export_c import export_c
 from ._lp_loop import LPController
 from ._lqr import TrackingLQR, dlqr, feedforward, tracking_lqr
 from ._monte_carlo import CheckpointWarning, MonteCarloResult, monte_carlo
-from ._mpc import MPC, MPCSolveError
-from ._mpc_settings import MPCSettings
 from ._online import ControllerState, StepInfo, init, interpolate, simulate, simulate_batch, step
 from ._polytope import Polytope
 from ._problem import PAPER_WEIGHTS, TrackingProblem, paper_problem
@@ -31,6 +29,7 @@ from ._summary import RunSummary, summarize
 from ._sweep import sweep
 from ._trajectory import Status, Trajectory, tracking_cost
 from ._version import __version__ as __version__
+from .mpc import MPC, MPCSettings, MPCSolveError
 from .pairs import ClosedFormError
 
 __all__ = [

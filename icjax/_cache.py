@@ -5,6 +5,8 @@ compiled Monte Carlo chunks and family probes (`icjax.monte_carlo`: a repeated o
 study does not recompile), an MPC's compiled plant functions, the vehicle's discovered designs
 (`icjax.quadrotor.designs` at other horizons). Each such cache is an `LRU` owned by the module
 or object it serves, with a bound on its number of entries; ``cache.clear()`` empties it.
+The one cache bounded by bytes instead is the MPC's QPs by horizon length (`icjax.mpc.store`):
+a QP's size grows with its horizon by orders of magnitude, so a count would not bound memory.
 
 Keys are values (tuples of numbers, strings, bytes) or, for objects compared by identity
 (functions, controllers: pytrees of arrays are not hashable), `Same` wrappers, which hold the

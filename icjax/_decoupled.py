@@ -252,7 +252,7 @@ def decoupled(controllers) -> DecoupledController:
     controllers = list(controllers)
     if not controllers:
         raise ValueError("decoupled: controllers must hold at least one controller, got none")
-    from ._mpc import MPC, decoupled_mpc
+    from .mpc import MPC, decoupled_mpc
 
     if all(isinstance(c, MPC) for c in controllers):  # one MPC on the block-diagonal problem
         return decoupled_mpc(controllers)

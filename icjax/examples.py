@@ -13,9 +13,9 @@ Examples
 
 import numpy as np
 
-from ._mpc import MPC
 from ._polytope import Polytope
 from ._problem import TrackingProblem
+from .mpc import MPC
 from .references import random_references
 
 __all__ = ["random_plant", "integrator_chain", "weights", "mpc_runs"]

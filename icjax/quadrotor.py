@@ -56,14 +56,19 @@ the cascade against the model (`mismatch_box`) plus the gusts' bound (`gust_half
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._cache import LRU
 from ._polytope import Polytope
 from ._problem import TrackingProblem
+
+if TYPE_CHECKING:
+    from ._controllers import JaxController
+    from ._decoupled import DecoupledController
 
 __all__ = [
     "CrazyflieParams",
@@ -812,13 +817,14 @@ class AxisDesigns(NamedTuple):
     model; ``(y, v_y, z, v_z)`` and the commands for the double integrator), what
     `icjax.export_c` takes."""
 
-    lateral: object
-    vertical: object
-    controller: object
+    lateral: JaxController
+    vertical: JaxController
+    controller: DecoupledController
 
 
 _KINDS = ("ic", "eic", "lqr")
-_DISCOVERED: dict = {}  # (kind, axis, safe, W, weights) -> a design; other horizons re-assembled from its structure
+#: (kind, safe, solver, problem, weights) -> a design; other horizons are re-assembled from its structure
+_DISCOVERED = LRU(64)
 
 
 def _key(*arrays) -> bytes:
@@ -850,18 +856,15 @@ def _axis_design(kind: str, problem: TrackingProblem, weights: dict, safe: bool,
         ),
         _key(*(a for n in names for a in weights[n])),
     )
-    if key not in _DISCOVERED:
+    def design():
         w = {n: weights[n] for n in names}
         if kind == "ic":
-            ctrl = _design.design_ic(problem, high=w["high"], low=w["low"], safe=safe, solver=solver)
-        elif kind == "eic":
-            ctrl = _design.design_eic(problem, high=w["high"], mid=w["mid"], low=w["low"], safe=safe, solver=solver)
-        else:
-            ctrl = _design.design_lqr(problem, law=w["high"], low=w["low"], safe=safe)
-        if len(_DISCOVERED) >= 64:
-            _DISCOVERED.pop(next(iter(_DISCOVERED)))
-        _DISCOVERED[key] = ctrl
-    ctrl = _DISCOVERED[key]
+            return _design.design_ic(problem, high=w["high"], low=w["low"], safe=safe, solver=solver)
+        if kind == "eic":
+            return _design.design_eic(problem, high=w["high"], mid=w["mid"], low=w["low"], safe=safe, solver=solver)
+        return _design.design_lqr(problem, law=w["high"], low=w["low"], safe=safe)
+
+    ctrl = _DISCOVERED.get(key, design)
     if ctrl.horizon == problem.horizon and ctrl.tail == problem.tail:
         return ctrl
     # the horizon and the tail are static fields of the laws and enter nothing else (sets, cells, filter)
@@ -946,7 +949,7 @@ def mpc(N: int = 800, tighten: bool = False, W=None, model="rate", **options):
     ``options`` say otherwise; ``tighten``: constraint-tightened under ``W`` (default the
     model's `disturbance_sets`); ``model`` as in `vehicle_problems`."""
     from ._decoupled import decoupled
-    from ._mpc import MPC
+    from .mpc import MPC
 
     problems = vehicle_problems(N, W=(W if W is not None else disturbance_sets(model=model)) if tighten else None, model=model)
     return decoupled([MPC(p, tighten=tighten, **options) for p in problems])

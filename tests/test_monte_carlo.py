@@ -24,6 +24,7 @@ import icjax
 from axes import axis_controllers
 from icjax import quadrotor
 from icjax._monte_carlo import CheckpointWarning, _Checkpoint
+from xla import flags
 
 P = icjax.paper_problem()
 RUNS = 600
@@ -276,6 +277,7 @@ def test_bad_chunk_sizes(safe_ic, family, chunk):
 
 def _run_python(code, env=None, timeout=600):
     env = dict(os.environ, JAX_PLATFORMS="cpu", **(env or {}))
+    env["XLA_FLAGS"] = flags(*env.get("XLA_FLAGS", "").split())
     return subprocess.Popen(
         [sys.executable, "-c", textwrap.dedent(code)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
@@ -310,23 +312,6 @@ def test_resume_after_kill_9_gives_the_identical_result(safe_ic, family, tmp_pat
     assert all(f.stat().st_mtime_ns == t for f, t in stamps.items())  # not recomputed, not rewritten
     fresh = icjax.monte_carlo(safe_ic, family, runs, key=5, chunk=256, progress=False)
     np.testing.assert_array_equal(as_array(resumed), as_array(fresh))
-
-
-@pytest.mark.slow
-def test_identical_on_two_host_devices(study):
-    proc = _run_python(
-        STUDY
-        + f"""
-assert len(jax.devices()) == 2
-res = icjax.monte_carlo(ctrl, family, {RUNS}, key=7, chunk=256, progress=False)
-print("RESULT", np.stack([np.asarray(a, float) for a in res.summary]).tobytes().hex())
-""",
-        env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"},
-    )
-    out, err = proc.communicate(timeout=600)
-    assert proc.returncode == 0, err[-3000:]
-    got = np.frombuffer(bytes.fromhex(out.split("RESULT ")[1].strip())).reshape(as_array(study).shape)
-    np.testing.assert_array_equal(got, as_array(study))
 
 
 def _free_port():
@@ -479,9 +464,9 @@ def test_a_family_is_checked_against_the_plant(crazyflie):
 
 
 @pytest.mark.slow
-def test_a_plant_study_is_identical_on_two_devices_and_on_two_processes(crazyflie_study, tmp_path):
-    """The CRAZYFLIE study on two host devices of one process, and on two processes (gloo):
-    every process gets the full result, equal to the single-device one."""
+def test_a_plant_study_is_identical_on_two_devices(crazyflie_study, tmp_path):
+    """The CRAZYFLIE study on two host devices of one process equals the single-device one (the
+    runs sharded over the devices; over two processes, test_identical_on_two_processes)."""
     code = (
         """
 import jax
@@ -492,26 +477,10 @@ assert len(jax.devices()) == 2
         + CRAZYFLIE
         + f"""
 res = icjax.monte_carlo(ctrl, family, {PLANT_RUNS}, key=3, chunk=256, progress=False, plant=plant, output=q.output)
-np.save(OUT, np.stack([np.asarray(a, float) for a in res.summary]))
+np.save({str(tmp_path / "devices.npy")!r}, np.stack([np.asarray(a, float) for a in res.summary]))
 """
     )
-    devices = _run_python(
-        code.replace("OUT", repr(str(tmp_path / "devices.npy"))), env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-    )
+    devices = _run_python(code, env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
     _, err = devices.communicate(timeout=600)
     assert devices.returncode == 0, err[-3000:]
     np.testing.assert_array_equal(np.load(tmp_path / "devices.npy"), as_array(crazyflie_study))
-    port = _free_port()
-    head = """
-import jax
-jax.config.update("jax_cpu_collectives_implementation", "gloo")
-jax.distributed.initialize("127.0.0.1:{port}", num_processes=2, process_id={pid})
-"""
-    procs = [
-        _run_python(head.format(port=port, pid=i) + code.replace("OUT", repr(str(tmp_path / f"p{i}.npy")))) for i in range(2)
-    ]
-    for p in procs:
-        _, err = p.communicate(timeout=600)
-        assert p.returncode == 0, err[-3000:]
-    for i in range(2):
-        np.testing.assert_array_equal(np.load(tmp_path / f"p{i}.npy"), as_array(crazyflie_study))

@@ -1,6 +1,6 @@
 """Exactness and robustness of the trajectory-tracking MPC (eq. (14)), float64 throughout.
 
-The oracle is built here independently of `icjax._mpc`: the full optimal control problem of
+The oracle is built here independently of `icjax.mpc`: the full optimal control problem of
 eq. (1) with the states kept as variables (dynamics as equality constraints, no condensing),
 solved as ONE QP by quadprog (Goldfarb-Idnani, exact active set), or DAQP where quadprog's
 degeneracy limit is hit. With horizon ``N = M`` and a shrinking horizon the MPC closed loop must
@@ -390,19 +390,19 @@ def test_simulate_batch_qpsolvers_and_validation(problem):
 def test_qp_caches_share_one_budget(monkeypatch):
     """Several MPCs with shrinking horizons hold at most CACHE_BYTES of QPs together (a study of
     MPCs at N = 100..800 ran out of memory with a budget per MPC), and still solve exactly."""
-    import icjax._mpc as mpc_module
+    from icjax.mpc import store
 
     problem = icjax.paper_problem(horizon=40)
     r = references.sine(40)
     mpcs = [MPC(problem), MPC(problem, formulation="sparse"), MPC(problem, solver="quadprog")]
-    budget = 3 * max(mpc_module._nbytes(m._qp(40)) for m in mpcs)
+    budget = 3 * max(store.nbytes(m._qp(40)) for m in mpcs)
     for m in mpcs:
         m.clear_cache()
-    monkeypatch.setattr(mpc_module, "CACHE_BYTES", budget)
+    monkeypatch.setattr(store, "CACHE_BYTES", budget)
     costs = []
     for m in mpcs:
         tr = m.simulate(np.zeros(2), r)
         costs.append(float(icjax.tracking_cost(tr.x, tr.u, r, problem.Q, problem.R)))
-        assert sum(mpc_module._cached_bytes(o) for o in mpcs) <= budget
-    assert len(mpcs[0]._qps) < 40  # evicted (40 horizon lengths were built)
+        assert sum(o._store.nbytes for o in mpcs) <= budget
+    assert len(mpcs[0]._store) < 40  # evicted (40 horizon lengths were built)
     np.testing.assert_allclose(costs, costs[2], rtol=1e-7)

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from ._qp import Constraints, Layout, QPVectors
+from .qp import Constraints, Layout, QPVectors
 
 __all__ = ["SparseQP"]
 

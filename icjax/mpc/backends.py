@@ -1,7 +1,7 @@
 """QP solver adapters for the MPC: ProxSuite (dense and sparse), DAQP and PIQP through their own
 APIs, and any `qpsolvers` backend.
 
-Each adapter makes a *workspace* for one QP of the standard form of `icjax._qp` (a ProxSuite
+Each adapter makes a *workspace* for one QP of the standard form of `icjax.mpc.qp` (a ProxSuite
 ``QP``, a DAQP ``Model``, a PIQP solver, or the one-sided matrices qpsolvers takes), then solves
 it for the step vectors of one loop, returning one `QPSolution` type with the multipliers in
 one sign convention. A workspace is used by one thread at a time.
@@ -25,7 +25,7 @@ from typing import NamedTuple, Optional
 import numpy as np
 import scipy.sparse as sp
 
-from ._qp import QPVectors
+from .qp import QPVectors
 
 __all__ = ["QPSolution", "WarmStart", "make_backend", "BACKENDS", "QPSOLVERS_BACKENDS", "QPSOLVERS_DEFAULT_OPTIONS"]
 

@@ -11,7 +11,7 @@ import dataclasses
 import math
 from typing import Optional
 
-from ._qp_backends import BACKENDS
+from .backends import BACKENDS
 
 __all__ = ["MPCSettings", "SOLVERS", "FORMULATIONS", "WARM_STARTS", "DENSE_BACKENDS"]
 

@@ -3,7 +3,7 @@
 The QP data of each horizon length are fixed (`CondensedQP`: the inputs only; `SparseQP`: the
 states kept as variables, the dynamics as equalities); a step forms the vectors from ``x_k`` and
 the reference window, warm-starts from the shifted previous solution, and asks a backend adapter
-(`icjax._qp_backends`) for a `QPSolution`. One batched loop advances ``B`` closed loops in
+(`icjax.mpc.backends`) for a `QPSolution`. One batched loop advances ``B`` closed loops in
 lock-step, their QPs solved in parallel threads; ``simulate`` is a batch of one.
 
 With ``shrinking=True`` the horizon is ``N_k = min(N, M - k)``, so with ``N >= M`` the closed
@@ -26,26 +26,26 @@ satisfies ``X`` and ``U`` for every disturbance sequence in ``W`` once the first
 
 from __future__ import annotations
 
-import os
 import time
-import weakref
-from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple, Optional
 
 import jax
 import numpy as np
 
-from ._cache import LRU, Same
-from ._controllers import HostController
-from ._lqr import design_gain
-from ._mpc_settings import SOLVERS, MPCSettings
-from ._plant import check_plant, identity
-from ._problem import TrackingProblem, disturbance_vertices
-from ._qp import Constraints, QPVectors, shift, tightening
-from ._qp_backends import WarmStart, make_backend
-from ._qp_condensed import CondensedQP, Prediction
-from ._qp_sparse import SparseQP
-from ._trajectory import Status, Trajectory
+from .._cache import LRU, Same
+from .._controllers import HostController
+from .._lqr import design_gain
+from .._plant import check_plant, identity
+from .._problem import TrackingProblem, disturbance_vertices
+from .._trajectory import Trajectory
+from .backends import make_backend
+from .condensed import CondensedQP, Prediction
+from .loop import MPCSolveError, cold_solve, run, step_vectors
+from .qp import Constraints, tightening
+from .settings import SOLVERS, MPCSettings
+from .sparse import SparseQP
+from .store import QPStore
+from .warm_start import auto_mode
 
 __all__ = ["MPC", "MPCSolveError", "QPData", "decoupled_mpc"]
 
@@ -61,14 +61,8 @@ CONDENSED_MAX_VARIABLES_FIXED = 1000
 #: chains: DAQP on the condensed form is exact up to cond(H) = 6e10 and fails most steps from
 #: 7e12 (order 5, N = 60); the sparse form does not depend on it.
 CONDENSED_MAX_CONDITION = 1e10
-#: the memory the per-horizon QPs of all `MPC`s of the process hold together (least recently used dropped)
-CACHE_BYTES = 2 * 2**30
 #: the backend ``solver="auto"`` takes for each formulation (the fastest exact ones measured)
 AUTO_SOLVER = {"condensed": "daqp", "sparse": "piqp"}
-
-
-class MPCSolveError(RuntimeError):
-    """The MPC QP failed at some step and ``on_failure="raise"`` was requested."""
 
 
 class QPData(NamedTuple):
@@ -194,13 +188,12 @@ class MPC(HostController):
         self.on_failure, self.u_tol, self.tol = on_failure, float(u_tol), float(tol)
         self.tighten = bool(tighten)
         self._xc, self._uc = self._constraints(problem, self.horizon, self.tighten)
-        self._qps: dict = {}
-        _LIVE.add(self)
+        self._store = QPStore()  # the QPs by horizon length (one memory budget over every MPC)
         self._plants = LRU(4)  # (plant, output) -> their compiled batch functions
         self._pred: Optional[Prediction] = None
         self.formulation, self.choice = self._choose_formulation(formulation)
         self.solver = AUTO_SOLVER[self.formulation] if solver == "auto" else solver
-        self.warm_start = self._choose_warm_start(warm_start)
+        self.warm_start = auto_mode(self.solver) if warm_start == "auto" else warm_start
         self.eps_abs = self.tol * self._input_scale()
         self.backend = make_backend(self.solver, self.eps_abs, self.tol, int(max_iter), dense_backend, solver_options)
 
@@ -228,14 +221,6 @@ class MPC(HostController):
         width = float(np.max(width[np.isfinite(width)], initial=1.0))
         return float(np.linalg.eigvalsh(self.problem.R)[0]) * width
 
-    def _choose_warm_start(self, warm_start: str) -> str:
-        """``"auto"``: the shifted solution for DAQP (its active set), a cold start for ProxSuite
-        (measured under disturbances on the paper example: 1.2 ms cold against 5.2 ms shifted per
-        step; nominally the shift is exact and faster, 0.5 ms), none for the others."""
-        if warm_start != "auto":
-            return warm_start
-        return {"daqp": "shift", "proxsuite": "none"}.get(self.solver, "none")
-
     def _choose_formulation(self, formulation: str) -> tuple[str, str]:
         """The formulation and a sentence on why (the rule of ``formulation="auto"``)."""
         if formulation != "auto":
@@ -261,26 +246,13 @@ class MPC(HostController):
         return CondensedQP(self._pred, N, p.R, self._xc, self._uc)
 
     def _qp(self, N: int):
-        """The QP of horizon ``N``, from a cache of the most recently used ones. Every MPC of the
-        process shares ``CACHE_BYTES`` (a shrinking horizon needs one QP per length; at N = 800
-        they would not all fit in memory, and a study holds many MPCs): this one's oldest QPs go
-        first, then the oldest of the MPC holding the most."""
-        qp = self._qps.pop(N, None)
-        if qp is None:
-            p = self.problem
-            qp = self._condensed(N) if self.formulation == "condensed" else SparseQP(p.A, p.B, p.Q, p.R, N, self._xc, self._uc)
-            qp.nbytes = _nbytes(qp)
-            _make_room(self, qp.nbytes)
-        self._qps[N] = qp  # most recently used last
-        return qp
+        """The QP of horizon ``N`` (from this MPC's `QPStore`, built on first use)."""
+        p = self.problem
 
-    def _workspace(self, qp, thread: int = 0):
-        key = (self.backend.name, thread if self.backend.parallel else 0)
-        if key not in qp.cache:
-            if qp.cache:  # another thread's copy: its factorisations again
-                qp.nbytes += 2 * qp.nbytes // 3
-            qp.cache[key] = self.backend.workspace(qp)
-        return qp.cache[key]
+        def build(N):
+            return self._condensed(N) if self.formulation == "condensed" else SparseQP(p.A, p.B, p.Q, p.R, N, self._xc, self._uc)
+
+        return self._store.get(N, build)
 
     def prepare(self, M: int) -> float:
         """Build offline every QP (and solver workspace) a run of ``M`` steps needs; returns the
@@ -289,12 +261,12 @@ class MPC(HostController):
         of ProxSuite dense workspaces for ``N = M = 150``); `clear_cache` frees them."""
         t0 = time.perf_counter()
         for N in sorted({self.horizon_at(k, M) for k in range(M)}):
-            self._workspace(self._qp(N))
+            self._store.workspace(self._qp(N), self.backend)
         return time.perf_counter() - t0
 
     def clear_cache(self) -> None:
         """Drop the per-horizon QP data and solver workspaces."""
-        self._qps.clear()
+        self._store.clear()
 
     # ------------------------------------------------------------------ inspection
     def qp_data(self, x, reference, k: int = 0) -> QPData:
@@ -306,7 +278,7 @@ class MPC(HostController):
         """
         r = self._check_reference(reference)
         qp = self._qp(self.horizon_at(k, r.shape[0] - 1))
-        v = self._vectors(qp, np.asarray(x, dtype=float)[None], r[None], k)
+        v = step_vectors(qp, np.asarray(x, dtype=float)[None], r[None], k)
         dense = lambda M: M.toarray() if hasattr(M, "toarray") else np.asarray(M)
         return QPData(dense(qp.H), v.g[0], dense(qp.A), v.b[0], dense(qp.C), v.lo[0], v.hi[0], v.lb, v.ub)
 
@@ -315,8 +287,8 @@ class MPC(HostController):
         (inputs None on failure)."""
         r = self._check_reference(reference)
         qp = self._qp(self.horizon_at(k, r.shape[0] - 1))
-        v = self._vectors(qp, np.asarray(x, dtype=float)[None], r[None], k)
-        sol = self.backend.solve(self._workspace(qp), qp, _row(v, 0), WarmStart())
+        v = step_vectors(qp, np.asarray(x, dtype=float)[None], r[None], k)
+        sol = cold_solve(self, qp, v)
         return (None if sol.primal is None else self._inputs(qp, sol.primal)), sol
 
     def _inputs(self, qp, z) -> np.ndarray:
@@ -359,7 +331,7 @@ class MPC(HostController):
         x0 = np.asarray(x0, dtype=float)
         w = None if w is None else self._check_w(np.asarray(w, dtype=float)[None], M, plant, "w")
         x0 = self._check_x0s(x0[None], plant, output, w, "x0")
-        batch = self._run(x0, r[None], n_threads=1, w=w, plant=plant, output=output)
+        batch = run(self, x0, r[None], n_threads=1, w=w, plant=plant, output=output)
         return jax.tree_util.tree_map(lambda a: a[0], batch)
 
     def simulate_batch(self, x0s, references, n_threads: Optional[int] = None, w=None, plant=None, output=None) -> Trajectory:
@@ -385,7 +357,7 @@ class MPC(HostController):
         if w is not None:
             w = self._check_w(np.asarray(w, dtype=float), refs.shape[1] - 1, plant, "w", batch=len(x0s))
         x0s = self._check_x0s(x0s, plant, output, w, "x0s")
-        return self._run(x0s, refs, n_threads, w, plant=plant, output=output)
+        return run(self, x0s, refs, n_threads, w, plant=plant, output=output)
 
     def _check_w(self, w, M: int, plant, name: str, batch: Optional[int] = None) -> np.ndarray:
         """``w (B, M, ...)``: one sample per step; of the controller's state size without a plant."""
@@ -446,122 +418,6 @@ class MPC(HostController):
 
         return self._plants.get((Same(plant), Same(output)), compile_pair)
 
-    def _apply(self, k, u, ok, fallback):
-        """The input to apply and its status bits. Failure: the documented fallback."""
-        if not ok:
-            if self.on_failure == "raise":
-                raise MPCSolveError(f"MPC QP failed at step k = {k} (solver {self.solver!r}, {self.formulation} form)")
-            return self.project_u(np.zeros(self.problem.m) if fallback is None else fallback), int(Status.QP_FAILED)
-        uc = self._uc
-        if max(np.max(uc.D @ u - uc.hi), np.max(uc.lo - uc.D @ u)) > self.u_tol:
-            return self.project_u(u), int(Status.SATURATED)
-        return u, 0
-
-    def _vectors(self, qp, X, refs, k: int) -> QPVectors:
-        """The step vectors of every loop: states ``X (B, n)``, references ``refs (B, M+1, n)``;
-        the window ``(r_{k+1} .. r_{k+N})``, samples past ``r_M`` held at ``r_M``."""
-        idx = np.minimum(np.arange(k + 1, k + qp.N + 1), refs.shape[1] - 1)
-        return qp.vectors(X, refs[:, idx].reshape(len(X), -1))
-
-    def _shifted(self, qp, prev, prev_qp, has_plan, has_dual):
-        """Per loop, the previous step's plan shifted by one stage (None without a plan: the
-        fallback of a failed step) and the warm start (`WarmStart`) the ``warm_start`` mode
-        asks for."""
-        Bn = len(has_plan)
-        if prev is None:
-            return [None] * Bn, [WarmStart()] * Bn
-        lay, N0, N = qp.layout, prev_qp.N, qp.N
-        P = shift(prev["primal"], lay.primal, N0, N)
-        plans = [P[b] if has_plan[b] else None for b in range(Bn)]
-        if self.warm_start == "none":
-            return plans, [WarmStart()] * Bn
-        if self.warm_start == "shift":
-            Y, Z, ZB = (shift(prev[key], groups, N0, N) for key, groups in (("y", lay.eq), ("z", lay.ineq), ("zb", lay.primal)))
-        guesses = []
-        for b in range(Bn):
-            if plans[b] is None:
-                guesses.append(WarmStart())
-            elif self.warm_start == "shift" and has_dual[b]:
-                guesses.append(WarmStart(P[b], Y[b], Z[b], ZB[b]))
-            else:
-                guesses.append(WarmStart(P[b]))
-        return plans, guesses
-
-    def _run(self, x0s, refs, n_threads, w=None, plant=None, output=None) -> Trajectory:
-        """The batched loop over validated ``x0s (B, ...)``, ``refs (B, M+1, n)``, ``w (B, M, ...)``."""
-        p, backend = self.problem, self.backend
-        Bn, M, m = len(x0s), refs.shape[1] - 1, p.m
-        n_threads = max(1, min(int(n_threads or os.cpu_count() or 1), Bn)) if backend.parallel else 1
-        chunks = [c for c in np.array_split(np.arange(Bn), n_threads) if c.size]
-        order = np.concatenate(chunks)
-        xs = np.zeros((Bn, M + 1, p.n))
-        us = np.zeros((Bn, M, m))
-        status = np.zeros((Bn, M), np.int8)
-        times = np.zeros((Bn, M))
-        if plant is None:
-            xs[:, 0] = x0s
-        else:
-            advance, observe = self._compiled(plant, output)
-            plant_x = np.zeros((Bn, M + 1) + x0s.shape[1:])
-            plant_x[:, 0] = x0s
-            xs[:, 0] = observe(x0s)
-            w_plant = np.zeros((Bn, M, p.n)) if w is None else w
-        # Per loop: the last good plan (shifted through failures) and its multipliers.
-        prev, prev_qp = None, None
-        has_plan = np.zeros(Bn, dtype=bool)
-        has_dual = np.zeros(Bn, dtype=bool)
-
-        def solve(i, idx, qp, V, guesses):
-            ws = self._workspace(qp, i)
-            return [backend.solve(ws, qp, _row(V, b), guesses[b]) for b in idx]
-
-        pool = ThreadPoolExecutor(len(chunks)) if len(chunks) > 1 else None
-        try:
-            for k in range(M):
-                qp = self._qp(self.horizon_at(k, M))
-                X = xs[:, k]
-                V = self._vectors(qp, X, refs, k)
-                plans, guesses = self._shifted(qp, prev, prev_qp, has_plan, has_dual)
-                t0 = time.perf_counter()
-                if pool is None:
-                    results = solve(0, order, qp, V, guesses)
-                else:
-                    jobs = pool.map(solve, range(len(chunks)), chunks, *([a] * len(chunks) for a in (qp, V, guesses)))
-                    results = [sol for part in jobs for sol in part]
-                times[:, k] = (time.perf_counter() - t0) / Bn
-                new = {
-                    "primal": np.zeros((Bn, qp.nv)),
-                    "y": np.zeros((Bn, qp.A.shape[0])),
-                    "z": np.zeros((Bn, qp.C.shape[0])),
-                    "zb": np.zeros((Bn, qp.nv)),
-                }
-                for b, sol in zip(order, results):
-                    plan = plans[b]
-                    us[b, k], status[b, k] = self._apply(
-                        k, None if sol.primal is None else sol.primal[:m], sol.ok, None if plan is None else plan[:m]
-                    )
-                    if sol.ok:
-                        new["primal"][b] = sol.primal
-                        for key in ("y", "z", "zb"):
-                            if getattr(sol, key) is not None:
-                                new[key][b] = getattr(sol, key)
-                    elif plan is not None:
-                        new["primal"][b] = plan
-                    has_dual[b] = sol.ok and sol.z is not None
-                    has_plan[b] = sol.ok or plan is not None
-                prev, prev_qp = new, qp
-                if plant is None:
-                    xs[:, k + 1] = X @ p.A.T + us[:, k] @ p.B.T + (0.0 if w is None else w[:, k])
-                else:
-                    plant_x[:, k + 1] = advance(plant_x[:, k], us[:, k], w_plant[:, k])
-                    xs[:, k + 1] = observe(plant_x[:, k + 1])
-        finally:
-            if pool is not None:
-                pool.shutdown()
-        return Trajectory(
-            x=xs, u=us, c=np.zeros((Bn, M)), status=status, solve_time=times, plant_x=None if plant is None else plant_x
-        )
-
     def __repr__(self) -> str:
         return (
             f"MPC(solver={self.solver!r}, formulation={self.formulation!r}, horizon={self.horizon}, "
@@ -584,35 +440,3 @@ def decoupled_mpc(mpcs) -> MPC:
         raise ValueError(f"decoupled MPCs need one horizon, got {sorted(horizons)}")
     problem = TrackingProblem.decoupled([m.problem.with_horizon(m.horizon) for m in mpcs])
     return MPC(problem, **{**options[0], "horizon": None})
-
-
-#: every MPC alive in the process (their QP caches share CACHE_BYTES)
-_LIVE: "weakref.WeakSet[MPC]" = weakref.WeakSet()
-
-
-def _cached_bytes(mpc) -> int:
-    return sum(q.nbytes for q in mpc._qps.values())
-
-
-def _make_room(mpc, nbytes: int) -> None:
-    """Evict cached QPs until ``nbytes`` more fit in ``CACHE_BYTES`` over every live MPC."""
-    live = list(_LIVE)
-    total = sum(_cached_bytes(m) for m in live)
-    while total + nbytes > CACHE_BYTES:
-        victim = mpc if mpc._qps else max(live, key=_cached_bytes)
-        if not victim._qps:
-            return
-        total -= victim._qps.pop(next(iter(victim._qps))).nbytes
-
-
-def _nbytes(qp) -> int:
-    """An estimate of a QP's memory with its solver workspaces: its arrays, three times (the
-    backends copy and factorise ``H`` and ``C``)."""
-    arrays = [a for a in vars(qp).values() if isinstance(a, np.ndarray) or hasattr(a, "data")]
-    size = sum(a.nbytes if isinstance(a, np.ndarray) else a.data.nbytes for a in arrays)
-    return 3 * int(size)
-
-
-def _row(V: QPVectors, b: int) -> QPVectors:
-    """Loop ``b``'s vectors (the variable bounds are shared)."""
-    return QPVectors(V.g[b], V.b[b], V.lo[b], V.hi[b], V.lb, V.ub)

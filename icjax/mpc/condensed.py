@@ -7,7 +7,7 @@ At step ``k`` with horizon ``N`` the MPC solves
     s.t.  x_{k+l+1} = A x_{k+l} + B u_{k+l},  x_{k+l} in X (l = 1..N),  u_{k+l} in U.
 
 Eliminating the states (condensing), ``X = (x_{k+1}..x_{k+N}) = Phi x_k + Gamma U`` with
-``U = (u_k..u_{k+N-1})``, gives the dense QP in the standard form of `icjax._qp`
+``U = (u_k..u_{k+N-1})``, gives the dense QP in the standard form of `icjax.mpc.qp`
 
     min_U  1/2 U'HU + g'U   s.t.  lo <= C U <= hi,  lb <= U <= ub,
     H = Gamma'Qbar Gamma + Rbar,   g = Wx x_k - Wr rbar,   Wr = Gamma'Qbar,   Wx = Wr Phi,
@@ -18,14 +18,14 @@ Eliminating the states (condensing), ``X = (x_{k+1}..x_{k+N}) = Phi x_k + Gamma 
 ``l = 1..N``, then input rows for ``l = 0..N-1``). When ``U`` is a box its rows become the
 variable bounds ``lb, ub`` instead. ``H`` and ``C`` depend only on ``N``; a step only forms ``g``
 and the bounds. ``Gamma`` holds the powers ``A^l B``: for a plant with slow modes its
-conditioning grows like ``A^N`` (`icjax._qp_sparse` does not).
+conditioning grows like ``A^N`` (`icjax.mpc.sparse` does not).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from ._qp import Constraints, Layout, QPVectors
+from .qp import Constraints, Layout, QPVectors
 
 __all__ = ["Prediction", "CondensedQP"]
 

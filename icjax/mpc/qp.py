@@ -18,7 +18,7 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 
-from ._polytope import Polytope
+from .._polytope import Polytope
 
 __all__ = ["QPVectors", "Layout", "two_sided", "box_bounds", "tightening", "shift"]
 
