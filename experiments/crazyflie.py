@@ -69,7 +69,6 @@ from tqdm.auto import tqdm  # noqa: E402
 import icjax  # noqa: E402
 from icjax import plotting  # noqa: E402
 from icjax import quadrotor as q  # noqa: E402
-from icjax.disturbances import outside, prediction_errors  # noqa: E402
 from icjax.reporting import Results, machine, markdown_table, save_figure  # noqa: E402
 from icjax.reporting import c_step_ns as host_c_step_ns  # noqa: E402
 
@@ -238,11 +237,6 @@ def all_designs(model: q.DesignModel, N=M):
             }
         times[variant] = time.perf_counter() - t0
     return ctrls, times, info
-
-
-def axis_blocks(model: q.DesignModel):
-    """``(A, B)`` of both axes of ``model``, block-diagonal."""
-    return np.kron(np.eye(2), model.A), np.kron(np.eye(2), model.B)
 
 
 # ------------------------------------------------------------------------------------------ sizing
@@ -612,28 +606,6 @@ def c_step_ns(ctrl, model: q.DesignModel, repeats: int, workdir: Path) -> dict:
 
 
 # ------------------------------------------------------------------------------------------ Monte Carlo
-def hooks(W: dict, model: q.DesignModel):
-    """Per run: how far the one-step errors of the design model (gusts included, as W includes
-    them) left W (largest violation, steps outside), the largest |roll| and the most pivots."""
-    A6, B6 = axis_blocks(model)
-    # the rate model's W is flat (zero) on the commands, which the model predicts exactly: (p, v) only
-    pv = jnp.array(model.pv_index())
-    half = [W[a].box_bounds()[1][:2] for a in q.AXES]
-    Wp = icjax.Polytope.product([icjax.Polytope.box(-h, h) for h in half])
-
-    def w_out(traj, ref):
-        v, n = outside(prediction_errors(traj.x, traj.u, A6, B6)[..., pv], Wp)
-        return jnp.stack([v, n.astype(v.dtype)])
-
-    def roll(traj, ref):
-        return jnp.degrees(jnp.max(jnp.abs(traj.plant_x[:, 2])))
-
-    def pivots(traj, ref):  # the active set's pivots per step (every LP of the step together)
-        return jnp.asarray(0 if traj.pivots is None else jnp.max(traj.pivots), jnp.int32)
-
-    return {"W": w_out, "roll": roll, "pivots": pivots}
-
-
 def mc_row(name, res, base=None, n_base=0):
     t = res.table()
     ext = res.extra
@@ -866,7 +838,7 @@ def main(argv=None):
     #    `runs`, the others on the first `runs_others`), checkpointed: an interrupted run resumes
     t0 = time.perf_counter()
     W = q.disturbance_sets(model=model)
-    hk = hooks(W, model)
+    hk = q.vehicle_statistics(W, model)
     mc = {}
     ckpt = out / "checkpoints"
     order = sorted(ctrls, key=lambda n: (not n.endswith("robust safe"), n != "IC nominal"))  # the guarantee first
@@ -1050,12 +1022,12 @@ def guarantee_study(
             name = f"{KINDS[kind]} {variant}"
             if name in names:
                 ctrls[name] = d.controller
-    loops = {name: (family_of(study), study.plant, study.output, hooks(q.disturbance_sets(model=model), model)) for name in names}
+    loops = {name: (family_of(study), study.plant, study.output, q.vehicle_statistics(model=model)) for name in names}
     di = q.DOUBLE_INTEGRATOR_MODEL
     if f"LQR robust safe ({di.name.replace('_', ' ')})" in names:  # the same runs in the double integrators' coordinates
         name = f"LQR robust safe ({di.name.replace('_', ' ')})"
         ctrls[name] = q.designs(M, kinds=("lqr",), model=di)["lqr"].controller
-        loops[name] = (family_of(study, model=di), *q.loop_of(di), hooks(q.disturbance_sets(model=di), di))
+        loops[name] = (family_of(study, model=di), *q.loop_of(di), q.vehicle_statistics(model=di))
     if ZERO_COMMAND in names:
         ctrls[ZERO_COMMAND] = ctrls["IC nominal"]
         loops[ZERO_COMMAND] = (family_of(study, command="zero"), *loops["IC nominal"][1:])

@@ -120,6 +120,7 @@ __all__ = [
     "loop_of",
     "mismatch",
     "mismatch_box",
+    "vehicle_statistics",
     "MismatchFit",
 ]
 
@@ -1064,3 +1065,42 @@ def mismatch_box(
     }
     W = disturbance_sets(half, model=model)
     return MismatchFit(W, half, peaks, measured) if errors else (W, peaks)
+
+
+def vehicle_statistics(W=None, model="rate") -> dict:
+    """Per-run statistics of a vehicle study, as `icjax.monte_carlo`'s ``summaries=`` (each a
+    function of one run's trajectory and reference, computed inside the compiled loop):
+
+    - ``"W"``: ``(largest violation, steps outside)`` of the design model's one-step errors
+      (gusts included, as ``W`` includes them) against the ``(p, v)`` part of ``W`` (the rate
+      model's ``W`` is flat on the command, which the model predicts exactly):
+      `icjax.disturbances.outside` of `icjax.disturbances.prediction_errors`; a run whose
+      largest violation is <= 0 kept the robust guarantee's premise all run long;
+    - ``"roll"``: the largest ``|phi|`` of the vehicle [deg] (``plant_x[:, 2]``);
+    - ``"pivots"``: the most active-set pivots of a step (0 with the closed form).
+
+    ``W``: ``{axis: Polytope}`` (default `disturbance_sets` of ``model``); ``model``: the
+    designs' `DesignModel` (or its name).
+    """
+    from ._polytope import Polytope
+    from .disturbances import outside, prediction_errors
+
+    model = design_model(model)
+    W = disturbance_sets(model=model) if W is None else W
+    if set(W) != set(AXES):
+        raise ValueError(f"W must have the axes {AXES}, got {tuple(W)}")
+    A2, B2 = np.kron(np.eye(2), model.A), np.kron(np.eye(2), model.B)
+    pv = jnp.array(model.pv_index())
+    Wp = Polytope.product([Polytope.box(-W[a].box_bounds()[1][:2], W[a].box_bounds()[1][:2]) for a in AXES])
+
+    def w_out(traj, ref):
+        v, n = outside(prediction_errors(traj.x, traj.u, A2, B2)[..., pv], Wp)
+        return jnp.stack([v, n.astype(v.dtype)])
+
+    def roll(traj, ref):
+        return jnp.degrees(jnp.max(jnp.abs(traj.plant_x[:, 2])))
+
+    def pivots(traj, ref):  # every LP of the step together
+        return jnp.asarray(0 if traj.pivots is None else jnp.max(traj.pivots), jnp.int32)
+
+    return {"W": w_out, "roll": roll, "pivots": pivots}

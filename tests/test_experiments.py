@@ -93,3 +93,35 @@ def test_mismatch_box_returns_what_it_fitted():
         np.testing.assert_allclose(fit.W[axis].box_bounds()[1], half, rtol=1e-12)
     with pytest.raises(ValueError, match="design model"):
         q.mismatch_box([ctrl], family, 1, model="rate")  # a double integrator's controller is refused
+
+
+def test_vehicle_statistics_equal_the_runs_recomputed():
+    """q.vehicle_statistics inside monte_carlo: W's exit, the roll and the pivots of each run
+    equal those recomputed from the run simulated alone; a W too small is left on every run."""
+    import jax
+
+    import icjax
+    from icjax import quadrotor as q
+    from icjax.disturbances import outside, prediction_errors
+
+    model = q.DOUBLE_INTEGRATOR_MODEL
+    ctrl = q.designs(20, kinds=("lqr",), safe=False, robust=False, model=model)["lqr"].controller
+    family = icjax.references.waypoint_family(M=50, x0="plant", gusts=True, hold=(0.1, 0.1), limits=(3.0, 2.0))
+    plant, output = q.loop_of(model)
+    tiny = {a: icjax.Polytope.box(-1e-9 * np.ones(2), 1e-9 * np.ones(2)) for a in q.AXES}
+    stats = {"default": q.vehicle_statistics(model=model), "tiny": q.vehicle_statistics(tiny, model)}
+    for name, hooks in stats.items():
+        res = icjax.monte_carlo(ctrl, family, 6, key=2, plant=plant, output=output, summaries=hooks, progress=False)
+        W = q.disturbance_sets(model=model) if name == "default" else tiny
+        Wp = icjax.Polytope.product([icjax.Polytope.box(-W[a].box_bounds()[1][:2], W[a].box_bounds()[1][:2]) for a in q.AXES])
+        for i in (0, 5):
+            x0, r, w = family(jax.random.fold_in(jax.random.key(2), i))
+            tr = icjax.simulate(ctrl, x0, r, w=w, plant=plant, output=output)
+            e = prediction_errors(np.asarray(tr.x), np.asarray(tr.u), np.asarray(ctrl.A), np.asarray(ctrl.B))
+            v, n = outside(e[None][..., model.pv_index()], Wp)
+            np.testing.assert_allclose(res.extra["W"][i], [float(v[0]), float(n[0])], rtol=1e-9, atol=1e-15)
+            np.testing.assert_allclose(res.extra["roll"][i], np.degrees(np.max(np.abs(np.asarray(tr.plant_x)[:, 2]))), rtol=1e-12)
+        assert np.all(res.extra["pivots"] == 0)  # the LQR solves no LP
+    assert np.all(res.extra["W"][:, 0] > 0) and np.all(res.extra["W"][:, 1] > 0)  # the tiny W is left on every run
+    with pytest.raises(ValueError, match="W must have the axes"):
+        q.vehicle_statistics({"lateral": tiny["lateral"]}, model)
