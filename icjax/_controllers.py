@@ -102,6 +102,14 @@ class InputBox:
     upper: jax.Array
 
 
+def non_finite_bit(*arrays):
+    """`Status.NON_FINITE` where any of ``arrays`` (one step's, no batch axis) holds NaN or inf, else 0."""
+    bad = jnp.zeros((), bool)
+    for a in arrays:
+        bad = bad | ~jnp.all(jnp.isfinite(a))
+    return jnp.where(bad, int(Status.NON_FINITE), 0)
+
+
 class StepInfo(NamedTuple):
     """What one step did: ``c`` the interpolation coefficient(s), ``status`` the `Status` bits,
     ``pivots`` of the active-set solves (0 for the closed form)."""
@@ -233,7 +241,8 @@ class DesignedController(JaxController):
 
     def control(self, x, r, ff, memory):
         """The kind's law, saturation onto the box ``U`` (`Status.SATURATED`), and for safe
-        variants the projection onto ``S(x)`` (`Status.FILTERED`, `Status.EMPTY`)."""
+        variants the projection onto ``S(x)`` (`Status.FILTERED`, `Status.EMPTY`); a NaN or inf
+        in ``x`` or ``u`` sets `Status.NON_FINITE`."""
         law = self.law_input(x, r, ff, memory)
         lower, upper = self.box.lower, self.box.upper
         u = jnp.clip(law.u, lower, upper)
@@ -244,6 +253,7 @@ class DesignedController(JaxController):
             res = apply_filter(self.safety, x, u)
             u = res.u
             status = status | jnp.where(res.changed, int(Status.FILTERED), 0) | jnp.where(res.empty, int(Status.EMPTY), 0)
+        status = status | non_finite_bit(x, u)
         info = StepInfo(c=law.c, status=status.astype(STATUS_DTYPE), pivots=law.pivots.astype(jnp.int16))
         return u, info, law.memory
 

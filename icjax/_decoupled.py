@@ -230,8 +230,9 @@ def decoupled(controllers) -> DecoupledController:
     ValueError
         No controllers, or a stack of designs among them.
     TypeError
-        Something that is not a JAX controller (a host controller other than `icjax.MPC`, or
-        MPCs mixed with JAX controllers).
+        ``controllers`` not a sequence (None, a dict, a string), or something in it that is
+        not a JAX controller (a host controller other than `icjax.MPC`, or MPCs mixed with
+        JAX controllers).
 
     Examples
     --------
@@ -249,6 +250,8 @@ def decoupled(controllers) -> DecoupledController:
     """
     if isinstance(controllers, (JaxController, HostController)):
         raise ValueError("controllers must be a sequence of controllers, got a single controller")
+    if isinstance(controllers, (str, bytes, dict)) or not hasattr(controllers, "__iter__"):
+        raise TypeError(f"decoupled: controllers must be a sequence of controllers (a list), got {type(controllers).__name__}")
     controllers = list(controllers)
     if not controllers:
         raise ValueError("decoupled: controllers must hold at least one controller, got none")

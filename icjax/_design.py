@@ -42,6 +42,7 @@ from ._problem import PAPER_WEIGHTS, TrackingProblem, disturbance_vertices, pape
 from ._safety import assemble_filter, discover_filter
 from ._sets import assemble_set, assemble_vertices, max_invariant_set, set_structure, vertex_rows
 from ._structure import Structure
+from ._validate import check_weights
 from .pairs import METHODS, ClosedFormError
 from .pairs.closed_form import step_flops
 
@@ -290,7 +291,19 @@ def _assemble_float64(kind, structure, plant, weights, horizon, tail="zero"):
     returned as NumPy arrays like every other offline result."""
     with jax.enable_x64(True):
         weights = {k: tuple(np.asarray(w, dtype=float) for w in v) for k, v in weights.items()}
+        structure, plant, weights = _fresh_arrays((structure, plant, weights))
         return jax.device_get(assemble(kind, structure, plant, weights, horizon, tail))
+
+
+def _fresh_arrays(tree):
+    """``tree`` with every NumPy leaf copied into a new array.
+
+    JAX (0.10) caches the dtype-canonicalised value of a NumPy array by the array object, not
+    by the x64 setting: once a float32 trace has used ``problem.A`` (a plant closing over it, a
+    loop without x64), the cache holds its float32 copy, and the scoped-x64 assembly that is
+    given the same object receives that float32 buffer where it compiled for float64
+    (``RuntimeProgramInputMismatch``). New objects have no cache entry."""
+    return jax.tree_util.tree_map(lambda a: np.array(a) if isinstance(a, np.ndarray) else a, tree)
 
 
 # ---------------------------------------------------------------------------- design
@@ -309,6 +322,8 @@ def design(
     array sizes (``Structure.sizes()`` keys)."""
     if not isinstance(problem, TrackingProblem):
         raise ValueError(f"problem must be an icjax.TrackingProblem, got {type(problem).__name__}")
+    if not isinstance(safe, (bool, np.bool_)):
+        raise TypeError(f"safe must be True or False, got {safe!r}")
     box = _input_box(problem.U)
     structure = _at_least(discover(kind, problem, weights, safe, nest, solver), sizes)
     WV = None if problem.W is None else disturbance_vertices(problem.W)
@@ -439,8 +454,13 @@ def design_ic(
     Raises
     ------
     ValueError
-        Bad weights (shapes, ``R`` not PD, no stabilising DARE solution), ``U`` not a box,
-        ``Omega_o`` not inside ``Omega_v``, or sets too degenerate for the closed form.
+        Bad weights, named (``high: R must be positive definite ...``): not a pair ``(Q, R)``,
+        wrong shapes, NaN/inf, ``Q`` not symmetric PSD, ``R`` not symmetric PD (``R = 0``
+        too), no stabilising DARE solution; ``U`` not a box, ``Omega_o`` not inside
+        ``Omega_v``, or sets too degenerate for the closed form. `design_eic`, `design_lqr`
+        and `redesign` refuse the same weights.
+    TypeError
+        ``safe`` not a bool.
 
     Examples
     --------
@@ -572,6 +592,15 @@ def redesign(controller: JaxController, parts=None, **weights) -> JaxController:
     JaxController
         Of the same kind, arrays in the dtype of the weights.
 
+    Raises
+    ------
+    ValueError
+        A weight name the kind does not have, or concrete weights that a fresh design refuses
+        (not a pair, wrong shapes, NaN/inf, ``Q`` not symmetric PSD, ``R`` not symmetric PD
+        (``R = 0`` too), no stabilising DARE solution). Traced weights are not checked.
+    TypeError
+        Not a JAX controller.
+
     Examples
     --------
     New low-gain weights for a designed controller, in pure JAX (``jax.grad`` flows through it):
@@ -611,7 +640,8 @@ def redesign(controller: JaxController, parts=None, **weights) -> JaxController:
         allowed = ", ".join(f"{k}=" for k in controller.weights)
         raise ValueError(f"redesign: {type(controller).__name__} takes {allowed} only, got {unknown}")
     new = dict(controller.weights)
-    new.update({k: _weight_pair(v, k) for k, v in weights.items() if v is not None})
+    # the checks of a fresh design where the weights are concrete (traced ones cannot be tested)
+    new.update({k: check_weights(v, f"redesign: {k}", controller.A, controller.B) for k, v in weights.items() if v is not None})
     return assemble(type(controller), controller.structure, _plant_of(controller), new, controller.horizon, controller.tail)
 
 

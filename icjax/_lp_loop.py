@@ -127,10 +127,15 @@ class LPController(HostController):
         for k in range(M):
             y = np.asarray(observe(x), dtype=float)
             t0 = time.perf_counter()
-            u_raw, c, infeasible = self._law(y, r[k], ff, k)
+            finite = np.all(np.isfinite(y)) and np.all(np.isfinite(np.asarray(x, dtype=float)))
+            if finite:
+                u_raw, c, infeasible = self._law(y, r[k], ff, k)
+            else:  # no LP at a NaN or inf state: the run has failed, flagged from this step on
+                u_raw, c, infeasible = np.full(m, np.nan), np.zeros(len(ctrl.pairs)), False
             u = np.clip(u_raw, ctrl.box.lower, ctrl.box.upper)
             times[k] = time.perf_counter() - t0
             status[k] = (Status.SATURATED if np.any(np.abs(u - u_raw) > 1e-12) else 0) | (Status.INFEASIBLE if infeasible else 0)
+            status[k] |= 0 if finite and np.all(np.isfinite(u)) else Status.NON_FINITE
             x = A @ x + B @ u + w[k] if plant is None else np.asarray(plant(x, u, w[k]), dtype=float)
             xs.append(x)
             ys.append(y)

@@ -44,6 +44,7 @@ from ._online import rollout
 from ._plant import check_plant
 from ._progress import progress_bar as tqdm
 from ._summary import RunSummary, summarize
+from ._validate import check_callable
 
 try:
     import fcntl  # POSIX: the lock of a checkpoint's manifest
@@ -79,7 +80,12 @@ class MonteCarloResult:
     resumed_chunks: int = 0
 
     def table(self, tol: float = 1e-7) -> dict:
-        """Means, quantiles and counts of the study (violations above ``tol``)."""
+        """Means, quantiles and counts of the study (violations above ``tol``).
+
+        A run that failed with a NaN or inf in its states or inputs (`RunSummary.failed`) is
+        counted in "runs violating X or U" and in "runs with non-finite states or inputs"; the
+        cost statistics then read nan (they are not computed without it).
+        """
         s = self.summary
         J = np.asarray(s.cost)
         q = np.percentile(J, [50, 90, 99])
@@ -91,6 +97,7 @@ class MonteCarloResult:
             "p99 J": float(q[2]),
             "max J": float(J.max()),
             "runs violating X or U": int(np.sum(s.violating(tol))),
+            "runs with non-finite states or inputs": int(np.sum(s.failed())),
             "max violation of X": float(np.max(s.violation_x)),
             "max violation of U": float(np.max(s.violation_u)),
             "runs with infeasible steps": int(np.sum(s.infeasible > 0)),
@@ -103,11 +110,57 @@ class MonteCarloResult:
 
 
 def _as_key(key):
-    if isinstance(key, (int, np.integer)):
+    if isinstance(key, (int, np.integer)) and not isinstance(key, (bool, np.bool_)):
+        if not -(2**63) <= int(key) < 2**63:
+            raise ValueError(f"key must be an int in [-2**63, 2**63) (a 64-bit seed) or a scalar jax.random.key, got {key!r}")
         return jax.random.key(int(key))
     if not (isinstance(key, jax.Array) and jnp.issubdtype(key.dtype, jax.dtypes.prng_key) and key.shape == ()):
         raise ValueError(f"key must be an int or a scalar jax.random.key, got {key!r}")
     return key
+
+
+def _check_controller(controller):
+    """A JAX or host controller (``TypeError`` naming what it got otherwise)."""
+    if not isinstance(controller, (JaxController, HostController)):
+        raise TypeError(
+            "controller must be a JAX controller (icjax.design_ic, design_eic, design_lqr, decoupled) or a host "
+            f"controller (icjax.MPC), got {type(controller).__name__}"
+        )
+
+
+def _check_summaries(summaries, controller, family, key, plant, output) -> dict:
+    """``summaries`` a dict ``name -> fn(trajectory, reference)`` whose functions return one
+    numeric array per run, checked by ``jax.eval_shape`` on one run's `Trajectory` (traced,
+    not run, before anything is compiled)."""
+    if summaries is None:
+        return {}
+    if not isinstance(summaries, dict):
+        raise TypeError(f"summaries must be a dict name -> fn(trajectory, reference), got {type(summaries).__name__}")
+    for name, fn in summaries.items():
+        if not isinstance(name, str):
+            raise TypeError(f"summaries: the names must be strings, got {name!r}")
+        check_callable(fn, f"summaries[{name!r}]", "fn(trajectory, reference) -> an array per run")
+    if not summaries or isinstance(controller, HostController):
+        return dict(summaries)
+
+    def one_run(k):
+        out = family(k)
+        w = out[2][None] if len(out) == 3 else None
+        traj = rollout(controller, out[0][None], out[1][None], w, plant=plant, output=output)[0]
+        return jax.tree_util.tree_map(lambda a: a[0], traj), out[1]
+
+    traj, ref = jax.eval_shape(one_run, key)
+    for name, fn in summaries.items():
+        try:
+            got = jax.eval_shape(fn, traj, ref)
+        except Exception as err:  # noqa: BLE001  (report any failure of the user's function)
+            raise ValueError(f"summaries[{name!r}](trajectory, reference) failed on one run's Trajectory: {err}") from err
+        if not isinstance(got, jax.ShapeDtypeStruct) or not jnp.issubdtype(got.dtype, jnp.number):
+            what = type(got).__name__ if not isinstance(got, jax.ShapeDtypeStruct) else f"an array of dtype {got.dtype}"
+            raise ValueError(
+                f"summaries[{name!r}](trajectory, reference) must return one numeric array per run (any shape), got {what}"
+            )
+    return dict(summaries)
 
 
 def _count(name: str, value) -> int:
@@ -398,6 +451,9 @@ class _Checkpoint:
                 flat = {k: z[k] for k in z.files}
         except Exception as err:  # noqa: BLE001  (any failure to parse is damage)
             return f"unreadable ({type(err).__name__}: {err})", None
+        if set(flat) | {"summary.non_finite"} == keys and "summary.non_finite" not in flat:
+            # written before RunSummary counted non-finite steps: the count cannot be recovered
+            return "written by an icjax that did not count non-finite steps (no summary.non_finite)", None
         if set(flat) != keys or any(np.shape(a)[:1] < (length,) for a in flat.values()):
             return f"unreadable (holds arrays {sorted(flat)}, expected {sorted(keys)} of {length} runs or more)", None
         return "", _unflatten(flat)
@@ -497,9 +553,17 @@ def monte_carlo(
     Raises
     ------
     ValueError
-        ``runs`` or ``chunk`` not an integer ``>= 1``, a family of the wrong shape (or not
-        fitting ``plant``/``output``), a family that returns NaN or inf (naming the run), or a
-        checkpoint of another study or format.
+        Checked before anything is compiled: ``runs`` or ``chunk`` not an integer ``>= 1``,
+        an int ``key`` outside ``[-2**63, 2**63)``, a family of the wrong shape (or not fitting
+        ``plant``/``output``), a ``summaries`` function that fails on one run's `Trajectory` or
+        does not return one numeric array, or a checkpoint of another study or format; while
+        running, a family that returns NaN or inf (naming the run).
+    TypeError
+        ``controller`` not a controller, ``family`` or a ``summaries`` entry not callable.
+
+    A plant that returns NaN or inf does not raise: its runs are flagged
+    (`Status.NON_FINITE`), counted in ``summary.non_finite`` and as failed (violating) in
+    `MonteCarloResult.table`.
 
     Warns
     -----
@@ -523,6 +587,8 @@ def monte_carlo(
     True
     """
     t_start = time.perf_counter()
+    _check_controller(controller)
+    check_callable(family, "family", "family(key) -> (x0, reference) or (x0, reference, w)")
     runs = _count("runs", runs)
     chunk = None if chunk is None else _count("chunk", chunk)
     k = _as_key(key)
@@ -530,15 +596,13 @@ def monte_carlo(
     n = controller.problem.n if host else np.shape(controller.A)[-1]
     m = controller.problem.m if host else np.shape(controller.B)[-1]
     x0_spec, _ = _check_family(family, k, n, m, plant, output)  # (with disturbances when it returns three arrays)
-    hooks = dict(summaries or {})
+    if host and summaries:
+        raise ValueError("summaries: user statistics need a JAX controller")
+    hooks = _check_summaries(summaries, controller, family, k, plant, output)
     if host:
-        if hooks:
-            raise ValueError("summaries: user statistics need a JAX controller")
         chunk = int(chunk or 16)
         compute = _host_chunk(controller, family, k, plant, output)
     else:
-        if not isinstance(controller, JaxController):
-            raise TypeError(f"monte_carlo: expected a controller, got {type(controller).__name__}")
         devices = list(jax.devices() if devices is None else devices)
         quantum = BLOCK * len(devices)
         chunk = quantum * max(1, -(-(chunk or 8 * quantum) // quantum))

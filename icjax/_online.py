@@ -5,6 +5,8 @@ Per step ``k`` (DESIGN conventions), `JaxController.control`:
    of tracking laws at the optimal decomposition, LQR ``K x + l_k``);
 2. the plant saturates: ``u`` is clipped onto the box ``U`` (`Status.SATURATED`);
 3. safe variants project the input onto ``S(x)`` (`Status.FILTERED`, `Status.EMPTY`);
+4. a NaN or inf in the state or the input sets `Status.NON_FINITE` (in the closed loops with a
+   plant model, in the plant's state too): the run has failed, and the summaries say so;
 then ``x_{k+1} = A x_k + B u_k (+ w_k)``, or a plant model of your own,
 ``x_{k+1} = plant(x_k, u_k, w_k)`` with the controller at ``output(x_k)`` (``icjax._plant``).
 The feedforward sequences ``l_k`` of every law depend on the reference only and are computed
@@ -28,7 +30,7 @@ from ._controllers import Decomposition, HostController, JaxController, StepInfo
 from ._linalg import cast, matvec
 from ._plant import check_plant, identity
 from ._summary import summary_end, summary_init, summary_step
-from ._trajectory import Trajectory
+from ._trajectory import Status, Trajectory
 from ._validate import tolerance
 
 __all__ = ["ControllerState", "StepInfo", "init", "step", "simulate", "simulate_batch", "interpolate"]
@@ -305,6 +307,9 @@ def rollout(controller, x0, reference, w=None, trajectory: bool = True, summary:
         else:
             y = observe(x)
             u, info, memory = jax.vmap(controller.control)(y, r, ff, memory)
+            # the plant's own state too: a NaN the output does not show still fails the run
+            flag = jnp.where(_finite_runs(x), 0, int(Status.NON_FINITE)).astype(info.status.dtype)
+            info = info._replace(status=info.status | flag)
             x_next = move(x, u, w_zero if wk is None else wk)
         if summary:
             acc = summary_step(acc, y, u, r, info.status, controller)
@@ -326,7 +331,13 @@ def rollout(controller, x0, reference, w=None, trajectory: bool = True, summary:
         traj = Trajectory(
             x=x, u=u, c=c, status=status, reference_outside=outside, pivots=pivots, plant_x=None if plant is None else path
         )
-    return traj, (summary_end(acc, y_M, R[-1], controller) if summary else None)
+    summary_M = summary_end(acc, y_M, R[-1], controller, None if plant is None else _finite_runs(x_M)) if summary else None
+    return traj, summary_M
+
+
+def _finite_runs(x):
+    """Per run of a batch ``x (B, ...)``: every entry finite."""
+    return jnp.all(jnp.isfinite(x.reshape(x.shape[0], -1)), axis=1)
 
 
 def _as_float(x0, reference):

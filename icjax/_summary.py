@@ -19,7 +19,17 @@ from ._trajectory import Status, Trajectory
 
 __all__ = ["RunSummary", "summarize", "SummaryState", "summary_init", "summary_step", "summary_end"]
 
-_COUNTED = (Status.SATURATED, Status.INFEASIBLE, Status.FILTERED, Status.EMPTY, Status.QP_FAILED, Status.MAX_PIVOTS)
+#: the `RunSummary` field that counts each `Status` bit's steps (every bit has one; NON_FINITE
+#: also counts steps whose x or u is non-finite without the bit, and a non-finite x_M)
+_COUNTED = {
+    "saturated": Status.SATURATED,
+    "infeasible": Status.INFEASIBLE,
+    "filtered": Status.FILTERED,
+    "empty": Status.EMPTY,
+    "qp_failed": Status.QP_FAILED,
+    "max_pivots": Status.MAX_PIVOTS,
+    "non_finite": Status.NON_FINITE,
+}
 
 
 class RunSummary(NamedTuple):
@@ -37,6 +47,11 @@ class RunSummary(NamedTuple):
         The number of steps with that `Status` bit.
     final_error : array
         ``||x_M - r_M||``.
+    non_finite : int array
+        The number of steps ``k < M`` whose state or input held NaN or inf (`Status.NON_FINITE`,
+        or found so in ``x_k``, ``u_k`` where the loop did not set the bit), plus one if the final
+        state ``x_M`` (with a plant model: or the plant's) does. Such a run has failed: its
+        cost and violations are not numbers to trust, and `violating` counts it.
     """
 
     cost: jax.Array
@@ -49,10 +64,22 @@ class RunSummary(NamedTuple):
     qp_failed: jax.Array
     final_error: jax.Array
     max_pivots: jax.Array = 0
+    non_finite: jax.Array = 0
 
     def violating(self, tol: float = 1e-7):
-        """Runs whose states left ``X`` or inputs left ``U`` by more than ``tol``."""
-        return (np.asarray(self.violation_x) > tol) | (np.asarray(self.violation_u) > tol)
+        """Runs whose states left ``X`` or inputs left ``U`` by more than ``tol``, or that failed
+        with a NaN or inf (`failed`): a failed run is never counted as clean."""
+        vx, vu = np.asarray(self.violation_x), np.asarray(self.violation_u)
+        return (vx > tol) | (vu > tol) | self.failed()
+
+    def failed(self):
+        """Runs whose states or inputs held NaN or inf (``non_finite > 0``, or a summary whose
+        cost or violations are not finite)."""
+        numbers = (self.cost, self.violation_x, self.violation_u)
+        bad = np.asarray(self.non_finite) > 0
+        for a in numbers:
+            bad = bad | ~np.isfinite(np.asarray(a))
+        return bad
 
 
 class SummaryState(NamedTuple):
@@ -83,31 +110,36 @@ def summary_init(batch_shape, dtype) -> SummaryState:
     return SummaryState(cost=zero, violation_x=zero, violation_u=zero, counts=counts)
 
 
+def _all_finite(a):
+    return jnp.all(jnp.isfinite(a), axis=-1)
+
+
 def summary_step(acc: SummaryState, x, u, r, status, problem) -> SummaryState:
-    """Fold in step ``k``: ``(x_k - r_k)'Q(x_k - r_k) + u_k'R u_k``, violations of ``x_k``, ``u_k``."""
+    """Fold in step ``k``: ``(x_k - r_k)'Q(x_k - r_k) + u_k'R u_k``, violations of ``x_k``, ``u_k``,
+    one count per `Status` bit (NON_FINITE also where ``x_k`` or ``u_k`` is non-finite without it)."""
+    hits = {name: (status & int(f)) != 0 for name, f in _COUNTED.items()}
+    hits["non_finite"] = hits["non_finite"] | ~_all_finite(x) | ~_all_finite(u)  # a trajectory of any loop
     return SummaryState(
         cost=acc.cost + _quad(x - r, problem.Q) + _quad(u, problem.R),
         violation_x=jnp.maximum(acc.violation_x, problem.X.violation(x)),
         violation_u=jnp.maximum(acc.violation_u, problem.U.violation(u)),
-        counts=tuple(n + ((status & int(f)) != 0).astype(jnp.int32) for n, f in zip(acc.counts, _COUNTED)),
+        counts=tuple(n + hits[name].astype(jnp.int32) for n, name in zip(acc.counts, _COUNTED)),
     )
 
 
-def summary_end(acc: SummaryState, x_M, r_M, problem) -> RunSummary:
-    """The terminal term ``(x_M - r_M)'Q(x_M - r_M)``, the violation of ``x_M``, and the summary."""
+def summary_end(acc: SummaryState, x_M, r_M, problem, plant_finite=None) -> RunSummary:
+    """The terminal term ``(x_M - r_M)'Q(x_M - r_M)``, the violation of ``x_M``, and the summary
+    (``plant_finite``: whether the plant's final state is finite, with a plant model)."""
     e = x_M - r_M
-    counts = acc.counts
+    counts = dict(zip(_COUNTED, acc.counts))
+    finite_M = _all_finite(x_M) if plant_finite is None else _all_finite(x_M) & plant_finite
+    counts["non_finite"] = counts["non_finite"] + (~finite_M).astype(jnp.int32)
     return RunSummary(
         cost=acc.cost + _quad(e, problem.Q),
         violation_x=jnp.maximum(jnp.maximum(acc.violation_x, problem.X.violation(x_M)), 0.0),
         violation_u=jnp.maximum(acc.violation_u, 0.0),
-        saturated=counts[0],
-        infeasible=counts[1],
-        filtered=counts[2],
-        empty=counts[3],
-        qp_failed=counts[4],
         final_error=jnp.linalg.norm(e, axis=-1),
-        max_pivots=counts[5],
+        **counts,
     )
 
 
@@ -125,7 +157,9 @@ def summarize(trajectory: Trajectory, reference, problem) -> RunSummary:
     Returns
     -------
     RunSummary
-        Every field with the batch axes of ``trajectory``.
+        Every field with the batch axes of ``trajectory``. A run whose states or inputs hold
+        NaN or inf (`Status.NON_FINITE`, or found so here) has ``non_finite > 0`` and is
+        counted by `RunSummary.violating`: it has failed, whatever its violations read.
 
     Examples
     --------
@@ -144,4 +178,9 @@ def summarize(trajectory: Trajectory, reference, problem) -> RunSummary:
         return summary_step(acc, *step, problem), None
 
     acc, _ = jax.lax.scan(fold, summary_init(x.shape[:-2], x.dtype), tuple(time_major))
-    return summary_end(acc, x[..., -1, :], r[..., -1, :], problem)
+    plant_finite = None
+    if trajectory.plant_x is not None:  # the plant's final state, as the loops' own summaries check it
+        batch = x.shape[:-2]
+        last = jnp.asarray(trajectory.plant_x)[(slice(None),) * len(batch) + (-1,)]
+        plant_finite = _all_finite(last.reshape(batch + (-1,)))
+    return summary_end(acc, x[..., -1, :], r[..., -1, :], problem, plant_finite)

@@ -17,7 +17,13 @@ class Status(enum.IntFlag):
     """What happened at one step, as bits (a step can be saturated and filtered at once).
 
     The same bits are returned by ``icjax.step``, stored per step in ``Trajectory.status``
-    (``int8``) and returned by the generated C code.
+    (``int8``: 64 is the last bit it holds) and returned by the generated C code.
+
+    ``NON_FINITE`` is set on every step whose state or input is NaN or inf, so on the step where
+    one first appears (a plant that returns NaN at step ``k`` gives a NaN ``x_{k+1}``: step
+    ``k + 1`` is the first flagged; a NaN ``x_M`` shows in the summaries, `icjax.RunSummary`).
+    A run with such a step failed: `icjax.summarize` and `icjax.monte_carlo` count it as
+    violating, never as clean.
     """
 
     OK = 0
@@ -27,6 +33,7 @@ class Status(enum.IntFlag):
     EMPTY = 8  #: ``S(x)`` was empty (``x`` outside ``Omega_v``): nothing could be guaranteed
     QP_FAILED = 16  #: MPC: the QP failed; the shifted previous plan was applied
     MAX_PIVOTS = 32  #: the active-set LP solve hit its pivot limit: the low-gain fallback was used
+    NON_FINITE = 64  #: the state ``x_k`` (with a plant model: the plant's state too) or the input ``u_k`` holds NaN or inf
 
 
 STATUS_DTYPE = jnp.int8
@@ -54,8 +61,8 @@ class Trajectory:
         not interpolate; for `icjax.decoupled` the parts' concatenated, ``(M, sum_i size(c_i))``
         (`DecoupledController.split_c`).
     status : int8 array (M,)
-        `Status` bits per step; ``saturated``, ``infeasible``, ``filtered``, ``empty`` and
-        ``qp_failed`` are boolean views of them.
+        `Status` bits per step; ``saturated``, ``infeasible``, ``filtered``, ``empty``,
+        ``qp_failed``, ``max_pivots`` and ``non_finite`` are boolean views of them.
     solve_time : array (M,) or None
         Seconds per step (host controllers such as `MPC`).
     reference_outside : bool array (M,) or None
@@ -109,6 +116,11 @@ class Trajectory:
     def max_pivots(self):
         """Steps whose active-set LP solve reached its pivot limit (the fallback was applied)."""
         return has(self.status, Status.MAX_PIVOTS)
+
+    @property
+    def non_finite(self):
+        """Steps whose state or input held NaN or inf (the run failed from the first of them)."""
+        return has(self.status, Status.NON_FINITE)
 
 
 def tracking_cost(x, u, r, Q, R):

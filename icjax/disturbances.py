@@ -29,6 +29,7 @@ from scipy.spatial import Delaunay
 
 from ._polytope import Polytope
 from ._problem import disturbance_vertices
+from ._validate import check_number, check_polytope
 
 __all__ = ["uniform", "vertex", "gaussian", "prediction_errors", "fit_box", "outside"]
 
@@ -42,7 +43,13 @@ def uniform(W: Polytope):
     >>> w = icjax.disturbances.uniform(W)(jax.random.key(0), 150)
     >>> w.shape, bool(np.all(np.abs(w) <= 0.05))
     ((150, 2), True)
+
+    Raises
+    ------
+    TypeError
+        ``W`` not an `icjax.Polytope` (`vertex` and `gaussian` too).
     """
+    check_polytope(W, "W")
     box = W.box_bounds()
     if box is not None:
         lo, hi = (jnp.asarray(a) for a in box)
@@ -73,7 +80,7 @@ def vertex(W: Polytope):
     >>> bool(np.all(np.isclose(np.abs(w), 0.05)))     # a corner of W at every step
     True
     """
-    V = jnp.asarray(disturbance_vertices(W))
+    V = jnp.asarray(disturbance_vertices(check_polytope(W, "W")))
     return lambda key, M: V[jax.random.randint(key, (M,), 0, V.shape[0])]
 
 
@@ -87,8 +94,16 @@ def gaussian(W: Polytope, sigma: float = 0.5):
     >>> w = icjax.disturbances.gaussian(W, sigma=0.5)(jax.random.key(0), 1000)
     >>> bool(np.all(np.abs(w) <= 0.05 + 1e-12))
     True
+
+    Raises
+    ------
+    ValueError
+        ``sigma`` not a finite number ``> 0`` (NaN would draw NaN disturbances).
+    TypeError
+        ``W`` not an `icjax.Polytope`, ``sigma`` not a number.
     """
-    V = disturbance_vertices(W)
+    sigma = check_number(sigma, "sigma", 0.0, open_low=True)
+    V = disturbance_vertices(check_polytope(W, "W"))
     F, g = (jnp.asarray(a) for a in W._np())
     centre = (V.max(axis=0) + V.min(axis=0)) / 2
     std, c = jnp.asarray(sigma * (V.max(axis=0) - V.min(axis=0)) / 2), jnp.asarray(centre)
@@ -152,7 +167,19 @@ def fit_box(errors, margin: float = 1.5, extra=None) -> Polytope:
 def outside(errors, W: Polytope):
     """How far errors ``(..., M, n)`` leave ``W``, per run: ``(largest violation (...), steps
     outside (...))`` with the violation ``max_i (F e - g)_i`` (``<= 0``: inside). Pure JAX
-    (usable as a `icjax.monte_carlo` summary)."""
+    (usable as a `icjax.monte_carlo` summary).
+
+    Raises
+    ------
+    ValueError
+        ``errors`` not ``(..., M, n)`` with ``n`` the dimension of ``W`` (shapes only: it works
+        under ``jit``).
+    TypeError
+        ``W`` not an `icjax.Polytope`.
+    """
+    check_polytope(W, "W")
+    if np.ndim(errors) < 2 or np.shape(errors)[-1] != W.dim:
+        raise ValueError(f"errors must have shape (..., M, {W.dim}) (W is in R^{W.dim}), got {np.shape(errors)}")
     F, g = (jnp.asarray(a) for a in W._np())
     errors = jnp.asarray(errors)
     v = jnp.max(errors @ F.T.astype(errors.dtype) - g.astype(errors.dtype), axis=-1)

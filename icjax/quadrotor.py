@@ -65,6 +65,7 @@ import numpy as np
 from ._cache import LRU
 from ._polytope import Polytope
 from ._problem import TrackingProblem
+from ._validate import check_fields, check_number
 
 if TYPE_CHECKING:
     from ._controllers import JaxController
@@ -128,14 +129,7 @@ __all__ = [
 STATE_NAMES = ("y", "z", "phi", "v_y", "v_z", "omega", "i_phi")
 
 
-class CrazyflieParams(NamedTuple):
-    """Published Crazyflie 2.x parameters and the cascade's timing (SI units).
-
-    ``torque_max = 0.6 l``: the full thrust budget on a lever arm ``l``. ``roll_max`` bounds
-    the roll reference (30 deg). ``i_limit`` clamps the roll PID's integral (anti-windup,
-    20 deg s as the firmware's roll integration limit).
-    """
-
+class _Params(NamedTuple):
     mass: float = 0.03
     inertia: float = 2.3951e-5
     arm: float = 0.0397
@@ -148,12 +142,92 @@ class CrazyflieParams(NamedTuple):
     dt_inner: float = 1e-3
 
 
-class AttitudeGains(NamedTuple):
-    """Roll controller ``tau = kp e + ki i_phi - kd omega`` with ``e = phi_ref - phi`` [N m/rad]."""
+#: What each parameter must be: (low, high, open_low, open_high) of `check_number` (SI units)
+_PARAM_BOUNDS = {
+    "mass": (0.0, None, True),
+    "inertia": (0.0, None, True),
+    "arm": (0.0, None, True),
+    "thrust_max": (0.0, None, True),
+    "torque_max": (0.0, None, True),
+    "g": (0.0, None, True),
+    "roll_max": (0.0, float(np.pi / 2), True, True),
+    "i_limit": (0.0, None, False),
+    "dt": (0.0, None, True),
+    "dt_inner": (0.0, None, True),
+}
 
+
+def _inner_steps(params) -> int:
+    """``dt / dt_inner``, refused unless a positive integer."""
+    ok = params.dt > 0 and params.dt_inner > 0
+    ratio = params.dt / params.dt_inner if ok else 0.0
+    if not ok or abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+        raise ValueError(f"CrazyflieParams: dt ({params.dt}) must be a positive integer multiple of dt_inner ({params.dt_inner})")
+    return int(round(ratio))
+
+
+class CrazyflieParams(_Params):
+    """Published Crazyflie 2.x parameters and the cascade's timing (SI units).
+
+    ``torque_max = 0.6 l``: the full thrust budget on a lever arm ``l``. ``roll_max`` bounds
+    the roll reference (30 deg). ``i_limit`` clamps the roll PID's integral (anti-windup,
+    20 deg s as the firmware's roll integration limit).
+
+    Fields: ``mass``, ``inertia``, ``arm``, ``thrust_max``, ``torque_max``, ``g``,
+    ``roll_max``, ``i_limit``, ``dt``, ``dt_inner``.
+
+    Raises
+    ------
+    ValueError
+        At construction (and `_replace`), naming the field: a parameter that is NaN or inf, a
+        mass, inertia, arm, thrust or torque limit, ``g``, ``dt`` or ``dt_inner`` that is not
+        ``> 0``, ``roll_max`` outside ``(0, pi/2)``, ``i_limit < 0``, or ``dt`` not an integer
+        multiple of ``dt_inner``. Traced fields (``jit``, ``grad`` over a parameter) are not
+        checked.
+    TypeError
+        A field that is not a number (a string, a bool).
+    """
+
+    __slots__ = ()
+
+    def __new__(cls, *args, **kwargs):
+        self = super().__new__(cls, *args, **kwargs)
+        if check_fields(cls.__name__, self._asdict(), _PARAM_BOUNDS):
+            _inner_steps(self)
+        return self
+
+    def _replace(self, **changes):
+        return type(self)(**{**self._asdict(), **changes})
+
+
+class _Gains(NamedTuple):
     kp: float
     ki: float
     kd: float
+
+
+class AttitudeGains(_Gains):
+    """Roll controller ``tau = kp e + ki i_phi - kd omega`` with ``e = phi_ref - phi`` [N m/rad].
+
+    Raises
+    ------
+    ValueError
+        At construction, naming the gain: ``kp`` not ``> 0``, ``ki`` or ``kd`` negative, or a
+        gain NaN or inf (a negative gain drives the roll away: the vehicle flips). Traced
+        gains are not checked.
+    TypeError
+        A gain that is not a number.
+    """
+
+    __slots__ = ()
+
+    def __new__(cls, *args, **kwargs):
+        self = super().__new__(cls, *args, **kwargs)
+        check_fields(cls.__name__, self._asdict(), {"kp": (0.0, None, True), "ki": (0.0, None, False), "kd": (0.0, None, False)})
+        return self
+
+    def _replace(self, **changes):
+        return type(self)(**{**self._asdict(), **changes})
 
 
 #: The authors' roll PID (Kp 0.3, Ki 1e-4, Kd 3e-3 in SI units on the torque).
@@ -168,10 +242,8 @@ def pd_gains(params: CrazyflieParams = CrazyflieParams(), bandwidth: float = 100
     damping``), ``ki = 0``. The default (100 rad/s, 0.8) trades the published PID's 12.7 %
     overshoot for 1.4 % and settles faster (2 % in 37 ms against 51 ms for small steps).
     """
-    if not bandwidth > 0:
-        raise ValueError(f"bandwidth must be > 0 rad/s, got {bandwidth!r}")
-    if not damping > 0:
-        raise ValueError(f"damping must be > 0, got {damping!r}")
+    bandwidth = check_number(bandwidth, "bandwidth (rad/s)", 0.0, open_low=True)
+    damping = check_number(damping, "damping", 0.0, open_low=True)
     I = params.inertia
     return AttitudeGains(kp=I * bandwidth**2, ki=0.0, kd=2.0 * damping * bandwidth * I)
 
@@ -230,13 +302,6 @@ def thrust_and_roll(u, params: CrazyflieParams = CrazyflieParams(), mapping: str
     return jnp.clip(F, 0.0, params.thrust_max), jnp.clip(phi_ref, -params.roll_max, params.roll_max)
 
 
-def _substeps(params: CrazyflieParams) -> int:
-    ratio = params.dt / params.dt_inner
-    if not (params.dt > 0 and params.dt_inner > 0) or abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-        raise ValueError(f"params: dt ({params.dt}) must be a positive integer multiple of dt_inner ({params.dt_inner})")
-    return int(round(ratio))
-
-
 def cascade_plant(params: CrazyflieParams = CrazyflieParams(), attitude="pid", mapping: str = "exact"):
     """The vehicle under its 1 kHz roll loop, as one outer step ``plant(x, u, w) -> x_next``.
 
@@ -270,13 +335,22 @@ def cascade_plant(params: CrazyflieParams = CrazyflieParams(), attitude="pid", m
     callable
         ``plant(x (7,), u (2,), w (2,) = 0) -> x_next (7,)``: pure JAX (``jit``, ``vmap``,
         ``grad``).
+
+    Raises
+    ------
+    TypeError
+        ``params`` not a `CrazyflieParams` (whose construction checks every parameter: a
+        mass, thrust limit or ``dt_inner`` that is not ``> 0`` never reaches the plant).
+    ValueError
+        ``attitude`` or ``mapping`` not one of the choices (`AttitudeGains` checks its gains:
+        none negative).
     """
     if not isinstance(params, CrazyflieParams):
-        raise ValueError(f"params must be a CrazyflieParams, got {type(params).__name__}")
+        raise TypeError(f"params must be a CrazyflieParams, got {type(params).__name__}")
     gains = attitude_gains(attitude, params)
     if mapping not in _MAPPINGS:
         raise ValueError(f"mapping must be one of {_MAPPINGS}, got {mapping!r}")
-    n_inner = _substeps(params)
+    n_inner = _inner_steps(params)
     h = params.dt_inner
 
     def plant(x, u, w=None):
@@ -857,6 +931,7 @@ def _axis_design(kind: str, problem: TrackingProblem, weights: dict, safe: bool,
         ),
         _key(*(a for n in names for a in weights[n])),
     )
+
     def design():
         w = {n: weights[n] for n in names}
         if kind == "ic":

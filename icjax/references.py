@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._polytope import Polytope
+from ._validate import check_callable, check_number, check_polytope, check_range, check_vector, traced
 
 __all__ = [
     "sine",
@@ -67,6 +68,12 @@ def triangle(N: int = 150, amplitude: float = 10.0) -> np.ndarray:
 PAPER_REFERENCES = {"sine": sine, "step": step, "triangle": triangle}
 
 
+def _check_shapes(shapes, name: str) -> None:
+    unknown = [s for s in shapes if s not in _SHAPES] if not isinstance(shapes, str) else [shapes]
+    if unknown or not shapes:
+        raise ValueError(f"{name} must be a non-empty subset of {tuple(_SHAPES)}, got {shapes!r}")
+
+
 _SHAPES = {
     # unit-amplitude shapes on t in [0, 1]; frequency in periods per horizon, phase in [0, 1)
     "sine": lambda t, f, ph, xp=np: xp.sin(2.0 * np.pi * (f * t + ph)),
@@ -75,13 +82,38 @@ _SHAPES = {
 }
 
 
+def _margin(margin):
+    return check_number(margin, "margin", 0.0, 1.0, open_low=True)
+
+
+def _check_shape_options(amplitude, frequency, level, direction, margin, n=None):
+    """The options shared by `random_references` and `paper_family`, checked; returns the
+    direction (``e_1`` by default) and the margin."""
+    check_range(amplitude, "amplitude", 0.0)
+    check_range(frequency, "frequency", 0.0)
+    check_range(level, "level")
+    if direction is None:
+        return np.eye(2 if n is None else n)[0], _margin(margin)
+    return check_vector(direction, "direction", n, nonzero=True), _margin(margin)
+
+
 def fit_inside(reference, domain, margin: float = 0.98, xp=np):
     """Scale ``reference`` towards the origin until every sample is in ``margin * domain``.
 
     ``domain`` is a polytope containing the origin (e.g. a controller's ``Omega_v``): the
     largest admissible scale of a sample ``r`` is ``min_i g_i / (F_i r)`` over ``F_i r > 0``.
     ``xp`` is the array module (``numpy``, or ``jax.numpy`` inside a family).
+
+    Raises
+    ------
+    ValueError
+        ``margin`` not in ``(0, 1]`` (a negative one flips and blows up the samples; above 1
+        they leave the domain).
+    TypeError
+        ``domain`` not an `icjax.Polytope`.
     """
+    margin = _margin(margin)
+    check_polytope(domain, "domain")
     F, g = xp.asarray(domain.F), xp.asarray(domain.g)
     Fr = reference @ F.T
     room = xp.where(Fr > 0, margin * g / xp.where(Fr > 0, Fr, 1.0), xp.inf)
@@ -107,8 +139,26 @@ def random_references(
     ``domain`` given, each reference is scaled into ``margin * domain`` (``fit_inside``), so
     that it is admissible (the paper requires ``r in Omega_v``).
     Returns ``(references, family_names)``.
+
+    Raises
+    ------
+    ValueError
+        ``count`` not an integer ``>= 1``, ``N`` not a positive integer, ``families`` not a
+        non-empty subset of ``("sine", "step", "triangle")``, a range ``(lo, hi)`` with ``lo >
+        hi`` or NaN (``amplitude`` and ``frequency`` ``>= 0``), a ``direction`` of zeros or of
+        the wrong size, or ``margin`` not in ``(0, 1]``.
+    TypeError
+        ``rng`` not a ``numpy.random.Generator``, or ``domain`` not an `icjax.Polytope`.
     """
-    direction = np.array([1.0, 0.0]) if direction is None else np.asarray(direction, dtype=float)
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(f"rng must be a numpy.random.Generator (np.random.default_rng(seed)), got {type(rng).__name__}")
+    count = check_number(count, "count", 1, integer=True)
+    _check_shapes(families, "families")
+    if domain is not None:
+        check_polytope(domain, "domain")
+    direction, margin = _check_shape_options(
+        amplitude, frequency, level, direction, margin, None if domain is None else domain.dim
+    )
     t = _samples(N) / N
     refs, names = [], []
     for i in range(count):
@@ -167,17 +217,27 @@ def paper_family(
     -------
     callable
         ``family(key)``, for `icjax.monte_carlo` (run ``i`` uses ``family(fold_in(key, i))``).
+
+    Raises
+    ------
+    ValueError
+        ``starts`` or ``shapes`` not of the choices, ``N`` not a positive integer, a range
+        ``(lo, hi)`` with ``lo > hi`` or NaN (``amplitude``, ``frequency`` ``>= 0``), a
+        ``direction`` of zeros (all-zero references) or not ``(n,)``, ``margin`` not in
+        ``(0, 1]``.
+    TypeError
+        ``domain`` not an `icjax.Polytope`, ``disturbance`` not callable.
     """
     if starts not in _STARTS:
         raise ValueError(f"starts must be one of {_STARTS}, got {starts!r}")
-    unknown = [s for s in shapes if s not in _SHAPES]
-    if unknown or not shapes:
-        raise ValueError(f"shapes must be a non-empty subset of {tuple(_SHAPES)}, got {shapes!r}")
+    _check_shapes(shapes, "shapes")
+    check_polytope(domain, "domain")
+    if disturbance is not None:
+        check_callable(disturbance, "disturbance", "draw(key, M) -> (M, n) (icjax.disturbances)")
     real = Polytope(*domain._np())  # without padding rows
     n = real.dim
-    direction = np.eye(n)[0] if direction is None else np.asarray(direction, dtype=float)
-    if direction.shape != (n,):
-        raise ValueError(f"direction must have shape ({n},), got {direction.shape}")
+    _samples(N)
+    direction, margin = _check_shape_options(amplitude, frequency, level, direction, margin, n)
     V = domain.vertices() if starts != "zero" else np.zeros((1, n))
     Fd = real.F @ direction  # the rows that bound s > 0 (Fd > 0) and s < 0 (Fd < 0)
     with np.errstate(divide="ignore"):
@@ -348,6 +408,13 @@ def min_jerk(waypoints, times, dt: float, M=None):
     Returns
     -------
     positions, velocities : arrays (S, d)
+
+    Raises
+    ------
+    ValueError
+        ``dt`` not ``> 0``, waypoints not ``(K >= 2, d)``, ``times`` not ``(K,)`` or not
+        strictly increasing (equal times would divide by a zero duration; checked unless
+        traced, where such a segment gives NaN and `icjax.monte_carlo` names the run).
     """
     if not dt > 0:
         raise ValueError(f"dt must be > 0, got {dt!r}")
@@ -357,9 +424,9 @@ def min_jerk(waypoints, times, dt: float, M=None):
         raise ValueError(f"waypoints must have shape (K >= 2, d), got {W.shape}")
     if t_way.shape != (W.shape[0],):
         raise ValueError(f"times must have shape ({W.shape[0]},), got {t_way.shape}")
+    if not traced(times) and not np.all(np.diff(np.asarray(times, dtype=float)) > 0):  # equal times: 0/0
+        raise ValueError(f"times must be strictly increasing, got {times!r}")
     if M is None:
-        if not np.all(np.diff(t_way) > 0):
-            raise ValueError(f"times must be strictly increasing, got {times!r}")
         S = int(np.floor((t_way[-1] - t_way[0]) / dt + 1e-9)) + 1
     else:
         S = _check_M_dt(M, dt)[0] + 1
@@ -386,6 +453,7 @@ def waypoint_family(
     x0: str = "output",
     gusts=None,
     hold=None,
+    axis_limits=(5.0, 5.0),
 ):
     """Random minimum-jerk trajectories through random waypoints, as a pure JAX family.
 
@@ -423,11 +491,22 @@ def waypoint_family(
         throughout. Runs at rest at both ends do not depend on what the preview of a
         controller would see past ``r_M``. None (default): neither (the last segment may be
         cut at ``M dt``).
+    axis_limits : (speed, acceleration)
+        What the axes allow (`icjax.quadrotor.axis_problems`: ``|v| <= 5`` m/s and ``|a| <= 5``
+        m/s^2); ``limits`` must stay within them.
 
     Returns
     -------
     callable
         ``family(key)``, for `icjax.monte_carlo`.
+
+    Raises
+    ------
+    ValueError
+        Naming the option: ``M``, ``dt``, ``n_waypoints`` not positive (``n_waypoints >= 2``);
+        ``limits`` not two numbers ``> 0`` within ``axis_limits`` (faster references than the
+        axes allow); a ``workspace`` less ``margin`` without interior or a negative ``margin``;
+        ``slowdown``, ``min_duration``, ``start``, ``x0``, ``gusts`` or ``hold`` out of range.
     """
     from . import quadrotor  # here: quadrotor is a leaf module, references is imported by icjax
 
@@ -435,9 +514,14 @@ def waypoint_family(
     if isinstance(n_waypoints, bool) or int(n_waypoints) != n_waypoints or n_waypoints < 2:
         raise ValueError(f"n_waypoints must be an integer >= 2, got {n_waypoints!r}")
     n_waypoints = int(n_waypoints)
-    speed, accel = (float(a) for a in limits)
-    if not (speed > 0 and accel > 0):
-        raise ValueError(f"limits must be (speed, acceleration) > 0, got {limits!r}")
+    axis_speed, axis_accel = (check_number(a, f"axis_limits[{i}]", 0.0, open_low=True) for i, a in enumerate(axis_limits))
+    if np.shape(limits) != (2,):
+        raise ValueError(f"limits must be (speed, acceleration), got {limits!r}")
+    speed = check_number(limits[0], f"limits[0] (the speed, within the axes' |v| <= {axis_speed:g})", 0.0, axis_speed, True)
+    accel = check_number(
+        limits[1], f"limits[1] (the acceleration, within the axes' |a| <= {axis_accel:g})", 0.0, axis_accel, True
+    )
+    margin = check_number(margin, "margin", 0.0)
     half = np.asarray(workspace, dtype=float) - margin
     if half.shape != (2,) or not np.all(half > 0):
         raise ValueError(f"workspace {workspace!r} less margin {margin!r} must leave a box with interior")

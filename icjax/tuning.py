@@ -27,12 +27,15 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ._controllers import DesignedController
 from ._design import design, pad, redesign
 from ._online import simulate_batch
+from ._problem import TrackingProblem
 from ._progress import progress_bar as tqdm
 from ._structure import structure_changed
 from ._summary import RunSummary, summarize
 from ._trajectory import tracking_cost
+from ._validate import check_callable, check_number, check_weights
 
 __all__ = ["TuneResult", "tune", "evaluate", "bad_runs", "grow_sizes"]
 
@@ -51,8 +54,10 @@ def evaluate(problem, controller, x0s, references) -> RunSummary:
 
 
 def bad_runs(summary: RunSummary, tol: float = 1e-9) -> int:
-    """Runs that left ``X`` (by more than ``tol``) or had an infeasible or empty-filter step."""
-    return int(np.sum(np.asarray(summary.violation_x) > tol) + np.sum((summary.infeasible + summary.empty) > 0))
+    """Runs that left ``X`` (by more than ``tol``), had an infeasible or empty-filter step, or
+    failed with a NaN or inf (`RunSummary.failed`)."""
+    left = (np.asarray(summary.violation_x) > tol) | summary.failed()
+    return int(np.sum(left) + np.sum((summary.infeasible + summary.empty) > 0))
 
 
 def grow_sizes(needed: dict, current: dict | None = None, quantum: int = 8) -> dict:
@@ -94,6 +99,29 @@ def _loss(problem, weights_of, penalty):
     return jax.jit(jax.value_and_grad(loss, has_aux=True))
 
 
+def _check_tune_arguments(problem, controller, weights_of, theta) -> None:
+    """`tune`'s objects, and its initial weights ``weights_of(theta)`` by a design's checks."""
+    if not isinstance(problem, TrackingProblem):
+        raise TypeError(f"problem must be an icjax.TrackingProblem, got {type(problem).__name__}")
+    if not isinstance(controller, DesignedController):
+        raise TypeError(f"controller must be a designed JAX controller (IC, eIC, saturated LQR), got {type(controller).__name__}")
+    check_callable(weights_of, "weights_of", "weights_of(theta) -> {name: (Q, R)}")
+    if not isinstance(theta, dict):
+        raise TypeError(f"theta must be a dict of arrays (the parameters), got {type(theta).__name__}")
+    for name, value in theta.items():
+        if not np.all(np.isfinite(np.asarray(value, dtype=float))):
+            raise ValueError(f"theta[{name!r}] must be finite, got {value!r}")
+    weights = weights_of(theta)
+    if not isinstance(weights, dict):
+        raise ValueError(f"weights_of(theta) must return a dict {{name: (Q, R)}}, got {type(weights).__name__}")
+    unknown = [k for k in weights if k not in controller.weights]
+    if unknown:
+        allowed = ", ".join(controller.weights)
+        raise ValueError(f"weights_of(theta): a {type(controller).__name__} has the weights {allowed} only, got {unknown}")
+    for name, pair in weights.items():
+        check_weights(pair, f"weights_of(theta)[{name!r}]", controller.A, controller.B)
+
+
 def tune(
     problem,
     controller,
@@ -120,7 +148,29 @@ def tune(
         the initial parameters (a dict of arrays).
     x0s, references
         the training runs ``(B, n)``, ``(B, M+1, n)``.
+    steps : int
+        Adam steps, ``>= 0``.
+    lr : float
+        The initial (and largest) step size, a finite number ``> 0``.
+    penalty : float
+        The weight of the admissibility penalties, a finite number ``>= 0``.
+
+    Raises
+    ------
+    ValueError
+        Before any step: ``steps``, ``lr`` or ``penalty`` out of range (a negative ``lr``
+        climbs the cost, a NaN one rejects every step), ``theta`` with NaN or inf, or initial
+        weights ``weights_of(theta)`` that a design refuses (unknown names, not pairs, ``Q``
+        not PSD, ``R`` not PD, no stabilising DARE solution); wrong shapes of the runs.
+    TypeError
+        ``problem`` not a `TrackingProblem`, ``controller`` not a designed JAX controller
+        (IC, eIC, saturated LQR), ``weights_of`` not callable, ``theta`` not a dict, or
+        ``lr``, ``steps``, ``penalty`` not numbers.
     """
+    _check_tune_arguments(problem, controller, weights_of, theta)
+    steps = check_number(steps, "steps", 0, integer=True)
+    lr = check_number(lr, "lr", 0.0, open_low=True)
+    penalty = check_number(penalty, "penalty", 0.0)
     kind, safe = type(controller), controller.safe
     theta = {k: jnp.asarray(v) for k, v in theta.items()}
     x0s, refs = jnp.asarray(x0s), jnp.asarray(references)

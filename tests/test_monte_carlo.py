@@ -3,6 +3,7 @@ size, the device count or the process count; checkpoints resume after kill -9, v
 chunks and recompute damaged ones; bad input; studies around a nonlinear plant (the Crazyflie
 cascade with one controller per axis)."""
 
+import io
 import json
 import os
 import shutil
@@ -194,6 +195,20 @@ def _garbage_with_its_checksum(f, ck):
     (ck / "manifest.json").write_text(json.dumps(manifest))
 
 
+def _written_before_non_finite(f, ck):
+    """A chunk as icjax wrote it before RunSummary counted non-finite steps, its checksum on record."""
+    import hashlib
+
+    with np.load(f) as z:
+        flat = {k: z[k] for k in z.files if k != "summary.non_finite"}
+    buffer = io.BytesIO()
+    np.savez(buffer, **flat)
+    f.write_bytes(buffer.getvalue())
+    manifest = _manifest(ck)
+    manifest["chunks"][f.name] = {"bytes": f.stat().st_size, "sha256": hashlib.sha256(f.read_bytes()).hexdigest()}
+    (ck / "manifest.json").write_text(json.dumps(manifest))
+
+
 @pytest.mark.parametrize(
     "damage,problem",
     [
@@ -202,8 +217,9 @@ def _garbage_with_its_checksum(f, ck):
         (_rewrite_numbers, r"altered \(sha256"),
         (_drop_checksum, "no checksum recorded"),
         (_garbage_with_its_checksum, r"unreadable \("),
+        (_written_before_non_finite, "written by an icjax that did not count non-finite steps"),
     ],
-    ids=["truncated", "flipped-bytes", "rewritten-numbers", "no-checksum", "unreadable"],
+    ids=["truncated", "flipped-bytes", "rewritten-numbers", "no-checksum", "unreadable", "before-non-finite"],
 )
 def test_a_damaged_chunk_is_named_and_recomputed(safe_ic, family, study, checkpointed, tmp_path, damage, problem):
     ck = tmp_path / "ck"
