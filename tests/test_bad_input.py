@@ -131,6 +131,29 @@ def test_monte_carlo_counts_a_nan_plant_as_failing_runs(ic):
     assert tuning.bad_runs(s) >= failed.sum()
 
 
+def test_the_mpc_flags_a_nan_plant():
+    """The MPC's host loop: flagged from the first non-finite state, not before, and no solver
+    error; the same plant without NaN is clean."""
+    mpc = icjax.MPC(P.with_horizon(20))
+    good = mpc.simulate(np.zeros(2), R20, plant=nan_beyond(np.inf))
+    bad = mpc.simulate(np.zeros(2), R20, plant=nan_beyond(0.5))
+    assert not np.any(good.non_finite) and not np.all(np.isfinite(bad.x))
+    first = int(np.argmax(~np.isfinite(bad.x).all(axis=1)))  # the first NaN state
+    assert 0 < first and not np.any(bad.non_finite[:first]) and np.all(bad.non_finite[first:])
+    assert icjax.summarize(bad, R20, P).violating() and not icjax.summarize(good, R20, P).violating()
+
+
+def test_the_mpc_takes_a_plant_without_x64():
+    """Without x64 (JAX's default) the MPC's plant loop runs, in float64 as its host loop does."""
+    plant = nan_beyond(np.inf, jnp.float32)
+    with jax.enable_x64(False):
+        tr = icjax.MPC(P.with_horizon(20)).simulate(np.zeros(2), R20, plant=lambda x, u, w: x + 0.0 * u[0] + w)
+        tr32 = icjax.MPC(P.with_horizon(20)).simulate(np.zeros(2), R20, plant=plant)
+    assert tr.x.dtype == np.float64 and np.all(np.isfinite(tr32.x)) and not np.any(tr32.non_finite)
+    ref = icjax.MPC(P.with_horizon(20)).simulate(np.zeros(2), R20, plant=nan_beyond(np.inf))
+    np.testing.assert_allclose(tr32.x, ref.x, atol=1e-4)  # the user's plant in float32 arrays, the loop in float64
+
+
 # ---------------------------------------------------------------------------- float32
 def test_designs_after_a_float32_plant_loop():
     """Without x64, a loop whose plant closes over a problem's NumPy ``A`` used to leave JAX's

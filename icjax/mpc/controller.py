@@ -383,9 +383,10 @@ class MPC(HostController):
                 raise ValueError(f"{name} must have shape ({n},), got {x0s.shape[1:]}")
             ys = x0s
         else:
-            check_plant(
-                plant, output, x0s.shape[1:], np.float64, n, self.problem.m, None if w is None else w.shape[2:], x_name=name
-            )
+            with jax.enable_x64(True):  # the host loop runs the plant in float64, whatever the process's default
+                check_plant(
+                    plant, output, x0s.shape[1:], np.float64, n, self.problem.m, None if w is None else w.shape[2:], x_name=name
+                )
             ys = self._compiled(plant, output)[1](x0s)
         for b, (x0, y0) in enumerate(zip(x0s, ys)):
             label = name if len(x0s) == 1 and name == "x0" else f"{name}[{b}]"

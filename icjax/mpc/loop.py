@@ -5,7 +5,8 @@ step forms each run's vectors from its state and reference window, warm-starts f
 previous solution (`icjax.mpc.warm_start`), solves (split over threads where the backend
 releases the GIL), applies the first input (saturated onto ``U`` if the solver left it by more
 than ``u_tol``; on failure the shifted plan's first input, or 0, projected: `Status.QP_FAILED`)
-and advances the model ``x_{k+1} = A x_k + B u_k + w_k`` or the user's plant.
+and advances the model ``x_{k+1} = A x_k + B u_k + w_k`` or the user's plant. A step whose state
+(with a plant, the plant's state too) or input holds NaN or inf is flagged `Status.NON_FINITE`.
 """
 
 from __future__ import annotations
@@ -97,6 +98,11 @@ def run(mpc, x0s, refs, n_threads, w=None, plant=None, output=None) -> Trajector
                     mpc, k, None if sol.primal is None else sol.primal[:m], sol.ok, None if plan is None else plan[:m]
                 )
             plans.record(qp, order, results, kept)
+            # a NaN or inf in the state (the plant's too) or the input: the run has failed from here
+            bad = ~np.isfinite(X).all(axis=1) | ~np.isfinite(us[:, k]).all(axis=1)
+            if plant is not None:
+                bad |= ~np.isfinite(plant_x[:, k].reshape(B, -1)).all(axis=1)
+            status[bad, k] |= int(Status.NON_FINITE)
             if plant is None:
                 xs[:, k + 1] = X @ p.A.T + us[:, k] @ p.B.T + (0.0 if w is None else w[:, k])
             else:
