@@ -118,7 +118,7 @@ def test_a_traced_nan_reference_is_flagged(ic):
 
 def test_monte_carlo_counts_a_nan_plant_as_failing_runs(ic):
     family = refs.paper_family(ic.domain, N=30)
-    study = icjax.monte_carlo(ic, family, 256, key=3, plant=nan_beyond(5.0), progress=False)
+    study = icjax.monte_carlo(ic, family, 256, key=3, chunk=256, plant=nan_beyond(5.0), progress=False)
     s = study.summary
     failed = np.asarray(s.non_finite) > 0
     assert 0 < failed.sum() < 256  # the runs that went beyond |x_1| = 5, and those that did not

@@ -24,22 +24,23 @@ def _plants():
         yield name, q, dict(high=hi, low=lo)
 
 
-def _designs():
+def _specs():
+    """``name -> (build, weights)`` of every design of the redesign test (built when a test asks:
+    not at collection, which every worker does)."""
+    out = {}
     for plant, problem, w in _plants():
         for safe in (False, True):
             tag = f"{plant}{' safe' if safe else ''}"
-            yield f"{tag} IC", icjax.design_ic(problem, safe=safe, **w), w
-            yield (
-                f"{tag} LQR",
-                icjax.design_lqr(problem, law=w["high"], low=w["low"], safe=safe),
-                dict(law=w["high"], low=w["low"]),
-            )
+            out[f"{tag} IC"] = (lambda p=problem, s=safe, w=w: icjax.design_ic(p, safe=s, **w)), w
+            lqr_w = dict(law=w["high"], low=w["low"])
+            out[f"{tag} LQR"] = (lambda p=problem, s=safe, w=lqr_w: icjax.design_lqr(p, safe=s, **w)), lqr_w
             if plant == "2d":
                 w3 = dict(w, mid=W["mid"])
-                yield f"{tag} eIC", icjax.design_eic(problem, safe=safe, **w3), w3
+                out[f"{tag} eIC"] = (lambda p=problem, s=safe, w=w3: icjax.design_eic(p, safe=s, **w)), w3
+    return out
 
 
-DESIGNS = list(_designs())
+DESIGNS = _specs()
 
 
 def relative_errors(a, b):
@@ -58,9 +59,11 @@ def relative_errors(a, b):
     return out
 
 
-@pytest.mark.parametrize("name,ctrl,w", DESIGNS, ids=[d[0] for d in DESIGNS])
-def test_redesign_at_the_design_weights_is_the_design(name, ctrl, w):
+@pytest.mark.parametrize("name", list(DESIGNS))
+def test_redesign_at_the_design_weights_is_the_design(name):
     """IC, eIC, LQR, safe and not, on the 2-D, 3-D and two-input plants: leaf by leaf to 1e-12."""
+    build, w = DESIGNS[name]
+    ctrl = build()
     errors = relative_errors(ctrl, icjax.redesign(ctrl, **w))
     assert max(errors.values()) <= 1e-12, max(errors.items(), key=lambda kv: kv[1])
 

@@ -111,7 +111,7 @@ def test_vehicle_statistics_equal_the_runs_recomputed():
     tiny = {a: icjax.Polytope.box(-1e-9 * np.ones(2), 1e-9 * np.ones(2)) for a in q.AXES}
     stats = {"default": q.vehicle_statistics(model=model), "tiny": q.vehicle_statistics(tiny, model)}
     for name, hooks in stats.items():
-        res = icjax.monte_carlo(ctrl, family, 6, key=2, plant=plant, output=output, summaries=hooks, progress=False)
+        res = icjax.monte_carlo(ctrl, family, 6, key=2, chunk=256, plant=plant, output=output, summaries=hooks, progress=False)
         W = q.disturbance_sets(model=model) if name == "default" else tiny
         Wp = icjax.Polytope.product([icjax.Polytope.box(-W[a].box_bounds()[1][:2], W[a].box_bounds()[1][:2]) for a in q.AXES])
         for i in (0, 5):

@@ -78,6 +78,7 @@ def test_dlqr_gradients_match_central_differences(n, m, seed):
 
     x = (jnp.zeros(n), jnp.zeros(m))
     grads = jax.grad(loss, argnums=(0, 1))(*x)
+    loss = jax.jit(loss)  # the differences: one compiled evaluation each (the doubling's loop is long)
     h = 1e-6
     for arg in range(2):
         for i in range(x[arg].size):
@@ -97,6 +98,7 @@ def test_dlqr_gradient_wrt_dynamics():
     w = np.random.default_rng(1).standard_normal((3, 3))
     f = lambda A_: jnp.sum(w * icjax.dlqr(A_, B, Q, R)[1])
     g = jax.grad(f)(jnp.asarray(A))
+    f = jax.jit(f)
     h = 1e-6
     for i, j in [(0, 0), (1, 2), (2, 1)]:
         E = np.zeros((3, 3))

@@ -70,7 +70,7 @@ def test_summaries_equal_regenerated_runs(safe_ic, family, study):
 
 def test_the_published_ic_violates_on_the_same_runs(family, study):
     """Not vacuous: the unsafe IC on the same keys leaves X on some runs, the safe one never."""
-    unsafe = icjax.monte_carlo(icjax.design_ic(P), family, RUNS, key=7, progress=False)
+    unsafe = icjax.monte_carlo(icjax.design_ic(P), family, RUNS, key=7, chunk=256, progress=False)
     assert unsafe.table()["runs violating X or U"] > 0 and unsafe.table()["runs with infeasible steps"] > 0
     assert study.table()["runs violating X or U"] == 0 and study.table()["runs with empty S(x)"] == 0
 
@@ -92,14 +92,14 @@ def test_a_user_family_and_a_user_statistic(safe_ic):
         return jax.random.uniform(b, (2,), minval=-0.5, maxval=0.5), r
 
     stats = {"max_u": lambda tr, r: jnp.max(jnp.abs(tr.u)), "last_x": lambda tr, r: tr.x[-1]}
-    res = icjax.monte_carlo(safe_ic, family, 300, key=1, summaries=stats, progress=False)
+    res = icjax.monte_carlo(safe_ic, family, 300, key=1, chunk=256, summaries=stats, progress=False)
     assert res.extra["max_u"].shape == (300,) and res.extra["last_x"].shape == (300, 2)
     x0, r = family(jax.random.fold_in(jax.random.key(1), 123))
     tr = icjax.simulate(safe_ic, x0, r)
     np.testing.assert_allclose(res.extra["max_u"][123], np.max(np.abs(tr.u)), rtol=1e-12)
     np.testing.assert_allclose(res.extra["last_x"][123], tr.x[-1], rtol=1e-10, atol=1e-12)
     # without the hook the summaries are the same numbers
-    plain = icjax.monte_carlo(safe_ic, family, 300, key=1, progress=False)
+    plain = icjax.monte_carlo(safe_ic, family, 300, key=1, chunk=256, progress=False)
     np.testing.assert_array_equal(as_array(plain), as_array(res))
 
 
@@ -125,17 +125,17 @@ def test_bad_input(safe_ic, family, tmp_path):
 
     def sometimes_nan(key):
         x0, r = family(key)
-        return x0, jnp.where(jax.random.uniform(key) < 0.01, jnp.nan, r)  # about 1 run in 100
+        return x0, jnp.where(jax.random.uniform(key) < 0.05, jnp.nan, r)  # about 1 run in 20
 
     with pytest.raises(ValueError, match="NaN or inf .* of run") as err:
-        icjax.monte_carlo(safe_ic, sometimes_nan, 4000, progress=False)
+        icjax.monte_carlo(safe_ic, sometimes_nan, 600, chunk=256, progress=False)
     i = int(str(err.value).split("of run ")[1].split()[0])
     assert not np.all(np.isfinite(sometimes_nan(jax.random.fold_in(jax.random.key(0), i))[1]))
-    icjax.monte_carlo(safe_ic, family, 300, key=1, checkpoint=tmp_path / "ck", progress=False)
+    icjax.monte_carlo(safe_ic, family, 300, key=1, chunk=256, checkpoint=tmp_path / "ck", progress=False)
     with pytest.raises(ValueError, match="belongs to another study .*key"):
-        icjax.monte_carlo(safe_ic, family, 300, key=2, checkpoint=tmp_path / "ck", progress=False)
+        icjax.monte_carlo(safe_ic, family, 300, key=2, chunk=256, checkpoint=tmp_path / "ck", progress=False)
     with pytest.raises(ValueError, match="belongs to another study .*controller"):
-        icjax.monte_carlo(icjax.design_ic(P), family, 300, key=1, checkpoint=tmp_path / "ck", progress=False)
+        icjax.monte_carlo(icjax.design_ic(P), family, 300, key=1, chunk=256, checkpoint=tmp_path / "ck", progress=False)
 
 
 # ---------------------------------------------------------------------------- verified checkpoints
@@ -433,7 +433,7 @@ def test_a_plant_study_equals_regenerated_runs(crazyflie, crazyflie_study):
 @pytest.mark.slow
 def test_a_plant_study_does_not_depend_on_the_chunk_size(crazyflie, crazyflie_study):
     ctrl, family, plant = crazyflie
-    other = icjax.monte_carlo(ctrl, family, PLANT_RUNS, key=3, chunk=1024, progress=False, plant=plant, output=quadrotor.output)
+    other = icjax.monte_carlo(ctrl, family, PLANT_RUNS, key=3, chunk=512, progress=False, plant=plant, output=quadrotor.output)
     np.testing.assert_array_equal(as_array(other), as_array(crazyflie_study))
 
 
@@ -443,9 +443,19 @@ def test_a_plant_study_checkpoint_fingerprints_the_plant(crazyflie, tmp_path):
     another model (the PD roll loop)."""
     ctrl, family, plant = crazyflie
     ck = tmp_path / "ck"
-    first = icjax.monte_carlo(ctrl, family, 256, key=3, checkpoint=ck, progress=False, plant=plant, output=quadrotor.output)
+    first = icjax.monte_carlo(
+        ctrl, family, 256, key=3, chunk=256, checkpoint=ck, progress=False, plant=plant, output=quadrotor.output
+    )
     again = icjax.monte_carlo(
-        ctrl, family, 256, key=3, checkpoint=ck, progress=False, plant=quadrotor.cascade_plant(), output=quadrotor.output
+        ctrl,
+        family,
+        256,
+        key=3,
+        chunk=256,
+        checkpoint=ck,
+        progress=False,
+        plant=quadrotor.cascade_plant(),
+        output=quadrotor.output,
     )
     assert again.resumed_chunks == 1
     np.testing.assert_array_equal(as_array(again), as_array(first))
@@ -455,6 +465,7 @@ def test_a_plant_study_checkpoint_fingerprints_the_plant(crazyflie, tmp_path):
             family,
             256,
             key=3,
+            chunk=256,
             checkpoint=ck,
             progress=False,
             plant=quadrotor.cascade_plant(attitude="pd"),

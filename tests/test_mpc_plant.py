@@ -94,7 +94,7 @@ def test_decoupled_mpcs_equal_the_axes_alone():
     with pytest.raises(ValueError, match="differ in solver"):
         icjax.decoupled([MPC(lateral), MPC(vertical, solver="piqp")])
     with pytest.raises(TypeError):
-        icjax.decoupled([MPC(lateral), icjax.design_lqr(vertical, low=(np.eye(2), 10 * np.eye(1)))])
+        icjax.decoupled([MPC(lateral), icjax.design_lqr(icjax.paper_problem())])  # an MPC beside a JAX controller
 
 
 def test_decoupled_mpc_flies_the_cascade():
