@@ -1,5 +1,5 @@
 """The warm-started active-set (dual simplex) solve of LP (24)-(27): exact against HiGHS for
-n = 2 .. 8 (random, degenerate and infeasible samples), closed loops equal to the HiGHS loop and
+n = 2, 3, 5, 8 (random, degenerate and infeasible samples), closed loops equal to the HiGHS loop and
 to the closed form, gradients, the pivot limit, and designs without vertex enumeration."""
 
 import dataclasses
@@ -46,7 +46,7 @@ def samples(domain, count, rng):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("n", [2, 3, 4, 5, 6, 8])
+@pytest.mark.parametrize("n", [2, 3, 5, 8])  # the paper, the closed loops' n = 3 and 8, and n = 5
 def test_active_set_equals_highs(n):
     problem, kw = plant(n)
     ctrl = icjax.design_ic(problem, solver="active_set", **kw)

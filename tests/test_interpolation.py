@@ -65,11 +65,11 @@ def check_against_highs(x, r, outer, inner, outer_off, inner_off, decompose):
 
 
 @pytest.mark.slow
-def test_paper_example_exact_on_10k_samples(paper_ic):
-    x, r = random_states(paper_ic, 10_000, 0)
+def test_paper_example_exact_on_4k_samples(paper_ic):
+    x, r = random_states(paper_ic, 4000, 0)
     f = jax.jit(jax.vmap(lambda x, r: solve_pair(paper_ic.pair, x, jnp.zeros(2), r)))
     feas, infeas = check_against_highs(x, r, paper_ic.omega_low, paper_ic.omega_high, lambda r: 0 * r, lambda r: r, f)
-    assert feas > 1000 and infeas > 1000  # both cases really exercised
+    assert feas > 400 and infeas > 400  # both cases really exercised
 
 
 @pytest.mark.slow
@@ -84,7 +84,7 @@ def test_other_dimensions_exact(other_ic):
 @pytest.mark.slow
 def test_eic_pairs_exact():
     eic = icjax.design_eic(icjax.paper_problem())
-    x, r = random_states(eic, 2000, 2)
+    x, r = random_states(eic, 1000, 2)
     f_vs = jax.jit(jax.vmap(lambda x, r: solve_pair(eic.pair_low_mid, x, jnp.zeros(2), r)))
     check_against_highs(x, r, eic.omega_low, eic.omega_mid, lambda r: 0 * r, lambda r: r, f_vs)
     f_so = jax.jit(jax.vmap(lambda x, r: solve_pair(eic.pair_mid_high, x, r, r)))

@@ -6,6 +6,7 @@ initial states in Omega_v (a third of them at 0.98 x a vertex), for the paper's 
 3-D plant and a plant with two inputs. The unsafe controllers' counts are printed beside.
 """
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -79,7 +80,9 @@ def test_safe_controllers_never_violate(case, capsys):
 @pytest.mark.slow
 def test_safe_controllers_hold_the_constraints_in_float32():
     """Boundary starts in float32 (x64 is on in the tests: the dtype of x0 decides): the safe
-    variants stay in X up to float32 rounding, the published ones leave it."""
+    variants stay in X up to float32 rounding, the published ones leave it. Every kind computes
+    in the dtype of the state (the float64 controller cast once): float32 in, a float32 loop
+    (simulate, simulate_batch, a jitted step), float64 in, a float64 one; J agrees to 1e-3."""
     problem = icjax.paper_problem()
     rng = np.random.default_rng(5)
     omega = icjax.design_ic(problem).omega_low
@@ -87,10 +90,20 @@ def test_safe_controllers_hold_the_constraints_in_float32():
     x0 = (0.98 * V[rng.integers(0, len(V), 1000)]).astype(np.float32)
     refs, _ = icjax.references.random_references(rng, 1000, N=60, domain=omega)
     refs = refs.astype(np.float32)
+    sine = icjax.references.sine(150)
     for design in (icjax.design_ic, icjax.design_eic, icjax.design_lqr):
         for safe in (False, True):
-            tr = icjax.simulate_batch(design(problem, safe=safe), x0, refs)
-            assert tr.x.dtype == np.float32 and tr.u.dtype == np.float32
+            ctrl = design(problem, safe=safe)
+            tr = icjax.simulate_batch(ctrl, x0, refs)
+            assert tr.x.dtype == tr.u.dtype == tr.c.dtype == np.float32
+            tr32 = icjax.simulate(ctrl, np.zeros(2, np.float32), sine.astype(np.float32))
+            tr64 = icjax.simulate(ctrl, np.zeros(2), sine)
+            assert tr32.x.dtype == tr32.u.dtype == np.float32 and tr64.x.dtype == np.float64
+            J32, J64 = (float(icjax.tracking_cost(t.x, t.u, sine, problem.Q, problem.R)) for t in (tr32, tr64))
+            assert J32 == pytest.approx(J64, rel=1e-3), design.__name__
+            state = icjax.init(ctrl, sine.astype(np.float32))
+            u, state, _ = jax.jit(icjax.step)(ctrl, state, jnp.zeros(2, jnp.float32))
+            assert u.dtype == jnp.float32 and int(state.k) == 1
             worst = float(np.max(problem.X.violation(np.asarray(tr.x, float))))
             outside = float(np.max(omega.violation(np.asarray(tr.x, float))))
             if safe:

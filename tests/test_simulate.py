@@ -194,26 +194,6 @@ def test_tracking_cost_is_eq1():
     assert float(icjax.tracking_cost(x, u, r, Q, R)) == pytest.approx(direct, rel=1e-12)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("safe", [False, True], ids=["published", "safe"])
-@pytest.mark.parametrize("design", [icjax.design_ic, icjax.design_eic, icjax.design_lqr], ids=["ic", "eic", "lqr"])
-def test_every_kind_computes_in_the_dtype_of_the_state(design, safe):
-    """float32 inputs give a float32 closed loop (x64 is on here: the state decides, the
-    float64 controller is cast once), float64 inputs a float64 one; J agrees to 1e-3."""
-    ctrl = design(P, safe=safe)
-    r = REFS["sine"]
-    tr32 = icjax.simulate(ctrl, np.zeros(2, np.float32), r.astype(np.float32))
-    tr64 = icjax.simulate(ctrl, np.zeros(2), r)
-    assert tr32.x.dtype == tr32.u.dtype == tr32.c.dtype == jnp.float32
-    assert tr64.x.dtype == jnp.float64
-    assert cost(tr32, r) == pytest.approx(cost(tr64, r), rel=1e-3)
-    batch = icjax.simulate_batch(ctrl, np.zeros((2, 2), np.float32), np.stack([r, r]).astype(np.float32))
-    assert batch.x.dtype == jnp.float32
-    state = icjax.init(ctrl, r.astype(np.float32))
-    u, state, info = jax.jit(icjax.step)(ctrl, state, jnp.zeros(2, jnp.float32))
-    assert u.dtype == jnp.float32 and int(state.k) == 1
-
-
 def test_step_api_in_a_python_loop_equals_simulate(controllers):
     """init/step driven from Python (as on hardware) gives simulate's inputs and status, and
     holds r_M with zero feedforward past the end of the reference."""
