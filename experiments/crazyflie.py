@@ -357,7 +357,7 @@ def eic_study(out: Path, res: Results, quick: bool):
         for name, c in ctrls.items():
             tr = icjax.simulate(c, np.zeros(2), r)
             J = float(icjax.summarize(tr, r, lat).cost)
-            br = branch_costs(tr, r, lat)
+            br = branch_costs(tr, r, lat, c)
             data[f"{ref_name}|{name}"] = {"J": J, "branches": br, "scales": [float(s) for s in getattr(c, "scales", ())]}
             rows.append(
                 [
@@ -385,21 +385,20 @@ def eic_study(out: Path, res: Results, quick: bool):
     return data, md
 
 
-def branch_costs(tr, r, problem):
-    """Per branch of the chain law: (steps, sum of stage costs)."""
-    c = np.asarray(tr.c)
+def branch_costs(tr, r, problem, ctrl):
+    """Per branch of the chain law: (steps, sum of stage costs). The branch of a step is its
+    deciding pair (``Trajectory.pair``) and whether it interpolated (``c > 0`` on that pair);
+    ``c = 0`` on the deciding pair only happens on the innermost one (``x - r`` in ``Omega_o``:
+    the high gain alone), and the LQR (no pairs) is counted there too."""
     x, u = np.asarray(tr.x), np.asarray(tr.u)
     e = x[:-1] - r[:-1]
     stage = np.einsum("ki,ij,kj->k", e, problem.Q, e) + np.einsum("ki,ij,kj->k", u, problem.R, u)
     infeasible = (np.asarray(tr.status) & int(icjax.Status.INFEASIBLE)) != 0
-    if c.ndim == 1:
-        br = np.where(c > 0, "Omega_v-Omega_o interpolation", "Omega_o (high gain)")
-    else:
-        br = np.where(
-            c[:, 0] > 0,
-            "Omega_v-Omega_s interpolation",
-            np.where(c[:, 1] > 0, "Omega_s-Omega_o interpolation", "Omega_o (high gain)"),
-        )
+    names = {0: (), 1: ("Omega_v-Omega_o",), 2: ("Omega_v-Omega_s", "Omega_s-Omega_o")}[len(ctrl.pairs)]
+    pair, c = np.maximum(np.asarray(tr.pair, int), 0), np.asarray(tr.c).reshape(len(stage), -1)
+    c_pair = np.take_along_axis(c, pair[:, None], axis=1)[:, 0]
+    labels = np.array([f"{n} interpolation" for n in names] or ["Omega_o (high gain)"])
+    br = np.where(c_pair > 0, labels[pair], "Omega_o (high gain)")
     br = np.where(infeasible, "infeasible (low-gain fallback)", br)
     return {b: (int(np.sum(br == b)), float(stage[br == b].sum())) for b in dict.fromkeys(br)}
 

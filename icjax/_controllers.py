@@ -112,11 +112,13 @@ def non_finite_bit(*arrays):
 
 class StepInfo(NamedTuple):
     """What one step did: ``c`` the interpolation coefficient(s), ``status`` the `Status` bits,
-    ``pivots`` of the active-set solves (0 for the closed form)."""
+    ``pivots`` of the active-set solves (0 for the closed form), ``pair`` the pair of the chain
+    law that decided (``Trajectory.pair``; -1 for the LQR, which has none)."""
 
     c: jax.Array
     status: jax.Array
     pivots: jax.Array
+    pair: Optional[jax.Array] = None
 
 
 class LawOutput(NamedTuple):
@@ -129,6 +131,7 @@ class LawOutput(NamedTuple):
     maxed: jax.Array
     memory: tuple
     pivots: jax.Array
+    pair: jax.Array  #: the deciding pair (the innermost feasible; 0 when none is), -1 without pairs
 
 
 class JaxController(Controller):
@@ -254,7 +257,9 @@ class DesignedController(JaxController):
             u = res.u
             status = status | jnp.where(res.changed, int(Status.FILTERED), 0) | jnp.where(res.empty, int(Status.EMPTY), 0)
         status = status | non_finite_bit(x, u)
-        info = StepInfo(c=law.c, status=status.astype(STATUS_DTYPE), pivots=law.pivots.astype(jnp.int16))
+        info = StepInfo(
+            c=law.c, status=status.astype(STATUS_DTYPE), pivots=law.pivots.astype(jnp.int16), pair=law.pair.astype(jnp.int8)
+        )
         return u, info, law.memory
 
     def initial_memory(self) -> tuple:
@@ -348,7 +353,13 @@ class _Interpolating(DesignedController):
         c = jnp.stack([jnp.where(chosen == i, ci, 0.0) for i, ci in enumerate(cs)])
         # a solve at its pivot limit is not feasible: the low-gain fallback, flagged MAX_PIVOTS
         return LawOutput(
-            u=u, c=c[0] if len(cs) == 1 else c, infeasible=~feasible & ~maxed, maxed=maxed, memory=memory, pivots=pivots
+            u=u,
+            c=c[0] if len(cs) == 1 else c,
+            infeasible=~feasible & ~maxed,
+            maxed=maxed,
+            memory=memory,
+            pivots=pivots,
+            pair=chosen,
         )
 
     @property
@@ -426,6 +437,7 @@ class SaturatedLQR(DesignedController):
             maxed=false,
             memory=memory,
             pivots=jnp.zeros((), jnp.int32),
+            pair=jnp.full((), -1, jnp.int32),
         )
 
     @property

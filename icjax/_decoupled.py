@@ -185,7 +185,7 @@ class DecoupledController(JaxController):
 
     def control(self, x, r, ff, memory):
         """Every part's step on its blocks; ``u`` concatenated, the status bits OR-ed, ``c``
-        concatenated (`split_c`), the pivots summed."""
+        concatenated (`split_c`), the pivots summed, the deciding pairs per part."""
         us, infos, memories, start = [], [], [], 0
         for part, s, mem in zip(self.parts, self.state_slices, memory):
             count = len(part.laws)
@@ -198,6 +198,7 @@ class DecoupledController(JaxController):
             c=jnp.concatenate([jnp.reshape(i.c, (-1,)) for i in infos]),
             status=reduce(jnp.bitwise_or, [i.status for i in infos]),
             pivots=sum(i.pivots for i in infos).astype(jnp.int16),
+            pair=jnp.stack([i.pair for i in infos]),  # per part
         )
         return jnp.concatenate(us), info, tuple(memories)
 

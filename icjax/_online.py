@@ -326,10 +326,17 @@ def rollout(controller, x0, reference, w=None, trajectory: bool = True, summary:
         path = jnp.concatenate([x0[:, None], jnp.swapaxes(states, 0, 1)], axis=1)
         # with a plant, x holds the outputs the controller saw (and y_M): its coordinates
         x = path if plant is None else jnp.concatenate([jnp.swapaxes(out[3], 0, 1), y_M[:, None]], axis=1)
-        u, c, status, pivots = (jnp.swapaxes(a, 0, 1) for a in (u, info.c, info.status, info.pivots))
+        u, c, status, pivots, pair = (jnp.swapaxes(a, 0, 1) for a in (u, info.c, info.status, info.pivots, info.pair))
         outside = ~controller.domain.contains(reference[:, :-1], tol=tolerance(x0.dtype, 10.0))
         traj = Trajectory(
-            x=x, u=u, c=c, status=status, reference_outside=outside, pivots=pivots, plant_x=None if plant is None else path
+            x=x,
+            u=u,
+            c=c,
+            status=status,
+            reference_outside=outside,
+            pivots=pivots,
+            plant_x=None if plant is None else path,
+            pair=pair,
         )
     summary_M = summary_end(acc, y_M, R[-1], controller, None if plant is None else _finite_runs(x_M)) if summary else None
     return traj, summary_M

@@ -76,6 +76,12 @@ class Trajectory:
         start, ``x_{k+1} = plant(x_k, u_k, w_k)``); ``x`` then holds their outputs
         ``output(x_k)``, the controller's coordinates, so that costs and violations keep their
         meaning. None without a plant (``x`` is then the state itself).
+    pair : int8 array (M,) or None
+        The pair of the chain law that decided step ``k`` (the innermost with a feasible LP; 0
+        when none is, the low-gain fallback): IC's is always 0; eIC's 0 (``Omega_v``-``Omega_s``)
+        or 1 (``Omega_s``-``Omega_o``); with ``c = 0`` on it the step applied the pair's inner
+        law alone. -1 for the saturated LQR (no pairs); for `icjax.decoupled`, one column per
+        part ``(M, parts)``. None for host controllers (`MPC`, `LPController`).
     """
 
     x: jax.Array
@@ -86,6 +92,7 @@ class Trajectory:
     reference_outside: Optional[jax.Array] = None
     pivots: Optional[jax.Array] = None
     plant_x: Optional[jax.Array] = None
+    pair: Optional[jax.Array] = None
 
     @property
     def saturated(self):

@@ -213,6 +213,26 @@ def test_step_api_in_a_python_loop_equals_simulate(controllers):
         np.testing.assert_array_equal(np.asarray(u_end), np.asarray(again))
 
 
+def test_the_trajectory_records_the_deciding_pair(controllers):
+    """Trajectory.pair: eIC's deciding pair at every step is the one `interpolate` picks at that
+    step's state (1 exactly where the Omega_s-Omega_o LP is feasible), IC's is 0 and the LQR's
+    -1; a decoupled controller records one per part, the parts' own."""
+    r = REFS["sine"]
+    tr = icjax.simulate(controllers["eic"], np.zeros(2), r)
+    pair = np.asarray(tr.pair)
+    assert pair.dtype == np.int8 and pair.shape == (150,) and set(np.unique(pair)) == {0, 1}  # both pairs decide on the sine
+    dec = jax.vmap(lambda x, rk: icjax.interpolate(controllers["eic"], x, rk))(tr.x[:-1], jnp.asarray(r[:-1]))
+    np.testing.assert_array_equal(pair, np.asarray(dec.pair))
+    c = np.asarray(tr.c)
+    assert np.all(c[pair == 1, 0] == 0) and np.all(c[pair == 0, 1] == 0)  # the other pair's coefficient is 0
+    assert not np.any(icjax.simulate(controllers["ic"], np.zeros(2), r).pair)
+    assert np.all(np.asarray(icjax.simulate(controllers["lqr"], np.zeros(2), r).pair) == -1)
+    both = icjax.decoupled([controllers["eic"], controllers["lqr"]])
+    tr2 = icjax.simulate(both, np.zeros(4), np.concatenate([r, r], axis=1))
+    np.testing.assert_array_equal(np.asarray(tr2.pair), np.stack([pair, np.full(150, -1)], axis=1))
+    assert icjax.MPC(P.with_horizon(10)).simulate(np.zeros(2), r[:11]).pair is None  # host controllers: none
+
+
 def test_status_bits_and_boolean_views(controllers):
     tr = icjax.simulate(controllers["ic"], np.zeros(2), REFS["sine"])
     status = np.asarray(tr.status)

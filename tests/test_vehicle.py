@@ -217,6 +217,7 @@ def test_robust_safe_ic_holds_on_the_vehicle_and_nominal_does_not(vehicle_runs):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("vehicle_runs")  # the fixture's worker: its nominal rate IC is designed there (q.designs caches it)
 def test_ic_tracks_on_the_rate_model_when_the_reference_is_its_trajectory():
     """On the linear rate model (nominal designs, no gusts) with the commands' reference the
     reference's acceleration, IC never leaves its high gain (c = 0 on every step) and its cost is
