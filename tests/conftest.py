@@ -1,10 +1,5 @@
-"""Tests run in float64 (the library itself never flips global config), with the XLA flags of
-`xla` (set here, before any computation starts a backend)."""
+"""Tests run in float64 (the library itself never flips global config)."""
 
-import os
-
-os.environ["XLA_FLAGS"] = __import__("xla").flags()
-
-import jax  # noqa: E402
+import jax
 
 jax.config.update("jax_enable_x64", True)

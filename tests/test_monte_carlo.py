@@ -25,7 +25,6 @@ import icjax
 from axes import axis_controllers
 from icjax import quadrotor
 from icjax._monte_carlo import CheckpointWarning, _Checkpoint
-from xla import flags
 
 P = icjax.paper_problem()
 RUNS = 600
@@ -293,7 +292,6 @@ def test_bad_chunk_sizes(safe_ic, family, chunk):
 
 def _run_python(code, env=None, timeout=600):
     env = dict(os.environ, JAX_PLATFORMS="cpu", **(env or {}))
-    env["XLA_FLAGS"] = flags(*env.get("XLA_FLAGS", "").split())
     return subprocess.Popen(
         [sys.executable, "-c", textwrap.dedent(code)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )

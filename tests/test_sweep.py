@@ -7,8 +7,6 @@ import textwrap
 
 import pytest
 
-from xla import flags
-
 
 @pytest.mark.slow
 def test_sweep_on_four_cpu_devices_equals_vmap():
@@ -34,7 +32,7 @@ def test_sweep_on_four_cpu_devices_equals_vmap():
         print("SWEEP-OK")
         """
     )
-    env = dict(os.environ, XLA_FLAGS=flags("--xla_force_host_platform_device_count=4"), JAX_PLATFORMS="cpu")
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "SWEEP-OK" in res.stdout
