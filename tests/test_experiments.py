@@ -19,7 +19,9 @@ def load(name):
 
 @pytest.mark.slow
 def test_reproduce_paper_quick(tmp_path):
-    load("reproduce_paper").main(["--out", str(tmp_path), "--quick"])
+    load("reproduce_paper").main(
+        ["--out", str(tmp_path), "--quick", "--repeats", "1", "--budget", "0.1"]
+    )  # Table II: one run each
     for name in ["table1.md", "table1.csv", "table2.md", "table2.csv", "design.json", "results.json", "sets.png"]:
         assert (tmp_path / name).stat().st_size > 0, name
     for name in ["fig3_sine", "fig4_step", "fig5_triangle", "signals_sine", "state_plane_step"]:

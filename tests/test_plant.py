@@ -183,19 +183,15 @@ def test_gradient_through_a_nonlinear_plant(designs):
 @pytest.mark.slow  # ~10-15 s; test_monte_carlo's plant study runs the same loop in the quick loop
 def test_decoupled_axes_around_the_crazyflie_cascade():
     """The issue's case: one IC per axis (lateral, vertical) around the nonlinear 7-state
-    cascade with gusts (w (M, 2) for a controller state of 4): the loop written out, and close
-    to the loop on the model."""
+    cascade with gusts (w (M, 2) for a controller state of 4), close to the loop on the model.
+    (That such a loop is the loop written out: test_a_nonlinear_plant_equals_the_loop_written_out
+    for a plant, tests/test_decoupled.py for the parts, and test_monte_carlo's
+    test_a_plant_study_equals_regenerated_runs for this decoupled controller, cascade and gusts.)"""
     axes = axis_controllers()
     ctrl = icjax.decoupled([axes["lateral-ic"], axes["vertical-ic-safe"]])
     plant = q.cascade_plant()
     x0, r, w = jax.jit(icjax.references.waypoint_family(M=100, x0="plant", gusts=True))(jax.random.key(4))
     tr = icjax.simulate(ctrl, x0, r, w=w, plant=plant, output=q.output)
-    xs, ys, us, cs, status = python_loop(ctrl, x0, r, w, plant, q.output)
-    np.testing.assert_allclose(np.asarray(tr.plant_x), xs, atol=1e-12)
-    np.testing.assert_allclose(np.asarray(tr.x), ys, atol=1e-12)
-    np.testing.assert_allclose(np.asarray(tr.u), us, atol=1e-12)
-    np.testing.assert_allclose(np.asarray(tr.c), cs, atol=1e-12)
-    np.testing.assert_array_equal(np.asarray(tr.status), status)
     np.testing.assert_array_equal(np.asarray(tr.x), np.asarray(q.output(tr.plant_x)))
     assert tr.plant_x.shape == (101, 7) and tr.c.shape == (100, 2)
     # the vehicle flies as the axes' double-integrator model does (gusts and the roll loop
