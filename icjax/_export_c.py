@@ -32,19 +32,30 @@ the facets twice (the coefficient, then the feasibility at it), and the one-inpu
 its rows twice (their scale, then the interval), so the stack of a step is a few hundred bytes
 whatever the facet and row counts. Only ``<math.h>`` is used (``HUGE_VAL``).
 
-An `icjax.decoupled` controller exports as one ``NAME_step`` over the concatenated state,
-input and reference: each part is the code above with its identifiers prefixed (``p0_``,
-``p1_``, ...) and a ``static`` step ``NAME_part<i>_step`` that reads its block in place (the
-state and input at their offsets, the preview rows with the stride of the full state, its
-first ``N_i + 1`` rows when the horizons differ); ``NAME_step`` calls them in order and ORs
-their status bits. Its operation count and data size are the sums of the parts'.
+The C is one copy of the law for every *part* of the controller: each part is a ``static const
+struct part`` of its sizes (``n``, ``m``, ``N``, the laws, the pairs), its offsets in the state,
+preview rows and input, and pointers to its arrays (and to a ``struct`` of its pair kind's
+data and one of its filter's), which the functions read through C99 variably modified pointers
+of the part's own sizes (``const T (*lbar)[np][nu][nx]``); their local arrays have the largest
+part's sizes (``MAX_NX``, ...), so no frame is of variable size. One designed controller is one
+part; an `icjax.decoupled` controller is one part per controller, and ``NAME_step`` runs them
+in order over the concatenated state, input and reference (each part on its block, the preview
+rows with the stride of the full state, the first ``N_i + 1`` rows where the horizons differ)
+and ORs their status bits. Its operation count and data size are the sums of the parts'.
+
+The templates are package data (``icjax/_c``): ``step.c`` (the law, the filter, the parts'
+loop) and one file per pair kind, ``<SOLVER>.c`` (`icjax.pairs`), with its ``struct <SOLVER>``
+and ``<SOLVER>_solve``; only the kinds the parts use are written. ``data_bytes`` counts the
+arrays; the parts' descriptions (their ints and pointers) come on top and the header says how
+many. The operation count (`operation_counts`) is checked against the generated code by the
+tests: compiled as C++ with a real type that counts its operations, on worst-case inputs.
 """
 
 from __future__ import annotations
 
 import datetime
-import re
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -57,8 +68,9 @@ from .pairs import OPERATION_KINDS, operations
 
 __all__ = ["export_c", "operation_count", "operation_counts", "OPERATION_KINDS"]
 
-#: the C template of the online law (package data), filled in by `_Code`
-_TEMPLATE = (Path(__file__).parent / "_c" / "step.c").read_text()
+#: the C templates (package data): the online law, filled in by `_Code`, and the pair kinds'
+_C = Path(__file__).parent / "_c"
+_TEMPLATE = (_C / "step.c").read_text()
 
 #: the status bits of the C step, one macro per `Status` flag (the same values)
 _STATUS_FLAGS = tuple(flag for flag in Status if flag)
@@ -86,15 +98,15 @@ def _braces(a, precision: str, depth: int = 0) -> str:
     return "{" + pad + ("," + pad).join(_braces(v, precision, depth + 1) for v in a) + "\n" + "    " * depth + "}"
 
 
-def _array(name: str, a, ctype: str, precision: str) -> tuple[str, int]:
-    """``static const ctype name[d0][d1]... = {...};`` and its size in bytes."""
+def _array(a, ctype: str, precision: str) -> tuple[str, str, int]:
+    """``a`` as a C array of ``ctype``: its dimensions ``[d0][d1]...``, its initialiser and its
+    size in bytes."""
     a = np.asarray(a)
     if np.issubdtype(a.dtype, np.floating):
         size = a.size * (8 if precision == "double" else 4)
     else:
         size = a.size * (1 if ctype == "unsigned char" else 4)
-    dims = "".join(f"[{d}]" for d in a.shape)
-    return f"static const {ctype} {name}{dims} = {_braces(a, precision)};\n", size
+    return "".join(f"[{d}]" for d in a.shape), _braces(a, precision), size
 
 
 def _pair_kind(ctrl):
@@ -106,6 +118,10 @@ def _pair_kind(ctrl):
 
 
 def _counts(ctrl) -> np.ndarray:
+    """Worst-case operations (`operations`) of one part's ``part_step`` (icjax/_c/step.c): the
+    feedforward, ``L m N`` samples of ``n`` products and Kahan's four additions; every pair
+    solved (its kind's `c_operations`) and blended, or ``K x + l``; the clip; the filter's
+    rows ``h = h0 - H x`` and the interval (``m = 1``) or the ``T + 1`` candidates."""
     n, m = np.shape(ctrl.B)
     N, L = ctrl.horizon, len(ctrl.laws)
     ops = L * m * N * operations(mul=n, add=n + 3)  # the feedforward: n products per sample, Kahan's sum
@@ -134,7 +150,9 @@ def operation_counts(ctrl: JaxController) -> dict:
     """Worst-case floating-point operations of one C step, by kind (`OPERATION_KINDS`):
     ``{"mul": .., "add": .., "div": .., "cmp": ..}`` (a decoupled controller: the sums over
     its parts). Counted from the generated code, every loop at its fixed trip count and every
-    branch at its costlier side; the integer work (indices, the status bits) is not counted."""
+    branch at its costlier side; the integer work (indices, the status bits) is not counted.
+    tests/test_export_c.py checks it against that code, compiled as C++ with a number type that
+    counts: exact on the designs whose worst case one input reaches, a bound on the others."""
     ctrl = jax.device_get(ctrl)
     if isinstance(ctrl, DecoupledController):
         total = sum(_counts(p) for p in ctrl.parts)
@@ -201,137 +219,220 @@ int main(void)
 """
 
 
-class _Code:
-    """The C of one designed controller: its ``#define``s, its data, the template, and what
-    the header's comment reports."""
+def _lines(items, indent: str, width: int = 110) -> str:
+    """``items`` joined by ", " into lines of at most ``width`` characters, each ending with ","."""
+    lines, line = [], ""
+    for item in items:
+        if line and len(indent) + len(line) + len(item) + 2 > width:
+            lines.append(line)
+            line = ""
+        line = f"{line} {item}," if line else f"{item},"
+    return "".join(f"{indent}{text}\n" for text in lines + [line] if text)
 
-    def __init__(self, ctrl, name: str, precision: str):
-        n, m = np.shape(ctrl.B)
-        N = ctrl.horizon
-        lbar = np.stack([np.asarray(gains_of(law))[1:] for law in ctrl.laws])  # (L, N, m, n)
-        data = {
-            "LBAR": lbar,
-            "K": np.stack([np.asarray(law.K) for law in ctrl.laws]),
-            "LOWER": np.asarray(ctrl.box.lower),
-            "UPPER": np.asarray(ctrl.box.upper),
-        }
-        NS = max(np.shape(S.g)[0] for S in ctrl.sets)
-        ctypes = {"CAND_ROWS": "int"}
-        pair_defines = {"NJ": 1, "NC": 1, "ACTIVE_SET": 0}
-        if ctrl.pairs:
-            pair_data, pair_ctypes, found = _pair_kind(ctrl).c_data(ctrl)
-            data.update(pair_data)
-            ctypes.update(pair_ctypes)
-            pair_defines.update(found)
-        Tc = 0
-        if ctrl.safety is not None:
-            f = ctrl.safety
-            Tc = np.shape(f.cand_rows)[0]
-            data.update(FG=f.G, FH=f.H, FH0=f.h0)
-            if m > 1:  # the candidates of the enumeration (m = 1 is an interval)
-                data.update(
-                    CAND_ROWS=np.asarray(f.cand_rows, np.int32),
-                    CAND_MASK=np.asarray(f.cand_mask, float),
-                    CAND_PINV=f.cand_pinv,
-                    CAND_PROJ=f.cand_proj,
-                )
-        arrays, size = [], 0
-        for key, value in data.items():
+
+def _initializer(values: dict, indent: str = "") -> str:
+    """The designated initialiser ``{.member = value, ...}``, in the order of ``values`` (the
+    template's declaration order, which C++ requires)."""
+    return "{\n" + _lines([f".{k} = {v}" for k, v in values.items()], indent + "    ") + indent + "}"
+
+
+class _Members(NamedTuple):
+    """A struct's members as C values, the arrays they point at (C text) and what they weigh."""
+
+    values: dict
+    arrays: str
+    bytes: int  # the arrays'
+    shared: int  # bytes of them that another member's array holds already (written once)
+    sizes: dict  # the int members
+    pointers: int
+
+
+def _members(prefix: str, members: dict, ctypes: dict, precision: str, written: dict) -> _Members:
+    """The C of a struct's ``members``: an int is a size, None a null pointer, a str the C text
+    of an address (another struct), an array ``static const`` data named ``PREFIX_MEMBER`` (its
+    C type from ``ctypes``, default ``T``) whose first element the member points at. An array
+    equal to one in ``written`` (``{(ctype, dims, initialiser): name}``, filled in here) is not
+    written again: e.g. the identical laws of two axes are stored once."""
+    values, arrays, nbytes, shared, sizes = {}, [], 0, 0, {}
+    for key, value in members.items():
+        if isinstance(value, (int, np.integer)):
+            values[key] = str(int(value))
+            sizes[key] = int(value)
+        elif value is None or isinstance(value, str):
+            values[key] = value or "0"
+        else:
             ctype = ctypes.get(key, "T")
-            text, nbytes = _array(key, value, ctype, precision)
-            arrays.append(text)
-            size += nbytes
-        self.n, self.m, self.N, self.size, self.counts = n, m, N, size, operation_counts(ctrl)
-        self.ops = sum(self.counts.values())
-        self.data_names = tuple(data)
+            dims, init, size = _array(value, ctype, precision)
+            name = written.setdefault((ctype, dims, init), f"{prefix}_{key.upper()}")
+            if name == f"{prefix}_{key.upper()}":
+                arrays.append(f"static const {ctype} {name}{dims} = {init};\n")
+            else:
+                shared += size
+            nbytes += size
+            values[key] = f"&{name}" + "[0]" * np.ndim(value)
+    return _Members(values, "".join(arrays), nbytes, shared, sizes, len(values) - len(sizes))
+
+
+def _filter_members(ctrl) -> dict:
+    """The members of ``struct filter`` (icjax/_c/step.c) of a safe controller: ``m = 1`` is an
+    interval and stores no candidates."""
+    f, several = ctrl.safety, np.shape(ctrl.B)[1] > 1
+    return dict(
+        nf=np.shape(f.G)[0],
+        nt=np.shape(f.cand_rows)[0] if several else 0,
+        g=f.G,
+        h=f.H,
+        h0=f.h0,
+        cand_rows=np.asarray(f.cand_rows, np.int32) if several else None,
+        cand_mask=np.asarray(f.cand_mask, float) if several else None,
+        cand_pinv=f.cand_pinv if several else None,
+        cand_proj=f.cand_proj if several else None,
+    )
+
+
+class _Part:
+    """Part ``index`` of the C step: ``ctrl`` (one designed controller) on the blocks of the
+    state and the input that start at ``x0`` and ``u0``; ``written`` the arrays of the parts
+    before it (`_members`). ``data``: its arrays and the structs of its pair kind's data and of
+    its filter; ``bounds``: the sizes that bound the step's local arrays; ``bytes``: its
+    arrays', ``shared`` of them written once for an earlier array; ``sizes`` (the int members),
+    ``pointers``: its structs' members, but the pointers to them (`initializer`)."""
+
+    def __init__(self, ctrl, index: int, x0: int, u0: int, precision: str, written: dict):
+        n, m = np.shape(ctrl.B)
+        self.ctrl, self.index, self.N, self.precision, self.written = ctrl, index, ctrl.horizon, precision, written
+        self.kind = _pair_kind(ctrl) if ctrl.pairs else None
+        self.filter = None if not ctrl.safe else "enumeration" if m > 1 else "interval"
+        self.bounds = {"NX": n, "NU": m, "NLAWS": len(ctrl.laws)}
+        self.data, self.bytes, self.shared, self.sizes, self.pointers = "", 0, 0, {}, 0
+        own = dict(
+            nx=n,
+            nu=m,
+            np=self.N,
+            nlaws=len(ctrl.laws),
+            npairs=len(ctrl.pairs),
+            x0=x0,
+            u0=u0,
+            lbar=np.stack([np.asarray(gains_of(law))[1:] for law in ctrl.laws]),  # (L, N, m, n)
+            k=np.stack([np.asarray(law.K) for law in ctrl.laws]),
+            lower=np.asarray(ctrl.box.lower),
+            upper=np.asarray(ctrl.box.upper),
+        )
+        self.values = self._add(None, f"p{index}", own, {})
+        if self.kind is not None:
+            members, ctypes = self.kind.c_data(ctrl)
+            self.bounds.update({k.upper(): v for k, v in members.items() if isinstance(v, (int, np.integer))})
+            self._add(self.kind.SOLVER, f"p{index}", members, ctypes)
+        if self.filter is not None:
+            members = _filter_members(ctrl)
+            if self.filter == "enumeration":  # the interval keeps no per-row array
+                self.bounds["NF"] = members["nf"]
+            self._add("filter", f"p{index}_FILTER", members, {"cand_rows": "int"})
+
+    def _add(self, tag, prefix: str, members: dict, ctypes: dict) -> dict:
+        """The arrays of ``members`` and (``tag`` not None) ``static const struct TAG pI_TAG``
+        of them; its members' C values."""
+        s = _members(prefix, members, ctypes, self.precision, self.written)
+        self.data += s.arrays
+        if tag is not None:
+            self.data += f"static const struct {tag} p{self.index}_{tag} = {_initializer(s.values)};\n"
+        self.bytes, self.shared, self.pointers = self.bytes + s.bytes, self.shared + s.shared, self.pointers + s.pointers
+        self.sizes = {**self.sizes, **s.sizes}
+        return s.values
+
+    def initializer(self, kinds) -> str:
+        """Its ``struct part``'s initialiser: a pointer per pair kind of the export (0 but its
+        own), then its filter's."""
+        pairs = {k.SOLVER: f"&p{self.index}_{k.SOLVER}" if k is self.kind else "0" for k in kinds}
+        return _initializer({**self.values, **pairs, "filter": f"&p{self.index}_filter" if self.filter else "0"}, "    ")
+
+    def title(self) -> str:
+        return f"{type(self.ctrl).__name__}{' (safe)' if self.ctrl.safe else ''}"
+
+    def details(self) -> str:
+        """What the header's comment says of it: weights, sets, pairs and filter."""
+        ctrl = self.ctrl
         weights = "; ".join(
             f"{k}: Q = {np.asarray(q).tolist()}, R = {np.asarray(r).tolist()}" for k, (q, r) in ctrl.weights.items()
         )
         facets = ", ".join(f"{s}: {P.n_facets}" for s, P in zip(ctrl.SET_NAMES, ctrl.sets))
         pairs = "; ".join(", ".join(f"{k} {v}" for k, v in p.describe().items()) for p in ctrl.pairs) or "none"
-        flt = f"rows {np.shape(ctrl.safety.G)[0]}, candidates {Tc}" if ctrl.safe else "none"
-        self.kind = f"{type(ctrl).__name__}{' (safe)' if ctrl.safe else ''}"
-        self.details = (
-            f"Weights: {weights}.\nInvariant sets (facets): {facets}; interpolation pairs: {pairs};\n  safety filter: {flt}.\n"
-        )
-        self.defines = (
-            f"#define NX {n}\n#define NU {m}\n#define NP {N}\n#define NLAWS {len(ctrl.laws)}\n"
-            f"#define NPAIRS {len(ctrl.pairs)}\n#define NJ {pair_defines['NJ']}\n#define NC {pair_defines['NC']}\n"
-            f"#define SAFE {int(ctrl.safe)}\n#define ACTIVE_SET {pair_defines['ACTIVE_SET']}\n#define NS {NS}\n"
-            + "".join(f"#define {k} {v}\n" for k, v in pair_defines.items() if k not in ("NJ", "NC", "ACTIVE_SET"))
-            + (f"#define NF {np.shape(ctrl.safety.G)[0]}\n#define NT {Tc}\n" if ctrl.safe else "")
-        )
-        eps = "DBL_EPSILON" if precision == "double" else "FLT_EPSILON"
+        flt = f"rows {np.shape(ctrl.safety.G)[0]}, candidates {np.shape(ctrl.safety.cand_rows)[0]}" if ctrl.safe else "none"
+        return f"Weights: {weights}.\nInvariant sets (facets): {facets}; interpolation pairs: {pairs};\n  safety filter: {flt}.\n"
+
+
+def _solve(kinds) -> str:
+    """The body of ``solve_pair`` (icjax/_c/step.c): the solve of the kind whose data the part
+    has, the last kind's without a test (a part with pairs has one kind's data)."""
+    calls = [f"return {k.SOLVER}_solve(part->{k.SOLVER}, NX_OF(part), p, x, po, io, c, z);\n" for k in kinds]
+    return "".join(f"    if (part->{k.SOLVER}) {call}" for k, call in zip(kinds[:-1], calls)) + f"    {calls[-1]}"
+
+
+def _kind_template(kind) -> str:
+    """The C of a pair kind: ``icjax/_c/<SOLVER>.c``, its ``struct`` and ``<SOLVER>_solve``."""
+    return (_C / f"{kind.SOLVER}.c").read_text() + "\n"
+
+
+def _tolerance(precision: str) -> str:
+    """The literal of ``1e3`` machine epsilons of ``T`` (``(T)1e3 * EPS``, as the compiler folds it)."""
+    dtype = np.float64 if precision == "double" else np.float32
+    return _literal(dtype(1e3) * np.finfo(dtype).eps, precision)
+
+
+class _Code:
+    """The C of a controller as parts (one unless `icjax.decoupled`): the ``#define``s and the
+    templates filled in with the parts' data."""
+
+    def __init__(self, ctrl, name: str, precision: str):
+        written = {}  # the arrays written so far, shared by the parts
+        if isinstance(ctrl, DecoupledController):
+            blocks = zip(ctrl.parts, ctrl.state_slices, ctrl.input_slices)
+            self.parts = [_Part(p, i, xs.start, us.start, precision, written) for i, (p, xs, us) in enumerate(blocks)]
+        else:
+            self.parts = [_Part(ctrl, 0, 0, 0, precision, written)]
+        kinds = list(dict.fromkeys(p.kind for p in self.parts if p.kind is not None))  # in order of use
+        self.size, self.shared = sum(p.bytes for p in self.parts), sum(p.shared for p in self.parts)
+        extra = len(kinds) + 1  # each struct part's pointers to its kind's data and its filter
+        self.fields = (sum(len(p.sizes) for p in self.parts), sum(p.pointers + extra for p in self.parts))
+        table = "".join(f"    /* part {p.index}: {p.title()} */\n    {p.initializer(kinds)},\n" for p in self.parts)
+        data = "\n".join(p.data for p in self.parts) + f"\nstatic const struct part PARTS[NPARTS] = {{\n{table}}};\n"
+        self.defines = self._defines(name, kinds)
         self.body = (
-            "\n".join(arrays)
-            + "\n"
-            + (
-                _TEMPLATE.replace("@NAME@", name)
-                .replace("@EPS@", eps)
-                .replace("@HUGE@", "HUGE_VAL")
-                .replace("@STATUS@", _status_macros("ST_"))
-            )
+            _TEMPLATE.replace("@STATUS@", _status_macros("ST_"))
+            .replace("@TOLF@", _tolerance(precision))
+            .replace("@PAIRS@", "".join(_kind_template(k) for k in kinds))
+            .replace("@PAIR_MEMBERS@", "".join(f"    const struct {k.SOLVER} *{k.SOLVER};\n" for k in kinds))
+            .replace("@SOLVE@", _solve(kinds) if kinds else "")
+            .replace("@DATA@", data)
+            .replace("@CALLS@", "".join(f"    status |= part_step(&PARTS[{p.index}], x, preview, u);\n" for p in self.parts))
+            .replace("@NAME@", name)
+            .replace("@UP@", name.upper())
         )
 
-
-# the template's own macros and functions: prefixed per part of a decoupled controller
-_PART_NAMES = (
-    "NX",
-    "NU",
-    "NP",
-    "NLAWS",
-    "NPAIRS",
-    "NJ",
-    "NC",
-    "SAFE",
-    "ACTIVE_SET",
-    "NS",
-    "MAXPIV",
-    "NF",
-    "NT",
-    "NR",
-    "TOLF",
-    "BIG",
-    *(f"ST_{flag.name}" for flag in _STATUS_FLAGS),
-    "feedforward",
-    "facet",
-    "solve_pair",
-    "blend",
-    "filter_rhs",
-    "project",
-)
-_COMMENT = re.compile(r"/\*.*?\*/", re.S)
-
-
-def _prefixed(text: str, names, prefix: str) -> str:
-    """``text`` with every identifier of ``names`` prefixed, outside comments."""
-    word = re.compile(r"\b(" + "|".join(map(re.escape, names)) + r")\b")
-    pieces, last = [], 0
-    for c in _COMMENT.finditer(text):
-        pieces += [word.sub(prefix + r"\1", text[last : c.start()]), c.group(0)]
-        last = c.end()
-    return "".join(pieces + [word.sub(prefix + r"\1", text[last:])])
-
-
-def _in_place(body: str, name: str, stride: str) -> str:
-    """A part's template reading its blocks in place: a ``static`` step on pointers (the state
-    and input at their offsets), the preview rows with the full state's ``stride``."""
-    swaps = (
-        (
-            f"int {name}_step(const T x[NX], const T preview[(NP + 1) * NX], T u[NU])",
-            f"static int {name}_step(const T *x, const T *preview, T *u)",
-        ),
-        (
-            "static void feedforward(const T preview[(NP + 1) * NX], T ff[NLAWS][NU])",
-            "static void feedforward(const T *preview, T ff[NLAWS][NU])",
-        ),
-        ("preview + l * NX;", f"preview + l * {stride};"),
-    )
-    for old, new in swaps:
-        if body.count(old) != 1:  # the template changed: the in-place reading must follow it
-            raise AssertionError(f"export_c: the template no longer has {old!r} once")
-        body = body.replace(old, new)
-    return body
+    def _defines(self, name: str, kinds) -> str:
+        """The parts' count; each size as ``NX_OF(s)``, ...: a constant where every part (with that
+        struct) has the same, so that the compiler unrolls its loops, else read from the struct;
+        the largest of the sizes that bound local arrays (``MAX_...``); the code the parts need
+        (the rest is left out: no unused function)."""
+        values, bounds = {}, {}
+        for part in self.parts:
+            for key, value in part.sizes.items():
+                values.setdefault(key, set()).add(value)
+            for key, value in part.bounds.items():
+                bounds[key] = max(bounds.get(key, 0), int(value))
+        filters = {p.filter for p in self.parts}
+        flags = dict(
+            HAS_PAIRS=bool(kinds),
+            HAS_FILTER=filters != {None},
+            HAS_INTERVAL="interval" in filters,
+            HAS_ENUMERATION="enumeration" in filters,
+        )
+        return (
+            f"#define NPARTS {len(self.parts)}\n#define NXS {name.upper()}_NX  /* the stride of the preview's rows */\n"
+            + "".join(f"#define {k.upper()}_OF(s) {v.pop() if len(v) == 1 else f'((s)->{k})'}\n" for k, v in values.items())
+            + "".join(f"#define MAX_{k} {v}\n" for k, v in bounds.items())
+            + "".join(f"#define {k} {int(v)}\n" for k, v in flags.items())
+        )
 
 
 def _header(name: str, up: str, comment: str, n: int, m: int, N: int, precision: str) -> str:
@@ -347,9 +448,14 @@ def _header(name: str, up: str, comment: str, n: int, m: int, N: int, precision:
     )
 
 
-def _footer(name: str, size: int, counts: dict, precision: str) -> str:
+def _footer(name: str, code: _Code, counts: dict, precision: str) -> str:
+    ints, pointers = code.fields
     return (
-        f" * Data: {size} bytes of static const {precision} (and int) arrays.\n"
+        f" * Data: {code.size} bytes of static const {precision} (and int) arrays"
+        + (f" ({code.shared} B of them equal to other arrays, written once)" if code.shared else "")
+        + "; the parts' structs\n"
+        f" *   (sizes and pointers to the arrays) add {ints} ints and {pointers} pointers, "
+        f"{4 * (ints + pointers)} bytes with 4-byte ints and pointers.\n"
         f" * Worst-case cost of {name}_step: {sum(counts.values())} floating-point operations ({_describe(counts)}),\n"
         f" *   no allocation, no data-dependent loop bounds, no global mutable state. The feedforward\n"
         f" *   sums are compensated (Kahan): their error does not grow with the preview length.\n"
@@ -357,74 +463,41 @@ def _footer(name: str, size: int, counts: dict, precision: str) -> str:
     )
 
 
-def _single(ctrl, name: str, precision: str):
-    """``(header, source, size, counts)`` of one designed controller."""
-    code = _Code(ctrl, name, precision)
-    details = "".join(f" * {line}\n" for line in code.details.splitlines())
-    comment = (
-        f"/* {name}: {code.kind}, generated by icjax on {datetime.date.today().isoformat()}.\n"
-        f" * Plant: n = {code.n} states, m = {code.m} inputs; preview N = {code.N} (the feedforward window).\n"
-        + details
-        + _footer(name, code.size, code.counts, precision)
+def _comment(ctrl, code: _Code, name: str, counts: dict, precision: str) -> str:
+    """The comment that opens both files: the design, its data and its worst-case cost."""
+    today = datetime.date.today().isoformat()
+    n, m = np.shape(ctrl.B)
+    if not isinstance(ctrl, DecoupledController):
+        (part,) = code.parts
+        intro = (
+            f"/* {name}: {part.title()}, generated by icjax on {today}.\n"
+            f" * Plant: n = {n} states, m = {m} inputs; preview N = {part.N} (the feedforward window).\n"
+            + "".join(f" * {line}\n" for line in part.details().splitlines())
+        )
+        return intro + _footer(name, code, counts, precision)
+    lines = "".join(
+        f"Part {p.index}: {p.title()}, states {xs.start}..{xs.stop - 1}, inputs {us.start}..{us.stop - 1}, "
+        f"preview N = {p.N}, {operation_count(p.ctrl)} operations, {p.bytes} bytes.\n"
+        + "".join(f"  {line}\n" for line in p.details().splitlines())
+        for p, xs, us in zip(code.parts, ctrl.state_slices, ctrl.input_slices)
     )
-    header = _header(name, name.upper(), comment, code.n, code.m, code.N, precision)
-    source = (
-        comment
-        + f'#include <float.h>\n#include <math.h>\n#include "{name}.h"\n\n'
-        + f"#define T {name}_real\n"
-        + code.defines
-        + "\n"
-        + code.body
-    )
-    return header, source, code.size, code.counts
-
-
-def _decoupled(ctrl: DecoupledController, name: str, precision: str):
-    """``(header, source, size, counts)`` of a decoupled controller: the parts' code, prefixed,
-    and one ``NAME_step`` over the concatenated blocks."""
-    up = name.upper()
-    n, m, N = np.shape(ctrl.B)[0], np.shape(ctrl.B)[1], ctrl.horizon
-    parts, calls, lines, size = [], [], [], 0
-    for i, (part, xs, us) in enumerate(zip(ctrl.parts, ctrl.state_slices, ctrl.input_slices)):
-        code = _Code(part, f"{name}_part{i}", precision)
-        size += code.size
-        text = code.defines + "\n" + _in_place(code.body, f"{name}_part{i}", f"{up}_NX")
-        parts.append(
-            f"/* ================================================ part {i}: {code.kind} */\n"
-            + _prefixed(text, _PART_NAMES + code.data_names, f"p{i}_")
-        )
-        offset = lambda a, k: a if k == 0 else f"{a} + {k}"
-        calls.append(
-            f"    status |= {name}_part{i}_step({offset('x', xs.start)}, {offset('preview', xs.start)}, "
-            f"{offset('u', us.start)});  /* x[{xs.start}..{xs.stop - 1}], u[{us.start}..{us.stop - 1}] */\n"
-        )
-        lines.append(
-            f"Part {i}: {code.kind}, states {xs.start}..{xs.stop - 1}, inputs {us.start}..{us.stop - 1}, "
-            f"preview N = {code.N}, {code.ops} operations, {code.size} bytes.\n"
-            + "".join(f"  {line}\n" for line in code.details.splitlines())
-        )
-    counts = operation_counts(ctrl)
-    comment = (
-        f"/* {name}: DecoupledController of {len(ctrl.parts)} parts, generated by icjax on "
-        f"{datetime.date.today().isoformat()}.\n"
-        f" * Plant: n = {n} states, m = {m} inputs; preview N = {N} (the longest part's window). Each part\n"
+    intro = (
+        f"/* {name}: DecoupledController of {len(code.parts)} parts, generated by icjax on {today}.\n"
+        f" * Plant: n = {n} states, m = {m} inputs; preview N = {ctrl.horizon} (the longest part's window). Each part\n"
         f" *   acts on its block of x, of the preview rows and of u; the status is the OR of the parts'.\n"
-        + "".join(f" * {line}\n" for line in "".join(lines).splitlines())
-        + _footer(name, size, counts, precision)
+        + "".join(f" * {line}\n" for line in lines.splitlines())
     )
-    header = _header(name, up, comment, n, m, N, precision)
-    step = (
-        f"int {name}_step(const T x[{up}_NX], const T preview[({up}_NP + 1) * {up}_NX], T u[{up}_NU])\n{{\n"
-        "    int status = 0;\n" + "".join(calls) + "    return status;\n}\n"
-    )
-    source = (
-        comment
-        + f'#include <float.h>\n#include <math.h>\n#include "{name}.h"\n\n#define T {name}_real\n\n'
-        + "\n".join(parts)
-        + "\n"
-        + step
-    )
-    return header, source, size, counts
+    return intro + _footer(name, code, counts, precision)
+
+
+def _emit(ctrl, name: str, precision: str):
+    """``(header, source, size, counts)`` of a controller: one part, or one per decoupled part."""
+    n, m = np.shape(ctrl.B)
+    code, counts = _Code(ctrl, name, precision), operation_counts(ctrl)
+    comment = _comment(ctrl, code, name, counts, precision)
+    header = _header(name, name.upper(), comment, n, m, ctrl.horizon, precision)
+    source = comment + f'#include <math.h>\n#include "{name}.h"\n\n#define T {name}_real\n' + code.defines + "\n" + code.body
+    return header, source, code.size, counts
 
 
 def export_c(
@@ -464,8 +537,7 @@ def export_c(
         raise ValueError("export_c: a stack of controllers cannot be exported; export each design")
     ctrl = jax.device_get(controller)
     n, m = np.shape(ctrl.B)
-    emit = _decoupled if isinstance(ctrl, DecoupledController) else _single
-    header, source, size, counts = emit(ctrl, name, precision)
+    header, source, size, counts = _emit(ctrl, name, precision)
     up = name.upper()
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)

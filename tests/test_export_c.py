@@ -11,9 +11,11 @@ import numpy as np
 import pytest
 
 import icjax
+from icjax._export_c import OPERATION_KINDS, operation_counts
 from icjax.examples import random_plant, weights
 
 CC = shutil.which("cc")
+GXX = shutil.which("g++")
 pytestmark = pytest.mark.skipif(CC is None, reason="no C compiler on this machine")
 FLAGS = ["-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic"]
 
@@ -205,7 +207,8 @@ def test_c_decoupled_step_equals_the_jax_step(decoupled_parts, tmp_path):
     header = out["header"].read_text()
     assert "#define AXES_NX 7" in header and "#define AXES_NU 4" in header and "#define AXES_NP 150" in header
     source = out["source"].read_text()
-    assert source.count("static int axes_part") == 3 and source.count("\nint axes_step(") == 1  # one public step
+    assert source.count("static int part_step(") == 1 and source.count("\nint axes_step(") == 1  # one copy of the law
+    assert source.count("/* part ") == 3 and "#define NPARTS 3" in source  # one struct per part
 
 
 def test_c_decoupled_closed_loop_equals_simulate(decoupled_parts, tmp_path):
@@ -223,11 +226,23 @@ def test_c_decoupled_closed_loop_equals_simulate(decoupled_parts, tmp_path):
     assert status.any()
 
 
+@pytest.mark.parametrize("opt", ["-O2", "-O3"])
+def test_c_decoupled_of_every_kind_compiles(decoupled_parts, tmp_path, opt):
+    """One step over parts of every kind and size (the closed form and the active set, the
+    interval and the enumeration of the filter, the LQR) in both precisions, under the strict
+    flags at -O2 and -O3 (whose -Wmaybe-uninitialized analyses differ)."""
+    dec = icjax.decoupled([*decoupled_parts, icjax.design_eic(icjax.paper_problem(), solver="active_set", safe=True)])
+    for precision in ("double", "float"):
+        out = icjax.export_c(dec, tmp_path / precision, name="every", precision=precision)
+        obj = str(tmp_path / precision / "every.o")
+        subprocess.run([CC, *FLAGS, opt, "-c", str(out["source"]), "-o", obj], check=True, capture_output=True, text=True)
+        source = out["source"].read_text()
+        assert "struct closed_form {" in source and "struct active_set {" in source and "HAS_ENUMERATION 1" in source
+
+
 def test_operation_counts_by_kind(decoupled_parts, tmp_path):
     """The header states the worst-case count by kind; the kinds sum to the total, the parts'
     kinds to the decoupled controller's; the budget at 168 MHz is its cycle model."""
-    from icjax._export_c import operation_counts
-
     dec = icjax.decoupled(decoupled_parts)
     out = icjax.export_c(dec, tmp_path, name="axes", precision="float")
     counts = out["operation_counts"]
@@ -284,3 +299,159 @@ def test_c_float_feedforward_is_compensated(tmp_path):
             step(xi.ctypes.data_as(P), ri.ctypes.data_as(P), u[i].ctypes.data_as(P))
         errors[variant] = float(np.abs(u[free, 0] - np.asarray(u64)[free, 0]).max() / 5.0)
     assert errors["kahan"] <= 2e-6 and errors["plain"] > 3 * errors["kahan"], errors
+
+
+#: A double that counts its operations (the kinds of icjax.operation_counts; a sign flip is
+#: not one), the generated source compiled with it as T, and a main that steps through
+#: (x, preview) records on stdin and prints the status, the counts and u of each.
+COUNTING_MAIN = r"""
+#include <stdio.h>
+static long long counted[4];  /* mul, add, div, cmp */
+struct Counted {
+    double v;
+    constexpr Counted(double v = 0) : v(v) {}  /* constexpr: the data is constant-initialised */
+};
+static Counted operator+(Counted a, Counted b) { ++counted[1]; return a.v + b.v; }
+static Counted operator-(Counted a, Counted b) { ++counted[1]; return a.v - b.v; }
+static Counted operator*(Counted a, Counted b) { ++counted[0]; return a.v * b.v; }
+static Counted operator/(Counted a, Counted b) { ++counted[2]; return a.v / b.v; }
+static Counted operator-(Counted a) { return -a.v; }
+static Counted &operator+=(Counted &a, Counted b) { return a = a + b; }
+static Counted &operator-=(Counted &a, Counted b) { return a = a - b; }
+static Counted &operator*=(Counted &a, Counted b) { return a = a * b; }
+static Counted &operator/=(Counted &a, Counted b) { return a = a / b; }
+static bool operator<(Counted a, Counted b) { ++counted[3]; return a.v < b.v; }
+static bool operator>(Counted a, Counted b) { ++counted[3]; return a.v > b.v; }
+static bool operator<=(Counted a, Counted b) { ++counted[3]; return a.v <= b.v; }
+static bool operator>=(Counted a, Counted b) { ++counted[3]; return a.v >= b.v; }
+static bool operator==(Counted a, Counted b) { ++counted[3]; return a.v == b.v; }
+static bool operator!=(Counted a, Counted b) { ++counted[3]; return a.v != b.v; }
+#include "NAME.c"
+int main(void)
+{
+    static double xs[UP_NX], rs[(UP_NP + 1) * UP_NX];
+    static Counted x[UP_NX], preview[(UP_NP + 1) * UP_NX], u[UP_NU];
+    while (fread(xs, sizeof xs, 1, stdin) == 1 && fread(rs, sizeof rs, 1, stdin) == 1) {
+        int i, status;
+        for (i = 0; i < UP_NX; ++i) x[i] = xs[i];
+        for (i = 0; i < (UP_NP + 1) * UP_NX; ++i) preview[i] = rs[i];
+        for (i = 0; i < 4; ++i) counted[i] = 0;
+        status = NAME_step(x, preview, u);
+        printf("%d %lld %lld %lld %lld", status, counted[0], counted[1], counted[2], counted[3]);
+        for (i = 0; i < UP_NU; ++i) printf(" %.17g", u[i].v);
+        printf("\n");
+    }
+    return 0;
+}
+"""
+
+
+def counted_steps(ctrl, tmp_path, x, refs, name="ctl"):
+    """The exported step compiled as C++ (g++: C99's variably modified pointers are a GNU
+    extension there) with T the counting double: per record, the status, the operations by kind
+    (`OPERATION_KINDS` order) and u."""
+    out = icjax.export_c(ctrl, tmp_path, name=name)
+    header, typedef = out["header"].read_text(), f"typedef double {name}_real;"
+    assert header.count(typedef) == 1
+    out["header"].write_text(header.replace(typedef, f"typedef Counted {name}_real;"))
+    main = tmp_path / "counted.cpp"
+    main.write_text(COUNTING_MAIN.replace("NAME", name).replace("UP_", f"{name.upper()}_"))
+    exe = tmp_path / "counted"
+    subprocess.run([GXX, "-std=gnu++20", "-O0", "-w", str(main), "-o", str(exe)], check=True, capture_output=True, text=True)
+    records = np.concatenate([x.reshape(len(x), -1), refs.reshape(len(x), -1)], axis=1).astype(np.float64)
+    text = subprocess.run([str(exe)], input=records.tobytes(), capture_output=True, check=True).stdout.decode()
+    rows = np.array([[float(v) for v in line.split()] for line in text.splitlines()])
+    assert len(rows) == len(x)
+    return rows[:, 0].astype(int), rows[:, 1:5].astype(np.int64), rows[:, 5:]
+
+
+def random_states(ctrl, count=300, seed=0):
+    """(x, previews) per part of ``ctrl``: a third of the states beyond the domain (there c = 1:
+    the costlier side of every branch of the closed form), the rest inside."""
+    rng = np.random.default_rng(seed)
+    parts = ctrl.parts if isinstance(ctrl, icjax.DecoupledController) else [ctrl]
+    xs, refs = [], []
+    for part in parts:
+        V = part.domain.vertices()
+        inside = rng.dirichlet(np.ones(len(V)), count) @ V * rng.uniform(0.0, 1.0, (count, 1))
+        beyond = V[rng.integers(0, len(V), count)] * rng.uniform(1.02, 1.5, (count, 1))
+        xs.append(np.where((rng.integers(0, 3, count) == 0)[:, None], beyond, inside))
+        refs.append((rng.dirichlet(np.ones(len(V)), count) @ V)[:, None, :] * rng.uniform(0, 0.9, (count, ctrl.horizon + 1, 1)))
+    return np.concatenate(xs, axis=1), np.concatenate(refs, axis=2)
+
+
+def unreachable(ctrl):
+    """What of `operation_counts` no input reaches, for the designs whose other operations all
+    occur on one input: the one-input filter's rows bound u from above (g_i > 0: two
+    comparisons, not three) or not at all (g_i = 0: no division)."""
+    if not ctrl.safe or np.shape(ctrl.B)[1] > 1:
+        return np.zeros(4, np.int64)
+    g = np.asarray(ctrl.safety.G)[:, 0]
+    return np.array([0, 0, np.sum(g == 0), np.sum(g > 0)])
+
+
+#: the designs whose worst case the random states reach (no chain of several pairs, no active
+#: set, no enumeration of the filter's candidates): their count is the code's, exactly
+EXACT = ["2d-IC", "2d-IC-safe", "2d-LQR", "2d-LQR-safe", "3d-LQR-safe", "2in-IC", "2in-LQR"]
+#: the others, where the count is a bound that no state reaches: the closed form divides only on
+#: the facets with den_j > tol (not on padded ones, and where the two sets touch, h_P(a_j) =
+#: h_O(a_j) as on two opposite facets of 3d-IC, only on one side of the reference); an eIC chain
+#: solves and blends all its pairs, but no state makes them all feasible with c > 0 (a pair's
+#: c > 0 lies outside the next pair's outer set); the active set's count has every pass up to the
+#: cap with its update, where a solve stops at its optimum or the cap before one; the
+#: enumeration's "u itself" costs no projection, and its distances are compared only once a
+#: candidate was feasible
+BOUNDED = ["3d-IC", "2d-eIC-safe", "2d-eIC-as", "3d-IC-as-safe", "2in-IC-safe", "2in-LQR-safe"]
+
+
+def counted_case(ctrl, tmp_path):
+    """The counts of ``ctrl``'s step on `random_states` and `operation_counts` (by kind); the
+    counted build computes the bits of the C build (the same law, operation for operation)."""
+    x, refs = random_states(ctrl)
+    status, counts, u = counted_steps(ctrl, tmp_path / "counted", x, refs)
+    call, _ = build(ctrl, tmp_path / "c")
+    for i in range(len(x)):
+        u_c, status_c = call(x[i], refs[i].ravel())
+        np.testing.assert_array_equal(u[i], u_c, err_msg=f"sample {i}")
+        assert status[i] == status_c, i
+    return counts, np.array([operation_counts(ctrl)[k] for k in OPERATION_KINDS])
+
+
+def _case(name):
+    _, design, _, safe = next(c for c in CASES if c[0] == name)
+    return design(safe)
+
+
+@pytest.mark.skipif(GXX is None, reason="no C++ compiler on this machine")
+@pytest.mark.parametrize("name", [pytest.param(c, marks=() if c == "2d-IC-safe" else pytest.mark.slow) for c in EXACT])
+def test_operation_counts_are_the_codes(name, tmp_path):
+    """The generated C compiled as C++ with a real type that counts its operations: on every
+    state at most `operation_counts` by kind, and on the worst of them exactly that, but for
+    what `unreachable` names (designs of a fixed cost but for their branches' sides)."""
+    ctrl = _case(name)
+    counts, bound = counted_case(ctrl, tmp_path)
+    assert np.all(counts <= bound), (counts.max(axis=0), bound)
+    np.testing.assert_array_equal(counts.max(axis=0), bound - unreachable(ctrl))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(GXX is None, reason="no C++ compiler on this machine")
+@pytest.mark.parametrize("name", BOUNDED)
+def test_operation_counts_bound_the_code(name, tmp_path):
+    """Chains, the active set and the enumeration (`BOUNDED`): the count bounds every state's."""
+    counts, bound = counted_case(_case(name), tmp_path)
+    assert np.all(counts <= bound), (counts.max(axis=0), bound)
+    assert counts.max(axis=0).sum() > 0.25 * bound.sum()  # not vacuous: much of the code ran
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(GXX is None, reason="no C++ compiler on this machine")
+def test_operation_counts_of_decoupled_parts(tmp_path):
+    """A decoupled controller of exact parts (two axes, the paper's IC and the two-input LQR):
+    its step counts exactly the parts' sums on its worst state."""
+    p, q = icjax.paper_problem(), random_plant(3, 2, 1)
+    hi, lo = weights(q)
+    dec = icjax.decoupled([icjax.design_ic(p), icjax.design_lqr(q, law=hi, low=lo)])
+    counts, bound = counted_case(dec, tmp_path)
+    assert np.all(counts <= bound)
+    np.testing.assert_array_equal(counts.max(axis=0), bound)

@@ -8,13 +8,24 @@ and (38)-(41)). A pair kind is two objects:
   nothing but static sizes): its sizes, how to pad them to a common size (so that designs stack
   for ``vmap``), a canonical key (order and padding aside), and its assembly from the two sets;
 * a `Pair`, the assembled online data (a pytree of arrays): the pure-JAX solve, its memory
-  between steps (warm starts), and what the C exporter needs (its arrays and ``#define``s and
-  the worst-case operation count of one solve, counted from the same C).
+  between steps (warm starts), and what the C exporter needs: the members of its C data
+  (`Pair.c_data`) and the worst-case operation count of one solve (`Pair.c_operations`, which
+  the tests check against the compiled C). Its C is the template ``icjax/_c/SOLVER.c``
+  (package data; ``SOLVER`` the kind's ``solver=`` name): a ``struct SOLVER`` of that data and
+
+      static int SOLVER_solve(const struct SOLVER *d, int nx, int p, const T x[],
+                              const T po[], const T io[], T *c, T z[]);
+
+  which solves pair ``p`` of a part's chain at ``x`` with the offsets ``po``, ``io`` (1 feasible,
+  0 infeasible, -1 the pivot limit). Its int members (named apart from the other structs') are
+  read as ``NAME_OF(d)`` (``NJ_OF(d)``: a constant where every part has the same) and bound its
+  local arrays as ``MAX_NAME``.
 
 Everything outside this package (``_structure``, ``_design``, ``_controllers``, the C exporter)
-reads pairs through these methods only, so a new kind is a new module here and an entry of
-`METHODS`, with no change elsewhere. Kinds do not mix within one controller (the C step is
-generated for one kind).
+reads pairs through these methods only, so a new kind is a new module here, an entry of
+`METHODS` and its C template, with no change elsewhere. Kinds do not mix within one
+controller (a part of the C step has one kind's data); the parts of an `icjax.decoupled`
+controller may be of different kinds.
 """
 
 from __future__ import annotations
@@ -85,15 +96,16 @@ class Pair(abc.ABC):
     # ------------------------------------------------------------------ C export
     @classmethod
     @abc.abstractmethod
-    def c_data(cls, ctrl) -> tuple[dict, dict, dict]:
-        """For the C step of ``ctrl`` (whose pairs are all of this kind): its arrays
-        ``{NAME: array}``, their C types ``{NAME: "int" | "unsigned char"}`` (default ``T``),
-        and its ``#define``s ``{NAME: value}`` (``ACTIVE_SET``, ``NJ``, ``NC``, ...)."""
+    def c_data(cls, ctrl) -> tuple[dict, dict]:
+        """For the C step of ``ctrl`` (whose pairs are all of this kind): the members of the kind's
+        ``struct SOLVER`` (``icjax/_c/SOLVER.c``) in its declaration order, ``{member: value}``
+        with a size (int), an array the member points at, or None (a null pointer), and the
+        arrays' C types ``{member: "int" | "unsigned char"}`` (default ``T``)."""
 
     @classmethod
     @abc.abstractmethod
     def c_operations(cls, ctrl) -> np.ndarray:
-        """Worst-case operations (`operations`) of one pair's solve in the C step of ``ctrl``."""
+        """Worst-case operations (`operations`) of one ``SOLVER_solve`` in the C step of ``ctrl``."""
 
 
 class PairPlan(abc.ABC):

@@ -112,7 +112,8 @@ class ActiveSetPair(Pair, PairPlan):
     # ------------------------------------------------------------------ C export
     @classmethod
     def c_data(cls, ctrl):
-        """Every set's rows padded to the largest (``0'x <= 1``), the cold bases and their inverses."""
+        """The members of ``struct active_set`` (icjax/_c/active_set.c): every set's rows padded
+        to the largest (``0'x <= 1``), the cold bases and their inverses."""
         n = np.shape(ctrl.A)[0]
         NS = max(np.shape(S.g)[0] for S in ctrl.sets)
 
@@ -121,17 +122,19 @@ class ActiveSetPair(Pair, PairPlan):
             return np.vstack([F, np.zeros((NS - len(g), n))]), np.concatenate([g, np.ones(NS - len(g))])
 
         padded = [pad_rows(S) for S in ctrl.sets]
-        data = dict(
-            SETF=np.stack([F for F, _ in padded]),
-            SETG=np.stack([g for _, g in padded]),
-            INIT=np.stack([np.asarray(p.init_rows, np.int32) for p in ctrl.pairs]),
-            INITINV=np.stack([np.asarray(p.init_inv) for p in ctrl.pairs]),
+        members = dict(
+            ns=NS,
+            maxpiv=ctrl.pairs[0].max_pivots,
+            setf=np.stack([F for F, _ in padded]),
+            setg=np.stack([g for _, g in padded]),
+            init=np.stack([np.asarray(p.init_rows, np.int32) for p in ctrl.pairs]),
+            initinv=np.stack([np.asarray(p.init_inv) for p in ctrl.pairs]),
         )
-        return data, {"INIT": "int"}, {"NJ": 1, "NC": 1, "ACTIVE_SET": 1, "MAXPIV": ctrl.pairs[0].max_pivots}
+        return members, {"init": "int"}
 
     @classmethod
     def c_operations(cls, ctrl) -> np.ndarray:
-        """One ``solve_pair`` of the C dual simplex: NS rows per set, at most ``max_pivots``
+        """One ``active_set_solve`` (icjax/_c/active_set.c): NS rows per set, at most ``max_pivots``
         pivots (every pass counted with its Sherman-Morrison update, the costlier of its two ends)."""
         n = np.shape(ctrl.A)[0]
         NS = max(np.shape(S.g)[0] for S in ctrl.sets)

@@ -189,28 +189,31 @@ class InterpolationPair(Pair):
 
     @classmethod
     def c_data(cls, ctrl):
-        """The pairs' arrays padded to a common facet and cell count (padding is inert); with
-        one cell per facet, no cell selection (no weights needed)."""
+        """The members of ``struct closed_form`` (icjax/_c/closed_form.c): the pairs' arrays padded
+        to a common facet and cell count (padding is inert); with one cell per facet, no cell
+        selection (no weights, no validity: null pointers)."""
         J = max(np.shape(p.normals)[0] for p in ctrl.pairs)
         C = max(np.shape(p.cell_valid)[1] for p in ctrl.pairs)
         n = np.shape(ctrl.A)[0]
-        data = dict(
-            NORMALS=np.stack([_pad(p.normals, (J,), 0) for p in ctrl.pairs]),
-            H_OUTER=np.stack([_pad(p.h_outer, (J,), 0) for p in ctrl.pairs]),
-            H_INNER=np.stack([_pad(p.h_inner, (J,), 0) for p in ctrl.pairs]),
-            TOL_SCALE=np.asarray([np.asarray(p.tol_scale) for p in ctrl.pairs]),
-            CELL_PINV=np.stack([_pad(p.cell_pinv, (J, C), 0) for p in ctrl.pairs]),
-            CELL_MAP=np.stack([_pad(p.cell_map, (J, C), 0) for p in ctrl.pairs]),
-            CELL_VALID=np.stack([_pad(p.cell_valid, (J, C), False) for p in ctrl.pairs]).astype(np.uint8),
+        members = dict(
+            nj=J,
+            nc=C,
+            normals=np.stack([_pad(p.normals, (J,), 0) for p in ctrl.pairs]),
+            h_outer=np.stack([_pad(p.h_outer, (J,), 0) for p in ctrl.pairs]),
+            h_inner=np.stack([_pad(p.h_inner, (J,), 0) for p in ctrl.pairs]),
+            tol_scale=np.asarray([np.asarray(p.tol_scale) for p in ctrl.pairs]),
+            cell_pinv=np.stack([_pad(p.cell_pinv, (J, C), 0) for p in ctrl.pairs]),
+            cell_map=np.stack([_pad(p.cell_map, (J, C), 0) for p in ctrl.pairs]),
+            cell_valid=np.stack([_pad(p.cell_valid, (J, C), False) for p in ctrl.pairs]).astype(np.uint8),
         )
-        assert data["CELL_PINV"].shape[-2:] == (n + 1, n + 2)
+        assert members["cell_pinv"].shape[-2:] == (n + 1, n + 2)
         if C == 1:
-            del data["CELL_PINV"], data["CELL_VALID"]
-        return data, {"CELL_VALID": "unsigned char"}, {"NJ": J, "NC": C, "ACTIVE_SET": 0}
+            members.update(cell_pinv=None, cell_valid=None)
+        return members, {"cell_valid": "unsigned char"}
 
     @classmethod
     def c_operations(cls, ctrl) -> np.ndarray:
-        """One ``solve_pair`` of the C closed form: J facets, C cells per facet (padded)."""
+        """One ``closed_form_solve`` (icjax/_c/closed_form.c): J facets, C cells per facet (padded)."""
         n = np.shape(ctrl.A)[0]
         J = max(np.shape(p.normals)[0] for p in ctrl.pairs)
         C = max(np.shape(p.cell_valid)[1] for p in ctrl.pairs)
