@@ -500,6 +500,27 @@ def _emit(ctrl, name: str, precision: str):
     return header, source, code.size, counts
 
 
+def _example_inputs(reference, x0, n: int):
+    """``(r, x0)`` of the example program, checked: a finite ``(M+1, n)`` reference, ``M >= 1``,
+    and a finite start ``(n,)`` (default 0); ``(None, None)`` without a reference (then ``x0``
+    must be None: it would be ignored)."""
+    if reference is None:
+        if x0 is not None:
+            raise ValueError("x0 is the example program's start: it needs reference=")
+        return None, None
+    r = np.asarray(reference, dtype=float)
+    if r.ndim != 2 or r.shape[1] != n or len(r) < 2:
+        raise ValueError(f"reference must have shape (M+1, {n}) with M >= 1, got {r.shape}")
+    if not np.all(np.isfinite(r)):
+        raise ValueError("reference contains NaN or inf")
+    x0 = np.zeros(n) if x0 is None else np.asarray(x0, dtype=float)
+    if x0.shape != (n,):
+        raise ValueError(f"x0 must have shape ({n},), got {x0.shape}")
+    if not np.all(np.isfinite(x0)):
+        raise ValueError("x0 contains NaN or inf")
+    return r, x0
+
+
 def export_c(
     controller: JaxController, directory, name: str = "icjax_ctrl", precision: str = "double", reference=None, x0=None
 ) -> dict:
@@ -520,6 +541,13 @@ def export_c(
     reference : array (M+1, n), optional
         Also write ``NAME_example.c``: a ``main`` that runs the closed loop from ``x0``
         (default 0) along this reference in C and prints J of eq. (1).
+    x0 : array (n,), optional
+        The example's start (only with ``reference``).
+
+    Every argument is checked before anything is written: a ``TypeError`` for a controller that
+    is not a JAX controller, a ``ValueError`` for a name that is not a C identifier, another
+    precision, a stack of designs, a reference that is not a finite ``(M+1, n)`` array or an
+    ``x0`` that is not a finite ``(n,)`` one (or is given without a reference).
 
     Returns
     -------
@@ -531,12 +559,13 @@ def export_c(
         raise TypeError(f"export_c: expected a JAX controller, got {type(controller).__name__}")
     if precision not in ("double", "float"):
         raise ValueError(f"precision must be 'double' or 'float', got {precision!r}")
-    if not name.isidentifier() or not name.isascii():
-        raise ValueError(f"name must be a C identifier, got {name!r}")
+    if not isinstance(name, str) or not name.isidentifier() or not name.isascii():
+        raise ValueError(f"name must be a C identifier (a str), got {name!r}")
     if np.ndim(controller.A) != 2:
         raise ValueError("export_c: a stack of controllers cannot be exported; export each design")
     ctrl = jax.device_get(controller)
     n, m = np.shape(ctrl.B)
+    r, x0 = _example_inputs(reference, x0, n)  # checked before anything is written
     header, source, size, counts = _emit(ctrl, name, precision)
     up = name.upper()
     directory = Path(directory)
@@ -550,11 +579,7 @@ def export_c(
         "operations": sum(counts.values()),
         "operation_counts": counts,
     }
-    if reference is not None:
-        r = np.asarray(reference, dtype=float)
-        if r.ndim != 2 or r.shape[1] != n or len(r) < 2:
-            raise ValueError(f"reference must have shape (M+1, {n}), got {r.shape}")
-        x0 = np.zeros(n) if x0 is None else np.asarray(x0, dtype=float)
+    if r is not None:
         text = _EXAMPLE.format(
             name=name,
             up=up,

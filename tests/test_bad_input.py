@@ -377,3 +377,28 @@ def test_decoupled_takes_a_sequence(ic):
     with pytest.raises(TypeError, match="controllers must be a sequence of controllers .* got NoneType"):
         icjax.decoupled(None)
     assert icjax.decoupled([ic, ic]).A.shape == (4, 4)
+
+
+def test_export_c_checks_every_argument_before_writing(ic, tmp_path):
+    """Each bad argument is refused by name and the directory stays empty; good ones write."""
+    r = np.asarray(R20)
+    bad_r = r.copy()
+    bad_r[3, 1] = np.nan
+    out = tmp_path / "c"
+    for kwargs, error, match in (
+        (dict(name=5), ValueError, r"name must be a C identifier \(a str\), got 5"),
+        (dict(name="my-ctrl"), ValueError, "name must be a C identifier"),
+        (dict(precision="half"), ValueError, "precision must be 'double' or 'float'"),
+        (dict(reference=bad_r), ValueError, "reference contains NaN or inf"),
+        (dict(reference=r[:, :1]), ValueError, r"reference must have shape \(M\+1, 2\)"),
+        (dict(reference=r, x0=np.zeros(3)), ValueError, r"x0 must have shape \(2,\), got \(3,\)"),
+        (dict(reference=r, x0=[np.inf, 0.0]), ValueError, "x0 contains NaN or inf"),
+        (dict(x0=np.zeros(2)), ValueError, "x0 is the example program's start: it needs reference="),
+    ):
+        with pytest.raises(error, match=match):
+            icjax.export_c(ic, out, **kwargs)
+        assert not out.exists() or not any(out.iterdir()), kwargs  # nothing written
+    with pytest.raises(TypeError, match="expected a JAX controller, got str"):
+        icjax.export_c("ic", out)
+    res = icjax.export_c(ic, out, name="ok", reference=r, x0=[0.5, 0.0])
+    assert res["example"].exists() and res["source"].exists()
