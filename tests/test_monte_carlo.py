@@ -441,34 +441,18 @@ def test_a_plant_study_checkpoint_fingerprints_the_plant(crazyflie, tmp_path):
     another model (the PD roll loop)."""
     ctrl, family, plant = crazyflie
     ck = tmp_path / "ck"
-    first = icjax.monte_carlo(
-        ctrl, family, 256, key=3, chunk=256, checkpoint=ck, progress=False, plant=plant, output=quadrotor.output
-    )
-    again = icjax.monte_carlo(
-        ctrl,
-        family,
-        256,
-        key=3,
-        chunk=256,
-        checkpoint=ck,
-        progress=False,
-        plant=quadrotor.cascade_plant(),
-        output=quadrotor.output,
-    )
+
+    def run(plant):
+        return icjax.monte_carlo(
+            ctrl, family, 256, key=3, chunk=256, checkpoint=ck, progress=False, plant=plant, output=quadrotor.output
+        )
+
+    first = run(plant)
+    again = run(quadrotor.cascade_plant())
     assert again.resumed_chunks == 1
     np.testing.assert_array_equal(as_array(again), as_array(first))
     with pytest.raises(ValueError, match="belongs to another study .*plant"):
-        icjax.monte_carlo(
-            ctrl,
-            family,
-            256,
-            key=3,
-            chunk=256,
-            checkpoint=ck,
-            progress=False,
-            plant=quadrotor.cascade_plant(attitude="pd"),
-            output=quadrotor.output,
-        )
+        run(quadrotor.cascade_plant(attitude="pd"))
 
 
 def test_a_family_is_checked_against_the_plant(crazyflie):
