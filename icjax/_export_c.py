@@ -7,7 +7,8 @@ and one function
 
 with ``preview = (r_k, r_{k+1}, ..., r_{k+N})``, zero past the end of the reference, returning
 the `Status` bits (1 saturated, 2 LP infeasible and fallback used, 4 filter changed the input,
-8 safe set empty). The C code is the same maths as the JAX law (`icjax.step`), read through
+8 safe set empty, 32 pivot limit of the active set, 64 a NaN or inf in the state or the input:
+its IEEE exponent bits, integer operations, not counted as floating-point ones). The C code is the same maths as the JAX law (`icjax.step`), read through
 the controller protocol (laws, chain of sets and pairs, box, filter):
 
 1. feedforward of every law over the preview window, ``l_k = sum_{i=1}^N Lbar_i r_{k+i}``
@@ -496,7 +497,13 @@ def _emit(ctrl, name: str, precision: str):
     code, counts = _Code(ctrl, name, precision), operation_counts(ctrl)
     comment = _comment(ctrl, code, name, counts, precision)
     header = _header(name, name.upper(), comment, n, m, ctrl.horizon, precision)
-    source = comment + f'#include <math.h>\n#include "{name}.h"\n\n#define T {name}_real\n' + code.defines + "\n" + code.body
+    source = (
+        comment
+        + f'#include <math.h>\n#include <stdint.h>\n#include <string.h>\n#include "{name}.h"\n\n#define T {name}_real\n'
+        + code.defines
+        + "\n"
+        + code.body
+    )
     return header, source, code.size, counts
 
 

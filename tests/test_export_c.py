@@ -455,3 +455,24 @@ def test_operation_counts_of_decoupled_parts(tmp_path):
     counts, bound = counted_case(dec, tmp_path)
     assert np.all(counts <= bound)
     np.testing.assert_array_equal(counts.max(axis=0), bound)
+
+
+@pytest.mark.parametrize("precision", ["double", "float"])
+def test_c_step_flags_a_non_finite_state_as_the_jax_step_does(precision, tmp_path):
+    """Status.NON_FINITE in C: a NaN or an inf in x sets it (the JAX step's bit), a finite x
+    does not; in a decoupled controller, only its part's block need hold it."""
+    p = icjax.paper_problem()
+    ic = icjax.design_ic(p, safe=True)
+    flag = int(icjax.Status.NON_FINITE)
+    preview = np.zeros((ic.horizon + 1) * 2)
+    for ctrl, n, name in ((ic, 2, "one"), (icjax.decoupled([ic, icjax.design_lqr(p)]), 4, "two")):
+        call, _ = build(ctrl, tmp_path, precision, name=name)
+        preview = np.zeros((ctrl.horizon + 1) * n)
+        assert not call(np.full(n, 0.5), preview)[1] & flag
+        for bad in (np.nan, np.inf, -np.inf):
+            x = np.full(n, 0.5)
+            x[-1] = bad  # the last part's block
+            assert call(x, preview)[1] & flag, (name, bad)
+    state = icjax.init(ic, np.zeros((ic.horizon + 1, 2)))
+    _, _, info = icjax.step(ic, state, jnp.array([0.5, np.nan]))
+    assert int(info.status) & flag  # the same bit in JAX

@@ -248,6 +248,26 @@ static int enumeration(const struct filter *f, int nx, int nu, const T x[], T u[
 }
 #endif
 
+/* ST_NON_FINITE where one of the count values is NaN or inf: its exponent bits all ones (IEEE
+ * 754), read through memcpy. Integer operations only: nothing to add to the count of
+ * floating-point operations, and no -ffast-math rewriting of v != v can drop it. */
+static int non_finite(int count, const T v[])
+{
+    int i, bad = 0;
+    for (i = 0; i < count; ++i) {
+        if (sizeof(T) == sizeof(uint32_t)) {
+            uint32_t b = 0;
+            memcpy(&b, &v[i], sizeof b);
+            bad |= (b & 0x7f800000u) == 0x7f800000u;
+        } else {
+            uint64_t b = 0;
+            memcpy(&b, &v[i], sizeof b);
+            bad |= (b & 0x7ff0000000000000u) == 0x7ff0000000000000u;
+        }
+    }
+    return bad ? ST_NON_FINITE : 0;
+}
+
 /* u of one part on its blocks of x, of the preview rows (of stride NXS) and of u. */
 static int part_step(const struct part *part, const T x_all[], const T *preview_all, T u_all[])
 {
@@ -269,7 +289,7 @@ static int part_step(const struct part *part, const T x_all[], const T *preview_
 #if HAS_ENUMERATION
     if (part->filter && NU_OF(part) > 1) status |= enumeration(part->filter, NX_OF(part), NU_OF(part), x, u);
 #endif
-    return status;
+    return status | non_finite(NX_OF(part), x) | non_finite(NU_OF(part), u);  /* as the JAX step flags it */
 }
 
 /* ---------------------------------------------------------------- the parts' data */
