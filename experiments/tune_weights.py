@@ -57,7 +57,7 @@ def report(problem, summary, refs, domain, names) -> dict:
     names, J = np.asarray(names), np.asarray(summary.cost)
     return {
         "J": {"mean": float(J.mean()), **{f: float(J[names == f].mean()) for f in FAMILIES if np.any(names == f)}},
-        "violating": int(np.sum(np.asarray(summary.violation_x) > 1e-9)),
+        "violating": int(np.sum((np.asarray(summary.violation_x) > 1e-9) | summary.failed())),  # a NaN run is never clean
         "infeasible": int(np.sum((summary.infeasible + summary.empty + summary.qp_failed) > 0)),
         "reference_outside": int(np.sum(~np.all(np.asarray(domain.contains(refs, tol=1e-8)), axis=-1))),
         "worst_violation": float(np.max(summary.violation_x)),
