@@ -14,6 +14,10 @@ from icjax.examples import random_plant, weights
 P = icjax.paper_problem()
 
 
+#: the module's designs (combos) are built once, on one worker
+pytestmark = pytest.mark.xdist_group("decoupled")
+
+
 @pytest.fixture(scope="module")
 def combos():
     """Two Crazyflie axes (IC; safe IC), and parts of different kinds, sizes and horizons:

@@ -40,9 +40,21 @@ def family(safe_ic):
     return icjax.references.paper_family(safe_ic.domain, N=60)
 
 
+#: the module's costly fixtures (study, crazyflie_study) are built once, on one worker
+pytestmark = pytest.mark.xdist_group("monte_carlo")
+
+
 @pytest.fixture(scope="module")
-def study(safe_ic, family):
-    return icjax.monte_carlo(safe_ic, family, RUNS, key=7, chunk=256, progress=False)
+def pristine(tmp_path_factory):
+    return tmp_path_factory.mktemp("pristine") / "ck"
+
+
+@pytest.fixture(scope="module")
+def study(safe_ic, family, pristine):
+    """The 600-run study, written to a checkpoint as it goes (`checkpointed`, kept pristine)."""
+    res = icjax.monte_carlo(safe_ic, family, RUNS, key=7, chunk=256, checkpoint=pristine, progress=False)
+    assert res.resumed_chunks == 0
+    return res
 
 
 def as_array(result):
@@ -139,12 +151,9 @@ def test_bad_input(safe_ic, family, tmp_path):
 
 # ---------------------------------------------------------------------------- verified checkpoints
 @pytest.fixture(scope="module")
-def checkpointed(safe_ic, family, study, tmp_path_factory):
-    """The study of ``study`` (3 chunks) into a checkpoint, kept pristine: tests damage copies."""
-    ck = tmp_path_factory.mktemp("pristine") / "ck"
-    res = icjax.monte_carlo(safe_ic, family, RUNS, key=7, chunk=256, checkpoint=ck, progress=False)
-    assert res.resumed_chunks == 0
-    return ck
+def checkpointed(study, pristine):
+    """The checkpoint of ``study`` (3 chunks), kept pristine: tests damage copies."""
+    return pristine
 
 
 def assert_same_summaries(result, study):
