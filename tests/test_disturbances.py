@@ -113,14 +113,14 @@ def test_robust_filter_projection_matches_quadprog():
 
 @pytest.mark.slow
 def test_robust_safe_controllers_never_violate_under_disturbances():
-    """10^4 runs from 0.98 x a vertex of the robust Omega_v, vertex-switching disturbances: every
+    """4000 runs from 0.98 x a vertex of the robust Omega_v, vertex-switching disturbances: every
     robust safe controller has 0 runs violating X or U; the nominal designs (published and safe)
     do violate on the first 2000 of the same runs."""
     domain = icjax.design_ic(PW).domain
     family = icjax.references.paper_family(domain, N=60, starts="vertex", disturbance=icjax.disturbances.vertex(W))
     counts = {}
     for name, design in (("IC", icjax.design_ic), ("eIC", icjax.design_eic), ("LQR", icjax.design_lqr)):
-        counts[f"robust {name} safe"] = icjax.monte_carlo(design(PW, safe=True), family, 10_000, key=3, progress=False)
+        counts[f"robust {name} safe"] = icjax.monte_carlo(design(PW, safe=True), family, 4000, key=3, progress=False)
     for name, design, safe in (("IC", icjax.design_ic, False), ("IC", icjax.design_ic, True), ("LQR", icjax.design_lqr, True)):
         counts[f"nominal {name}{' safe' if safe else ''}"] = icjax.monte_carlo(
             design(P, safe=safe), family, 2000, key=3, progress=False

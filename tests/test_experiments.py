@@ -111,19 +111,19 @@ def test_vehicle_statistics_equal_the_runs_recomputed():
     family = icjax.references.waypoint_family(M=50, x0="plant", gusts=True, hold=(0.1, 0.1), limits=(3.0, 2.0))
     plant, output = q.loop_of(model)
     tiny = {a: icjax.Polytope.box(-1e-9 * np.ones(2), 1e-9 * np.ones(2)) for a in q.AXES}
-    stats = {"default": q.vehicle_statistics(model=model), "tiny": q.vehicle_statistics(tiny, model)}
-    for name, hooks in stats.items():
-        res = icjax.monte_carlo(ctrl, family, 6, key=2, chunk=256, plant=plant, output=output, summaries=hooks, progress=False)
-        W = q.disturbance_sets(model=model) if name == "default" else tiny
+    default, small = q.vehicle_statistics(model=model), q.vehicle_statistics(tiny, model)
+    hooks = {**default, "W tiny": small["W"]}  # one study for both: one compiled loop
+    res = icjax.monte_carlo(ctrl, family, 6, key=2, chunk=256, plant=plant, output=output, summaries=hooks, progress=False)
+    for name, W in (("W", q.disturbance_sets(model=model)), ("W tiny", tiny)):
         Wp = icjax.Polytope.product([icjax.Polytope.box(-W[a].box_bounds()[1][:2], W[a].box_bounds()[1][:2]) for a in q.AXES])
         for i in (0, 5):
             x0, r, w = family(jax.random.fold_in(jax.random.key(2), i))
             tr = icjax.simulate(ctrl, x0, r, w=w, plant=plant, output=output)
             e = prediction_errors(np.asarray(tr.x), np.asarray(tr.u), np.asarray(ctrl.A), np.asarray(ctrl.B))
             v, n = outside(e[None][..., model.pv_index()], Wp)
-            np.testing.assert_allclose(res.extra["W"][i], [float(v[0]), float(n[0])], rtol=1e-9, atol=1e-15)
+            np.testing.assert_allclose(res.extra[name][i], [float(v[0]), float(n[0])], rtol=1e-9, atol=1e-15)
             np.testing.assert_allclose(res.extra["roll"][i], np.degrees(np.max(np.abs(np.asarray(tr.plant_x)[:, 2]))), rtol=1e-12)
-        assert np.all(res.extra["pivots"] == 0)  # the LQR solves no LP
-    assert np.all(res.extra["W"][:, 0] > 0) and np.all(res.extra["W"][:, 1] > 0)  # the tiny W is left on every run
+    assert np.all(res.extra["pivots"] == 0)  # the LQR solves no LP
+    assert np.all(res.extra["W tiny"][:, 0] > 0) and np.all(res.extra["W tiny"][:, 1] > 0)  # the tiny W is left on every run
     with pytest.raises(ValueError, match="W must have the axes"):
         q.vehicle_statistics({"lateral": tiny["lateral"]}, model)
