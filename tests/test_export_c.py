@@ -184,16 +184,8 @@ def test_c_decoupled_step_equals_the_jax_step(decoupled_parts, tmp_path):
     parts' sums."""
     dec = icjax.decoupled(decoupled_parts)
     call, out = build(dec, tmp_path, name="axes")
-    rng = np.random.default_rng(0)
-    count, N = 200, dec.horizon
-    xs, refs = [], []
-    for part in decoupled_parts:
-        V = part.domain.vertices()
-        inside = rng.dirichlet(np.ones(len(V)), count) @ V * rng.uniform(0.2, 1.0, (count, 1))
-        beyond = V[rng.integers(0, len(V), count)] * rng.uniform(1.02, 1.5, (count, 1))
-        xs.append(np.where((rng.integers(0, 3, count) == 0)[:, None], beyond, inside))
-        refs.append((rng.dirichlet(np.ones(len(V)), count) @ V)[:, None, :] * rng.uniform(0, 0.9, (count, N + 1, 1)))
-    x, refs = np.concatenate(xs, axis=1), np.concatenate(refs, axis=2)
+    count = 200
+    x, refs = random_states(dec, count, inner=0.2)
     u_jax, _, info = jax.jit(jax.vmap(lambda x, r: icjax.step(dec, icjax.init(dec, r), x)))(jnp.asarray(x), jnp.asarray(refs))
     for i in range(count):
         u, status = call(x[i], refs[i].ravel())
@@ -365,15 +357,16 @@ def counted_steps(ctrl, tmp_path, x, refs, name="ctl"):
     return rows[:, 0].astype(int), rows[:, 1:5].astype(np.int64), rows[:, 5:]
 
 
-def random_states(ctrl, count=300, seed=0):
+def random_states(ctrl, count=300, seed=0, inner=0.0):
     """(x, previews) per part of ``ctrl``: a third of the states beyond the domain (there c = 1:
-    the costlier side of every branch of the closed form), the rest inside."""
+    the costlier side of every branch of the closed form), the rest inside (scaled by at least
+    ``inner``)."""
     rng = np.random.default_rng(seed)
     parts = ctrl.parts if isinstance(ctrl, icjax.DecoupledController) else [ctrl]
     xs, refs = [], []
     for part in parts:
         V = part.domain.vertices()
-        inside = rng.dirichlet(np.ones(len(V)), count) @ V * rng.uniform(0.0, 1.0, (count, 1))
+        inside = rng.dirichlet(np.ones(len(V)), count) @ V * rng.uniform(inner, 1.0, (count, 1))
         beyond = V[rng.integers(0, len(V), count)] * rng.uniform(1.02, 1.5, (count, 1))
         xs.append(np.where((rng.integers(0, 3, count) == 0)[:, None], beyond, inside))
         refs.append((rng.dirichlet(np.ones(len(V)), count) @ V)[:, None, :] * rng.uniform(0, 0.9, (count, ctrl.horizon + 1, 1)))
