@@ -54,6 +54,7 @@ def test_active_set_equals_highs(n):
     rng = np.random.default_rng(n)
     x, r, scale = samples(ctrl.domain, 300, rng)
     dec = jax.jit(jax.vmap(lambda x, r: icjax.interpolate(ctrl, x, r)))(jnp.asarray(x), jnp.asarray(r))
+    dec = jax.tree.map(np.asarray, dec)  # read per sample below: NumPy, not a JAX dispatch per index
     outer, inner = ctrl.sets
     counts = {"feasible": 0, "infeasible": 0, "boundary": 0, "undecided": 0}
     for i in range(len(x)):
@@ -107,6 +108,7 @@ def test_both_lps_of_eic_equal_highs():
     cold = ctrl.initial_memory()
     for i, (po, io) in enumerate([(lambda r: 0 * r, lambda r: r), (lambda r: r, lambda r: r)]):
         sol = jax.jit(jax.vmap(lambda x, r, i=i: _solve(ctrl, i, x, r, cold[i])))(jnp.asarray(x), jnp.asarray(r))
+        sol = jax.tree.map(np.asarray, sol)
         outer, inner = ctrl.sets[i], ctrl.sets[i + 1]
         feasible = 0
         for k in range(len(x)):
@@ -178,8 +180,8 @@ def test_three_d_closed_form_and_active_set_agree():
     recon = np.asarray(b.c)[:, None] * np.asarray(b.outer) + (1 - np.asarray(b.c))[:, None] * np.asarray(b.inner)
     np.testing.assert_allclose(recon[ok], np.asarray(x)[ok], atol=1e-9)
     outer, inner = aset.sets
-    assert max(outer.violation(o) for o in np.asarray(b.outer)[ok]) <= 1e-9
-    assert max(inner.violation(i - ri) for i, ri in zip(np.asarray(b.inner)[ok], np.asarray(r)[ok])) <= 1e-9
+    assert np.max(outer.violation(np.asarray(b.outer)[ok])) <= 1e-9
+    assert np.max(inner.violation((np.asarray(b.inner) - np.asarray(r))[ok])) <= 1e-9
     assert ok.sum() > 1000
 
 

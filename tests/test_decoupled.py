@@ -14,8 +14,9 @@ from icjax.examples import random_plant, weights
 P = icjax.paper_problem()
 
 
-#: the module's designs (combos) are built once, on one worker
-pytestmark = pytest.mark.xdist_group("decoupled")
+#: the module's designs (combos) are built once, on one worker; all of it is slow (the designs
+#: alone take 20 s), the quick loop's decoupled checks are the C export's (test_export_c)
+pytestmark = [pytest.mark.xdist_group("decoupled"), pytest.mark.slow]
 
 
 @pytest.fixture(scope="module")

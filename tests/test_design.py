@@ -9,6 +9,7 @@ import pytest
 
 import icjax
 from icjax import tuning
+from icjax._design import pad
 from icjax.examples import random_plant, weights
 
 W = icjax.PAPER_WEIGHTS
@@ -59,7 +60,11 @@ def relative_errors(a, b):
     return out
 
 
-@pytest.mark.parametrize("name", list(DESIGNS))
+#: in the quick loop the safe designs only (each contains its published law)
+QUICK_REDESIGNS = [pytest.param(n, marks=pytest.mark.slow) if n in ("2d eIC", "3d IC", "2-inputs IC") else n for n in DESIGNS]
+
+
+@pytest.mark.parametrize("name", QUICK_REDESIGNS)
 def test_redesign_at_the_design_weights_is_the_design(name):
     """IC, eIC, LQR, safe and not, on the 2-D, 3-D and two-input plants: leaf by leaf to 1e-12."""
     build, w = DESIGNS[name]
@@ -114,12 +119,16 @@ def test_stack_of_eight_designs_under_vmap_equals_separate_runs():
     refs = jnp.stack([REFS[k] for k in ("sine", "step", "triangle")] * 3)[:8]
     x0s = jnp.tile(x0, (8, 1))
     each = jax.jit(jax.vmap(icjax.simulate, in_axes=(0, 0, 0)))(stacked, x0s, refs)
+    sizes = {k: max(c.structure.sizes()[k] for c in ctrls) for k in ctrls[0].structure.sizes()}
     for i, c in enumerate(ctrls):
-        single = icjax.simulate(c, x0, r)
-        np.testing.assert_allclose(one.x[i], single.x, atol=1e-10)
-        np.testing.assert_array_equal(one.status[i], single.status)
-        if i in (0, 3, 7):  # each reference of its own (every design: one compiled loop apiece)
-            np.testing.assert_allclose(each.x[i], icjax.simulate(c, x0, refs[i]).x, atol=1e-10)
+        # each design padded to the stack's sizes (one compiled loop for all eight); the first and
+        # the last as designed too (padding is inert: test_padding_is_inert)
+        padded = pad(c, sizes)
+        for single in [icjax.simulate(padded, x0, r)] + ([icjax.simulate(c, x0, r)] if i in (0, 7) else []):
+            np.testing.assert_allclose(one.x[i], single.x, atol=1e-10)
+            np.testing.assert_array_equal(one.status[i], single.status)
+        if i in (0, 3, 7):  # each reference of its own
+            np.testing.assert_allclose(each.x[i], icjax.simulate(padded, x0, refs[i]).x, atol=1e-10)
     with pytest.raises(ValueError, match="controllers\\[1\\] is a SaturatedLQR"):
         icjax.stack([ctrls[0], icjax.design_lqr(PROBLEM)])
 

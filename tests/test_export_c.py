@@ -218,6 +218,7 @@ def test_c_decoupled_closed_loop_equals_simulate(decoupled_parts, tmp_path):
     assert status.any()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("opt", ["-O2", "-O3"])
 def test_c_decoupled_of_every_kind_compiles(decoupled_parts, tmp_path, opt):
     """One step over parts of every kind and size (the closed form and the active set, the
@@ -450,7 +451,7 @@ def test_operation_counts_of_decoupled_parts(tmp_path):
     np.testing.assert_array_equal(counts.max(axis=0), bound)
 
 
-@pytest.mark.parametrize("precision", ["double", "float"])
+@pytest.mark.parametrize("precision", [pytest.param("double", marks=pytest.mark.slow), "float"])
 def test_c_step_flags_a_non_finite_state_as_the_jax_step_does(precision, tmp_path):
     """Status.NON_FINITE in C: a NaN or an inf in x sets it (the JAX step's bit), a finite x
     does not; in a decoupled controller, only its part's block need hold it."""

@@ -79,6 +79,7 @@ def test_summaries_equal_regenerated_runs(safe_ic, family, study):
     assert study.table()["runs with filtered steps"] > 0  # the filter acted on these runs
 
 
+@pytest.mark.slow
 def test_the_published_ic_violates_on_the_same_runs(family, study):
     """Not vacuous: the unsafe IC on the same keys leaves X on some runs, the safe one never."""
     unsafe = icjax.monte_carlo(icjax.design_ic(P), family, RUNS, key=7, chunk=256, progress=False)
@@ -86,6 +87,7 @@ def test_the_published_ic_violates_on_the_same_runs(family, study):
     assert study.table()["runs violating X or U"] == 0 and study.table()["runs with empty S(x)"] == 0
 
 
+@pytest.mark.slow
 def test_identical_for_two_chunk_sizes(safe_ic, family, study):
     other = icjax.monte_carlo(safe_ic, family, RUNS, key=7, chunk=1024, progress=False)
     np.testing.assert_array_equal(as_array(other), as_array(study))
@@ -217,6 +219,7 @@ def _written_before_non_finite(f, ck):
     (ck / "manifest.json").write_text(json.dumps(manifest))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "damage,problem",
     [
@@ -247,6 +250,7 @@ def test_a_damaged_chunk_is_named_and_recomputed(safe_ic, family, study, checkpo
     assert_same_summaries(again, study)
 
 
+@pytest.mark.slow
 def test_a_chunk_whose_file_is_missing_is_computed_silently(safe_ic, family, study, checkpointed, tmp_path):
     """A recorded checksum without its file is a kill between the two writes: no warning."""
     ck = tmp_path / "ck"
@@ -259,6 +263,7 @@ def test_a_chunk_whose_file_is_missing_is_computed_silently(safe_ic, family, stu
     assert_same_summaries(resumed, study)
 
 
+@pytest.mark.slow
 def test_an_old_format_checkpoint_is_refused(safe_ic, family, checkpointed, tmp_path):
     ck = tmp_path / "ck"
     shutil.copytree(checkpointed, ck)
@@ -464,6 +469,7 @@ def test_a_plant_study_checkpoint_fingerprints_the_plant(crazyflie, tmp_path):
         run(quadrotor.cascade_plant(attitude="pd"))
 
 
+@pytest.mark.slow
 def test_a_family_is_checked_against_the_plant(crazyflie):
     ctrl, family, plant = crazyflie
     on_output = icjax.references.waypoint_family(M=60)  # x0 in the controller's coordinates (4,)

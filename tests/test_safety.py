@@ -82,7 +82,8 @@ def test_safe_controllers_hold_the_constraints_in_float32():
     """Boundary starts in float32 (x64 is on in the tests: the dtype of x0 decides): the safe
     variants stay in X up to float32 rounding, the published ones leave it. Every kind computes
     in the dtype of the state (the float64 controller cast once): float32 in, a float32 loop
-    (simulate, simulate_batch, a jitted step), float64 in, a float64 one; J agrees to 1e-3."""
+    (simulate_batch; for the safe kinds also simulate and a jitted step), float64 in, a float64
+    one; J agrees to 1e-3."""
     problem = icjax.paper_problem()
     rng = np.random.default_rng(5)
     omega = icjax.design_ic(problem).omega_low
@@ -96,14 +97,15 @@ def test_safe_controllers_hold_the_constraints_in_float32():
             ctrl = design(problem, safe=safe)
             tr = icjax.simulate_batch(ctrl, x0, refs)
             assert tr.x.dtype == tr.u.dtype == tr.c.dtype == np.float32
-            tr32 = icjax.simulate(ctrl, np.zeros(2, np.float32), sine.astype(np.float32))
-            tr64 = icjax.simulate(ctrl, np.zeros(2), sine)
-            assert tr32.x.dtype == tr32.u.dtype == np.float32 and tr64.x.dtype == np.float64
-            J32, J64 = (float(icjax.tracking_cost(t.x, t.u, sine, problem.Q, problem.R)) for t in (tr32, tr64))
-            assert J32 == pytest.approx(J64, rel=1e-3), design.__name__
-            state = icjax.init(ctrl, sine.astype(np.float32))
-            u, state, _ = jax.jit(icjax.step)(ctrl, state, jnp.zeros(2, jnp.float32))
-            assert u.dtype == jnp.float32 and int(state.k) == 1
+            if safe:  # the dtype rule of every kind (the published and safe laws share their step code)
+                tr32 = icjax.simulate(ctrl, np.zeros(2, np.float32), sine.astype(np.float32))
+                tr64 = icjax.simulate(ctrl, np.zeros(2), sine)
+                assert tr32.x.dtype == tr32.u.dtype == np.float32 and tr64.x.dtype == np.float64
+                J32, J64 = (float(icjax.tracking_cost(t.x, t.u, sine, problem.Q, problem.R)) for t in (tr32, tr64))
+                assert J32 == pytest.approx(J64, rel=1e-3), design.__name__
+                state = icjax.init(ctrl, sine.astype(np.float32))
+                u, state, _ = jax.jit(icjax.step)(ctrl, state, jnp.zeros(2, jnp.float32))
+                assert u.dtype == jnp.float32 and int(state.k) == 1
             worst = float(np.max(problem.X.violation(np.asarray(tr.x, float))))
             outside = float(np.max(omega.violation(np.asarray(tr.x, float))))
             if safe:

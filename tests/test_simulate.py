@@ -213,6 +213,7 @@ def test_step_api_in_a_python_loop_equals_simulate(controllers):
         np.testing.assert_array_equal(np.asarray(u_end), np.asarray(again))
 
 
+@pytest.mark.slow
 def test_the_trajectory_records_the_deciding_pair(controllers):
     """Trajectory.pair: eIC's deciding pair at every step is the one `interpolate` picks at that
     step's state (1 exactly where the Omega_s-Omega_o LP is feasible), IC's is 0 and the LQR's
@@ -243,7 +244,7 @@ def test_status_bits_and_boolean_views(controllers):
     assert not np.any(tr.filtered) and not np.any(tr.empty) and not np.any(tr.qp_failed)
 
 
-@pytest.mark.parametrize("kind", ["ic", "eic", "lqr"])
+@pytest.mark.parametrize("kind", ["ic", pytest.param("eic", marks=pytest.mark.slow), "lqr"])
 def test_grad_through_the_closed_loop(controllers, kind):
     """d J / d (reference amplitude) by jax.grad equals a central difference."""
     ctrl = controllers[kind]

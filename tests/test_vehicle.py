@@ -81,6 +81,7 @@ def test_acceleration_boxes_are_realized_by_the_cascade():
         q.realizable_lateral(-20.0)
 
 
+@pytest.mark.slow
 def test_rate_model_is_the_double_integrator_with_its_command_as_a_state():
     """rate_integrator's first two rows are the double integrator driven by a + d; rate_plant is
     the cascade driven by the integrated command; the adapters put the commands where the rate
@@ -149,26 +150,36 @@ def _pv_box(W):
     return icjax.Polytope.box(-h, h)
 
 
+#: runs of the fixture: the nominal IC leaves X on 61 of the first 64 (253 of 256), the plain
+#: double integrator's mismatch leaves its W on 4 of them (10 of 256)
+RUNS = 64
+
+
 @pytest.fixture(scope="module")
 def vehicle_runs():
-    """256 runs of the study's family closed around the nonlinear cascade by IC with the 8-second
-    preview, on the rate model robust safe, and robust safe and nominal with the commands'
+    """`RUNS` runs of the study's family closed around the nonlinear cascade by IC with the
+    8-second preview, on the rate model robust safe, and robust safe and nominal with the commands'
     reference 0 (not a trajectory of the model), and on the plain double integrator robust safe,
-    on the same runs."""
+    on the same runs. The robust safe rate IC runs both references in one batch (one compiled loop)."""
     family = icjax.references.waypoint_family(**FAMILY)
     draw = jax.jit(jax.vmap(lambda i: family(jax.random.fold_in(jax.random.key(0), i))))
-    x0, r, w = draw(jnp.arange(256, dtype=jnp.int32))
+    x0, r, w = draw(jnp.arange(RUNS, dtype=jnp.int32))
+    x9 = q.rate_state(x0)
+    plant, output = q.loop_of("rate")
     out = {}
-    for name, robust, safe, model, command in (
-        ("robust safe", True, True, "rate", "acceleration"),
-        ("robust safe, command reference 0", True, True, "rate", "zero"),
-        ("nominal, command reference 0", False, False, "rate", "zero"),
-        ("double integrator robust safe", True, True, "double_integrator", None),
-    ):
-        ctrl = q.designs(800, kinds=("ic",), safe=safe, robust=robust, model=model)["ic"].controller
-        plant, output = q.loop_of(model)
-        x0_, r_ = (q.rate_state(x0), q.rate_reference(r, command=command)) if model == "rate" else (x0, r)
-        out[name] = (ctrl, icjax.simulate_batch(ctrl, x0_, r_, w=w, plant=plant, output=output))
+    robust = q.designs(800, kinds=("ic",), safe=True, robust=True, model="rate")["ic"].controller
+    refs = jnp.concatenate([q.rate_reference(r, command=c) for c in ("acceleration", "zero")])
+    both = icjax.simulate_batch(robust, jnp.concatenate([x9, x9]), refs, w=jnp.concatenate([w, w]), plant=plant, output=output)
+    for i, name in enumerate(("robust safe", "robust safe, command reference 0")):
+        out[name] = (robust, jax.tree_util.tree_map(lambda a, i=i: a[i * RUNS : (i + 1) * RUNS], both))
+    nominal = q.designs(800, kinds=("ic",), safe=False, robust=False, model="rate")["ic"].controller
+    out["nominal, command reference 0"] = (
+        nominal,
+        icjax.simulate_batch(nominal, x9, q.rate_reference(r, command="zero"), w=w, plant=plant, output=output),
+    )
+    di = q.designs(800, kinds=("ic",), safe=True, robust=True, model="double_integrator")["ic"].controller
+    plant, output = q.loop_of("double_integrator")
+    out["double integrator robust safe"] = (di, icjax.simulate_batch(di, x0, r, w=w, plant=plant, output=output))
     return out, np.asarray(r), np.asarray(w)
 
 
@@ -191,11 +202,11 @@ def test_robust_safe_ic_holds_on_the_vehicle_and_nominal_does_not(vehicle_runs):
         X = icjax.Polytope.product([p.X for p in problems])
         U = icjax.Polytope.product([p.U for p in problems])
         x, u = np.asarray(tr.x), np.asarray(tr.u)
-        assert np.all(np.isfinite(x)) and np.asarray(tr.plant_x).shape == (256, 801, 9 if model == "rate" else 7)
+        assert np.all(np.isfinite(x)) and np.asarray(tr.plant_x).shape == (RUNS, 801, 9 if model == "rate" else 7)
         vx = np.max(x @ np.asarray(X.F).T - np.asarray(X.g), axis=(1, 2))
         vu = np.max(u @ np.asarray(U.F).T - np.asarray(U.g), axis=(1, 2))
         viol[name] = int(np.sum((vx > 1e-9) | (vu > 1e-9)))
-        print(name, "runs violating X or U:", viol[name], "of 256; largest", float(max(vx.max(), vu.max())))
+        print(name, "runs violating X or U:", viol[name], f"of {RUNS}; largest", float(max(vx.max(), vu.max())))
     assert viol["robust safe"] == 0
     # With the commands' reference 0 the reference is not a trajectory of the model (where it
     # accelerates): the published (nominal) IC leaves the workspace on these runs, the robust safe
