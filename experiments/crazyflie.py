@@ -1,6 +1,6 @@
 """The paper's application end to end: the Crazyflie 2.x's outer loop, on the nonlinear vehicle.
 
-    python experiments/crazyflie.py --out results/crazyflie [--runs 100000] [--mpc 100] [--mpc-long 20] [--quick]
+    python experiments/crazyflie.py --out results/crazyflie [--runs 100000] [--mpc 100] [--mpc-long 20] [--quick] [--kinds ic eic lqr]
 
 Two decoupled axes (lateral, vertical) at 100 Hz with an 800-step (8 s) preview, over the 1 kHz
 roll PID of ``icjax.quadrotor.cascade_plant`` (RK4, exact acceleration map, roll clip 30 deg),
@@ -99,6 +99,9 @@ class Study(NamedTuple):
     guarantee: tuple
     #: ``(key, value)`` pairs the run's meta data adds for this model
     meta: tuple
+    #: the controller kinds of the run (``--kinds``): designs, scenarios, Monte Carlo, preview sweep;
+    #: the eIC study runs where ``"eic"`` is one
+    kinds: tuple = tuple(KINDS)
 
 
 #: the guarantee study's contrast on the rate model: the nominal IC on the same runs with the
@@ -223,12 +226,12 @@ def to_json(o):
 
 
 # ------------------------------------------------------------------------------------------ designs
-def all_designs(model: q.DesignModel, N=M):
-    """``{"IC robust safe": controller, ...}`` (decoupled, both axes) and the design times."""
+def all_designs(study: Study, N=M):
+    """``{"IC robust safe": controller, ...}`` (decoupled, both axes) of ``study.kinds`` and the design times."""
     ctrls, times, info = {}, {}, {}
     for variant, kw in VARIANTS.items():
         t0 = time.perf_counter()
-        for kind, d in q.designs(N, model=model, **kw).items():
+        for kind, d in q.designs(N, kinds=study.kinds, model=study.model, **kw).items():
             name = f"{KINDS[kind]} {variant}"
             ctrls[name] = d.controller
             info[name] = {
@@ -244,13 +247,22 @@ def sizing(out: Path, res: Results, study: Study, runs: int, seed: int):
     """W from the robust laws' loops (without the filter; with it too where ``study.fit_filtered``)
     on runs disjoint from the study's (`icjax.quadrotor.mismatch_box`), the nominal laws' for contrast."""
     model = study.model
-    laws = {f"{KINDS[k]} robust law": d.controller for k, d in q.designs(M, safe=False, robust=True, model=model).items()}
+    laws = {
+        f"{KINDS[k]} robust law": d.controller
+        for k, d in q.designs(M, kinds=study.kinds, safe=False, robust=True, model=model).items()
+    }
     filtered = (
-        {f"{KINDS[k]} robust safe": d.controller for k, d in q.designs(M, safe=True, robust=True, model=model).items()}
+        {
+            f"{KINDS[k]} robust safe": d.controller
+            for k, d in q.designs(M, kinds=study.kinds, safe=True, robust=True, model=model).items()
+        }
         if study.fit_filtered
         else {}
     )
-    nominal = {f"{KINDS[k]} nominal": d.controller for k, d in q.designs(M, safe=False, robust=False, model=model).items()}
+    nominal = {
+        f"{KINDS[k]} nominal": d.controller
+        for k, d in q.designs(M, kinds=study.kinds, safe=False, robust=False, model=model).items()
+    }
     family = family_of(study)
     key = seed + 1000  # runs disjoint from the study's (key = seed)
     fit = q.mismatch_box({**laws, **filtered}, family, runs, key=key, margin=1.5, gust_bound=1.0, model=model, errors=True)
@@ -425,7 +437,7 @@ def commands(study: Study, tr):
 
 def scenarios(out: Path, res: Results, study: Study, ctrls: dict, mpcs: dict):
     cases = scenario_cases(study)
-    problem = ctrls["IC nominal"]
+    problem = next(c for n, c in ctrls.items() if n.endswith("nominal"))  # X, U, Q, R: the same for every design
     trajs, rows, data = {}, [], {}
     x0 = start_state(study, q.hover_state())
     for case, (r, w) in cases.items():
@@ -674,6 +686,13 @@ def main(argv=None):
         help="the preview sweep's lengths N (default 25 50 100 200 400 800, quick 50 800)",
     )
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--kinds",
+        nargs="+",
+        choices=tuple(KINDS),
+        default=tuple(KINDS),
+        help="the controller kinds (default all three; the eIC study runs where eic is one)",
+    )
     ap.add_argument("--quick", action="store_true")
     ap.add_argument(
         "--guarantee-runs",
@@ -707,7 +726,7 @@ def main(argv=None):
     ap.add_argument("--sweep-only", action="store_true", help="the preview sweep and the MPC's solve times again")
     ap.add_argument("--report-only", action="store_true", help="write crazyflie.md again from results.json")
     args = ap.parse_args(argv)
-    study = study_of(args.model)
+    study = study_of(args.model)._replace(kinds=tuple(k for k in KINDS if k in args.kinds))
     model = study.model
     quick = args.quick
     runs = args.runs or (512 if quick else 100_000)
@@ -734,6 +753,7 @@ def main(argv=None):
         "seed": args.seed,
         "quick": quick,
         "model": model.name,
+        "kinds": list(study.kinds),
         **dict(study.meta),
         "waypoint_margin": study.margin,
         "weights": {a: {k: [np.asarray(m).tolist() for m in v] for k, v in model.weights[a].items()} for a in q.AXES},
@@ -758,7 +778,7 @@ def main(argv=None):
 
     # 1. designs and W
     t0 = time.perf_counter()
-    ctrls, design_times, design_info = all_designs(model)
+    ctrls, design_times, design_info = all_designs(study)
     res.put("designs", {"seconds": design_times, "sets": design_info}, "designs.json")
     size = sizing(out, res, study, n_size, args.seed)
     timing["designs + sizing"] = time.perf_counter() - t0
@@ -768,7 +788,8 @@ def main(argv=None):
 
     # 2. eIC
     t0 = time.perf_counter()
-    eic, eic_md = eic_study(out, res, quick)
+    if "eic" in study.kinds:
+        eic_study(out, res, quick)
     timing["eIC study"] = time.perf_counter() - t0
 
     # MPCs: icjax.MPC(problem) with its defaults, per N; the tightened one where W allows it
@@ -956,8 +977,8 @@ def preview_sweep(out, res, study: Study, family, x0p, refs, previews, runs, n_f
     preview ``N``; ``mpc_J``, ``mpc_ms``: the MPC's mean J on its runs and its solve times by N."""
     sweep = {"N": list(previews), "runs": runs, "J": {}, "J_first": {}, "jax_us": {}, "c_ns": {}, "mpc_long_runs": n_first}
     y0 = jax.vmap(study.output)(x0p)
-    for name in ("IC robust safe", "eIC robust safe", "LQR robust safe"):
-        kind = {"IC": "ic", "eIC": "eic", "LQR": "lqr"}[name.split()[0]]
+    for kind in study.kinds:
+        name = f"{KINDS[kind]} robust safe"
         for key in ("J", "J_first", "jax_us", "c_ns"):
             sweep[key][name] = []
         for N in tqdm(previews, desc=f"preview sweep {name}"):

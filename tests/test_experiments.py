@@ -78,6 +78,7 @@ def test_crazyflie_study_is_a_value():
     assert cf.start_state(rate, q.hover_state()).shape == (9,) and cf.start_state(di, q.hover_state()).shape == (7,)
 
 
+@pytest.mark.slow
 def test_mismatch_box_returns_what_it_fitted():
     """mismatch_box(errors=True): W, its half-widths, the peaks and the errors they came from."""
     import icjax
@@ -97,6 +98,7 @@ def test_mismatch_box_returns_what_it_fitted():
         q.mismatch_box([ctrl], family, 1, model="rate")  # a double integrator's controller is refused
 
 
+@pytest.mark.slow
 def test_vehicle_statistics_equal_the_runs_recomputed():
     """q.vehicle_statistics inside monte_carlo: W's exit, the roll and the pivots of each run
     equal those recomputed from the run simulated alone; a W too small is left on every run."""
@@ -127,3 +129,35 @@ def test_vehicle_statistics_equal_the_runs_recomputed():
     assert np.all(res.extra["W tiny"][:, 0] > 0) and np.all(res.extra["W tiny"][:, 1] > 0)  # the tiny W is left on every run
     with pytest.raises(ValueError, match="W must have the axes"):
         q.vehicle_statistics({"lateral": tiny["lateral"]}, model)
+
+
+@pytest.mark.slow
+def test_crazyflie_quick(tmp_path):
+    """The vehicle study end to end on the rate model (the one that flies), its saturated LQR and
+    the MPC at N = 100 on a few runs: every section writes its files, the robust safe LQR keeps X
+    on the vehicle with the mismatch inside W, and the report's table has every controller."""
+    cf = load("crazyflie")
+    cf.main(
+        ["--out", str(tmp_path), "--quick", "--model", "rate", "--kinds", "lqr"]
+        + ["--runs", "16", "--runs-others", "8", "--mpc", "1", "--mpc-long", "1", "--sizing-runs", "4"]
+        + ["--sweep-runs", "8", "--bench-batch", "16", "--horizons", "100", "--previews", "50"]
+    )
+    for name in ("designs.json", "sizing.json", "scenarios.json", "compute.json", "monte_carlo.json", "preview.json"):
+        assert json.loads((tmp_path / name).read_text()), name
+    for name in ("mismatch.png", "path_yz.png", "signals_step.png", "signals_eight.png", "hist_J.png", "preview.png"):
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    assert not (tmp_path / "eic.json").exists()  # no eIC in the run
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert results["meta"]["kinds"] == ["lqr"] and results["meta"]["model"] == "rate"
+    mc = results["monte_carlo"]
+    assert set(mc) == {"LQR nominal", "LQR safe", "LQR robust safe", "MPC N=100", "MPC tightened N=100"}
+    robust = mc["LQR robust safe"]
+    assert robust["runs"] == 16 and robust["runs violating X or U"] == 0 and robust["runs with e outside W"] == 0, robust
+    assert mc["LQR safe"]["runs"] == 8 and mc["MPC N=100"]["runs"] == 1
+    assert results["sizing"]["covered"] == {"lateral": True, "vertical": True}  # W covers the fitted mismatch
+    scenarios = {n for c in ("step", "figure-eight") for n in mc if f"{c}|{n}" in results["scenarios"]}
+    assert scenarios == set(mc) - {"MPC tightened N=100"}, scenarios  # --quick: the nominal MPC only
+    assert results["preview"]["N"] == [50] and len(results["preview"]["J"]["LQR robust safe"]) == 1
+    report = (tmp_path / "crazyflie.md").read_text()
+    for name in mc:
+        assert f"| {name} |" in report, name
