@@ -238,16 +238,18 @@ def test_ic_tracks_on_the_rate_model_when_the_reference_is_its_trajectory():
     r4 = jax.vmap(lambda i: family(jax.random.fold_in(jax.random.key(0), i)))(jnp.arange(4))[1]
     x0 = q.rate_reference(r4[:, :1], command="zero")[:, 0]  # at rest, no command yet
     ds = q.designs(800, kinds=("ic", "lqr"), safe=False, robust=False)
+    commands = ("acceleration", "zero")
+    refs = jnp.concatenate([q.rate_reference(r4, command=command) for command in commands])  # both in one batch
+    cost = jax.vmap(icjax.tracking_cost, in_axes=(0, 0, 0, None, None))
     J, c, infeasible = {}, {}, {}
-    for command in ("acceleration", "zero"):
-        refs = q.rate_reference(r4, command=command)
-        for kind, d in ds.items():
-            ctrl = d.controller
-            tr = icjax.simulate_batch(ctrl, x0, refs)
-            cost = jax.vmap(icjax.tracking_cost, in_axes=(0, 0, 0, None, None))
-            J[command, kind] = np.asarray(cost(tr.x, tr.u, refs, ctrl.Q, ctrl.R))
-            c[command, kind] = np.asarray(tr.c)
-            infeasible[command, kind] = np.mean((np.asarray(tr.status) & int(icjax.Status.INFEASIBLE)) != 0)
+    for kind, d in ds.items():
+        ctrl = d.controller
+        tr = icjax.simulate_batch(ctrl, jnp.concatenate([x0, x0]), refs)
+        for i, command in enumerate(commands):
+            runs = slice(4 * i, 4 * (i + 1))
+            J[command, kind] = np.asarray(cost(tr.x[runs], tr.u[runs], refs[runs], ctrl.Q, ctrl.R))
+            c[command, kind] = np.asarray(tr.c[runs])
+            infeasible[command, kind] = np.mean((np.asarray(tr.status[runs]) & int(icjax.Status.INFEASIBLE)) != 0)
     print({k: float(v.mean()) for k, v in J.items()}, infeasible)
     assert not np.any(c["acceleration", "ic"]) and infeasible["acceleration", "ic"] == 0
     np.testing.assert_allclose(J["acceleration", "ic"], J["acceleration", "lqr"], rtol=1e-9)
