@@ -210,7 +210,7 @@ compiled with `{c["command"]}`. {d["seconds"]:.0f} s.
 | controller object | {c["flash"]} B | {c["text"]} | {c["rodata"]} | {c["ram"]} B |
 | test ELF (+ startup, generator, newlib printf, semihosting) | {e["flash"]} B | {e["text"]} | {e["rodata"]} | {e["ram"]} B (data {e["data"]}, bss {e["bss"]}) |
 
-The export's data: {c["data_bytes"]} B of `static const` arrays (GCC merges identical ones, e.g. the
+The export's data: {c["data_bytes"]} B of `static const` arrays (arrays equal across parts are written once, e.g. the
 two axes' feedforward tables where their laws coincide). No mutable state (RAM 0). Stack of one
 step: **{d["stack_measured"]} B measured** on the device (painted and scanned around each call);
 GCC's static bound {c["stack_bound"]} B (`-fstack-usage -fcallgraph-info`, the deepest call path;
