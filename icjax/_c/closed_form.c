@@ -1,16 +1,18 @@
 /* The pairs solved in closed form (icjax/pairs/closed_form.py), a template of icjax/_c: the
  * facets of every pair's Minkowski sum P + O (normals a_j, support values h_P(a_j), h_O(a_j))
- * padded to nj (inert: 0'x <= 0), and per facet its cells padded to nc (nc = 1: one cell per
- * facet, no selection, no weights stored). */
+ * padded to nj (inert: 0'x <= 0), and their cells in one flat list, facet j of pair p having
+ * cell_count[p][j] of them from cell_start[p][j] on, nc the most of one facet (nc = 1: one cell
+ * per facet, cell j of pair p at p nj + j, no selection, no weights, starts or counts stored). */
 struct closed_form {
     int nj, nc;
-    const T *normals;                /* [npairs][nj][nx] */
-    const T *h_outer;                /* [npairs][nj] */
-    const T *h_inner;                /* [npairs][nj] */
-    const T *tol_scale;              /* [npairs] */
-    const T *cell_pinv;              /* [npairs][nj][nc][nx + 1][nx + 2] (nc > 1, else 0) */
-    const T *cell_map;               /* [npairs][nj][nc][nx][nx + 2] */
-    const unsigned char *cell_valid; /* [npairs][nj][nc] (nc > 1, else 0) */
+    const T *normals;       /* [npairs][nj][nx] */
+    const T *h_outer;       /* [npairs][nj] */
+    const T *h_inner;       /* [npairs][nj] */
+    const T *tol_scale;     /* [npairs] */
+    const int *cell_start;  /* [npairs][nj] (nc > 1, else 0) */
+    const int *cell_count;  /* [npairs][nj] (nc > 1, else 0) */
+    const T *cell_pinv;     /* [cells][nx + 1][nx + 2] (nc > 1, else 0) */
+    const T *cell_map;      /* [cells][nx][nx + 2] */
 };
 
 /* Facet a of a pair's Minkowski sum at x (outer, inner: h_P(a), h_O(a)): c den >= num is its
@@ -37,7 +39,7 @@ static int closed_form_solve(const struct closed_form *d, int nx, int p, const T
     const T (*normals)[nj][nx] = (const T (*)[nj][nx])d->normals;
     const T (*h_outer)[nj] = (const T (*)[nj])d->h_outer;
     const T (*h_inner)[nj] = (const T (*)[nj])d->h_inner;
-    const T (*cell_map)[nj][nc][nx][nx + 2] = (const T (*)[nj][nc][nx][nx + 2])d->cell_map;
+    const T (*cell_map)[nx][nx + 2] = (const T (*)[nx][nx + 2])d->cell_map;
     T rhs[MAX_NX + 2], best = 0, c, num, den, tol = TOLF * d->tol_scale[p];
     int j, i, k, jstar = 0, cell = 0, feasible = 1;
     for (j = 0; j < nj; ++j) {
@@ -55,24 +57,25 @@ static int closed_form_solve(const struct closed_form *d, int nx, int p, const T
     rhs[nx] = c;
     rhs[nx + 1] = 1 - c;
     if (nc > 1) {  /* the cell of the active facet with the largest smallest weight */
-        const T (*cell_pinv)[nj][nc][nx + 1][nx + 2] = (const T (*)[nj][nc][nx + 1][nx + 2])d->cell_pinv;
-        const unsigned char (*cell_valid)[nj][nc] = (const unsigned char (*)[nj][nc])d->cell_valid;
+        const T (*cell_pinv)[nx + 1][nx + 2] = (const T (*)[nx + 1][nx + 2])d->cell_pinv;
+        const int first = d->cell_start[p * nj + jstar], count = d->cell_count[p * nj + jstar];
         T top = 0;
-        for (k = 0; k < nc; ++k) {
-            T low = BIG, score;
+        for (k = 0; k < count; ++k) {
+            T low = BIG;
             for (i = 0; i < nx + 1; ++i) {
                 T w = 0;
                 int l;
-                for (l = 0; l < nx + 2; ++l) w += cell_pinv[p][jstar][k][i][l] * rhs[l];
+                for (l = 0; l < nx + 2; ++l) w += cell_pinv[first + k][i][l] * rhs[l];
                 if (w < low) low = w;
             }
-            score = cell_valid[p][jstar][k] ? low : -BIG;
-            if (score > top || k == 0) { top = score; cell = k; }
+            if (low > top || k == 0) { top = low; cell = first + k; }
         }
+    } else {
+        cell = p * nj + jstar;
     }
     for (i = 0; i < nx; ++i) {
         T s = 0;
-        for (k = 0; k < nx + 2; ++k) s += cell_map[p][jstar][cell][i][k] * rhs[k];
+        for (k = 0; k < nx + 2; ++k) s += cell_map[cell][i][k] * rhs[k];
         z[i] = c > 0 ? s + c * po[i] : 0;  /* c = 0: nothing on the outer side */
     }
     *c_out = c;

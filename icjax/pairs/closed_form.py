@@ -22,7 +22,8 @@ The decomposition follows from the active facet ``j*``: ``x`` lies on the face
 
 over a *cell*: ``n + 1`` affinely independent vertices taken from the two faces (a basic
 solution of this small feasibility system always exists, Caratheodory). Online, all cells
-of ``j*`` are evaluated and the one with the largest smallest weight is kept. Everything is
+of ``j*`` are evaluated and the one with the largest smallest weight is kept (the cells are
+stored ragged, facet by facet, so the tables hold each facet's own cells only). Everything is
 fixed-size arithmetic: branch-free under ``vmap``, differentiable almost everywhere.
 
 *Discovery* (`discover_pair`, NumPy/SciPy) finds the combinatorial structure: the facets of
@@ -77,6 +78,10 @@ class ClosedFormError(ValueError):
 class PairStructure(PairPlan):
     """Facets and cells of an interpolation pair as (padded) int arrays over stacked vertices.
 
+    The cells are *ragged*: one flat list, facet ``j``'s ``cell_count[j]`` cells from
+    ``cell_start[j]`` on, so a face pair with hundreds of cells costs its own cells only (a
+    table padded to the worst facet grew with ``J`` times that facet's count).
+
     Attributes
     ----------
     facet_edges
@@ -89,10 +94,16 @@ class PairStructure(PairPlan):
         ``(J,)`` ``+-1``, the outward orientation of the cofactor normal.
     facet_valid
         ``(J,)`` False for padding facets.
+    cell_start, cell_count
+        ``(J,)`` where facet ``j``'s cells start in the flat list and how many it has (0 for
+        padding facets).
     cell_columns
-        ``(J, C, n+1)`` the vertices of each cell.
+        ``(K, n+1)`` the vertices of each cell (all facets' cells, facet by facet).
     cell_valid
-        ``(J, C)`` False for padding cells.
+        ``(K,)`` False for padding cells.
+    cell_slot
+        ``(C,)`` ``0 .. C-1``, ``C`` the most cells of one facet: the window an online step
+        reads at its active facet (its length is the only size the step's cost depends on).
     """
 
     facet_edges: np.ndarray
@@ -100,34 +111,45 @@ class PairStructure(PairPlan):
     facet_inner: np.ndarray
     facet_sign: np.ndarray
     facet_valid: np.ndarray
+    cell_start: np.ndarray
+    cell_count: np.ndarray
     cell_columns: np.ndarray
     cell_valid: np.ndarray
+    cell_slot: np.ndarray
 
     def sizes(self) -> dict:
-        return {"facets": int(np.shape(self.facet_edges)[0]), "cells": int(np.shape(self.cell_columns)[1])}
+        return {
+            "facets": int(np.shape(self.facet_edges)[0]),
+            "cells": int(np.shape(self.cell_columns)[0]),
+            "window": int(np.shape(self.cell_slot)[0]),
+        }
 
     def pad(self, sizes: dict, restack) -> "PairStructure":
-        J, C = sizes["facets"], sizes["cells"]
+        J, K, C = sizes["facets"], sizes["cells"], sizes["window"]
         return PairStructure(
             facet_edges=_pad(restack(self.facet_edges), (J,), 0),
             facet_outer=_pad(self.facet_outer, (J,), 0),
             facet_inner=_pad(restack(self.facet_inner), (J,), 0),
             facet_sign=_pad(self.facet_sign, (J,), 1),
             facet_valid=_pad(self.facet_valid, (J,), False),
-            cell_columns=_pad(restack(self.cell_columns), (J, C), 0),
-            cell_valid=_pad(self.cell_valid, (J, C), False),
+            cell_start=_pad(self.cell_start, (J,), 0),
+            cell_count=_pad(self.cell_count, (J,), 0),
+            cell_columns=_pad(restack(self.cell_columns), (K,), 0),
+            cell_valid=_pad(self.cell_valid, (K,), False),
+            cell_slot=np.arange(C, dtype=np.int32),
         )
+
+    def facet_cells(self, j: int) -> np.ndarray:
+        """The cells of facet ``j``: ``(cell_count[j], n+1)`` vertex indices (offline)."""
+        start = int(self.cell_start[j])
+        return np.asarray(self.cell_columns)[start : start + int(self.cell_count[j])]
 
     def key(self, name):
         """The facets as sets of named vertices, each with its cells (sets of named vertices)."""
         facets = []
         for j in np.flatnonzero(np.asarray(self.facet_valid)):
             verts = {*np.asarray(self.facet_edges[j]).ravel().tolist(), int(self.facet_outer[j]), int(self.facet_inner[j])}
-            cells = frozenset(
-                frozenset(name(int(v)) for v in cols)
-                for cols, ok in zip(np.asarray(self.cell_columns[j]), np.asarray(self.cell_valid[j]))
-                if ok
-            )
+            cells = frozenset(frozenset(name(int(v)) for v in cols) for cols in self.facet_cells(j))
             facets.append((frozenset(name(v) for v in verts), cells))
         return frozenset(facets)
 
@@ -149,11 +171,14 @@ class InterpolationPair(Pair):
     h_inner
         ``(J,)`` ``h_O(a_j)``.
     cell_pinv
-        ``(J, C, n+1, n+2)`` pseudo-inverse of ``[V; 1_P'; 1_O']``: the cell weights.
+        ``(K, n+1, n+2)`` pseudo-inverse of ``[V; 1_P'; 1_O']``: the cell weights (ragged: facet
+        ``j``'s cells from ``cell_start[j]`` on, ``cell_count[j]`` of them).
     cell_map
-        ``(J, C, n, n+2)`` ``V diag(1_P) pinv``: ``z - c p`` from the right-hand side.
-    cell_valid
-        ``(J, C)`` False for padding.
+        ``(K, n, n+2)`` ``V diag(1_P) pinv``: ``z - c p`` from the right-hand side.
+    cell_start, cell_count
+        ``(J,)`` int: facet ``j``'s cells in the flat arrays.
+    cell_slot
+        ``(C,)`` ``0 .. C-1``: the window read at the active facet (``C`` the most cells of a facet).
     tol_scale
         ``()`` ``1 + max|h_P| + max|h_O|``, the size that tolerances scale with.
     """
@@ -163,7 +188,9 @@ class InterpolationPair(Pair):
     h_inner: jax.Array
     cell_pinv: jax.Array
     cell_map: jax.Array
-    cell_valid: jax.Array
+    cell_start: jax.Array
+    cell_count: jax.Array
+    cell_slot: jax.Array
     tol_scale: jax.Array
 
     @property
@@ -173,7 +200,13 @@ class InterpolationPair(Pair):
 
     @property
     def n_cells(self) -> int:
-        return self.cell_valid.shape[-1]
+        """The most cells of one facet (the window a step reads)."""
+        return self.cell_slot.shape[-1]
+
+    @property
+    def n_cells_total(self) -> int:
+        """Cells of all facets (padding not counted; offline)."""
+        return int(np.sum(np.asarray(self.cell_count)))
 
     SOLVER = "closed_form"
 
@@ -185,15 +218,17 @@ class InterpolationPair(Pair):
         return PairResult(s.c, s.z, s.feasible, jnp.zeros((), bool), memory, jnp.zeros((), jnp.int32))
 
     def describe(self) -> dict:
-        return {"solver": self.SOLVER, "facets": self.n_facets, "cells": int(self.n_cells)}
+        return {"solver": self.SOLVER, "facets": self.n_facets, "cells": int(self.n_cells), "cells_total": self.n_cells_total}
 
     @classmethod
     def c_data(cls, ctrl):
-        """The members of ``struct closed_form`` (icjax/_c/closed_form.c): the pairs' arrays padded
-        to a common facet and cell count (padding is inert); with one cell per facet, no cell
-        selection (no weights, no validity: null pointers)."""
+        """The members of ``struct closed_form`` (icjax/_c/closed_form.c): the pairs' facets padded
+        to a common count (padding is inert). With one cell per facet (``nc = 1``), cell ``j`` of
+        pair ``p`` is at ``p nj + j`` and no cell selection is made (no weights, no starts, no
+        counts: null pointers); with more, every pair's cells in one flat list, facet ``j``'s
+        ``cell_count[p][j]`` of them from ``cell_start[p][j]`` on (not padded to the worst facet)."""
         J = max(np.shape(p.normals)[0] for p in ctrl.pairs)
-        C = max(np.shape(p.cell_valid)[1] for p in ctrl.pairs)
+        C = max(p.n_cells for p in ctrl.pairs)
         n = np.shape(ctrl.A)[0]
         members = dict(
             nj=J,
@@ -202,21 +237,37 @@ class InterpolationPair(Pair):
             h_outer=np.stack([_pad(p.h_outer, (J,), 0) for p in ctrl.pairs]),
             h_inner=np.stack([_pad(p.h_inner, (J,), 0) for p in ctrl.pairs]),
             tol_scale=np.asarray([np.asarray(p.tol_scale) for p in ctrl.pairs]),
-            cell_pinv=np.stack([_pad(p.cell_pinv, (J, C), 0) for p in ctrl.pairs]),
-            cell_map=np.stack([_pad(p.cell_map, (J, C), 0) for p in ctrl.pairs]),
-            cell_valid=np.stack([_pad(p.cell_valid, (J, C), False) for p in ctrl.pairs]).astype(np.uint8),
         )
-        assert members["cell_pinv"].shape[-2:] == (n + 1, n + 2)
-        if C == 1:
-            members.update(cell_pinv=None, cell_valid=None)
-        return members, {"cell_valid": "unsigned char"}
+        if C == 1:  # the cell of facet j is the facet's own: laid out as the facets are
+            cell_map = np.stack([_pad(np.asarray(p.cell_map)[np.asarray(p.cell_start)], (J,), 0) for p in ctrl.pairs])
+            members.update(cell_start=None, cell_count=None, cell_pinv=None, cell_map=cell_map)
+        else:
+            starts, counts, pinv, cmap, offset = [], [], [], [], 0
+            for p in ctrl.pairs:
+                start, count = np.asarray(p.cell_start), np.asarray(p.cell_count)
+                take = np.concatenate([np.arange(s0, s0 + k0) for s0, k0 in zip(start, count)]).astype(int)
+                local = np.concatenate([[0], np.cumsum(count)[:-1]])  # the starts once padding cells are dropped
+                starts.append(_pad(offset + local, (J,), 0))
+                counts.append(_pad(count, (J,), 0))
+                pinv.append(np.asarray(p.cell_pinv)[take])
+                cmap.append(np.asarray(p.cell_map)[take])
+                offset += take.size
+            members.update(
+                cell_start=np.stack(starts).astype(np.int32),
+                cell_count=np.stack(counts).astype(np.int32),
+                cell_pinv=np.concatenate(pinv),
+                cell_map=np.concatenate(cmap),
+            )
+            assert members["cell_pinv"].shape[-2:] == (n + 1, n + 2)
+        return members, {"cell_start": "int", "cell_count": "int"}
 
     @classmethod
     def c_operations(cls, ctrl) -> np.ndarray:
-        """One ``closed_form_solve`` (icjax/_c/closed_form.c): J facets, C cells per facet (padded)."""
+        """One ``closed_form_solve`` (icjax/_c/closed_form.c): J facets, at worst C cells at the
+        active facet (the facet with the most)."""
         n = np.shape(ctrl.A)[0]
         J = max(np.shape(p.normals)[0] for p in ctrl.pairs)
-        C = max(np.shape(p.cell_valid)[1] for p in ctrl.pairs)
+        C = max(p.n_cells for p in ctrl.pairs)
         facet = operations(mul=2 * n, add=4 * n + 3)
         ops = operations(mul=1)  # tol
         ops = ops + J * (facet + operations(div=1, cmp=2))  # the coefficient: ratios and their maximum
@@ -309,6 +360,26 @@ def _spanning_edges(points: np.ndarray, n_outer: int, n: int, tol: float = 1e-7)
     return chosen
 
 
+def _orthogonal_edges(points: np.ndarray, n_outer: int, n: int) -> list:
+    """``n - 1`` index pairs (within one face) chosen greedily for conditioning: each the in-face
+    difference (over all pairs of a face's vertices) with the largest part orthogonal to those
+    chosen before. The fallback of `_spanning_edges`, whose candidates from each face's first
+    vertex can all be nearly parallel (a face whose vertices lie close to a line, as on the
+    rate model's robust sets)."""
+    groups = (range(n_outer), range(n_outer, len(points)))
+    cand = [(s, t) for g in groups for i, s in enumerate(g) for t in list(g)[i + 1 :]]
+    if not cand:
+        return []
+    residual = np.array([points[t] - points[s] for s, t in cand])
+    chosen = []
+    for _ in range(n - 1):
+        k = int(np.argmax(np.linalg.norm(residual, axis=1)))
+        u = residual[k] / max(np.linalg.norm(residual[k]), 1e-300)
+        chosen.append(cand[k])
+        residual = residual - np.outer(residual @ u, u)
+    return chosen
+
+
 def discover_pair(Vp: np.ndarray, Vo: np.ndarray, tol: float = 1e-9) -> PairStructure:
     """The structure of the closed-form solve for ``x in c conv(Vp) + (1-c) conv(Vo)``.
 
@@ -334,10 +405,13 @@ def discover_pair(Vp: np.ndarray, Vo: np.ndarray, tol: float = 1e-9) -> PairStru
                 f"interpolation: Qhull returned a facet of P + O that is not (n-1)-dimensional "
                 f"(normal {a}); the sets are numerically too degenerate"
             )
-        e = [(face[s], face[t]) for s, t in _spanning_edges(V[face], len(idx_p), n)]
-        cof = cofactor_normal(np.array([V[t] - V[s] for s, t in e]), np) if len(e) == n - 1 else np.zeros(n)
-        sign = 1 if cof @ a >= 0 else -1
-        if np.abs(sign * cof / max(np.linalg.norm(cof), 1e-300) - a).max() > 1e-6:
+        for choose in (_spanning_edges, _orthogonal_edges):  # the first rule where it verifies (its results stay as they were)
+            e = [(face[s], face[t]) for s, t in choose(V[face], len(idx_p), n)]
+            cof = cofactor_normal(np.array([V[t] - V[s] for s, t in e]), np) if len(e) == n - 1 else np.zeros(n)
+            sign = 1 if cof @ a >= 0 else -1
+            if np.abs(sign * cof / max(np.linalg.norm(cof), 1e-300) - a).max() <= 1e-6:
+                break
+        else:
             raise ClosedFormError(f"interpolation: no well-conditioned edges span facet {j} of P + O (degenerate sets)")
         c = [face[s] for s in _cells(V[face], (face < len(Vp)).astype(float), a)]
         if not c:
@@ -348,26 +422,26 @@ def discover_pair(Vp: np.ndarray, Vo: np.ndarray, tol: float = 1e-9) -> PairStru
         signs.append(sign)
         cells.append(c)
     J, C = len(normals), max(len(c) for c in cells)
-    cols = np.zeros((J, C, n + 1), dtype=np.int32)
-    valid = np.zeros((J, C), dtype=bool)
-    for j, c in enumerate(cells):
-        cols[j, : len(c)], valid[j, : len(c)] = c, True
+    count = np.array([len(c) for c in cells], dtype=np.int32)
     return PairStructure(
         facet_edges=np.asarray(edges, dtype=np.int32).reshape(J, n - 1, 2),
         facet_outer=np.asarray(outer_v, dtype=np.int32),
         facet_inner=np.asarray(inner_v, dtype=np.int32),
         facet_sign=np.asarray(signs, dtype=np.int8),
         facet_valid=np.ones(J, dtype=bool),
-        cell_columns=cols,
-        cell_valid=valid,
+        cell_start=np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int32),
+        cell_count=count,
+        cell_columns=np.concatenate([np.asarray(c, dtype=np.int32).reshape(-1, n + 1) for c in cells]),
+        cell_valid=np.ones(int(count.sum()), dtype=bool),
+        cell_slot=np.arange(C, dtype=np.int32),
     )
 
 
 def step_flops(ps: PairStructure) -> int:
     """Floating-point operations of one `solve_pair` on this structure: ``2 (J n + C (n+1)(n+2))``
-    (facet ratios, then every cell of the active facet; ``C`` is the padded cell count, so the
-    facet with the most cells sets the cost of every step)."""
-    J, C = np.shape(ps.cell_valid)
+    (facet ratios, then the window of ``C`` cells at the active facet: the facet with the most
+    cells sets the cost of every step)."""
+    J, C = np.shape(ps.facet_valid)[0], np.shape(ps.cell_slot)[0]
     n = np.shape(ps.cell_columns)[-1] - 1
     return int(2 * (J * n + (C * (n + 1) * (n + 2) if C > 1 else 0) + n * (n + 2)))
 
@@ -385,20 +459,22 @@ def assemble_pair(ps: PairStructure, V_outer, V_inner) -> InterpolationPair:
     h_outer = jnp.where(fvalid, jnp.sum(normals * V[ps.facet_outer], axis=1), 0.0)
     h_inner = jnp.where(fvalid, jnp.sum(normals * V[ps.facet_inner], axis=1), 0.0)
 
-    cvalid = ps.cell_valid  # (J, C)
-    is_outer = ((ps.cell_columns < V_outer.shape[0]) & cvalid[..., None]).astype(V.dtype)  # (J, C, n+1)
-    points = jnp.where(cvalid[..., None, None], jnp.swapaxes(V[ps.cell_columns], -1, -2), 0.0)  # (J, C, n, n+1)
-    system = jnp.concatenate([points, is_outer[..., None, :], 1.0 - is_outer[..., None, :]], axis=-2)
+    cvalid = ps.cell_valid  # (K,), the cells of all facets
+    is_outer = ((ps.cell_columns < V_outer.shape[0]) & cvalid[:, None]).astype(V.dtype)  # (K, n+1)
+    points = jnp.where(cvalid[:, None, None], jnp.swapaxes(V[ps.cell_columns], -1, -2), 0.0)  # (K, n, n+1)
+    system = jnp.concatenate([points, is_outer[:, None, :], 1.0 - is_outer[:, None, :]], axis=-2)
     # Padding cells get a harmless full-rank system (then zeroed), so no NaN reaches grad.
-    system = jnp.where(cvalid[..., None, None], system, jnp.eye(n + 2, n + 1, dtype=V.dtype))
-    pinv = jnp.where(cvalid[..., None, None], jnp.linalg.pinv(system), 0.0)
+    system = jnp.where(cvalid[:, None, None], system, jnp.eye(n + 2, n + 1, dtype=V.dtype))
+    pinv = jnp.where(cvalid[:, None, None], jnp.linalg.pinv(system), 0.0)
     return InterpolationPair(
         normals=normals,
         h_outer=h_outer,
         h_inner=h_inner,
         cell_pinv=pinv,
-        cell_map=jnp.einsum("jcnk,jck,jckl->jcnl", points, is_outer, pinv),
-        cell_valid=cvalid,
+        cell_map=jnp.einsum("cnk,ck,ckl->cnl", points, is_outer, pinv),
+        cell_start=jnp.asarray(ps.cell_start),
+        cell_count=jnp.asarray(ps.cell_count),
+        cell_slot=jnp.asarray(ps.cell_slot),
         tol_scale=1.0 + jnp.max(jnp.abs(h_outer)) + jnp.max(jnp.abs(h_inner)),
     )
 
@@ -444,13 +520,20 @@ def solve_pair(pair: InterpolationPair, x, outer_offset, inner_offset) -> PairSo
     rhs = jnp.concatenate([x - c * outer_offset - (1.0 - c) * inner_offset, jnp.stack([c, 1.0 - c])])
     # Products of tiny per-sample matrices are written as broadcast-and-sum: under vmap a
     # batched dot of (3 x 4) matrices runs element by element on CPU.
+    # (jnp views: a pair may hold NumPy arrays, e.g. a design taken to the host, and NumPy
+    # cannot be indexed by a traced facet)
+    cell_map, start = jnp.asarray(pair.cell_map), jnp.asarray(pair.cell_start)[j_star]
     if pair.n_cells == 1:
-        best = 0  # generic facets (always in 2-D): one cell, no selection
+        best = start  # generic facets (always in 2-D): one cell, no selection
     else:
-        weights = jnp.sum(pair.cell_pinv[j_star] * rhs, axis=-1)  # (C, n+1)
-        score = jnp.where(pair.cell_valid[j_star], jnp.min(weights, axis=1), -jnp.inf)
-        best, _ = _first_argmax(score)
-    z_face = jnp.sum(pair.cell_map[j_star, best] * rhs, axis=-1) + c * outer_offset
+        # The window of C cells from the active facet's first (clamped at the end of the flat
+        # list; the slots past the facet's count are masked).
+        slot = jnp.asarray(pair.cell_slot)
+        idx = jnp.minimum(start + slot, cell_map.shape[0] - 1)
+        weights = jnp.sum(jnp.asarray(pair.cell_pinv)[idx] * rhs, axis=-1)  # (C, n+1)
+        score = jnp.where(slot < jnp.asarray(pair.cell_count)[j_star], jnp.min(weights, axis=1), -jnp.inf)
+        best = idx[_first_argmax(score)[0]]
+    z_face = jnp.sum(cell_map[best] * rhs, axis=-1) + c * outer_offset
     # c = 0: nothing on the outer side (x - inner_offset in O, the high-gain region).
     z = jnp.where(c > 0.0, z_face, jnp.zeros_like(x))
     return PairSolution(c=c, z=z, feasible=feasible)
