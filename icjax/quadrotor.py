@@ -739,8 +739,9 @@ def rate_model(dt: float = 0.01) -> DesignModel:
     """The rate model (the default, what the vehicle flies): `rate_integrator` on ``(p, v, a)``,
     the command's change per step the input; `RATE_COST`, `RATE_DESIGN_WEIGHTS`,
     `RATE_HALF_WIDTHS`; closed around the vehicle by `rate_plant`, `rate_output`, `rate_state`,
-    `rate_reference`, `rate_family`; IC and eIC by the active set (the closed form's tables of
-    its 3-D sets are 0.6-1.8 GB per axis)."""
+    `rate_reference`, `rate_family`; IC and eIC by the active set (the closed form's facet scan of
+    its 3-D sets reads 6,500-6,700 facets a step, and its tables are 2.6-2.7 MB per axis:
+    ``experiments/rate_closed_form.py``)."""
     A, B = rate_integrator(dt)
     return DesignModel(
         name="rate",
@@ -988,10 +989,10 @@ def designs(
         runs with ``model.family``, ``model.reference``, ``model.state``.
     solver : {"closed_form", "active_set", "auto"}, optional
         How IC and eIC solve their LP (`icjax.design_ic`). Default: the model's ``solver``,
-        ``"active_set"`` on the rate model, whose 3-D sets (300-430 facets) give the closed form 5,000-7,600 facets of
-        the Minkowski sum with up to 800 cells each: 0.6-1.8 GB of tables per axis, past any
-        flight controller's flash (and a study's memory); ``"auto"`` (the
-        closed form) on the double integrator.
+        ``"active_set"`` on the rate model, whose 3-D sets (300-430 facets) give the closed form
+        6,500-7,300 facets of the Minkowski sum with up to 580 cells on one facet (ragged tables
+        of 2.6-2.7 MB per axis for IC, exact against HiGHS: ``experiments/rate_closed_form.py``;
+        every step scans every facet); ``"auto"`` (the closed form) on the double integrator.
 
     Returns
     -------

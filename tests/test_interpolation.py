@@ -1,5 +1,7 @@
 """The closed-form coefficient against SciPy's HiGHS on random (x, r), in 2-D, 3-D and 4-D."""
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -142,3 +144,36 @@ def test_coefficient_gradient_matches_finite_differences(paper_ic):
         e[i] = h
         fd = (c_of(x0 + e) - c_of(x0 - e)) / (2 * h)
         assert abs(g[i] - fd) <= 1e-6 * max(1.0, abs(fd))
+
+
+@pytest.mark.slow
+def test_discovery_on_the_rate_models_lateral_sets(monkeypatch):
+    """The vertices of the rate model's robust IC sets on the lateral axis (Omega_v 652, Omega_o
+    164; ``tests/data/rate_lateral_pair.npz``, as `discover_pair` received them from
+    ``icjax.quadrotor.designs(kinds=("ic",), solver="closed_form")``): on one facet of the sum the
+    in-face differences from each face's first vertex are nearly parallel, and discovery failed
+    there. It builds now; the tables hold each facet's own cells; c is HiGHS's."""
+    from scipy.spatial import ConvexHull
+
+    import icjax.pairs.closed_form as cf
+    from icjax import Polytope
+
+    with np.load(Path(__file__).parent / "data" / "rate_lateral_pair.npz") as z:
+        Vp, Vo = z["Vp"], z["Vo"]
+    ps = cf.discover_pair(Vp, Vo)
+    count = np.asarray(ps.cell_count)
+    assert ps.sizes() == {"facets": 6704, "cells": int(count.sum()), "window": int(count.max())}
+    assert int(count.max()) > 100 and np.mean(count == 1) > 0.8  # a few many-cell facets: padding would be 100x
+    with monkeypatch.context() as m:  # the first rule alone fails (the second is what makes it build)
+        m.setattr(cf, "_orthogonal_edges", lambda *a: [])
+        with pytest.raises(cf.ClosedFormError, match="no well-conditioned edges span facet"):
+            cf.discover_pair(Vp, Vo)
+
+    pair = cf.assemble_pair(ps, jnp.asarray(Vp), jnp.asarray(Vo))
+    outer, inner = (Polytope.from_arrays(h.equations[:, :-1], -h.equations[:, -1]) for h in (ConvexHull(Vp), ConvexHull(Vo)))
+    rng = np.random.default_rng(5)
+    x = np.vstack([rng.dirichlet(0.3 * np.ones(len(Vp)), 150) @ Vp, rng.uniform(1.2 * Vp.min(0), 1.2 * Vp.max(0), (150, 3))])
+    r = 0.8 * rng.dirichlet(0.3 * np.ones(len(Vp)), 300) @ Vp
+    f = jax.jit(jax.vmap(lambda x, r: solve_pair(pair, x, jnp.zeros(3), r)))
+    feas, infeas = check_against_highs(x, r, outer, inner, lambda r: 0 * r, lambda r: r, f)
+    assert feas > 50 and infeas > 50
