@@ -60,8 +60,10 @@ def relative_errors(a, b):
     return out
 
 
-#: in the quick loop the safe designs only (each contains its published law)
-QUICK_REDESIGNS = [pytest.param(n, marks=pytest.mark.slow) if n in ("2d eIC", "3d IC", "2-inputs IC") else n for n in DESIGNS]
+#: in the full suite only: eIC, and IC beyond the 2-D plant (the quick loop keeps IC and the
+#: LQR on the 2-D plant, safe and not, and the LQR on the others)
+SLOW_REDESIGNS = ("2d eIC", "2d safe eIC", "3d IC", "3d safe IC", "2-inputs IC", "2-inputs safe IC", "2-inputs safe LQR")
+QUICK_REDESIGNS = [pytest.param(n, marks=pytest.mark.slow) if n in SLOW_REDESIGNS else n for n in DESIGNS]
 
 
 @pytest.mark.parametrize("name", QUICK_REDESIGNS)

@@ -203,6 +203,7 @@ def test_c_decoupled_step_equals_the_jax_step(decoupled_parts, tmp_path):
     assert source.count("/* part ") == 3 and "#define NPARTS 3" in source  # one struct per part
 
 
+@pytest.mark.slow  # the quick loop has the decoupled step on random states
 def test_c_decoupled_closed_loop_equals_simulate(decoupled_parts, tmp_path):
     """The C step of the decoupled controller in a closed loop on its block-diagonal model."""
     dec = icjax.decoupled(decoupled_parts[1:])  # the LQR (N = 30) and eIC (N = 150)

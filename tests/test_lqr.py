@@ -236,7 +236,9 @@ def test_float32_feedforward_is_compensated():
     assert np.abs(plain - l64).max() > 2 * err
 
 
-@pytest.mark.parametrize("N", [7, 30, pytest.param(45, marks=pytest.mark.slow)])  # the window inside the reference, = M, past it
+@pytest.mark.parametrize(
+    "N", [7, *(pytest.param(N, marks=pytest.mark.slow) for N in (30, 45))]
+)  # the window inside the reference, = M, past it
 def test_held_tail_is_the_zero_tail_law_on_the_held_reference(N):
     """tail="hold": l_k = sum_{i<=N} Lbar_i r_{k+i} with r_k = r_M past the end, i.e. the paper's
     (zero-tail) law on the reference extended by N copies of r_M, for one reference and a

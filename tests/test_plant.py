@@ -63,7 +63,9 @@ def assert_same_loop(a, b, atol=1e-12):
         np.testing.assert_array_equal(np.asarray(getattr(a, field)), np.asarray(getattr(b, field)), err_msg=field)
 
 
-@pytest.mark.parametrize("name", ["ic", "ic-safe", "eic", "eic-safe", "lqr", "lqr-safe"])
+@pytest.mark.parametrize(
+    "name", ["ic", "ic-safe", *(pytest.param(n, marks=pytest.mark.slow) for n in ("eic", "eic-safe")), "lqr", "lqr-safe"]
+)
 def test_a_linear_plant_is_the_default_loop(designs, name):
     """``plant = A x + B u + w`` gives today's closed loop to 1e-12, ``plant_x`` the same states
     and ``x`` their identity output; without a plant ``plant_x`` is None."""
@@ -95,7 +97,7 @@ def test_a_linear_plant_is_the_default_loop_of_a_chunked_batch(designs, name):
         assert bool(np.any(ref.saturated))
 
 
-@pytest.mark.parametrize("name", ["ic", "eic-safe", "lqr"])
+@pytest.mark.parametrize("name", ["ic", pytest.param("eic-safe", marks=pytest.mark.slow), "lqr"])
 def test_a_nonlinear_plant_equals_the_loop_written_out(designs, name):
     """x in the controller's coordinates (the outputs it saw), plant_x the plant's states, u, c
     and the status bits as a Python loop of icjax.step around the plant."""
