@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -28,11 +29,13 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import icjax  # noqa: E402
+import icjax.embedded  # noqa: E402
 from icjax import quadrotor  # noqa: E402
 from icjax._lp_loop import solve_pair_lp  # noqa: E402
 from icjax.reporting import machine, markdown_table  # noqa: E402
 
 BATCH = 4096
+CLOCK_HZ, PERIOD_S = 168e6, 0.01  # the Crazyflie 2.x's STM32F405; the position loop at 100 Hz
 
 
 def samples(ctrl, count: int, seed: int):
@@ -78,6 +81,12 @@ def study(kind: str, count: int, done=lambda rows: None) -> list:
     closed = quadrotor.designs(N=100, kinds=(kind,), solver="closed_form")[kind]
     design_s = time.perf_counter() - t0
     active = quadrotor.designs(N=100, kinds=(kind,), solver="active_set")[kind]
+    # The C step of both axes (float, the F405's): worst-case operations, the cycle model's share of
+    # the period (`icjax.embedded.operation_budget`, no QEMU run) and the static data (the flash)
+    budget = icjax.embedded.operation_budget(closed.controller, CLOCK_HZ, PERIOD_S)
+    with tempfile.TemporaryDirectory() as tmp:
+        data = icjax.export_c(closed.controller, tmp, name="rate_cf", precision="float")["data_bytes"]
+    c_step = {"c_operations": budget.total_operations, "c_period_fraction": budget.fraction, "c_float_data_MB": data / 1e6}
     rows = []
     for a, axis in enumerate(("lateral", "vertical")):
         cf, aset = (closed.lateral, active.lateral) if a == 0 else (closed.vertical, active.vertical)
@@ -124,6 +133,7 @@ def study(kind: str, count: int, done=lambda rows: None) -> list:
                     "highs_s": time.perf_counter() - t1,
                     "closed_form_solves_per_s": rate["closed_form"],
                     "active_set_solves_per_s": rate["active_set"],
+                    **c_step,
                 }
             )
             print(json.dumps(rows[-1]), flush=True)
@@ -140,6 +150,10 @@ def to_markdown(rows, meta, argv) -> str:
         + [f"{r['closed_form_solves_per_s']:.3g}", f"{r['active_set_solves_per_s']:.3g}"]
         for r in rows
     ]
+    c_rows = {
+        r["kind"]: [r["kind"], r["c_operations"], f"{100 * r['c_period_fraction']:.0f} %", f"{r['c_float_data_MB']:.2f}"]
+        for r in rows
+    }
     return "\n".join(
         [
             "# The closed form at the vehicle's size (rate model, robust safe designs)",
@@ -154,6 +168,12 @@ def to_markdown(rows, meta, argv) -> str:
             "*disagree*: samples where HiGHS and the closed form differ on feasibility; the error of c is over the samples",
             f"both call feasible. Solves per second: one jitted, vmapped `icjax.interpolate` at batch {BATCH} (the",
             "active set cold, without the closed loop's warm start), the pair's own solve for the c check.",
+            "",
+            "The C step of both axes in float (`icjax.export_c`): its worst-case operations (`icjax.operation_counts`),",
+            f"their share of the {1e3 * PERIOD_S:.0f} ms period at {CLOCK_HZ / 1e6:.0f} MHz by the embedded bench's cycle model",
+            "(`icjax.embedded.operation_budget`: an estimate, not a QEMU run) and its static data (flash; the F405 has 1 MB):",
+            "",
+            *markdown_table(["kind", "worst-case operations", "of the period", "data [MB]"], list(c_rows.values()), fmt=str),
             "",
         ]
     )
