@@ -63,14 +63,14 @@ def bad_runs(summary: RunSummary, tol: float = 1e-9) -> int:
 def grow_sizes(needed: dict, current: dict | None = None, quantum: int = 8) -> dict:
     """Sizes that hold ``needed``: ``current`` where it suffices, else rounded up to ``quantum``.
 
-    Sizes only grow, so a tuner's compiled loss is rebuilt a few times at most. One cell per
-    facet stays 1 while it suffices (the solve then skips the cell selection); beyond, cells
-    are rounded up to even counts (few facets have several)."""
+    Sizes only grow, so a tuner's compiled loss is rebuilt a few times at most. A closed form's
+    window of one cell per facet stays 1 while it suffices (the solve then skips the cell
+    selection); beyond, windows are rounded up to even counts (few facets have several)."""
     out = dict(current or {})
     for key, value in needed.items():
         if out.get(key, -1) >= value:
             continue
-        if key.endswith(".cells"):
+        if key.endswith(".window"):
             out[key] = value if value == 1 else -(-value // 2) * 2
         else:
             out[key] = -(-value // quantum) * quantum

@@ -175,6 +175,22 @@ def test_padding_is_inert():
     np.testing.assert_allclose(a.x, b.x, atol=1e-12)
     np.testing.assert_array_equal(a.status, b.status)
     assert max(relative_errors(padded, icjax.redesign(padded, high=hi, low=lo)).values()) <= 1e-12
+    # the closed form's cells are ragged: "cells" counts all facets' cells, "window" the most of one
+    sizes = ctrl.structure.sizes()
+    pair = ctrl.pairs[0]
+    assert sizes["pair0.cells"] == pair.n_cells_total == pair.cell_pinv.shape[0] and sizes["pair0.window"] == pair.n_cells
+    assert padded.pairs[0].n_cells == pair.n_cells + 5 and padded.pairs[0].cell_pinv.shape[0] == pair.n_cells_total + 5
+    with pytest.raises(ValueError, match="cannot pad a window"):
+        ctrl.structure.pad({"pair0.window": pair.n_cells - 1})
+
+
+def test_grow_sizes_keeps_a_window_of_one_cell():
+    """The tuner's sizes: a closed form's window of one cell stays 1 (no cell selection), larger
+    windows go to even counts; every other size (the flat cells too) to the quantum."""
+    got = tuning.grow_sizes({"pair0.facets": 20, "pair0.cells": 21, "pair0.window": 1, "set0.rows": 9})
+    assert got == {"pair0.facets": 24, "pair0.cells": 24, "pair0.window": 1, "set0.rows": 16}
+    assert tuning.grow_sizes({"pair0.window": 3}, got)["pair0.window"] == 4
+    assert tuning.grow_sizes({"pair0.cells": 22}, got) == got  # what suffices stays
 
 
 # ---------------------------------------------------------------------------- gradients

@@ -60,15 +60,17 @@ static int closed_form_solve(const struct closed_form *d, int nx, int p, const T
         const T (*cell_pinv)[nx + 1][nx + 2] = (const T (*)[nx + 1][nx + 2])d->cell_pinv;
         const int first = d->cell_start[p * nj + jstar], count = d->cell_count[p * nj + jstar];
         T top = 0;
-        for (k = 0; k < count; ++k) {
-            T low = BIG;
+        for (k = 0; k < nc; ++k) {  /* nc slots at every x; past the facet's count a valid cell, masked */
+            const int q = k < count ? first + k : first;
+            T low = BIG, score;
             for (i = 0; i < nx + 1; ++i) {
                 T w = 0;
                 int l;
-                for (l = 0; l < nx + 2; ++l) w += cell_pinv[first + k][i][l] * rhs[l];
+                for (l = 0; l < nx + 2; ++l) w += cell_pinv[q][i][l] * rhs[l];
                 if (w < low) low = w;
             }
-            if (low > top || k == 0) { top = low; cell = first + k; }
+            score = k < count ? low : -BIG;
+            if (score > top || k == 0) { top = score; cell = q; }
         }
     } else {
         cell = p * nj + jstar;

@@ -126,6 +126,8 @@ class PairStructure(PairPlan):
 
     def pad(self, sizes: dict, restack) -> "PairStructure":
         J, K, C = sizes["facets"], sizes["cells"], sizes["window"]
+        if C < np.shape(self.cell_slot)[0]:  # a narrower window would never read a facet's last cells
+            raise ValueError(f"cannot pad a window of {np.shape(self.cell_slot)[0]} cells down to {C}")
         return PairStructure(
             facet_edges=_pad(restack(self.facet_edges), (J,), 0),
             facet_outer=_pad(self.facet_outer, (J,), 0),
