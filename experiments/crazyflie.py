@@ -243,26 +243,18 @@ def all_designs(study: Study, N=M):
 
 
 # ------------------------------------------------------------------------------------------ sizing
+def named_designs(study: Study, variant: str, N=M, **kw) -> dict:
+    """``{"IC <variant>": controller, ...}`` of ``study.kinds`` (decoupled, both axes; `icjax.quadrotor.designs` with ``kw``)."""
+    return {f"{KINDS[k]} {variant}": d.controller for k, d in q.designs(N, kinds=study.kinds, model=study.model, **kw).items()}
+
+
 def sizing(out: Path, res: Results, study: Study, runs: int, seed: int):
     """W from the robust laws' loops (without the filter; with it too where ``study.fit_filtered``)
     on runs disjoint from the study's (`icjax.quadrotor.mismatch_box`), the nominal laws' for contrast."""
     model = study.model
-    laws = {
-        f"{KINDS[k]} robust law": d.controller
-        for k, d in q.designs(M, kinds=study.kinds, safe=False, robust=True, model=model).items()
-    }
-    filtered = (
-        {
-            f"{KINDS[k]} robust safe": d.controller
-            for k, d in q.designs(M, kinds=study.kinds, safe=True, robust=True, model=model).items()
-        }
-        if study.fit_filtered
-        else {}
-    )
-    nominal = {
-        f"{KINDS[k]} nominal": d.controller
-        for k, d in q.designs(M, kinds=study.kinds, safe=False, robust=False, model=model).items()
-    }
+    laws = named_designs(study, "robust law", safe=False, robust=True)
+    filtered = named_designs(study, "robust safe", safe=True, robust=True) if study.fit_filtered else {}
+    nominal = named_designs(study, "nominal", safe=False, robust=False)
     family = family_of(study)
     key = seed + 1000  # runs disjoint from the study's (key = seed)
     fit = q.mismatch_box({**laws, **filtered}, family, runs, key=key, margin=1.5, gust_bound=1.0, model=model, errors=True)

@@ -39,9 +39,9 @@ import numpy as np  # noqa: E402
 from scipy.spatial import ConvexHull  # noqa: E402
 
 from icjax import quadrotor  # noqa: E402
+from icjax.examples import states_and_references  # noqa: E402
 from icjax.pairs.closed_form import solve_pair  # noqa: E402
 from icjax.reporting import machine, markdown_table  # noqa: E402
-from rate_closed_form import samples  # noqa: E402  (a sibling script: python puts experiments/ on the path)
 
 
 def facet_graph(normals: np.ndarray, V_outer: np.ndarray, V_inner: np.ndarray) -> list:
@@ -100,7 +100,7 @@ def study(count: int) -> list:
         F_inner = np.asarray(ctrl.omega_high.F)
         F_inner = F_inner / np.linalg.norm(F_inner, axis=1, keepdims=True)
         bottom = np.unique(np.argmax(F_inner @ arrays["normals"].T, axis=1))  # the facets next to c = 0
-        x, r = samples(ctrl, count, seed=7)
+        x, r = states_and_references(ctrl.omega_low.vertices(), count, seed=7)
         full = jax.jit(jax.vmap(lambda x, r, p=pair: solve_pair(p, x, 0 * x, r)))(jnp.asarray(x), jnp.asarray(r))
         c_full, feasible = np.asarray(full.c), np.asarray(full.feasible)
         keep = feasible & (c_full > 1e-9) & (c_full < 1 - 1e-9)

@@ -32,22 +32,11 @@ import icjax  # noqa: E402
 import icjax.embedded  # noqa: E402
 from icjax import quadrotor  # noqa: E402
 from icjax._lp_loop import solve_pair_lp  # noqa: E402
+from icjax.examples import states_and_references  # noqa: E402
 from icjax.reporting import machine, markdown_table  # noqa: E402
 
 BATCH = 4096
 CLOCK_HZ, PERIOD_S = 168e6, 0.01  # the Crazyflie 2.x's STM32F405; the position loop at 100 Hz
-
-
-def samples(ctrl, count: int, seed: int):
-    """States around and beyond ``Omega_v`` (half inside, half in a box 1.2x its bounding box),
-    references inside ``Omega_v`` (Dirichlet mixtures of its vertices)."""
-    rng = np.random.default_rng(seed)
-    V = ctrl.omega_low.vertices()
-    half = count // 2
-    inside = rng.dirichlet(np.ones(len(V)) * 0.3, half) @ V * rng.uniform(0.3, 1.0, (half, 1))
-    box = rng.uniform(1.2 * V.min(axis=0), 1.2 * V.max(axis=0), (count - half, V.shape[1]))
-    r = rng.dirichlet(np.ones(len(V)) * 0.3, count) @ V * rng.uniform(0.0, 1.0, (count, 1))
-    return np.vstack([inside, box]), r
 
 
 def padded_bytes(pair) -> int:
@@ -90,7 +79,7 @@ def study(kind: str, count: int, done=lambda rows: None) -> list:
     rows = []
     for a, axis in enumerate(("lateral", "vertical")):
         cf, aset = (closed.lateral, active.lateral) if a == 0 else (closed.vertical, active.vertical)
-        x, r = samples(cf, count, seed=a)
+        x, r = states_and_references(cf.omega_low.vertices(), count, seed=a)
         decide = {
             s: jax.jit(jax.vmap(lambda x, r, c=c: icjax.interpolate(c, x, r).c))
             for s, c in (("closed_form", cf), ("active_set", aset))

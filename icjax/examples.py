@@ -1,6 +1,7 @@
 """Example plants beyond the paper's (`icjax.paper_problem`), as the tests, the experiments and
 the guide use them: random plants of any size (``random_plant(3, 1, 1)`` is "the 3-D plant"),
-chains of integrators, a pair of design weights for them, and feasible MPC set-ups.
+chains of integrators, a pair of design weights for them, feasible MPC set-ups, and random
+``(x, r)`` around a set for checking an interpolation LP against a reference solver.
 
 Examples
 --------
@@ -18,7 +19,7 @@ from ._problem import TrackingProblem
 from .mpc import MPC
 from .references import random_references
 
-__all__ = ["random_plant", "integrator_chain", "weights", "mpc_runs"]
+__all__ = ["random_plant", "integrator_chain", "weights", "mpc_runs", "states_and_references"]
 
 
 def random_plant(n: int, m: int = 1, seed: int = 0) -> TrackingProblem:
@@ -77,3 +78,19 @@ def mpc_runs(problem: TrackingProblem, count: int, M: int, seed: int = 0, mpc=No
             if len(x0s) == count:
                 return np.array(x0s), np.array(refs)
     raise RuntimeError(f"only {len(x0s)} of {count} feasible starts found")
+
+
+def states_and_references(vertices, count: int, seed: int = 0):
+    """``(x, r)``, ``count`` of each, around the polytope of ``vertices (V, n)``: half the states
+    inside (sparse Dirichlet mixtures of the vertices, scaled by U(0.3, 1)), half in the box 1.2x
+    its bounding box (many outside), the references inside (mixtures scaled by U(0, 1)). Seen
+    from an interpolation LP (``x`` against ``c Omega_v + (1 - c)(Omega_o + r)``, ``vertices``
+    those of ``Omega_v``) both the feasible and the infeasible cases come up, and ``c`` spans
+    ``[0, 1]``."""
+    V = np.asarray(vertices, dtype=float)
+    rng = np.random.default_rng(seed)
+    half = count // 2
+    inside = rng.dirichlet(np.ones(len(V)) * 0.3, half) @ V * rng.uniform(0.3, 1.0, (half, 1))
+    box = rng.uniform(1.2 * V.min(axis=0), 1.2 * V.max(axis=0), (count - half, V.shape[1]))
+    r = rng.dirichlet(np.ones(len(V)) * 0.3, count) @ V * rng.uniform(0.0, 1.0, (count, 1))
+    return np.vstack([inside, box]), r

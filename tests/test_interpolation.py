@@ -10,7 +10,7 @@ import pytest
 import icjax
 from icjax._linalg import cast
 from icjax._lp_loop import solve_pair_lp
-from icjax.examples import random_plant, weights
+from icjax.examples import random_plant, states_and_references, weights
 from icjax.pairs.closed_form import solve_pair as _solve_pair
 from lp_reference import agrees
 
@@ -35,14 +35,7 @@ def solve_pair(pair, x, outer_offset, inner_offset):
 
 def random_states(ctrl, count, seed):
     """States around and beyond Omega_v (some infeasible), references inside Omega_v."""
-    rng = np.random.default_rng(seed)
-    V = ctrl.omega_low.vertices()
-    half = count // 2
-    inside = rng.dirichlet(np.ones(len(V)) * 0.3, half) @ V * rng.uniform(0.3, 1.0, (half, 1))
-    box = rng.uniform(1.2 * V.min(axis=0), 1.2 * V.max(axis=0), (count - half, V.shape[1]))
-    x = np.vstack([inside, box])
-    r = rng.dirichlet(np.ones(len(V)) * 0.3, count) @ V * rng.uniform(0.0, 1.0, (count, 1))
-    return x, r
+    return states_and_references(ctrl.omega_low.vertices(), count, seed)
 
 
 def check_against_highs(x, r, outer, inner, outer_off, inner_off, decompose):
@@ -171,9 +164,7 @@ def test_discovery_on_the_rate_models_lateral_sets(monkeypatch):
 
     pair = cf.assemble_pair(ps, jnp.asarray(Vp), jnp.asarray(Vo))
     outer, inner = (Polytope.from_arrays(h.equations[:, :-1], -h.equations[:, -1]) for h in (ConvexHull(Vp), ConvexHull(Vo)))
-    rng = np.random.default_rng(5)
-    x = np.vstack([rng.dirichlet(0.3 * np.ones(len(Vp)), 150) @ Vp, rng.uniform(1.2 * Vp.min(0), 1.2 * Vp.max(0), (150, 3))])
-    r = 0.8 * rng.dirichlet(0.3 * np.ones(len(Vp)), 300) @ Vp
+    x, r = states_and_references(Vp, 300, 5)
     f = jax.jit(jax.vmap(lambda x, r: solve_pair(pair, x, jnp.zeros(3), r)))
     feas, infeas = check_against_highs(x, r, outer, inner, lambda r: 0 * r, lambda r: r, f)
     assert feas > 50 and infeas > 50

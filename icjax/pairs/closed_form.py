@@ -528,13 +528,14 @@ def solve_pair(pair: InterpolationPair, x, outer_offset, inner_offset) -> PairSo
     if pair.n_cells == 1:
         best = start  # generic facets (always in 2-D): one cell, no selection
     else:
-        # The window of C cells from the active facet's first (clamped at the end of the flat
-        # list; the slots past the facet's count are masked).
+        # A contiguous window of C cells holding the active facet's (a slice, not a gather: at
+        # the end of the flat list it starts earlier), the slots outside the facet's masked.
         slot = jnp.asarray(pair.cell_slot)
-        idx = jnp.minimum(start + slot, cell_map.shape[0] - 1)
-        weights = jnp.sum(jnp.asarray(pair.cell_pinv)[idx] * rhs, axis=-1)  # (C, n+1)
-        score = jnp.where(slot < jnp.asarray(pair.cell_count)[j_star], jnp.min(weights, axis=1), -jnp.inf)
-        best = idx[_first_argmax(score)[0]]
+        first = jnp.clip(start, 0, cell_map.shape[0] - slot.shape[0])
+        weights = jnp.sum(jax.lax.dynamic_slice_in_dim(jnp.asarray(pair.cell_pinv), first, slot.shape[0]) * rhs, axis=-1)
+        own = (first + slot >= start) & (first + slot < start + jnp.asarray(pair.cell_count)[j_star])
+        score = jnp.where(own, jnp.min(weights, axis=1), -jnp.inf)  # (C,)
+        best = first + _first_argmax(score)[0]
     z_face = jnp.sum(cell_map[best] * rhs, axis=-1) + c * outer_offset
     # c = 0: nothing on the outer side (x - inner_offset in O, the high-gain region).
     z = jnp.where(c > 0.0, z_face, jnp.zeros_like(x))
