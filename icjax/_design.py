@@ -132,6 +132,8 @@ def _support_vertices(inner: Polytope, directions: np.ndarray) -> np.ndarray:
     F, g = inner._np()
     out = []
     for a in directions:
+        # cold, one LP each: where the support is a face, the vertex returned depends on the
+        # solver's path, and a warm start would pick other (equally valid) vertices
         res = _linprog(-a, F, g)
         if res.status != 0:
             raise ValueError(f"active set: support LP failed ({res.message})")

@@ -13,17 +13,12 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.optimize import linprog
 from scipy.spatial import HalfspaceIntersection
 
+from ._support_lp import SupportLP
+from ._support_lp import linprog_highs as _linprog
+
 __all__ = ["Polytope"]
-
-_LP_OPTIONS = {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10}
-
-
-def _linprog(c, A_ub, b_ub, bounds=(None, None)):
-    """HiGHS LP, with tight tolerances: the sets feed exactness tests at 1e-9."""
-    return linprog(c, A_ub=A_ub, b_ub=b_ub, bounds=bounds, method="highs", options=_LP_OPTIONS)
 
 
 @jax.tree_util.register_dataclass
@@ -166,11 +161,12 @@ class Polytope:
         """Bounded iff ``max/min e_i' x`` are finite for every coordinate."""
         F, g = self._np()
         n = F.shape[1]
+        lp = SupportLP(F, g)
         for i in range(n):
             for s in (1.0, -1.0):
                 c = np.zeros(n)
                 c[i] = -s
-                res = _linprog(c, F, g)
+                res = lp.solve(c)
                 if res.status == 3:
                     return False
         return True
@@ -201,14 +197,13 @@ class Polytope:
         F, g = self._np()
         p = F.shape[0]
         keep = np.ones(p, dtype=bool)
+        lp = SupportLP(F, g)  # row i relaxed to g_i + 1 in turn; a redundant row is dropped (bound inf)
         for i in range(p):
-            others = keep.copy()
-            others[i] = False
-            A = np.vstack([F[others], F[i]])
-            b = np.concatenate([g[others], [g[i] + 1.0]])
-            res = _linprog(-F[i], A, b)
+            lp.set_bound(i, g[i] + 1.0)
+            res = lp.solve(-F[i])
             if res.status == 0 and -res.fun <= g[i] + tol:
                 keep[i] = False
+            lp.set_bound(i, g[i] if keep[i] else np.inf)
         return ~keep
 
     def minimal(self, tol: float = 1e-9) -> "Polytope":

@@ -41,6 +41,7 @@ import numpy as np
 
 from ._polytope import Polytope, _linprog
 from ._problem import disturbance_vertices as _disturbance_vertices
+from ._support_lp import SupportLP
 
 __all__ = ["InvariantSet", "SetStructure", "max_invariant_set", "assemble_set", "POWER_BITS"]
 
@@ -185,6 +186,7 @@ def max_invariant_set(
 
     rows = [(i, 0) for i in range(len(g0))]
     F_cur, g_cur = F0 / norms0[:, None], g0 / norms0
+    lp = SupportLP(F_cur, g_cur)  # the set built so far, one HiGHS model warm-started across the candidates
     power = np.eye(A.shape[0])
     tight = np.zeros(len(g0))  # sum_{s<t} h_W(F0[i] Ac^s)
     for t in range(1, max_iter + 1):
@@ -200,13 +202,14 @@ def max_invariant_set(
                     raise empty(F_cur, g_cur, t)
                 continue  # Ac^t has killed this direction: the row reads 0 <= g
             a, b = cand[i] / norm, (g0[i] - tight[i]) / norm
-            res = _linprog(-a, F_cur, g_cur)
+            res = lp.solve(-a)
             if res.status == 2:
                 raise empty(F_cur, g_cur, t)
             if res.status != 0:
                 raise ValueError(f"X/U: invariant-set LP failed at t={t} ({res.message})")
             if -res.fun > b + tol * max(1.0, abs(b)):
                 F_cur, g_cur = np.vstack([F_cur, a]), np.append(g_cur, b)
+                lp.add_rows(a, b)
                 rows.append((i, t))
                 added = True
         if not added:

@@ -100,3 +100,41 @@ def test_references_shapes_and_values():
     t = icjax.references.triangle(150)
     assert t[0, 0] == -10 and t[75, 0] == 10 and t[150, 0] == -10
     assert np.all(r[:, 1] == 0) and np.all(s[:, 1] == 0) and np.all(t[:, 1] == 0)
+
+
+def test_support_lp_equals_one_linprog_per_lp():
+    """The warm-started HiGHS model of the set algorithms against a cold SciPy ``linprog`` on the
+    same rows after every change (rows added, relaxed, dropped), with the infeasible and
+    unbounded outcomes reported as ``linprog`` reports them."""
+    from scipy.optimize import linprog
+
+    from icjax._support_lp import SupportLP
+
+    rng = np.random.default_rng(3)
+    F = rng.normal(size=(60, 3))
+    g = rng.uniform(0.5, 1.5, size=60)
+    lp = SupportLP(F, g)
+
+    def cold(c):
+        Fl, gl = lp.rows
+        return linprog(c, A_ub=Fl, b_ub=gl, bounds=(None, None), method="highs")
+
+    worst = 0.0
+    for k, c in enumerate(rng.normal(size=(40, 3))):
+        if k % 10 == 3:
+            lp.add_rows(rng.normal(size=(2, 3)), [0.3, 0.4])
+        if k % 10 == 6:
+            lp.set_bound(k, g[k] + 1.0)
+        if k % 10 == 8:
+            lp.set_bound(k, np.inf)
+        res, ref = lp.solve(c), cold(c)
+        assert res.status == ref.status == 0
+        worst = max(worst, abs(res.fun - ref.fun) / max(1.0, abs(ref.fun)))
+        Fl, gl = lp.rows
+        assert np.max(Fl @ res.x - gl) <= 1e-9  # a feasible point attaining the value
+        assert abs(c @ res.x - res.fun) <= 1e-12
+    assert worst <= 1e-9, worst
+    lp.add_rows(np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]]), [-1.0, -1.0])  # x_1 <= -1 and x_1 >= 1
+    assert lp.solve(np.ones(3)).status == cold(np.ones(3)).status == 2
+    free = SupportLP(np.array([[1.0, 0.0, 0.0]]), [1.0])
+    assert free.solve(np.array([1.0, 0.0, 0.0])).status == 3  # x_1 -> -inf
