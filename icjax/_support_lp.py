@@ -63,32 +63,49 @@ class SupportLP:
     @property
     def rows(self) -> tuple[np.ndarray, np.ndarray]:
         """The current ``(F, g)``, with dropped rows (bound ``inf``) left out."""
-        live = np.isfinite(self._g)
+        live = self._g < np.inf
         return self._F[live], self._g[live]
 
     def add_rows(self, F, g) -> None:
-        """Append the rows ``F x <= g``."""
-        F = np.asarray(F, dtype=float).reshape(-1, self.n)
-        g = np.asarray(g, dtype=float).reshape(-1)
+        """Append the rows ``F x <= g``: ``F (p, n)`` (or one row ``(n,)``), ``g (p,)``, finite."""
+        F = np.asarray(F, dtype=float)
+        F = F[None] if F.ndim == 1 else F
+        g = np.atleast_1d(np.asarray(g, dtype=float))
+        if F.ndim != 2 or F.shape[1] != self.n or g.shape != (F.shape[0],):
+            raise ValueError(f"SupportLP.add_rows: F must be (p, {self.n}) and g (p,), got {F.shape} and {g.shape}")
+        if not (np.all(np.isfinite(F)) and np.all(np.isfinite(g))):
+            raise ValueError("SupportLP.add_rows: F and g must be finite")
         p = len(g)
         if p == 0:
             return
         starts = np.arange(0, p * self.n, self.n, dtype=np.int32)
         index = np.tile(self._columns, p)
-        self._highs.addRows(p, np.full(p, -self._inf), g, p * self.n, starts, index, F.reshape(-1))
+        self._check(self._highs.addRows(p, np.full(p, -self._inf), g, p * self.n, starts, index, F.reshape(-1)), "addRows")
         self._F = np.vstack([self._F, F])
         self._g = np.concatenate([self._g, g])
 
     def set_bound(self, i: int, b: float) -> None:
-        """Row ``i`` becomes ``F_i x <= b`` (``b = inf`` drops it)."""
-        self._highs.changeRowBounds(int(i), -self._inf, float(b) if np.isfinite(b) else self._inf)
+        """Row ``i`` (``0 <= i <`` the rows added) becomes ``F_i x <= b`` (``b = inf`` drops it)."""
+        i, b = int(i), float(b)
+        if not 0 <= i < len(self._g):
+            raise IndexError(f"SupportLP.set_bound: row {i} of {len(self._g)}")
+        if np.isnan(b) or b == -np.inf:
+            raise ValueError(f"SupportLP.set_bound: the bound must be finite or +inf, got {b}")
+        self._check(self._highs.changeRowBounds(i, -self._inf, b if b < np.inf else self._inf), "changeRowBounds")
         self._g[i] = b
+
+    @staticmethod
+    def _check(status, what: str) -> None:
+        """HiGHS answers a rejected change (a coefficient over its ``large_matrix_value``, 1e15)
+        with a status, not an exception: the model would silently differ from ``rows``."""
+        if status == highspy.HighsStatus.kError:
+            raise ValueError(f"SupportLP: HiGHS rejected {what} (coefficients too large?)")
 
     def solve(self, c) -> OptimizeResult:
         """``min c'x`` over the current rows, warm-started from the previous solve's basis."""
         c = np.asarray(c, dtype=float)
         h = self._highs
-        h.changeColsCost(self.n, self._columns, c)
+        self._check(h.changeColsCost(self.n, self._columns, c), "changeColsCost")
         h.run()
         if h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
             return linprog_highs(c, *self.rows)  # SciPy's own status and message

@@ -108,7 +108,7 @@ def test_support_lp_equals_one_linprog_per_lp():
     unbounded outcomes reported as ``linprog`` reports them."""
     from scipy.optimize import linprog
 
-    from icjax._support_lp import SupportLP
+    from icjax._support_lp import LP_TOLERANCES, SupportLP
 
     rng = np.random.default_rng(3)
     F = rng.normal(size=(60, 3))
@@ -117,7 +117,7 @@ def test_support_lp_equals_one_linprog_per_lp():
 
     def cold(c):
         Fl, gl = lp.rows
-        return linprog(c, A_ub=Fl, b_ub=gl, bounds=(None, None), method="highs")
+        return linprog(c, A_ub=Fl, b_ub=gl, bounds=(None, None), method="highs", options=LP_TOLERANCES)
 
     worst = 0.0
     for k, c in enumerate(rng.normal(size=(40, 3))):
@@ -138,3 +138,12 @@ def test_support_lp_equals_one_linprog_per_lp():
     assert lp.solve(np.ones(3)).status == cold(np.ones(3)).status == 2
     free = SupportLP(np.array([[1.0, 0.0, 0.0]]), [1.0])
     assert free.solve(np.array([1.0, 0.0, 0.0])).status == 3  # x_1 -> -inf
+    # what HiGHS would reject without raising, or what would silently differ from the rows
+    with pytest.raises(ValueError, match="rejected addRows"):
+        free.add_rows(np.array([[1e16, 0.0, 0.0]]), [1.0])
+    with pytest.raises(IndexError, match="row -1"):
+        free.set_bound(-1, 0.5)
+    with pytest.raises(ValueError, match=r"must be \(p, 3\)"):
+        free.add_rows(np.ones((3, 2)), np.ones(2))
+    with pytest.raises(ValueError, match="finite or \\+inf"):
+        free.set_bound(0, -np.inf)
