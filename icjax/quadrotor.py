@@ -121,6 +121,8 @@ __all__ = [
     "loop_of",
     "mismatch",
     "mismatch_box",
+    "logged_mismatch",
+    "fit_W",
     "vehicle_statistics",
     "MismatchFit",
 ]
@@ -1087,7 +1089,7 @@ def mismatch(controller, family, runs: int, key=0, plant=None, block: int = 256,
 
 
 class MismatchFit(NamedTuple):
-    """What `mismatch_box` measured and fitted (``errors=True``)."""
+    """What `mismatch_box` (``errors=True``) or `fit_W` measured and fitted."""
 
     #: ``{"lateral": Polytope, "vertical": Polytope}``: the fitted boxes (`disturbance_sets`).
     W: dict
@@ -1119,7 +1121,6 @@ def mismatch_box(
         With ``errors=True``: ``W``, its fitted half-widths, the peaks and the errors themselves
         (``(runs, M, n)`` per controller, NumPy).
     """
-    from .disturbances import fit_box
 
     named = controllers if isinstance(controllers, dict) else dict(enumerate(controllers))
     model = design_model(model)
@@ -1133,14 +1134,84 @@ def mismatch_box(
         if errors:
             measured[name] = e
         del e
+    W, half = _fit_axes(peaks, margin, gust_bound, model)
+    return MismatchFit(W, half, peaks, measured) if errors else (W, peaks)
+
+
+def _fit_axes(peaks: dict, margin: float, gust_bound, model: DesignModel):
+    """``(W, half_widths)`` per axis: `icjax.disturbances.fit_box` of the largest of ``peaks``
+    on each axis's ``(p, v)`` with ``margin``, plus the gusts' half-widths at ``gust_bound``."""
+    from .disturbances import fit_box
+
     top = np.max(np.stack(list(peaks.values())), axis=0)
     extra = None if not gust_bound else gust_half_widths(gust_bound, model.dt)
     d = model.n  # states per axis; each axis's (p, v) are its first two
     half = {
         axis: fit_box(top[None, d * i : d * i + 2], margin=margin, extra=extra).box_bounds()[1] for i, axis in enumerate(AXES)
     }
-    W = disturbance_sets(half, model=model)
-    return MismatchFit(W, half, peaks, measured) if errors else (W, peaks)
+    return disturbance_sets(half, model=model), half
+
+
+def logged_mismatch(x, u, x_next=None, model="rate") -> np.ndarray:
+    """The design model's one-step errors on recorded data, ``e_k = x_{k+1} - A x_k - B u_k``
+    (``A``, ``B``: both axes of ``model``, block-diagonal), NumPy.
+
+    ``x`` are states in the controllers' coordinates (the rate model: ``(y, v_y, a_y, z, v_z,
+    a_z)``, the commanded accelerations as the third state of each axis) and ``u`` the inputs
+    applied (the rate model: the commands' changes), from the user's own logs or simulator:
+
+    - runs: ``x (..., M+1, 2n)`` and ``u (..., M, 2)``, consecutive samples;
+    - transitions: ``x (K, 2n)``, ``u (K, 2)`` and ``x_next (K, 2n)``, in any order.
+
+    Whatever moved the vehicle beyond the model (gusts, lags, the attitude loop) is in ``e``:
+    `fit_W` makes the box ``W`` of it. Raises ``ValueError`` naming the argument on wrong shapes
+    or non-finite data.
+    """
+    from .disturbances import prediction_errors
+
+    model = design_model(model)
+    n2 = 2 * model.n
+    A = np.kron(np.eye(2), np.asarray(model.A, dtype=float))
+    B = np.kron(np.eye(2), np.asarray(model.B, dtype=float))
+    x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
+    for name, a, width in (("x", x, n2), ("u", u, B.shape[1])):
+        if a.ndim < 2 or a.shape[-1] != width:
+            raise ValueError(f"{name} must have shape (..., {width}) for the {model.name} model's two axes, got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name} contains NaN or inf")
+    if x_next is None:
+        return prediction_errors(x, u, A, B)
+    x_next = np.asarray(x_next, dtype=float)
+    if x.ndim != 2 or u.shape != (len(x), B.shape[1]) or x_next.shape != x.shape:
+        raise ValueError(
+            f"transitions: x (K, {n2}), u (K, {B.shape[1]}) and x_next (K, {n2}), got {x.shape}, {u.shape} and {x_next.shape}"
+        )
+    if not np.all(np.isfinite(x_next)):
+        raise ValueError("x_next contains NaN or inf")
+    return x_next - x @ A.T - u @ B.T
+
+
+def fit_W(errors, margin: float = 1.5, gust_bound=None, model="rate") -> MismatchFit:
+    """Per axis, the box ``W`` over measured one-step errors (`logged_mismatch` of logs, or
+    `mismatch` of simulated loops): `icjax.disturbances.fit_box` of each axis's ``(p, v)`` with
+    ``margin``, plus the gusts' half-widths at ``gust_bound`` (`gust_half_widths`; None: the
+    errors already hold the gusts, as logs do); flat on the rate model's command.
+
+    ``errors``: an array ``(..., 2n)`` or ``{name: array}``. Returns a `MismatchFit` (``peaks``
+    and ``errors`` by name; an array is named ``"logs"``); its ``W`` is what the robust designs
+    take (``quadrotor.designs(..., robust=True)`` with ``W``, or `vehicle_problems`'s ``W=``).
+    """
+    model = design_model(model)
+    named = errors if isinstance(errors, dict) else {"logs": errors}
+    named = {k: np.asarray(v, dtype=float) for k, v in named.items()}
+    for name, e in named.items():
+        if e.ndim < 1 or e.shape[-1] != 2 * model.n or e.size == 0:
+            raise ValueError(f"errors[{name!r}] must have shape (..., {2 * model.n}) with a sample, got {e.shape}")
+        if not np.all(np.isfinite(e)):
+            raise ValueError(f"errors[{name!r}] contains NaN or inf")
+    peaks = {name: np.max(np.abs(e.reshape(-1, e.shape[-1])), axis=0) for name, e in named.items()}
+    W, half = _fit_axes(peaks, margin, gust_bound, model)
+    return MismatchFit(W, half, peaks, named)
 
 
 def vehicle_statistics(W=None, model="rate") -> dict:

@@ -96,6 +96,51 @@ def test_mismatch_box_returns_what_it_fitted():
         np.testing.assert_allclose(fit.W[axis].box_bounds()[1], half, rtol=1e-12)
     with pytest.raises(ValueError, match="design model"):
         q.mismatch_box([ctrl], family, 1, model="rate")  # a double integrator's controller is refused
+    # the same fit from the errors alone (what a user with logs calls): the same W
+    again = q.fit_W(fit.errors, margin=1.5, gust_bound=1.0, model="double_integrator")
+    for axis in q.AXES:
+        np.testing.assert_array_equal(again.half_widths[axis], fit.half_widths[axis])
+
+
+def test_W_from_logged_runs_and_transitions():
+    """`logged_mismatch` on data a user would log (here made by the rate model's own linear plant
+    under known bounded disturbances on (p, v), the command exact) returns those disturbances,
+    as runs and as shuffled transitions; `fit_W` with margin 1 gives their largest |w| per axis,
+    flat on the command. Bad shapes and NaN name the argument."""
+    from icjax import quadrotor as q
+
+    model = q.design_model("rate")
+    A, B = np.kron(np.eye(2), model.A), np.kron(np.eye(2), model.B)
+    rng = np.random.default_rng(5)
+    runs, M = 3, 40
+    h = np.array([1e-4, 0.01, 0.0, 2e-4, 0.02, 0.0])
+    w = rng.uniform(-1.0, 1.0, size=(runs, M, 6)) * h
+    u = rng.uniform(-0.3, 0.3, size=(runs, M, 2))
+    x = np.zeros((runs, M + 1, 6))
+    x[:, 0] = rng.normal(size=(runs, 6)) * 0.1
+    for k in range(M):
+        x[:, k + 1] = x[:, k] @ A.T + u[:, k] @ B.T + w[:, k]
+    e = q.logged_mismatch(x, u, model=model)
+    np.testing.assert_allclose(e, w, atol=1e-13)
+    order = rng.permutation(runs * M)
+    flat = lambda a: a.reshape(runs * M, -1)[order]  # noqa: E731
+    np.testing.assert_allclose(q.logged_mismatch(flat(x[:, :-1]), flat(u), flat(x[:, 1:])), flat(w), atol=1e-13)
+    fit = q.fit_W(e, margin=1.0)
+    top = np.max(np.abs(w), axis=(0, 1))
+    for i, axis in enumerate(q.AXES):
+        np.testing.assert_allclose(fit.half_widths[axis], top[3 * i : 3 * i + 2], rtol=1e-9)
+        lo, hi = fit.W[axis].box_bounds()
+        np.testing.assert_allclose(hi, np.r_[top[3 * i : 3 * i + 2], 0.0], rtol=1e-9, atol=1e-15)
+        assert np.all(top[3 * i : 3 * i + 2] <= h[3 * i : 3 * i + 2])
+    assert set(fit.peaks) == {"logs"}
+    with pytest.raises(ValueError, match=r"x must have shape \(\.\.\., 6\)"):
+        q.logged_mismatch(x[..., :4], u)
+    with pytest.raises(ValueError, match="u contains NaN"):
+        q.logged_mismatch(x, np.where(u > 0.29, np.nan, u))
+    with pytest.raises(ValueError, match="transitions"):
+        q.logged_mismatch(flat(x[:, :-1]), flat(u), flat(x[:, 1:])[:-1])
+    with pytest.raises(ValueError, match=r"errors\['logs'\]"):
+        q.fit_W(e[..., :4])
 
 
 @pytest.mark.slow
