@@ -17,7 +17,8 @@ design model ``x+ = A x + B u`` is wrong by ``e_k = y_{k+1} - A y_k - B u_k`` al
 loops of the real plant (`prediction_errors`); `fit_box` returns the symmetric box that covers
 measured errors with a margin (plus any known bounded part, such as a clipped gust), and
 `outside` measures, run by run, how far errors leave a given ``W`` (the premise of every robust
-guarantee: it holds for the runs whose errors stay in ``W``).
+guarantee: it holds for the runs whose errors stay in ``W``), and `admissible_scale` how far
+``W`` may grow before a gain has no robust invariant set (the margin of a fitted ``W``).
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from ._polytope import Polytope
 from ._problem import disturbance_vertices
 from ._validate import check_number, check_polytope
 
-__all__ = ["uniform", "vertex", "gaussian", "prediction_errors", "fit_box", "outside"]
+__all__ = ["uniform", "vertex", "gaussian", "prediction_errors", "fit_box", "outside", "admissible_scale"]
 
 
 def uniform(W: Polytope):
@@ -184,3 +185,50 @@ def outside(errors, W: Polytope):
     errors = jnp.asarray(errors)
     v = jnp.max(errors @ F.T.astype(errors.dtype) - g.astype(errors.dtype), axis=-1)
     return jnp.max(v, axis=-1), jnp.sum(v > 0, axis=-1)
+
+
+def admissible_scale(A, B, K, X: Polytope, U: Polytope, W: Polytope, rel_tol: float = 1e-3, max_scale: float = 1e3) -> float:
+    """The largest ``s`` for which ``u = K x`` has a robust invariant set under ``s W``.
+
+    ``s W = {s w : w in W}`` (``W`` contains 0). `icjax.max_invariant_set` of ``A + BK`` in
+    ``X`` with ``Kx in U`` under ``s W`` exists (non-empty with an interior) for ``s`` in
+    ``[0, s*)``: the robust designs on this gain accept ``W`` iff ``s* > 1``, and ``s* W`` is
+    the largest disturbance box of ``W``'s shape they accept. Found by doubling from 1, then
+    bisection to ``rel_tol``; the result ``s`` is admitted (a set exists at ``s``), ``s (1 +
+    rel_tol)`` is not; ``inf`` when ``max_scale`` is still admitted. A scale where Algorithm 1
+    does not converge within its iterations counts as not admitted (near ``s*`` the set needs
+    ever more rows).
+
+    Raises
+    ------
+    ValueError
+        No invariant set even without disturbances (``s = 0``), or bad arguments.
+    """
+    from ._sets import max_invariant_set
+
+    rel_tol = check_number(rel_tol, "rel_tol", low=0.0, open_low=True)
+    max_scale = check_number(max_scale, "max_scale", low=1.0)
+    W = check_polytope(W, "W")
+    F, g = np.asarray(W.F, dtype=float), np.asarray(W.g, dtype=float)
+    if not np.all(g >= 0):
+        raise ValueError("W must contain 0 (every offset g >= 0) to be scaled about it")
+
+    def admitted(s: float) -> bool:
+        try:
+            max_invariant_set(A, B, K, X, U, W=None if s == 0 else Polytope(F, s * g))
+        except ValueError as err:
+            if s == 0:
+                raise ValueError(f"no invariant set without disturbances: {err}") from None
+            return False
+        return True
+
+    admitted(0.0)
+    lo, hi = 0.0, 1.0
+    while admitted(hi):
+        lo, hi = hi, 2.0 * hi
+        if lo >= max_scale:
+            return float("inf")
+    while hi - lo > rel_tol * max(lo, 1e-300) and hi - lo > 1e-12:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if admitted(mid) else (lo, mid)
+    return float(lo)

@@ -123,6 +123,7 @@ __all__ = [
     "mismatch_box",
     "logged_mismatch",
     "fit_W",
+    "W_margin",
     "vehicle_statistics",
     "MismatchFit",
 ]
@@ -1189,6 +1190,30 @@ def logged_mismatch(x, u, x_next=None, model="rate") -> np.ndarray:
     if not np.all(np.isfinite(x_next)):
         raise ValueError("x_next contains NaN or inf")
     return x_next - x @ A.T - u @ B.T
+
+
+def W_margin(W=None, model="rate", rel_tol: float = 1e-2) -> dict:
+    """How far ``W`` may grow before the designs' gains lose their robust invariant sets:
+    ``{axis: {gain: s*}}`` (`icjax.disturbances.admissible_scale` of each of the model's weights,
+    ``low``/``mid``/``high``, on the axis's `vehicle_problems` constraints). The robust designs
+    accept ``W`` iff every ``s*`` of the kind's gains exceeds 1; ``min s* W`` is the largest box of
+    ``W``'s shape they accept. ``W``: ``{axis: Polytope}`` (default the model's
+    `disturbance_sets`), e.g. `fit_W`'s. Measured: the rate model's committed ``W`` has
+    ``s* = 1.13`` (high), 1.27 (mid), 1.34 (low) laterally (``rel_tol = 1e-2``)."""
+    from ._lqr import design_gain
+    from .disturbances import admissible_scale
+
+    model = design_model(model)
+    W = disturbance_sets(model=model) if W is None else W
+    out = {}
+    for axis, problem in zip(AXES, vehicle_problems(1, model=model)):
+        out[axis] = {
+            name: admissible_scale(
+                problem.A, problem.B, design_gain(problem.A, problem.B, Q, R), problem.X, problem.U, W[axis], rel_tol
+            )
+            for name, (Q, R) in model.weights[axis].items()
+        }
+    return out
 
 
 def fit_W(errors, margin: float = 1.5, gust_bound=None, model="rate") -> MismatchFit:

@@ -193,3 +193,23 @@ def test_disturbance_generators_stay_in_w():
         assert np.all(np.min(np.linalg.norm(v[:, None] - Wp.vertices()[None], axis=-1), axis=1) < 1e-12)
     with pytest.raises(ValueError, match=r"w must have shape \(150, 2\)"):
         icjax.simulate(icjax.design_lqr(P), np.zeros(2), icjax.references.sine(150), w=np.zeros((149, 2)))
+
+
+def test_admissible_scale_of_a_scalar_loop():
+    """x+ = 0.8 x + w (A = 1.1, K = -0.3), |x| <= 1: the maximal robust invariant set is
+    |x| <= 1 - wbar (1 - 0.8^t) / 0.2 for every t, with an interior iff wbar < 0.2; with
+    |w| <= 0.1 the largest admitted scale is 2 (to the tolerance, from below)."""
+    from icjax.disturbances import admissible_scale
+
+    A, B, K = np.array([[1.1]]), np.array([[1.0]]), np.array([[-0.3]])
+    X, U = icjax.Polytope.box([-1.0], [1.0]), icjax.Polytope.box([-10.0], [10.0])
+    s = admissible_scale(A, B, K, X, U, icjax.Polytope.box([-0.1], [0.1]), rel_tol=1e-4)
+    assert 2.0 * (1 - 1e-4) <= s <= 2.0 + 1e-9, s
+    s = admissible_scale(A, B, K, X, U, icjax.Polytope.box([-0.3], [0.3]), rel_tol=1e-4)  # W already too large
+    assert 2.0 / 3.0 * (1 - 1e-4) <= s <= 2.0 / 3.0 + 1e-9, s
+    with pytest.raises(ValueError, match="contain 0"):
+        admissible_scale(A, B, K, X, U, icjax.Polytope.box([0.1], [0.2]))
+    with pytest.raises(ValueError, match="no invariant set without disturbances"):
+        admissible_scale(np.array([[1.1]]), B, np.array([[0.0]]), X, U, icjax.Polytope.box([-0.1], [0.1]))
+    with pytest.raises(ValueError, match="rel_tol"):
+        admissible_scale(A, B, K, X, U, icjax.Polytope.box([-0.1], [0.1]), rel_tol=0.0)

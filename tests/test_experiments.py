@@ -206,3 +206,19 @@ def test_crazyflie_quick(tmp_path):
     report = (tmp_path / "crazyflie.md").read_text()
     for name in mc:
         assert f"| {name} |" in report, name
+
+
+def test_W_margin_agrees_with_the_designs():
+    """`W_margin` of the double integrator's committed W: every gain admits it (s* >= 1, as the
+    committed robust designs exist), and W grown past the largest s* is refused by the designs
+    with the library's "W is too large"."""
+    import icjax
+    from icjax import quadrotor as q
+
+    margin = q.W_margin(model="double_integrator", rel_tol=0.25)
+    assert set(margin) == set(q.AXES) and all(set(m) == {"low", "mid", "high"} for m in margin.values())
+    assert all(s >= 1.0 for m in margin.values() for s in m.values()), margin  # s = 1 is admitted: W itself
+    grow = 1.3 * max(s for m in margin.values() for s in m.values())
+    W = {a: icjax.Polytope(P.F, grow * np.asarray(P.g)) for a, P in q.disturbance_sets(model="double_integrator").items()}
+    with pytest.raises(ValueError, match="W is too large"):
+        q.designs(50, kinds=("lqr",), W=W, model="double_integrator")
