@@ -1052,7 +1052,7 @@ def loop_of(model="rate", plant=None) -> tuple:
     return design_model(model).loop(plant)
 
 
-def mismatch(controller, family, runs: int, key=0, plant=None, block: int = 256, model="rate"):
+def mismatch(controller, family, runs: int, key=0, plant=None, block: int = 256, model="rate", output=None):
     """One-step errors of the design model along closed loops of ``controller`` around the
     cascade, gusts taken out: per step ``e_k = y_{k+1} - A y_k - B u_k - G w_k`` (controller
     coordinates, ``(runs, M, n)``, NumPy; ``G`` the gusts' columns, `gust_input`).
@@ -1064,13 +1064,24 @@ def mismatch(controller, family, runs: int, key=0, plant=None, block: int = 256,
     (`gust_half_widths`), so what is left is the model's mismatch, whatever the gust did to the
     loop. Runs are simulated in blocks of ``block``. ``model``: the controller's `DesignModel`
     (or its name); a controller of another size is refused.
+
+    A vehicle with its own state layout (not the library's 7 states): pass its closed loop's
+    ``plant(x, u, w) -> x+`` on its own state (it takes the controller's input as it is, e.g.
+    integrates the rate model's command change itself) with ``output(x)``, its state in the
+    controller's coordinates; the family's ``x0`` is then in that plant's state and ``plant`` is
+    used as given (no `loop_of`).
     """
     from ._online import simulate_batch
     from .disturbances import prediction_errors
 
     model = design_model(model)
     _check_size(controller, model)
-    plant, out_map = loop_of(model, plant)
+    if output is None:
+        plant, out_map = loop_of(model, plant)
+    elif plant is None:
+        raise ValueError("output is given without plant: pass the vehicle's plant(x, u, w) on its own state")
+    else:
+        out_map = output
     k = jax.random.key(key) if isinstance(key, int) else key
     draw = jax.jit(jax.vmap(lambda i: family(jax.random.fold_in(k, i))))
     A, B = np.asarray(controller.A), np.asarray(controller.B)
@@ -1103,7 +1114,16 @@ class MismatchFit(NamedTuple):
 
 
 def mismatch_box(
-    controllers, family, runs: int, key=0, margin: float = 1.5, gust_bound=1.0, plant=None, model="rate", errors: bool = False
+    controllers,
+    family,
+    runs: int,
+    key=0,
+    margin: float = 1.5,
+    gust_bound=1.0,
+    plant=None,
+    model="rate",
+    errors: bool = False,
+    output=None,
 ):
     """Per axis, the box ``W`` that covers the cascade's one-step mismatch with a margin, plus gusts.
 
@@ -1111,7 +1131,8 @@ def mismatch_box(
     runs for each, all of the design model ``model``); per axis ``(p, v)``,
     `icjax.disturbances.fit_box` with ``margin`` over all of them and ``extra =
     gust_half_widths(gust_bound)`` (0 or None: no gust term); the rate model's box is flat on
-    the command (`disturbance_sets`).
+    the command (`disturbance_sets`). ``plant`` and ``output``: as for `mismatch` (a vehicle
+    with its own state layout).
 
     Returns
     -------
@@ -1130,7 +1151,7 @@ def mismatch_box(
     measured = {}
     peaks = {}
     for name, c in named.items():
-        e = mismatch(c, family, runs, key, plant, model=model)
+        e = mismatch(c, family, runs, key, plant, model=model, output=output)
         peaks[name] = np.max(np.abs(e), axis=(0, 1))
         if errors:
             measured[name] = e

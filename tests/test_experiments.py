@@ -222,3 +222,42 @@ def test_W_margin_agrees_with_the_designs():
     W = {a: icjax.Polytope(P.F, grow * np.asarray(P.g)) for a, P in q.disturbance_sets(model="double_integrator").items()}
     with pytest.raises(ValueError, match="W is too large"):
         q.designs(50, kinds=("lqr",), W=W, model="double_integrator")
+
+
+def test_mismatch_of_a_vehicle_with_its_own_state_layout():
+    """`mismatch_box(plant=, output=)` on a user's vehicle whose state is laid out its own way
+    ``(a_y, a_z, y, v_y, z, v_z, lag)``: exactly the rate model plus a known bias of 1e-3 m/s a
+    step on v_y (and a decaying extra state the controller never sees). The errors are the bias
+    on v_y and zero elsewhere (the gusts taken out exactly), and W covers it with the margin."""
+    import jax.numpy as jnp
+
+    import icjax
+    from icjax import quadrotor as q
+
+    model = q.design_model("rate")
+    A, B = np.kron(np.eye(2), model.A), np.kron(np.eye(2), model.B)
+    G = np.kron(np.eye(2), model.gust)
+    bias = np.array([0.0, 1e-3, 0.0, 0.0, 0.0, 0.0])
+    mine = np.array([2, 3, 0, 4, 5, 1])  # controller coordinate i is my state mine[i]
+
+    def output(x):
+        return x[..., mine]
+
+    def plant(x, u, w):
+        y = output(x) @ A.T + u @ B.T + w @ G.T + bias
+        return jnp.concatenate([y[..., [2, 5, 0, 1, 3, 4]], 0.9 * x[..., 6:]], axis=-1)
+
+    family = q.rate_family(icjax.references.waypoint_family(M=40, x0="plant", gusts=True, hold=(0.1, 0.1), limits=(3.0, 2.0)))
+
+    def my_family(key):
+        x9, r, w = family(key)  # the library's rate-plant state (y, z, phi, v_y, v_z, omega, i_phi, a_y, a_z)
+        return jnp.concatenate([x9[..., [7, 8, 0, 3, 1, 4]], jnp.ones(1)]), r, w
+
+    ctrl = q.designs(40, kinds=("lqr",), safe=False, robust=False, model="rate")["lqr"].controller
+    fit = q.mismatch_box({"lqr": ctrl}, my_family, 3, key=1, margin=1.5, gust_bound=None, plant=plant, output=output, errors=True)
+    e = fit.errors["lqr"]
+    assert e.shape == (3, 40, 6)
+    np.testing.assert_allclose(e, np.broadcast_to(bias, e.shape), atol=1e-12)
+    np.testing.assert_allclose(fit.half_widths["lateral"], [0.0, 1.5e-3], atol=1e-12)
+    with pytest.raises(ValueError, match="output is given without plant"):
+        q.mismatch(ctrl, my_family, 1, output=output)
