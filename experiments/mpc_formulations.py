@@ -31,6 +31,7 @@ from tqdm import tqdm  # noqa: E402
 
 import icjax  # noqa: E402
 from icjax.examples import integrator_chain, mpc_runs, random_plant  # noqa: E402
+from icjax.mpc.controller import CONDENSED_MAX_CONDITION, CONDENSED_MAX_VARIABLES  # noqa: E402
 from icjax.reporting import machine, markdown_table  # noqa: E402
 
 #: name -> (MPC keyword arguments, at most this many of the runs: ProxSuite on the condensed form
@@ -166,7 +167,8 @@ def write(out: Path, runs: int, rows, report):
         "",
         "Same starts, references (and disturbances) for every configuration; quadprog (Goldfarb-Idnani, exact) on "
         "the condensed QP is the reference and failed no step. `default` is `icjax.MPC(problem)`: DAQP on the condensed "
-        "form while cond(H) <= 1e10 (and N m <= 200 with a shrinking horizon), else PIQP on the sparse form.",
+        f"form while cond(H) <= {CONDENSED_MAX_CONDITION:.0e} (and N m <= {CONDENSED_MAX_VARIABLES} with a shrinking "
+        "horizon), else PIQP on the sparse form.",
     ]
     (out / "formulations.md").write_text("\n".join(md) + "\n")
     report["meta"]["rows"] = rows

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.linalg
 
 import icjax
 import icjax.quadrotor
@@ -55,8 +56,9 @@ FORMS = dict(
 @pytest.mark.slow
 @pytest.mark.parametrize("order, N", [(4, 150), (5, 120), (6, 90), (8, 60)])
 def test_default_never_fails_on_integrator_chains(order, N):
-    """dt = 0.3 chains (cond(H) of the condensed form 8e9 .. 6e10): the default (DAQP on the
-    condensed form where cond(H) <= 1e10, else PIQP on the sparse form) has no failed step and
+    """dt = 0.3 chains (cond(H) of the condensed form 7.7e9 .. 6.2e10): the default (DAQP on the
+    condensed form where cond(H) <= 2e10, orders 4 and 8, else PIQP on the sparse form) and the
+    other exact backends on both forms have no failed step and
     the cost of quadprog's exact condensed solve to 1e-6; the other exact backends on both forms
     agree. (`experiments/mpc_formulations.py` runs 50 loops of each.)"""
     problem = chain(order, N)
@@ -71,15 +73,14 @@ def test_default_never_fails_on_integrator_chains(order, N):
 
 
 def test_piqp_stall_at_its_rounding_floor_is_accepted():
-    """Run 13, step 17 of experiments/mpc_formulations.py on the 8-chain (cond(H) 1.1e10, so the
-    sparse form on PIQP): PIQP stopped at max_iter with a primal residual of 2.6e-9 against
+    """Run 13, step 17 of experiments/mpc_formulations.py on the 8-chain (cond(H) 1.1e10; the
+    sparse form on PIQP, the default there while the cut-off was 1e10): PIQP stopped at max_iter with a primal residual of 2.6e-9 against
     eps_abs = 2e-9, and the step was flagged QP_FAILED. Accepted within 10 eps_abs, its first input
     equals DAQP's exact active-set solve of the condensed QP (quadprog, 6e-7 away on its own
     loop, calls this state infeasible: it lies on the edge of the feasible set)."""
     problem = chain(8, 60)
     x0s, refs = mpc_runs(problem, 50, 150, seed=11)
-    mpc = MPC(problem)
-    assert (mpc.solver, mpc.formulation) == ("piqp", "sparse")
+    mpc = MPC(problem, solver="piqp", formulation="sparse")
     tr = mpc.simulate(x0s[13], refs[13])
     assert int(tr.qp_failed.sum()) == 0
     x17 = np.asarray(tr.x)[17]
@@ -169,7 +170,8 @@ def test_auto_rule():
     """The documented rule: condensed while small and well conditioned, else sparse."""
     paper = icjax.paper_problem()
     assert MPC(paper).formulation == "condensed" and MPC(paper).solver == "daqp"
-    assert MPC(chain(5, 120)).formulation == "sparse"
+    assert MPC(chain(5, 120)).formulation == "sparse" and "cond(H) = 6.2e+10" in MPC(chain(5, 120)).choice
+    assert MPC(chain(8, 60)).formulation == "condensed"  # cond(H) = 1.1e10, under the cut-off 2e10
     A, B = icjax.quadrotor.double_integrator(0.01)
     axis = icjax.TrackingProblem(
         A,
@@ -197,3 +199,38 @@ def test_bad_arguments():
         MPC(p, solver="proxsuite", solver_options=dict(eps_nope=1.0))
     with pytest.raises(ValueError, match="has no setting 'eps_nope'"):
         MPC(p, solver="daqp", solver_options=dict(eps_nope=1.0))
+
+
+def test_rate_axis_at_800_condenses_and_equals_the_sparse_solve():
+    """The rate model's axis at N = 800 (cond(H) = 1.5e10, under the cut-off 2e10; it went to
+    PIQP at 1.85x DAQP's time a step while the cut-off was 1e10): the default is DAQP on the condensed form,
+    its disturbed receding loop fails no step and has the J of PIQP's sparse solve, an
+    independent backend on the other form, to 1e-7; both axes as one QP (1600 variables) stay
+    sparse."""
+    lateral, vertical = icjax.quadrotor.vehicle_problems(800, model="rate")
+    default = MPC(lateral, shrinking=False)
+    assert (default.solver, default.formulation) == ("daqp", "condensed") and "cond(H) = 1.5e+10" in default.choice
+    M = 60
+    t = np.arange(M + 1) * 0.01
+    om = 2 * np.pi * 0.25
+    r = np.stack([1.5 * np.sin(om * t), 1.5 * om * np.cos(om * t), -1.5 * om**2 * np.sin(om * t)], axis=1)
+    w = np.random.default_rng(2).choice([-1.0, 1.0], size=(M, 3)) * [1.2e-4, 0.017, 0.0]
+    sparse = MPC(lateral, shrinking=False, solver="piqp", formulation="sparse")
+    trs = [mpc.simulate(np.zeros(3), r, w=w) for mpc in (default, sparse)]
+    J = [float(np.sum((tr.x - r) @ lateral.Q * (tr.x - r)) + np.sum(tr.u @ lateral.R * tr.u)) for tr in trs]
+    assert not any(tr.qp_failed.any() for tr in trs)
+    assert abs(J[0] - J[1]) <= 1e-7 * J[1], J
+    both = MPC(
+        icjax.TrackingProblem(
+            scipy.linalg.block_diag(lateral.A, vertical.A),
+            scipy.linalg.block_diag(lateral.B, vertical.B),
+            icjax.Polytope.product([lateral.X, vertical.X]),
+            icjax.Polytope.product([lateral.U, vertical.U]),
+            scipy.linalg.block_diag(lateral.Q, vertical.Q),
+            scipy.linalg.block_diag(lateral.R, vertical.R),
+            horizon=800,
+            tail=lateral.tail,
+        ),
+        shrinking=False,
+    )
+    assert both.formulation == "sparse" and "N m = 1600 > 1000" in both.choice

@@ -274,7 +274,7 @@ class PiqpBackend:
         res = solver.result
         z = (res.z_u - res.z_l) if work["nin"] else np.zeros(0)
         # Near its rounding floor an interior point method can stall just above eps_abs: on the
-        # 8-integrator chain (cond(H) 1e10) PIQP ended at max_iter with a primal residual of
+        # 8-integrator chain (cond(H) 1.1e10) PIQP ended at max_iter with a primal residual of
         # 2.6e-9 against eps_abs = 2e-9 (the solution exact to 1e-8 in J). Such a result within
         # STALL_FACTOR * eps_abs is accepted, like OSQP's "solved inaccurate"; anything else fails.
         stalled = (

@@ -58,9 +58,13 @@ CONDENSED_MAX_VARIABLES = 200
 CONDENSED_MAX_VARIABLES_FIXED = 1000
 #: ... and a condensed Hessian with ``cond(H) <=`` this (2-norm; the powers ``A^l B`` in
 #: ``Gamma`` make it grow with the horizon on plants with slow modes). Measured on integrator
-#: chains: DAQP on the condensed form is exact up to cond(H) = 6e10 and fails most steps from
-#: 7e12 (order 5, N = 60); the sparse form does not depend on it.
-CONDENSED_MAX_CONDITION = 1e10
+#: chains at dt = 0.3: DAQP on the condensed form is exact up to cond(H) = 6.2e10 (orders 5 and 6,
+#: 50 nominal loops each, no failed step, J equal to quadprog's to 3.2e-11; results/mpc); at
+#: dt = 1 it fails most steps from 7e12 (order 5, N = 60). The cut-off keeps a factor 3 below
+#: the largest measured exact (it was 1e10, which sent the rate model's axis at N = 800,
+#: cond(H) = 1.5e10, to PIQP at 1.85x DAQP's time a step; results/bench_mpc_rule.md); the
+#: sparse form does not depend on it.
+CONDENSED_MAX_CONDITION = 2e10
 #: the backend ``solver="auto"`` takes for each formulation (the fastest exact ones measured)
 AUTO_SOLVER = {"condensed": "daqp", "sparse": "piqp"}
 
@@ -102,9 +106,16 @@ class MPC(HostController):
         powers ``A^l B``), ``"sparse"`` (inputs and states, the dynamics as equalities: banded,
         linear cost in ``N``, conditioning independent of ``N``), or ``"auto"`` (default):
         condensed while ``N m <= CONDENSED_MAX_VARIABLES`` (200; ``CONDENSED_MAX_VARIABLES_FIXED
-        = 1000`` with ``shrinking=False``) and ``cond(H) <= CONDENSED_MAX_CONDITION`` (1e10) at the
+        = 1000`` with ``shrinking=False``) and ``cond(H) <= CONDENSED_MAX_CONDITION`` (2e10) at the
         full horizon, else sparse (the measurements behind the rule: ``results/bench_mpc.md``).
-        ``self.formulation`` and ``self.choice`` say what was chosen and why.
+        ``self.formulation`` and ``self.choice`` say what was chosen and why. Measured on the whole
+        step (the QP's vectors, the warm start, the solve; ``python experiments/bench_mpc.py
+        --rule``, ``results/bench_mpc_rule.md``, receding horizon, 2 cores): at every ``N`` in
+        {50, 100, 200, 400, 800} on the double integrator's axis, the rate model's axis and both
+        rate axes as one QP (``n = 6``, ``m = 2``), the default was within 1.05x of the fastest
+        backend run (it picked the fastest on every one: DAQP on the condensed form, but on the
+        two-axis QP at ``N = 800``, 1600 variables, PIQP on the sparse form, 22 against 31 ms a
+        step).
     tol
         Tolerance of the QP solves relative to the data's scale (default ``1e-9``): the iterative
         backends (ProxSuite, PIQP, the qpsolvers ones) stop when their primal and dual residuals
