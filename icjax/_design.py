@@ -439,11 +439,13 @@ def design_ic(
         scaled invariant set of a linear loop with constraints containing 0; with ``W`` it is
         not robustly invariant, which IC does not need: the safe filter's guarantee rests on
         the robust ``Omega_v`` alone), or raise (``"check"``).
-    solver : {"auto", "closed_form", "active_set"}
+    solver : {"auto", "closed_form", "active_set", "facet_walk"}
         How the online law solves LP (24)-(27): the closed form over the precomputed facets of
         the Minkowski sum and their cells (`icjax.pairs.closed_form`), or the warm-started dual
         simplex (`icjax.pairs.active_set`), which needs no vertex enumeration at design time (nesting
-        by support LPs). ``"auto"``: the closed form up to ``n = 3``, at ``n = 4`` while it is cheap
+        by support LPs), or the closed form's data searched by a certified ascent on the facet graph
+        instead of a scan of every facet (`icjax.pairs.facet_walk`: exact where certified, else the
+        outer law ``c = 1`` flagged ``MAX_PIVOTS``; no C export yet). ``"auto"``: the closed form up to ``n = 3``, at ``n = 4`` while it is cheap
         per step (at most ``AUTO_MAX_FLOPS``, `step_flops`), the active set otherwise.
         The closed form raises `ClosedFormError` (a ``ValueError``) when Qhull fails on
         the sets (typically ``n >= 5``).

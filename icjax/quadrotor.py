@@ -990,12 +990,13 @@ def designs(
         The design model per axis (`vehicle_problems`). Close the loop with ``model.loop(plant)``
         (`loop_of`; for the rate model ``plant=rate_plant(), output=rate_output``) and draw its
         runs with ``model.family``, ``model.reference``, ``model.state``.
-    solver : {"closed_form", "active_set", "auto"}, optional
+    solver : {"closed_form", "active_set", "facet_walk", "auto"}, optional
         How IC and eIC solve their LP (`icjax.design_ic`). Default: the model's ``solver``,
         ``"active_set"`` on the rate model, whose 3-D sets (300-430 facets) give the closed form
         6,500-7,300 facets of the Minkowski sum with up to 580 cells on one facet (ragged tables
         of 2.6-2.7 MB per axis for IC, exact against HiGHS: ``experiments/rate_closed_form.py``;
-        every step scans every facet); ``"auto"`` (the closed form) on the double integrator.
+        every step scans every facet; ``"facet_walk"`` finds the same ``c`` without the scan:
+        ``experiments/bench_walk.py``); ``"auto"`` (the closed form) on the double integrator.
 
     Returns
     -------

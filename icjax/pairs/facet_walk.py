@@ -1,0 +1,244 @@
+"""The facet walk: the closed form's exact solve without scanning every facet (issue 28, part 3).
+
+The closed form (`icjax.pairs.closed_form`) finds ``c* = max_{den_j > 0} num_j / den_j`` by
+evaluating all ``J`` facets of ``P + O``; on the rate model's sets that is 6.7k facets, the whole
+cost of a step. For a fixed ``x`` the ratios ``l_j = num_j / den_j`` are the lower hull of the
+Cayley polytope seen from ``x``, so ``c*`` is reached by an ascent over the facet graph of
+``P + O`` (two facets are neighbours when they share a ridge):
+
+* **start**: the region ``c = 0`` (``x - o`` in ``O``) is tested first on ``O``'s rows (then
+  ``c = 0``, ``z = 0``, exact); else the walk starts at the best of the facets with ``O``'s facet
+  normals (the neighbours of the region ``c = 0``) and of the last step's final facet (the
+  memory: consecutive states of a closed loop end on the same or a nearby facet);
+* **ascent**: from facet ``j`` to its best neighbour while that one's ratio is larger, at most
+  ``max_steps`` moves (`MAX_STEPS` by default);
+* **certificate**: at the final facet ``j``, ``0 <= l_j <= 1`` and with ``c = l_j`` the best of
+  its cells (the closed form's decomposition) has every weight ``>= -tol``: then ``x`` lies in
+  ``c (P + p) + (1 - c)(O + o)``, so ``c* <= c``, and ``c >= c*`` because every facet's ratio is
+  a lower bound: ``c = c*`` exactly, and feasible;
+* **fallback** (no certificate within the cap, or ``x`` outside the sets' hull): ``c = 1``,
+  ``z = x`` when ``x - p`` lies in ``P`` (checked on ``P``'s rows): a feasible decomposition, the
+  outer law alone, so every guarantee that rests on ``x`` in the outer set (the invariance of
+  ``Omega_v``, the safe and robust variants) still holds; it is flagged ``maxed`` (the
+  controller's ``MAX_PIVOTS``) and only the optimality of ``c`` is lost. Outside ``P + p`` the
+  step is infeasible, as the closed form says.
+
+Measured (NumPy prototype, ``experiments/facet_walk.py``, the rate model's robust safe IC):
+certified on 20,522 of 20,522 samples with ``0 < c* < 1``, ``c`` equal to the full scan, at
+most 423 facets evaluated (mean 144 / 135 per axis) against 6.7k.
+
+The walk's data are the closed form's (`InterpolationPair`) plus the graph (``(J, D)`` facet
+indices, ``-1`` padding) and the start facets: `discover_walk` records them offline, the online
+solve is pure JAX (a ``while_loop``; ``c`` is then recomputed from the final facet outside the
+loop, so ``grad`` flows through ``l_j(x)`` as in the closed form). The C export of this kind is
+not written yet (`FacetWalkPair.c_data` raises).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.spatial import ConvexHull
+
+from .._linalg import matvec
+from .._validate import tolerance
+from ._protocol import Method, Pair, PairPlan, PairResult
+from ._protocol import pad_leading as _pad
+from .closed_form import InterpolationPair, PairStructure, _first_argmax, _minkowski_normals, discover_pair
+
+__all__ = ["MAX_STEPS", "WalkStructure", "FacetWalkPair", "discover_walk", "facet_graph", "walk_pair"]
+
+#: the most moves of one walk before the fallback (the prototype's longest walk: 423 facets
+#: evaluated at a mean degree of ~4, about 100 moves)
+MAX_STEPS = 256
+
+
+def facet_graph(normals: np.ndarray, V_outer: np.ndarray, V_inner: np.ndarray) -> np.ndarray:
+    """``(J, D)``: the neighbours of each facet of ``P + O`` (sharing a ridge), ``-1`` padded.
+
+    From Qhull's hull of the pairwise vertex sums: its simplicial facets' neighbours, each
+    simplex mapped to the facet of ``normals`` it lies on (`discover_pair`'s order)."""
+    sums = np.unique((V_outer[:, None, :] + V_inner[None, :, :]).reshape(-1, V_outer.shape[1]), axis=0)
+    hull = ConvexHull(sums)
+    eq = hull.equations[:, :-1] / np.linalg.norm(hull.equations[:, :-1], axis=1, keepdims=True)
+    owner = np.argmax(eq @ normals.T, axis=1)
+    if np.min(np.sum(eq * normals[owner], axis=1)) < 1 - 1e-9:
+        raise ValueError("facet walk: a simplex of the Minkowski sum's hull matches no facet")
+    around = [set() for _ in range(len(normals))]
+    for s, nbrs in enumerate(hull.neighbors):
+        for t in nbrs:
+            if owner[s] != owner[t]:
+                around[owner[s]].add(int(owner[t]))
+    D = max(1, max(len(a) for a in around))
+    out = np.full((len(normals), D), -1, dtype=np.int32)
+    for j, a in enumerate(around):
+        out[j, : len(a)] = sorted(a)
+    return out
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class WalkStructure(PairPlan):
+    """The closed form's `PairStructure` and the walk's graph.
+
+    Attributes
+    ----------
+    closed
+        The facets and cells (`icjax.pairs.closed_form.PairStructure`).
+    neighbours
+        ``(J, D)`` facet indices, ``-1`` padding.
+    start
+        ``(S,)`` the facets with the inner set's facet normals (repeated as padding).
+    """
+
+    closed: PairStructure
+    neighbours: np.ndarray
+    start: np.ndarray
+
+    def sizes(self) -> dict:
+        return {**self.closed.sizes(), "degree": int(np.shape(self.neighbours)[1]), "starts": int(np.shape(self.start)[0])}
+
+    def pad(self, sizes: dict, restack) -> "WalkStructure":
+        nb = _pad(self.neighbours, (sizes["facets"], sizes["degree"]), -1)
+        start = np.asarray(self.start)
+        return WalkStructure(
+            closed=self.closed.pad(sizes, restack),
+            neighbours=nb,
+            start=np.concatenate([start, np.full(sizes["starts"] - len(start), start[0], dtype=start.dtype)]),
+        )
+
+    def key(self, name):
+        return ("facet_walk", self.closed.key(name))  # the graph and the start follow from the facets
+
+    def assemble(self, outer, V_outer, V_inner) -> "FacetWalkPair":
+        return FacetWalkPair(
+            pair=self.closed.assemble(outer, V_outer, V_inner),
+            neighbours=jnp.asarray(self.neighbours),
+            start=jnp.asarray(self.start),
+        )
+
+
+def discover_walk(V_outer: np.ndarray, V_inner: np.ndarray) -> WalkStructure:
+    """`discover_pair`, the facet graph and the start facets (those with the normals of the
+    inner set's facets, from the hull of its vertices)."""
+    closed = discover_pair(V_outer, V_inner)
+    normals = _minkowski_normals(V_outer, V_inner)  # discover_pair's facets, in its order
+    if len(normals) != np.shape(closed.facet_valid)[0]:
+        raise ValueError("facet walk: the facets do not match the closed form's")
+    eq = ConvexHull(V_inner).equations[:, :-1]
+    eq = eq / np.linalg.norm(eq, axis=1, keepdims=True)
+    start = np.unique(np.argmax(eq @ normals.T, axis=1)).astype(np.int32)
+    return WalkStructure(closed=closed, neighbours=facet_graph(normals, V_outer, V_inner), start=start)
+
+
+def _ratios(pair: InterpolationPair, js, x, outer_offset, inner_offset, tol):
+    """``l_j = num_j / den_j`` for the facets ``js`` (``-inf`` where ``den_j <= tol`` or ``j < 0``)."""
+    j = jnp.maximum(js, 0)
+    a, h_outer, h_inner = (jnp.asarray(v)[j] for v in (pair.normals, pair.h_outer, pair.h_inner))  # (a pair may hold NumPy)
+    num = matvec(a, x - inner_offset) - h_inner
+    den = h_outer - h_inner + matvec(a, outer_offset - inner_offset)
+    pos = (den > tol) & (js >= 0)
+    return jnp.where(pos, num / jnp.where(pos, den, 1.0), -jnp.inf)
+
+
+def _decompose(pair: InterpolationPair, j, c, x, outer_offset, inner_offset):
+    """The closed form's decomposition on facet ``j`` at ``c``: ``(z, smallest weight of the best
+    cell)`` (its window of cells, the slots outside the facet masked)."""
+    rhs = jnp.concatenate([x - c * outer_offset - (1.0 - c) * inner_offset, jnp.stack([c, 1.0 - c])])
+    cell_map, start = jnp.asarray(pair.cell_map), jnp.asarray(pair.cell_start)[j]
+    slot = jnp.asarray(pair.cell_slot)
+    first = jnp.clip(start, 0, cell_map.shape[0] - slot.shape[0])
+    weights = jnp.sum(jax.lax.dynamic_slice_in_dim(jnp.asarray(pair.cell_pinv), first, slot.shape[0]) * rhs, axis=-1)
+    own = (first + slot >= start) & (first + slot < start + jnp.asarray(pair.cell_count)[j])
+    score = jnp.where(own, jnp.min(weights, axis=1), -jnp.inf)
+    k, best = _first_argmax(score)
+    return jnp.sum(cell_map[first + k] * rhs, axis=-1) + c * outer_offset, best
+
+
+def walk_pair(walk: "FacetWalkPair", outer, outer_offset, inner, inner_offset, x, last):
+    """The certified walk (module docstring) at ``x``: ``(c, z, feasible, certified, final facet,
+    moves)``; ``last`` the previous step's final facet (``-1``: none)."""
+    pair = walk.pair
+    neighbours, start = jnp.asarray(walk.neighbours), jnp.asarray(walk.start)
+    tol = tolerance(x.dtype, pair.tol_scale)
+    at_zero = jnp.all(matvec(inner.F, x - inner_offset) <= inner.g + tol)  # x - o in O: c = 0
+
+    xs, po, io = (jax.lax.stop_gradient(v) for v in (x, outer_offset, inner_offset))  # the loop finds j only
+    ratio = lambda js: _ratios(pair, js, xs, po, io, tol)  # noqa: E731
+    candidates = jnp.concatenate([start, jnp.reshape(last, (1,)).astype(start.dtype)])
+    r0 = ratio(candidates)
+    k0, best0 = _first_argmax(r0)
+    j0 = jnp.where(candidates[k0] < 0, start[0], candidates[k0])  # (no facet with den > 0: any start)
+
+    def step(state):
+        j, best, moves, _ = state
+        around = neighbours[j]
+        r = ratio(around)
+        k, top = _first_argmax(r)
+        up = top > best
+        return jnp.where(up, around[k], j), jnp.where(up, top, best), moves + up.astype(moves.dtype), up
+
+    def going(state):
+        return state[3] & (state[2] < walk.max_steps)
+
+    j, _, moves, still = jax.lax.while_loop(going, step, (j0, best0, jnp.zeros((), jnp.int32), jnp.ones((), bool)))
+    l_j = _ratios(pair, jnp.reshape(j, (1,)), x, outer_offset, inner_offset, tol)[0]
+    c_walk = jnp.clip(l_j, 0.0, 1.0)
+    z_walk, weight = _decompose(pair, j, c_walk, x, outer_offset, inner_offset)
+    # The cell's system is consistent only at c = l_j (x on facet j's hyperplane at level c), so a
+    # clipped l_j (x beyond P + p, or l_j < 0) certifies nothing whatever the weights.
+    in_range = (l_j >= -tol) & (l_j <= 1.0 + tol)
+    certified = at_zero | ((weight >= -tol) & in_range & ~still)
+    in_outer = jnp.all(matvec(outer.F, x - outer_offset) <= outer.g + tol)
+    c = jnp.where(at_zero, 0.0, jnp.where(certified, c_walk, 1.0))
+    z = jnp.where(at_zero, jnp.zeros_like(x), jnp.where(certified, z_walk, x))
+    feasible = certified | in_outer
+    return c, z, feasible, certified, j, moves
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class FacetWalkPair(Pair):
+    """Online data of the walk: the closed form's `InterpolationPair`, the graph and the start.
+
+    The memory between steps is the last final facet (an int, ``-1`` at the first step); the
+    ``pivots`` of a solve are its moves; ``maxed`` is a step without a certificate (the fallback
+    ``c = 1``, ``z = x``: module docstring)."""
+
+    pair: InterpolationPair
+    neighbours: jax.Array
+    start: jax.Array
+    #: the most moves of one walk before the fallback (static)
+    max_steps: int = dataclasses.field(default=MAX_STEPS, metadata=dict(static=True))
+
+    SOLVER = "facet_walk"
+
+    def initial_memory(self, outer_rows, inner_rows, n, dtype):
+        return -jnp.ones((), jnp.int32)
+
+    def solve(self, outer, outer_offset, inner, inner_offset, x, memory) -> PairResult:
+        c, z, feasible, certified, j, moves = walk_pair(self, outer, outer_offset, inner, inner_offset, x, memory)
+        return PairResult(c, z, feasible, ~certified, j, moves)
+
+    def describe(self) -> dict:
+        return {
+            **self.pair.describe(),
+            "solver": self.SOLVER,
+            "degree": int(self.neighbours.shape[-1]),
+            "start_facets": int(np.unique(np.asarray(self.start)).size),
+        }
+
+    @classmethod
+    def c_data(cls, ctrl):
+        raise NotImplementedError("export_c: the facet walk has no C template yet; design with solver='closed_form'")
+
+    @classmethod
+    def c_operations(cls, ctrl) -> np.ndarray:
+        raise NotImplementedError("the facet walk has no C template yet")
+
+
+#: discovery of the walk: every vertex of both sets (the closed form's and the graph's)
+METHOD = Method(needs_vertices=True, discover=lambda V_outer, V_inner, outer: discover_walk(V_outer, V_inner))
