@@ -15,10 +15,19 @@ every configuration; their states agree to the solvers' tolerance, reported):
   vertex-switching ``w`` of +-0.05, the same configurations;
 * **batch throughput** of ``MPC.simulate_batch`` against a loop of ``simulate`` (paper example).
 
+* **the default's rule** (``--rule``, issue 31): the whole step (``MPC.simulate``'s wall time per
+  step: vectors, warm start, solve, applied input) of the default and of every backend but
+  quadprog at ``N`` in {50, 100, 200, 400, 800} on three problems: the double integrator's axis
+  above, the rate model's lateral axis (``quadrotor.vehicle_problems(model="rate")``) and both
+  rate axes as one QP (``n = 6``, ``m = 2``); a backend over 10x the fastest of its formulation
+  is not run at the problem's longer horizons.
+
     python experiments/bench_mpc.py --out results            # full (several minutes)
     python experiments/bench_mpc.py --out results --quick    # smoke run
+    python experiments/bench_mpc.py --out results --rule     # the default's rule (~6 min)
 
-Writes ``bench_mpc.md``, ``bench_mpc.json`` and ``bench_mpc.png`` into ``--out``.
+Writes ``bench_mpc.md``, ``bench_mpc.json`` and ``bench_mpc.png`` into ``--out`` (``--rule``:
+``bench_mpc_rule.md`` and ``.json``).
 """
 
 from __future__ import annotations
@@ -132,6 +141,126 @@ def run_configs(problem, x0, r, w, configs, repeats: int):
     return out
 
 
+#: the problems of the default's rule, each with its closed loop (issue 31): name -> (problem at
+#: horizon N, the loop's (x0, reference, w) for M steps)
+def rate_axis_problem(N: int) -> icjax.TrackingProblem:
+    """The rate model's lateral axis (``(p, v, a)``, the input the change of the commanded
+    acceleration), horizon ``N`` (`icjax.quadrotor.vehicle_problems`)."""
+    return icjax.quadrotor.vehicle_problems(N, model="rate")[0]
+
+
+def two_axis_problem(N: int) -> icjax.TrackingProblem:
+    """Both axes of the rate model as one QP (``n = 6``, ``m = 2``: the block-diagonal problem
+    that `icjax.decoupled` splits)."""
+    import scipy.linalg
+
+    lat, ver = icjax.quadrotor.vehicle_problems(N, model="rate")
+    bd = scipy.linalg.block_diag
+    return icjax.TrackingProblem(
+        bd(lat.A, ver.A),
+        bd(lat.B, ver.B),
+        icjax.Polytope.product([lat.X, ver.X]),
+        icjax.Polytope.product([lat.U, ver.U]),
+        bd(lat.Q, ver.Q),
+        bd(lat.R, ver.R),
+        horizon=N,
+        tail=lat.tail,
+    )
+
+
+def sine_pva(M: int, amplitude: float, phase: float = 0.0) -> np.ndarray:
+    """``(p, v, a)`` of a 0.25 Hz sine of ``amplitude`` at 0.01 s."""
+    t = np.arange(M + 1) * 0.01
+    om = 2 * np.pi * 0.25
+    arg = om * t + phase
+    return np.stack([amplitude * np.sin(arg), amplitude * om * np.cos(arg), -amplitude * om**2 * np.sin(arg)], axis=1)
+
+
+def rate_loop(M: int, rng, axes=("lateral",)):
+    """``(x0, reference, w)`` on the rate model: per axis a 0.25 Hz sine (1.5 m lateral, 1.0 m
+    vertical, a quarter period apart; within the workspace and the commands' box), vertex-
+    switching disturbances on ``(p, v)`` at the model's half-widths (`RATE_HALF_WIDTHS`)."""
+    refs, corners = [], []
+    for axis in axes:
+        refs.append(sine_pva(M, 1.5 if axis == "lateral" else 1.0, 0.0 if axis == "lateral" else np.pi / 2))
+        corners.append(np.r_[icjax.quadrotor.RATE_HALF_WIDTHS[axis], 0.0])
+    r = np.concatenate(refs, axis=1)
+    return np.zeros(r.shape[1]), r, vertex_switching(rng, M, np.concatenate(corners))
+
+
+#: the rule's problems: name -> (problem of N, loop of M steps)
+RULE_PROBLEMS = {
+    "double integrator": (axis_problem, lambda M: axis_loop(M, np.random.default_rng(0))),
+    "rate axis": (rate_axis_problem, lambda M: rate_loop(M, np.random.default_rng(2))),
+    "two-axis rate": (two_axis_problem, lambda M: rate_loop(M, np.random.default_rng(3), ("lateral", "vertical"))),
+}
+#: the backends the rule chooses from, on the whole step (vectors, warm start, solve, applied input)
+RULE_CONFIGS = {name: kw for name, kw in CONFIGS.items() if name != "quadprog condensed"}
+#: a configuration this many times the fastest of its own formulation at one horizon is not
+#: run at the longer ones of that problem (ProxSuite's sparse form took 0.4 s a step on the
+#: two-axis QP at N = 100, 140x PIQP's)
+DROP_OVER = 10.0
+
+
+def whole_steps(problem, x0, r, w, configs, repeats: int):
+    """Per configuration: the closed loop's wall time per step (``simulate`` over ``M``, the QPs
+    and workspaces prepared before), the best of ``repeats`` round-robin runs; J and failures."""
+    M = r.shape[0] - 1
+    mpcs = {name: MPC(problem, shrinking=False, **kw) for name, kw in configs.items()}
+    setup = {name: mpc.prepare(M) for name, mpc in mpcs.items()}
+    best, trajs = {name: np.inf for name in configs}, {}
+    for _ in range(repeats):
+        for name, mpc in mpcs.items():
+            t0 = time.perf_counter()
+            trajs[name] = mpc.simulate(x0, r, w=w)
+            best[name] = min(best[name], (time.perf_counter() - t0) / M)
+    out = {}
+    for name, mpc in mpcs.items():
+        tr = trajs[name]
+        out[name] = {
+            "solver": mpc.solver,
+            "formulation": mpc.formulation,
+            "choice": mpc.choice,
+            "step_ms": float(best[name] * 1e3),
+            "solve_median_ms": float(np.median(tr.solve_time) * 1e3),
+            "setup_s": float(setup[name]),
+            "J": cost(problem, tr, r),
+            "failed_steps": int(tr.qp_failed.sum()),
+        }
+    exact = [v["J"] for v in out.values() if v["failed_steps"] == 0]
+    for v in out.values():
+        v["J_rel_vs_best"] = (v["J"] - min(exact)) / min(exact) if exact else None
+    return out
+
+
+def rule_sweep(horizons, M: int, repeats: int):
+    """`whole_steps` of every `RULE_CONFIGS` on every `RULE_PROBLEMS` at every horizon."""
+    rows = {}
+    for pname, (make, loop) in RULE_PROBLEMS.items():
+        x0, r, w = loop(M)
+        dropped = set()  # over DROP_OVER x the fastest at a shorter horizon: not run at longer ones
+        for N in horizons:
+            print(f"{pname}, N = {N}", file=sys.stderr, flush=True)
+            configs = {name: kw for name, kw in RULE_CONFIGS.items() if name not in dropped}
+            stats = whole_steps(make(N), x0, r, w, configs, repeats)
+            exact = [v for v in stats.values() if v["failed_steps"] == 0]
+            fastest = min((v["step_ms"] for v in exact), default=np.nan)
+            for name, v in stats.items():
+                v["over_fastest"] = v["step_ms"] / fastest
+                # against the fastest of its own form: the same growth in N (the sparse forms'
+                # cost is about linear, the condensed ones' faster), so it stays behind
+                own = min((u["step_ms"] for u in exact if u["formulation"] == v["formulation"]), default=np.inf)
+                if v["step_ms"] > DROP_OVER * own and not name.startswith("default"):
+                    dropped.add(name)
+                print(
+                    f"  {name}: {v['step_ms']:.3f} ms/step ({v['over_fastest']:.2f}x), J {v['J']:.10g}",
+                    file=sys.stderr,
+                    flush=True,
+                )
+            rows[f"{pname}|{N}"] = stats
+    return rows
+
+
 def horizon_sweep(horizons, M: int, repeats: int):
     rng = np.random.default_rng(0)
     x0, r, w = axis_loop(M, rng)
@@ -240,9 +369,16 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="two horizons, short loops, one repeat (smoke run)")
     ap.add_argument("--steps", type=int, default=None, help="closed-loop steps of the sweep (default 200)")
     ap.add_argument("--figure-only", action="store_true", help="redraw bench_mpc.png from bench_mpc.json")
+    ap.add_argument(
+        "--rule",
+        action="store_true",
+        help="only the default's rule: the whole step on its three problems (bench_mpc_rule.md/.json)",
+    )
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.rule:
+        return rule_main(out, args, argv)
     if args.figure_only:
         saved = json.loads((out / "bench_mpc.json").read_text())["sweep"]
         figure({int(N): v for N, v in saved.items()}, out / "bench_mpc.png")
@@ -342,6 +478,68 @@ def main(argv=None):
         + "\n"
     )
     figure(sweep, out / "bench_mpc.png")
+
+
+def rule_main(out: Path, args, argv):
+    """The default's rule (`icjax.MPC`'s ``solver="auto"``, ``formulation="auto"``) against every
+    backend on the whole step: the table of the rule's docstring."""
+    horizons = (50, 100) if args.quick else (50, 100, 200, 400, 800)
+    steps = args.steps or (20 if args.quick else 200)
+    repeats = 1 if args.quick else 2
+    load_before = os.getloadavg()
+    rows = rule_sweep(horizons, steps, repeats)
+    load_after = os.getloadavg()
+    cmd = "python " + " ".join([sys.argv[0]] + (argv if argv is not None else sys.argv[1:]))
+    meta = {
+        "command": cmd,
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "platform": platform.platform(),
+        "cpu_count": os.cpu_count(),
+        "loadavg_before": load_before,
+        "loadavg_after": load_after,
+        "versions": _versions(),
+        "steps": steps,
+        "repeats": repeats,
+    }
+    names = list(RULE_CONFIGS)
+    table = []
+    for key, stats in rows.items():
+        pname, N = key.split("|")
+        d = stats["default (auto)"]
+        cells = [
+            "-"
+            if n not in stats
+            else f"{stats[n]['step_ms']:.3f}" + ("" if stats[n]["failed_steps"] == 0 else f" ({stats[n]['failed_steps']} failed)")
+            for n in names[1:]
+        ]
+        spread = max((abs(v["J_rel_vs_best"]) for v in stats.values() if v["failed_steps"] == 0), default=np.nan)
+        picks = f"{d['solver']}, {d['formulation']}" + ("" if d["failed_steps"] == 0 else f" ({d['failed_steps']} failed)")
+        table.append([pname, N, picks, *cells, f"**{d['over_fastest']:.2f}**", f"{spread:.1e}"])
+    worst = max(stats["default (auto)"]["over_fastest"] for stats in rows.values())
+    md = [
+        "# The default MPC against every backend: the whole step (eq. (14), receding horizon)",
+        "",
+        f"`{cmd}` on {meta['platform']}, {meta['cpu_count']} CPUs, {meta['date']}; load average "
+        f"{load_before[0]:.2f} before, {load_after[0]:.2f} after (a shared machine: compare rows of one run, as ratios).",
+        "",
+        f"Time per step = `MPC.simulate`'s wall time over its {steps} steps (the QP's vectors, the warm start, "
+        f"the solve, the applied input; the QPs and workspaces built before by `MPC.prepare`), the best of "
+        f"{repeats} closed loops run round-robin; ms. Problems: the double integrator's axis (`axis_problem`, "
+        "a 1.6 m sine, gusts of 1 m/s^2), the rate model's lateral axis (`vehicle_problems(model='rate')`, a "
+        "1.5 m sine in (p, v, a), vertex-switching w at its half-widths) and both rate axes as one QP (n = 6, "
+        "m = 2; 1.0 m vertical sine a quarter period later). J spread: the largest |J - J_best| / J_best over "
+        "the configurations without a failed step. A dash: not run, over "
+        f"{DROP_OVER:.0f}x the fastest of its formulation at a shorter horizon of that problem. Where the "
+        "default is the same configuration as a column, its ratio to that column is the run-to-run noise.",
+        "",
+        fmt_table(["problem", "N", "default picks", *[f"{n} [ms]" for n in names[1:]], "default / fastest", "J spread"], table),
+        "",
+        f"The default is at most {worst:.2f}x the fastest backend run, on every row.",
+    ]
+    text = "\n".join(md) + "\n"
+    print(text)
+    (out / "bench_mpc_rule.md").write_text(text)
+    (out / "bench_mpc_rule.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2, default=float) + "\n")
 
 
 def _versions():

@@ -1,7 +1,7 @@
 """The facet walk against the closed form's full scan and the active set, at the vehicle's size:
 the rate model's robust safe IC and eIC (`icjax.quadrotor.designs`), both axes (issue 28, part 3).
 
-    python experiments/bench_walk.py --out results/facet_walk [--samples 10000]
+    python experiments/bench_walk.py --out results/facet_walk [--samples 10000] [--vehicle-runs 10000]
 
 Per kind, axis and pair, on ``--samples`` random ``(x, r)`` (states around and beyond
 ``Omega_v``, references inside it; `icjax.examples.states_and_references`): whether the walk
@@ -10,7 +10,9 @@ Per kind, axis and pair, on ``--samples`` random ``(x, r)`` (states around and b
 ``c = 1``), its moves (mean, 99th percentile, max) and the facets it evaluates (the start set,
 then each move's neighbours); then the batched solves per second of one jitted, vmapped
 `icjax.interpolate` at batch 4096 for the three solve kinds, measured alternately in one run.
-Writes ``bench_walk.md`` and ``bench_walk.json`` into ``--out``.
+With ``--vehicle-runs``: the robust safe IC by the walk flown on that many runs of the vehicle
+study's waypoint family around the nonlinear cascade (`vehicle`). Writes ``bench_walk.md`` and
+``bench_walk.json`` into ``--out``.
 """
 
 from __future__ import annotations
@@ -101,7 +103,36 @@ def study(kind: str, count: int) -> list:
     return rows
 
 
-def to_markdown(rows, meta, argv) -> str:
+#: the vehicle study's family (``experiments/crazyflie.py``: 5 waypoints up to 5 cm from the
+#: walls, 3 m/s, 2 m/s^2, at rest 0.5 s before and 1 s after, gusts up to 1 m/s^2)
+FAMILY = dict(M=800, x0="plant", gusts=True, hold=(0.5, 1.0), limits=(3.0, 2.0), margin=0.05)
+
+
+def vehicle(runs: int, seed: int = 0) -> dict:
+    """The robust safe IC by the walk on the nonlinear cascade (the rate model's loop): ``runs``
+    of the study's family (`icjax.monte_carlo`, with `quadrotor.vehicle_statistics`): runs that
+    leave X or U, steps that took the fallback (``MAX_PIVOTS``), the premise (mismatch inside W)."""
+    ic = quadrotor.designs(800, kinds=("ic",), solver="facet_walk")["ic"]
+    plant, output = quadrotor.loop_of("rate")
+    family = quadrotor.rate_family(icjax.references.waypoint_family(**FAMILY))
+    t0 = time.perf_counter()
+    res = icjax.monte_carlo(
+        ic.controller, family, runs, key=seed, plant=plant, output=output, summaries=quadrotor.vehicle_statistics()
+    )
+    ext, summary = res.extra, res.summary
+    return {
+        "runs": runs,
+        "seconds": time.perf_counter() - t0,
+        "runs_violating_X_or_U": int(np.sum(summary.violating())),
+        "steps_with_fallback": int(np.sum(np.asarray(summary.max_pivots))),
+        "runs_with_fallback": int(np.sum(np.asarray(summary.max_pivots) > 0)),
+        "runs_with_e_outside_W": int(np.sum(ext["W"][:, 0] > 0)),
+        "most_moves_in_a_step": int(np.max(ext["pivots"])),
+        "mean_J": float(np.mean(np.asarray(summary.cost))),
+    }
+
+
+def to_markdown(rows, meta, argv, fleet=None) -> str:
     header = ["kind", "axis", "pair", "facets", "degree mean / max", "start facets", "feasible of samples"]
     header += ["disagree", "certified", "max abs c err", "moves mean / p99 / max"]
     header += [f"{s} [solves/s]" for s in SOLVERS]
@@ -135,6 +166,19 @@ def to_markdown(rows, meta, argv) -> str:
             "the best of three rounds over the three solve kinds (the eIC rows of an axis share that axis's numbers).",
             "",
         ]
+        + (
+            []
+            if fleet is None
+            else [
+                f"On the vehicle (the robust safe IC by the walk, both axes, {fleet['runs']} runs of the study's waypoint",
+                "family on the nonlinear cascade, `icjax.monte_carlo`, "
+                f"{fleet['seconds']:.0f} s): runs violating X or U {fleet['runs_violating_X_or_U']}, steps that took "
+                f"the fallback {fleet['steps_with_fallback']} (in {fleet['runs_with_fallback']} runs), runs whose "
+                f"mismatch left W {fleet['runs_with_e_outside_W']}, the most moves of one step (both axes) "
+                f"{fleet['most_moves_in_a_step']}, mean J {fleet['mean_J']:.4g}.",
+                "",
+            ]
+        )
     )
 
 
@@ -142,12 +186,14 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("results/facet_walk"))
     ap.add_argument("--samples", type=int, default=10_000)
+    ap.add_argument("--vehicle-runs", type=int, default=0, help="also fly the walk's robust safe IC on this many vehicle runs")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     meta = machine()
     rows = [row for kind in ("ic", "eic") for row in study(kind, args.samples)]
-    (args.out / "bench_walk.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
-    text = to_markdown(rows, meta, argv if argv is not None else sys.argv[1:])
+    fleet = vehicle(args.vehicle_runs) if args.vehicle_runs else None
+    (args.out / "bench_walk.json").write_text(json.dumps({"meta": meta, "rows": rows, "vehicle": fleet}, indent=2))
+    text = to_markdown(rows, meta, argv if argv is not None else sys.argv[1:], fleet)
     (args.out / "bench_walk.md").write_text(text)
     print(text)
 

@@ -208,6 +208,7 @@ def test_crazyflie_quick(tmp_path):
         assert f"| {name} |" in report, name
 
 
+@pytest.mark.slow
 def test_W_margin_agrees_with_the_designs():
     """`W_margin` of the double integrator's committed W: every gain admits it (s* >= 1, as the
     committed robust designs exist), and W grown past the largest s* is refused by the designs
@@ -224,6 +225,7 @@ def test_W_margin_agrees_with_the_designs():
         q.designs(50, kinds=("lqr",), W=W, model="double_integrator")
 
 
+@pytest.mark.slow
 def test_mismatch_of_a_vehicle_with_its_own_state_layout():
     """`mismatch_box(plant=, output=)` on a user's vehicle whose state is laid out its own way
     ``(a_y, a_z, y, v_y, z, v_z, lag)``: exactly the rate model plus a known bias of 1e-3 m/s a

@@ -39,7 +39,9 @@ def walker(ctrl, i: int = 0):
     return jax.jit(jax.vmap(solve))
 
 
-@pytest.fixture(scope="module", params=["paper", pytest.param("3d", marks=pytest.mark.slow)])
+@pytest.fixture(
+    scope="module", params=[pytest.param("paper", marks=pytest.mark.slow), pytest.param("3d", marks=pytest.mark.slow)]
+)
 def designs(request):
     if request.param == "paper":
         p, kw = icjax.paper_problem(), {}
