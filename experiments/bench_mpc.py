@@ -383,30 +383,13 @@ def main(argv=None):
         saved = json.loads((out / "bench_mpc.json").read_text())["sweep"]
         figure({int(N): v for N, v in saved.items()}, out / "bench_mpc.png")
         return
-    horizons = (50, 100) if args.quick else (50, 100, 200, 400, 800)
-    steps = args.steps or (20 if args.quick else 200)
-    repeats = 1 if args.quick else 2
+    horizons, steps, repeats = _sizes(args)
     load_before = os.getloadavg()
     sweep = horizon_sweep(horizons, steps, repeats)
     paper = paper_disturbed(1 if args.quick else 3)
     batch = batch_bench(4 if args.quick else 16, 1 if args.quick else 3)
-    load_after = os.getloadavg()
-
-    cmd = "python " + " ".join([sys.argv[0]] + (argv if argv is not None else sys.argv[1:]))
-    meta = {
-        "command": cmd,
-        "date": datetime.datetime.now().isoformat(timespec="seconds"),
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "python": platform.python_version(),
-        "cpu_count": os.cpu_count(),
-        "loadavg_before": load_before,
-        "loadavg_after": load_after,
-        "versions": _versions(),
-        "quick": bool(args.quick),
-        "sweep_steps": steps,
-        "repeats": repeats,
-    }
+    meta = _meta(argv, load_before, quick=bool(args.quick), sweep_steps=steps, repeats=repeats)
+    cmd, load_after = meta["command"], meta["loadavg_after"]
     header = [
         "N",
         "configuration",
@@ -483,24 +466,11 @@ def main(argv=None):
 def rule_main(out: Path, args, argv):
     """The default's rule (`icjax.MPC`'s ``solver="auto"``, ``formulation="auto"``) against every
     backend on the whole step: the table of the rule's docstring."""
-    horizons = (50, 100) if args.quick else (50, 100, 200, 400, 800)
-    steps = args.steps or (20 if args.quick else 200)
-    repeats = 1 if args.quick else 2
+    horizons, steps, repeats = _sizes(args)
     load_before = os.getloadavg()
     rows = rule_sweep(horizons, steps, repeats)
-    load_after = os.getloadavg()
-    cmd = "python " + " ".join([sys.argv[0]] + (argv if argv is not None else sys.argv[1:]))
-    meta = {
-        "command": cmd,
-        "date": datetime.datetime.now().isoformat(timespec="seconds"),
-        "platform": platform.platform(),
-        "cpu_count": os.cpu_count(),
-        "loadavg_before": load_before,
-        "loadavg_after": load_after,
-        "versions": _versions(),
-        "steps": steps,
-        "repeats": repeats,
-    }
+    meta = _meta(argv, load_before, steps=steps, repeats=repeats)
+    cmd, load_after = meta["command"], meta["loadavg_after"]
     names = list(RULE_CONFIGS)
     table = []
     for key, stats in rows.items():
@@ -540,6 +510,28 @@ def rule_main(out: Path, args, argv):
     print(text)
     (out / "bench_mpc_rule.md").write_text(text)
     (out / "bench_mpc_rule.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2, default=float) + "\n")
+
+
+def _sizes(args):
+    """``(horizons, steps, repeats)`` of a run (``--quick``: two horizons, short loops, once)."""
+    horizons = (50, 100) if args.quick else (50, 100, 200, 400, 800)
+    return horizons, args.steps or (20 if args.quick else 200), 1 if args.quick else 2
+
+
+def _meta(argv, load_before, **extra) -> dict:
+    """The run's command, date, machine, load and the solvers' versions."""
+    return {
+        "command": "python " + " ".join([sys.argv[0]] + (argv if argv is not None else sys.argv[1:])),
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "python": platform.python_version(),
+        "cpu_count": os.cpu_count(),
+        "loadavg_before": load_before,
+        "loadavg_after": os.getloadavg(),
+        "versions": _versions(),
+        **extra,
+    }
 
 
 def _versions():
