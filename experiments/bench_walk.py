@@ -75,7 +75,7 @@ def study(kind: str, count: int) -> list:
                 cold = -jnp.ones((), jnp.int32)  # no last facet
                 return walk_pair(walk, outer, po, inner, r, x, cold), solve_pair(walk.pair, x, po, r)
 
-            (c, _, feasible, certified, _, moves), scan = jax.jit(jax.vmap(both))(jnp.asarray(x), jnp.asarray(r))
+            (c, _, feasible, certified, _, _, moves), scan = jax.jit(jax.vmap(both))(jnp.asarray(x), jnp.asarray(r))
             c, feasible, certified, moves = (np.asarray(v) for v in (c, feasible, certified, moves))
             ok = np.asarray(scan.feasible)
             degree = np.sum(np.asarray(walk.neighbours) >= 0, axis=1)

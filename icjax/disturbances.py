@@ -194,10 +194,11 @@ def admissible_scale(A, B, K, X: Polytope, U: Polytope, W: Polytope, rel_tol: fl
     ``X`` with ``Kx in U`` under ``s W`` exists (non-empty with an interior) for ``s`` in
     ``[0, s*)``: the robust designs on this gain accept ``W`` iff ``s* > 1``, and ``s* W`` is
     the largest disturbance box of ``W``'s shape they accept. Found by doubling from 1, then
-    bisection to ``rel_tol``; the result ``s`` is admitted (a set exists at ``s``), ``s (1 +
-    rel_tol)`` is not; ``inf`` when ``max_scale`` is still admitted. A scale where Algorithm 1
-    does not converge within its iterations counts as not admitted (near ``s*`` the set needs
-    ever more rows).
+    bisection to ``rel_tol``; the result ``s`` is admitted (a set exists at ``s``: a lower bound
+    of ``s*``, so ``W`` itself is accepted iff the result is at least 1) and ``s (1 + rel_tol)``
+    is not (down to an absolute resolution of 1e-12); ``inf`` once a doubling at or beyond
+    ``max_scale`` is still admitted. A scale where Algorithm 1 fails (no convergence within its
+    iterations: near ``s*`` the set needs ever more rows) counts as not admitted.
 
     Raises
     ------

@@ -1070,7 +1070,9 @@ def mismatch(controller, family, runs: int, key=0, plant=None, block: int = 256,
     ``plant(x, u, w) -> x+`` on its own state (it takes the controller's input as it is, e.g.
     integrates the rate model's command change itself) with ``output(x)``, its state in the
     controller's coordinates; the family's ``x0`` is then in that plant's state and ``plant`` is
-    used as given (no `loop_of`).
+    used as given (no `loop_of`). The family's gusts ``w (M, 2)`` are taken out as the design
+    model's gust columns (``G w_k``): the plant must apply them as the library's vehicle does,
+    per-axis accelerations held over the step (or the family must draw none).
     """
     from ._online import simulate_batch
     from .disturbances import prediction_errors
@@ -1203,6 +1205,10 @@ def logged_mismatch(x, u, x_next=None, model="rate") -> np.ndarray:
         if not np.all(np.isfinite(a)):
             raise ValueError(f"{name} contains NaN or inf")
     if x_next is None:
+        if x.shape[:-2] != u.shape[:-2] or x.shape[-2] != u.shape[-2] + 1:
+            raise ValueError(
+                f"runs: x (..., M+1, {n2}) and u (..., M, {B.shape[1]}) with the same runs, got {x.shape} and {u.shape}"
+            )
         return prediction_errors(x, u, A, B)
     x_next = np.asarray(x_next, dtype=float)
     if x.ndim != 2 or u.shape != (len(x), B.shape[1]) or x_next.shape != x.shape:
@@ -1221,12 +1227,16 @@ def W_margin(W=None, model="rate", rel_tol: float = 1e-2) -> dict:
     accept ``W`` iff every ``s*`` of the kind's gains exceeds 1; ``min s* W`` is the largest box of
     ``W``'s shape they accept. ``W``: ``{axis: Polytope}`` (default the model's
     `disturbance_sets`), e.g. `fit_W`'s. Measured: the rate model's committed ``W`` has
-    ``s* = 1.13`` (high), 1.27 (mid), 1.34 (low) laterally (``rel_tol = 1e-2``)."""
+    ``s* = 1.13`` (high), 1.27 (mid), 1.34 (low) laterally (``rel_tol = 1e-2``). Each value
+    is an admitted scale (a lower bound of ``s*`` within ``rel_tol``): ``W`` is accepted where
+    every value of the kind's gains is at least 1."""
     from ._lqr import design_gain
     from .disturbances import admissible_scale
 
     model = design_model(model)
     W = disturbance_sets(model=model) if W is None else W
+    if not isinstance(W, dict) or set(W) != set(AXES):
+        raise ValueError(f"W must be {{axis: Polytope}} for the axes {AXES} (a MismatchFit's .W), got {type(W).__name__}")
     out = {}
     for axis, problem in zip(AXES, vehicle_problems(1, model=model)):
         out[axis] = {

@@ -23,6 +23,7 @@ class Walked(NamedTuple):
     z: jax.Array
     feasible: jax.Array
     certified: jax.Array
+    fell_back: jax.Array
     moves: jax.Array
 
 
@@ -33,8 +34,8 @@ def walker(ctrl, i: int = 0):
 
     def solve(x, r):
         po = jnp.zeros_like(x) if i == 0 else r
-        c, z, feasible, certified, _, moves = walk_pair(pair, outer, po, inner, r, x, -jnp.ones((), jnp.int32))
-        return Walked(c, z, feasible, certified, moves)
+        c, z, feasible, certified, fell_back, _, moves = walk_pair(pair, outer, po, inner, r, x, -jnp.ones((), jnp.int32))
+        return Walked(c, z, feasible, certified, fell_back, moves)
 
     return jax.jit(jax.vmap(solve))
 
@@ -74,10 +75,11 @@ def test_walk_is_exact_against_highs_and_equals_the_scan(designs):
 
 
 def test_the_cap_falls_back_to_the_outer_law_and_is_flagged():
-    """With no moves allowed the walk certifies only where its start is optimal; elsewhere it
-    falls back to c = 1, z = x (the outer law: feasible where x is in Omega_v), flagged
-    ``maxed``; in the closed loop the steps are flagged MAX_PIVOTS and the safe IC still keeps
-    X and U, where the uncapped walk reproduces the closed form's loop."""
+    """With no moves allowed the walk certifies only where its start is optimal (exact there);
+    elsewhere it falls back to c = 1, z = x (the outer law: feasible where x is in Omega_v),
+    flagged; outside Omega_v it is infeasible, not flagged. In the closed loop the capped steps
+    are flagged MAX_PIVOTS and the safe IC still keeps X and U, where the uncapped walk
+    reproduces the closed form's loop."""
     p = icjax.paper_problem()
     fw = icjax.design_ic(p, solver="facet_walk", safe=True)
     capped = dataclasses.replace(fw, pairs=tuple(dataclasses.replace(q, max_steps=0) for q in fw.pairs))
@@ -86,11 +88,14 @@ def test_the_cap_falls_back_to_the_outer_law_and_is_flagged():
     fell = ~np.asarray(cut.certified)
     in_outer = np.asarray(fw.omega_low.contains(jnp.asarray(x)))
     assert np.sum(fell & in_outer) > 50  # the fallback is exercised where it is feasible
+    np.testing.assert_array_equal(np.asarray(cut.fell_back), fell & in_outer)
     np.testing.assert_array_equal(np.asarray(cut.c)[fell], 1.0)
     np.testing.assert_array_equal(np.asarray(cut.z)[fell], x[fell])
     np.testing.assert_array_equal(np.asarray(cut.feasible), np.asarray(full.feasible) | (fell & in_outer))
     np.testing.assert_array_equal(np.asarray(cut.feasible)[fell], in_outer[fell])
-    ok = ~fell
+    moved = np.asarray(full.moves) > 0
+    ok = ~fell & ~moved & (np.asarray(full.c) > 1e-9)  # certified at the start, c > 0: no move needed
+    assert ok.sum() > 50 and np.all(fell[moved & np.asarray(full.feasible) & (np.asarray(full.c) > 1e-9)])
     np.testing.assert_array_equal(np.asarray(cut.c)[ok], np.asarray(full.c)[ok])  # certified: exact anyway
 
     cf = icjax.design_ic(p, solver="closed_form", safe=True)
@@ -103,6 +108,23 @@ def test_the_cap_falls_back_to_the_outer_law_and_is_flagged():
     X, U = p.X, p.U
     assert float(np.max(np.asarray(t_cut.x) @ np.asarray(X.F).T - np.asarray(X.g))) <= 1e-9
     assert float(np.max(np.asarray(t_cut.u) @ np.asarray(U.F).T - np.asarray(U.g))) <= 1e-9
+
+
+@pytest.mark.slow
+def test_status_bits_equal_the_closed_forms():
+    """Steps the scan calls infeasible (the unsafe IC leaves its domain on the paper's sine) are
+    INFEASIBLE for the walk too, not MAX_PIVOTS, for IC and for eIC (whose inner pair has no
+    certificate wherever x - r is outside Omega_s); the trajectories are the same."""
+    p = icjax.paper_problem()
+    ref = icjax.references.sine(150)
+    for make in (icjax.design_ic, icjax.design_eic):
+        for safe in (False, True):
+            a = icjax.simulate(make(p, safe=safe), jnp.zeros(2), ref)
+            b = icjax.simulate(make(p, safe=safe, solver="facet_walk"), jnp.zeros(2), ref)
+            np.testing.assert_array_equal(np.asarray(b.x), np.asarray(a.x))
+            np.testing.assert_array_equal(np.asarray(b.status), np.asarray(a.status), err_msg=f"{make.__name__} safe={safe}")
+            if make is icjax.design_ic and not safe:
+                assert np.any(np.asarray(a.infeasible))  # the case that tells INFEASIBLE from MAX_PIVOTS
 
 
 @pytest.mark.slow
@@ -153,9 +175,9 @@ def test_walk_on_the_rate_models_lateral_sets():
     feasible = np.asarray(s.feasible)
     assert feasible.sum() > 1000
     np.testing.assert_array_equal(np.asarray(w[2]), feasible)
-    assert np.all(np.asarray(w[3])[feasible])
+    assert np.all(np.asarray(w[3])[feasible]) and not np.any(np.asarray(w[4]))
     np.testing.assert_array_equal(np.asarray(w[0])[feasible], np.asarray(s.c)[feasible])
-    moves = np.asarray(w[5])
+    moves = np.asarray(w[6])
     degree = np.sum(np.asarray(ws.neighbours) >= 0, axis=1)
     assert moves.max() < 256 and moves.mean() < 30, (moves.mean(), moves.max())
     assert degree.mean() < 10

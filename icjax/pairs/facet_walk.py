@@ -41,13 +41,13 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.spatial import ConvexHull
+from scipy.spatial import ConvexHull, QhullError
 
 from .._linalg import matvec
 from .._validate import tolerance
 from ._protocol import Method, Pair, PairPlan, PairResult
 from ._protocol import pad_leading as _pad
-from .closed_form import InterpolationPair, PairStructure, _first_argmax, _minkowski_normals, discover_pair
+from .closed_form import ClosedFormError, InterpolationPair, PairStructure, _first_argmax, _minkowski_normals, discover_pair
 
 __all__ = ["MAX_STEPS", "WalkStructure", "FacetWalkPair", "discover_walk", "facet_graph", "walk_pair"]
 
@@ -97,6 +97,8 @@ class WalkStructure(PairPlan):
     closed: PairStructure
     neighbours: np.ndarray
     start: np.ndarray
+    #: the most moves of one walk (static: kept by padding, stacking and redesign)
+    max_steps: int = dataclasses.field(default=MAX_STEPS, metadata=dict(static=True))
 
     def sizes(self) -> dict:
         return {**self.closed.sizes(), "degree": int(np.shape(self.neighbours)[1]), "starts": int(np.shape(self.start)[0])}
@@ -108,6 +110,7 @@ class WalkStructure(PairPlan):
             closed=self.closed.pad(sizes, restack),
             neighbours=nb,
             start=np.concatenate([start, np.full(sizes["starts"] - len(start), start[0], dtype=start.dtype)]),
+            max_steps=self.max_steps,
         )
 
     def key(self, name):
@@ -118,20 +121,26 @@ class WalkStructure(PairPlan):
             pair=self.closed.assemble(outer, V_outer, V_inner),
             neighbours=jnp.asarray(self.neighbours),
             start=jnp.asarray(self.start),
+            max_steps=self.max_steps,
         )
 
 
-def discover_walk(V_outer: np.ndarray, V_inner: np.ndarray) -> WalkStructure:
+def discover_walk(V_outer: np.ndarray, V_inner: np.ndarray, max_steps: int = MAX_STEPS) -> WalkStructure:
     """`discover_pair`, the facet graph and the start facets (those with the normals of the
-    inner set's facets, from the hull of its vertices)."""
+    inner set's facets, from the hull of its vertices). Raises `ClosedFormError` where Qhull
+    fails or the graph does not match the facets (as the closed form's discovery does)."""
     closed = discover_pair(V_outer, V_inner)
-    normals = _minkowski_normals(V_outer, V_inner)  # discover_pair's facets, in its order
-    if len(normals) != np.shape(closed.facet_valid)[0]:
-        raise ValueError("facet walk: the facets do not match the closed form's")
-    eq = ConvexHull(V_inner).equations[:, :-1]
+    try:
+        normals = _minkowski_normals(V_outer, V_inner)  # discover_pair's facets, in its order
+        if len(normals) != np.shape(closed.facet_valid)[0]:
+            raise ValueError("the facets do not match the closed form's")
+        eq = ConvexHull(V_inner).equations[:, :-1]
+        graph = facet_graph(normals, V_outer, V_inner)
+    except (QhullError, ValueError) as err:
+        raise ClosedFormError(f"facet walk: {str(err).splitlines()[0]}") from None
     eq = eq / np.linalg.norm(eq, axis=1, keepdims=True)
     start = np.unique(np.argmax(eq @ normals.T, axis=1)).astype(np.int32)
-    return WalkStructure(closed=closed, neighbours=facet_graph(normals, V_outer, V_inner), start=start)
+    return WalkStructure(closed=closed, neighbours=graph, start=start, max_steps=int(max_steps))
 
 
 def _ratios(pair: InterpolationPair, js, x, outer_offset, inner_offset, tol):
@@ -159,8 +168,9 @@ def _decompose(pair: InterpolationPair, j, c, x, outer_offset, inner_offset):
 
 
 def walk_pair(walk: "FacetWalkPair", outer, outer_offset, inner, inner_offset, x, last):
-    """The certified walk (module docstring) at ``x``: ``(c, z, feasible, certified, final facet,
-    moves)``; ``last`` the previous step's final facet (``-1``: none)."""
+    """The certified walk (module docstring) at ``x``: ``(c, z, feasible, certified, fell_back,
+    final facet, moves)``; ``last`` the previous step's final facet (``-1``: none); ``fell_back``:
+    no certificate and ``x - p`` in ``P`` (the outer law was used)."""
     pair = walk.pair
     neighbours, start = jnp.asarray(walk.neighbours), jnp.asarray(walk.start)
     tol = tolerance(x.dtype, pair.tol_scale)
@@ -184,19 +194,23 @@ def walk_pair(walk: "FacetWalkPair", outer, outer_offset, inner, inner_offset, x
     def going(state):
         return state[3] & (state[2] < walk.max_steps)
 
-    j, _, moves, still = jax.lax.while_loop(going, step, (j0, best0, jnp.zeros((), jnp.int32), jnp.ones((), bool)))
+    j, _, moves, _ = jax.lax.while_loop(going, step, (j0, best0, jnp.zeros((), jnp.int32), jnp.ones((), bool)))
     l_j = _ratios(pair, jnp.reshape(j, (1,)), x, outer_offset, inner_offset, tol)[0]
     c_walk = jnp.clip(l_j, 0.0, 1.0)
     z_walk, weight = _decompose(pair, j, c_walk, x, outer_offset, inner_offset)
     # The cell's system is consistent only at c = l_j (x on facet j's hyperplane at level c), so a
-    # clipped l_j (x beyond P + p, or l_j < 0) certifies nothing whatever the weights.
-    in_range = (l_j >= -tol) & (l_j <= 1.0 + tol)
-    certified = at_zero | ((weight >= -tol) & in_range & ~still)
+    # clipped l_j (x beyond P + p, or l_j < 0) certifies nothing whatever the weights. The weights
+    # and l_j are dimensionless: their tolerance does not grow with the sets.
+    unit = 1e3 * jnp.finfo(x.dtype).eps
+    in_range = (l_j >= -unit) & (l_j <= 1.0 + unit)
+    certified = at_zero | ((weight >= -unit) & in_range)  # (a walk stopped by the cap may still end optimal)
     in_outer = jnp.all(matvec(outer.F, x - outer_offset) <= outer.g + tol)
+    fell_back = ~certified & in_outer  # the outer law, feasible; outside P + p the step is infeasible
     c = jnp.where(at_zero, 0.0, jnp.where(certified, c_walk, 1.0))
-    z = jnp.where(at_zero, jnp.zeros_like(x), jnp.where(certified, z_walk, x))
+    z_face = jnp.where(c_walk > 0.0, z_walk, jnp.zeros_like(x))
+    z = jnp.where(at_zero, jnp.zeros_like(x), jnp.where(certified, z_face, x))
     feasible = certified | in_outer
-    return c, z, feasible, certified, j, moves
+    return c, z, feasible, certified, fell_back, j, moves
 
 
 @jax.tree_util.register_dataclass
@@ -205,8 +219,9 @@ class FacetWalkPair(Pair):
     """Online data of the walk: the closed form's `InterpolationPair`, the graph and the start.
 
     The memory between steps is the last final facet (an int, ``-1`` at the first step); the
-    ``pivots`` of a solve are its moves; ``maxed`` is a step without a certificate (the fallback
-    ``c = 1``, ``z = x``: module docstring)."""
+    ``pivots`` of a solve are its moves; ``maxed`` is a step that took the fallback (no
+    certificate, ``x - p`` in ``P``: ``c = 1``, ``z = x``; module docstring); without a
+    certificate outside ``P + p`` the step is infeasible (not ``maxed``), as the scan says."""
 
     pair: InterpolationPair
     neighbours: jax.Array
@@ -220,8 +235,8 @@ class FacetWalkPair(Pair):
         return -jnp.ones((), jnp.int32)
 
     def solve(self, outer, outer_offset, inner, inner_offset, x, memory) -> PairResult:
-        c, z, feasible, certified, j, moves = walk_pair(self, outer, outer_offset, inner, inner_offset, x, memory)
-        return PairResult(c, z, feasible, ~certified, j, moves)
+        c, z, feasible, _, fell_back, j, moves = walk_pair(self, outer, outer_offset, inner, inner_offset, x, memory)
+        return PairResult(c, z, feasible, fell_back, j, moves)
 
     def describe(self) -> dict:
         return {
