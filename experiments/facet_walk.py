@@ -36,29 +36,12 @@ import jax
 jax.config.update("jax_enable_x64", True)  # a script, not the library: experiments are float64
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from scipy.spatial import ConvexHull  # noqa: E402
 
 from icjax import quadrotor  # noqa: E402
 from icjax.examples import states_and_references  # noqa: E402
-from icjax.pairs.closed_form import solve_pair  # noqa: E402
+from icjax.pairs.closed_form import minkowski_hull, solve_pair  # noqa: E402
+from icjax.pairs.facet_walk import facet_graph  # noqa: E402
 from icjax.reporting import machine, markdown_table  # noqa: E402
-
-
-def facet_graph(normals: np.ndarray, V_outer: np.ndarray, V_inner: np.ndarray) -> list:
-    """Neighbours of each facet of ``P + O`` (sharing a ridge), from Qhull's hull of the vertex
-    sums: its simplicial facets' neighbours, each simplex mapped to the facet of ``normals``
-    it lies on."""
-    sums = np.unique((V_outer[:, None, :] + V_inner[None, :, :]).reshape(-1, V_outer.shape[1]), axis=0)
-    hull = ConvexHull(sums)
-    eq = hull.equations[:, :-1] / np.linalg.norm(hull.equations[:, :-1], axis=1, keepdims=True)
-    owner = np.argmax(eq @ normals.T, axis=1)
-    assert np.min(np.sum(eq * normals[owner], axis=1)) > 1 - 1e-9, "a simplex matches no facet"
-    nbrs = [set() for _ in range(len(normals))]
-    for s, around in enumerate(hull.neighbors):
-        for t in around:
-            if owner[s] != owner[t]:
-                nbrs[owner[s]].add(int(owner[t]))
-    return [np.array(sorted(n), dtype=int) for n in nbrs]
 
 
 def walk(pair, nbrs, bottom, x, r, tol):
@@ -96,7 +79,8 @@ def study(count: int) -> list:
             k: np.asarray(getattr(pair, k)) for k in ("normals", "h_outer", "h_inner", "cell_pinv", "cell_start", "cell_count")
         }
         V_outer, V_inner = np.asarray(ctrl.omega_low.vertices()), np.asarray(ctrl.omega_high.vertices())
-        nbrs = facet_graph(arrays["normals"], V_outer, V_inner)
+        graph = facet_graph(arrays["normals"], minkowski_hull(V_outer, V_inner))  # the library's (-1 padded)
+        nbrs = [row[row >= 0] for row in graph]
         F_inner = np.asarray(ctrl.omega_high.F)
         F_inner = F_inner / np.linalg.norm(F_inner, axis=1, keepdims=True)
         bottom = np.unique(np.argmax(F_inner @ arrays["normals"].T, axis=1))  # the facets next to c = 0

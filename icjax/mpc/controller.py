@@ -112,9 +112,9 @@ class MPC(HostController):
         step (the QP's vectors, the warm start, the solve; ``python experiments/bench_mpc.py
         --rule``, ``results/bench_mpc_rule.md``, receding horizon, 2 cores): at every ``N`` in
         {50, 100, 200, 400, 800} on the double integrator's axis, the rate model's axis and both
-        rate axes as one QP (``n = 6``, ``m = 2``), the default was within 1.05x of the fastest
+        rate axes as one QP (``n = 6``, ``m = 2``), the default was within 1.06x of the fastest
         backend run (it picked the fastest on every one: DAQP on the condensed form, but on the
-        two-axis QP at ``N = 800``, 1600 variables, PIQP on the sparse form, 22 against 31 ms a
+        two-axis QP at ``N = 800``, 1600 variables, PIQP on the sparse form, 22 against 32 ms a
         step).
     tol
         Tolerance of the QP solves relative to the data's scale (default ``1e-9``): the iterative

@@ -60,6 +60,8 @@ __all__ = [
     "PairStructure",
     "PairSolution",
     "discover_pair",
+    "minkowski_hull",
+    "decompose_on_facet",
     "assemble_pair",
     "solve_pair",
     "step_flops",
@@ -292,18 +294,23 @@ def cofactor_normal(D, xp=jnp):
 
 
 # ---------------------------------------------------------------------------- discovery
-def _minkowski_normals(Vp: np.ndarray, Vo: np.ndarray) -> np.ndarray:
-    """Unit facet normals of ``conv(Vp) + conv(Vo)`` (Qhull on all pairwise sums, merged)."""
+def minkowski_hull(Vp: np.ndarray, Vo: np.ndarray) -> ConvexHull:
+    """Qhull's hull of all pairwise sums of ``Vp`` and ``Vo``: ``conv(Vp) + conv(Vo)``, its
+    facets split into simplices (`ClosedFormError` where Qhull fails)."""
     sums = np.unique((Vp[:, None, :] + Vo[None, :, :]).reshape(-1, Vp.shape[1]), axis=0)
     try:
-        hull = ConvexHull(sums)
+        return ConvexHull(sums)
     except QhullError:
         # Many coplanar sums (parallel faces) can defeat Qhull's default merging; allow wide
-        # merges (every facet is verified below).
+        # merges (every facet is verified in discover_pair).
         try:
-            hull = ConvexHull(sums, qhull_options="Qt Q12")
+            return ConvexHull(sums, qhull_options="Qt Q12")
         except QhullError as err:
             raise ClosedFormError(f"interpolation: Qhull failed on the Minkowski sum ({str(err).splitlines()[0]})") from None
+
+
+def _minkowski_normals(hull: ConvexHull) -> np.ndarray:
+    """Unit facet normals of the Minkowski sum from its `minkowski_hull` (simplices merged)."""
     normals = hull.equations[:, :-1]
     normals = normals / np.linalg.norm(normals, axis=1, keepdims=True)
     # Qhull splits non-simplicial facets into simplices: merge equal normals.
@@ -382,18 +389,19 @@ def _orthogonal_edges(points: np.ndarray, n_outer: int, n: int) -> list:
     return chosen
 
 
-def discover_pair(Vp: np.ndarray, Vo: np.ndarray, tol: float = 1e-9) -> PairStructure:
+def discover_pair(Vp: np.ndarray, Vo: np.ndarray, tol: float = 1e-9, hull: ConvexHull | None = None) -> PairStructure:
     """The structure of the closed-form solve for ``x in c conv(Vp) + (1-c) conv(Vo)``.
 
     ``Vp``, ``Vo``: vertices of two bounded, full-dimensional polytopes in ``R^n``, ``n >= 2``,
     in the order of their `SetStructure` (the stacked numbering). Every facet is verified:
-    its recorded edges must reproduce Qhull's normal.
+    its recorded edges must reproduce Qhull's normal. ``hull``: their `minkowski_hull`, if the
+    caller has it already (the facets come in its order).
     """
     n = Vp.shape[1]
     if n < 2 or Vo.shape[1] != n:
         raise ValueError("interpolation: both polytopes must live in the same R^n with n >= 2")
     V = np.vstack([Vp, Vo])
-    normals = _minkowski_normals(Vp, Vo)
+    normals = _minkowski_normals(minkowski_hull(Vp, Vo) if hull is None else hull)
     hp_all, ho_all = normals @ Vp.T, normals @ Vo.T
     scale = max(1.0, np.abs(V).max())
     edges, outer_v, inner_v, signs, cells = [], [], [], [], []
@@ -498,6 +506,31 @@ def _first_argmax(values):
     return jnp.min(jnp.where(values == top, idx, values.shape[0] - 1)), top
 
 
+def decompose_on_facet(pair: InterpolationPair, j, c, x, outer_offset, inner_offset, weight: bool = False):
+    """``(z, w)``: the decomposition on facet ``j`` at ``c`` by the best of its cells (the one
+    whose smallest weight is largest), ``z = V_P lam + c p``; ``w`` that smallest weight when
+    ``weight`` (else None where a facet has one cell: no weights are computed)."""
+    # weights = pinv @ [x - c p - (1-c) o; c; 1 - c]. Products of tiny per-sample matrices are
+    # written as broadcast-and-sum: under vmap a batched dot of (3 x 4) matrices runs element by
+    # element on CPU. (jnp views: a pair may hold NumPy arrays, e.g. a design taken to the
+    # host, and NumPy cannot be indexed by a traced facet)
+    rhs = jnp.concatenate([x - c * outer_offset - (1.0 - c) * inner_offset, jnp.stack([c, 1.0 - c])])
+    cell_map, start = jnp.asarray(pair.cell_map), jnp.asarray(pair.cell_start)[j]
+    if pair.n_cells == 1 and not weight:
+        best, top = start, None  # generic facets (always in 2-D): one cell, no selection
+    else:
+        # A contiguous window of C cells holding the facet's (a slice, not a gather: at the end
+        # of the flat list it starts earlier), the slots outside the facet's masked.
+        slot = jnp.asarray(pair.cell_slot)
+        first = jnp.clip(start, 0, cell_map.shape[0] - slot.shape[0])
+        weights = jnp.sum(jax.lax.dynamic_slice_in_dim(jnp.asarray(pair.cell_pinv), first, slot.shape[0]) * rhs, axis=-1)
+        own = (first + slot >= start) & (first + slot < start + jnp.asarray(pair.cell_count)[j])
+        score = jnp.where(own, jnp.min(weights, axis=1), -jnp.inf)  # (C,)
+        k, top = _first_argmax(score)
+        best = first + k
+    return jnp.sum(cell_map[best] * rhs, axis=-1) + c * outer_offset, top
+
+
 def solve_pair(pair: InterpolationPair, x, outer_offset, inner_offset) -> PairSolution:
     """Closed-form optimum of ``min c`` s.t. ``x in c(P + outer_offset) + (1-c)(O + inner_offset)``.
 
@@ -518,25 +551,7 @@ def solve_pair(pair: InterpolationPair, x, outer_offset, inner_offset) -> PairSo
     # (covers den_j < 0, den_j = 0 and c_raw > 1 at once).
     feasible = jnp.all(num <= c * den + tol)
 
-    # Decomposition on the active facet j*: weights = pinv @ [x - c p - (1-c) o; c; 1 - c].
-    rhs = jnp.concatenate([x - c * outer_offset - (1.0 - c) * inner_offset, jnp.stack([c, 1.0 - c])])
-    # Products of tiny per-sample matrices are written as broadcast-and-sum: under vmap a
-    # batched dot of (3 x 4) matrices runs element by element on CPU.
-    # (jnp views: a pair may hold NumPy arrays, e.g. a design taken to the host, and NumPy
-    # cannot be indexed by a traced facet)
-    cell_map, start = jnp.asarray(pair.cell_map), jnp.asarray(pair.cell_start)[j_star]
-    if pair.n_cells == 1:
-        best = start  # generic facets (always in 2-D): one cell, no selection
-    else:
-        # A contiguous window of C cells holding the active facet's (a slice, not a gather: at
-        # the end of the flat list it starts earlier), the slots outside the facet's masked.
-        slot = jnp.asarray(pair.cell_slot)
-        first = jnp.clip(start, 0, cell_map.shape[0] - slot.shape[0])
-        weights = jnp.sum(jax.lax.dynamic_slice_in_dim(jnp.asarray(pair.cell_pinv), first, slot.shape[0]) * rhs, axis=-1)
-        own = (first + slot >= start) & (first + slot < start + jnp.asarray(pair.cell_count)[j_star])
-        score = jnp.where(own, jnp.min(weights, axis=1), -jnp.inf)  # (C,)
-        best = first + _first_argmax(score)[0]
-    z_face = jnp.sum(cell_map[best] * rhs, axis=-1) + c * outer_offset
+    z_face, _ = decompose_on_facet(pair, j_star, c, x, outer_offset, inner_offset)
     # c = 0: nothing on the outer side (x - inner_offset in O, the high-gain region).
     z = jnp.where(c > 0.0, z_face, jnp.zeros_like(x))
     return PairSolution(c=c, z=z, feasible=feasible)

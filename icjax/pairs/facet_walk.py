@@ -47,7 +47,16 @@ from .._linalg import matvec
 from .._validate import tolerance
 from ._protocol import Method, Pair, PairPlan, PairResult
 from ._protocol import pad_leading as _pad
-from .closed_form import ClosedFormError, InterpolationPair, PairStructure, _first_argmax, _minkowski_normals, discover_pair
+from .closed_form import (
+    ClosedFormError,
+    InterpolationPair,
+    PairStructure,
+    _first_argmax,
+    _minkowski_normals,
+    decompose_on_facet,
+    discover_pair,
+    minkowski_hull,
+)
 
 __all__ = ["MAX_STEPS", "WalkStructure", "FacetWalkPair", "discover_walk", "facet_graph", "walk_pair"]
 
@@ -56,13 +65,11 @@ __all__ = ["MAX_STEPS", "WalkStructure", "FacetWalkPair", "discover_walk", "face
 MAX_STEPS = 256
 
 
-def facet_graph(normals: np.ndarray, V_outer: np.ndarray, V_inner: np.ndarray) -> np.ndarray:
+def facet_graph(normals: np.ndarray, hull: ConvexHull) -> np.ndarray:
     """``(J, D)``: the neighbours of each facet of ``P + O`` (sharing a ridge), ``-1`` padded.
 
-    From Qhull's hull of the pairwise vertex sums: its simplicial facets' neighbours, each
-    simplex mapped to the facet of ``normals`` it lies on (`discover_pair`'s order)."""
-    sums = np.unique((V_outer[:, None, :] + V_inner[None, :, :]).reshape(-1, V_outer.shape[1]), axis=0)
-    hull = ConvexHull(sums)
+    From the simplicial facets of its `minkowski_hull` and their neighbours, each simplex mapped
+    to the facet of ``normals`` it lies on (`discover_pair`'s order)."""
     eq = hull.equations[:, :-1] / np.linalg.norm(hull.equations[:, :-1], axis=1, keepdims=True)
     owner = np.argmax(eq @ normals.T, axis=1)
     if np.min(np.sum(eq * normals[owner], axis=1)) < 1 - 1e-9:
@@ -129,13 +136,12 @@ def discover_walk(V_outer: np.ndarray, V_inner: np.ndarray, max_steps: int = MAX
     """`discover_pair`, the facet graph and the start facets (those with the normals of the
     inner set's facets, from the hull of its vertices). Raises `ClosedFormError` where Qhull
     fails or the graph does not match the facets (as the closed form's discovery does)."""
-    closed = discover_pair(V_outer, V_inner)
+    hull = minkowski_hull(V_outer, V_inner)  # one Qhull run for the facets and their graph
+    closed = discover_pair(V_outer, V_inner, hull=hull)
+    normals = _minkowski_normals(hull)  # discover_pair's facets, in its order
     try:
-        normals = _minkowski_normals(V_outer, V_inner)  # discover_pair's facets, in its order
-        if len(normals) != np.shape(closed.facet_valid)[0]:
-            raise ValueError("the facets do not match the closed form's")
         eq = ConvexHull(V_inner).equations[:, :-1]
-        graph = facet_graph(normals, V_outer, V_inner)
+        graph = facet_graph(normals, hull)
     except (QhullError, ValueError) as err:
         raise ClosedFormError(f"facet walk: {str(err).splitlines()[0]}") from None
     eq = eq / np.linalg.norm(eq, axis=1, keepdims=True)
@@ -151,20 +157,6 @@ def _ratios(pair: InterpolationPair, js, x, outer_offset, inner_offset, tol):
     den = h_outer - h_inner + matvec(a, outer_offset - inner_offset)
     pos = (den > tol) & (js >= 0)
     return jnp.where(pos, num / jnp.where(pos, den, 1.0), -jnp.inf)
-
-
-def _decompose(pair: InterpolationPair, j, c, x, outer_offset, inner_offset):
-    """The closed form's decomposition on facet ``j`` at ``c``: ``(z, smallest weight of the best
-    cell)`` (its window of cells, the slots outside the facet masked)."""
-    rhs = jnp.concatenate([x - c * outer_offset - (1.0 - c) * inner_offset, jnp.stack([c, 1.0 - c])])
-    cell_map, start = jnp.asarray(pair.cell_map), jnp.asarray(pair.cell_start)[j]
-    slot = jnp.asarray(pair.cell_slot)
-    first = jnp.clip(start, 0, cell_map.shape[0] - slot.shape[0])
-    weights = jnp.sum(jax.lax.dynamic_slice_in_dim(jnp.asarray(pair.cell_pinv), first, slot.shape[0]) * rhs, axis=-1)
-    own = (first + slot >= start) & (first + slot < start + jnp.asarray(pair.cell_count)[j])
-    score = jnp.where(own, jnp.min(weights, axis=1), -jnp.inf)
-    k, best = _first_argmax(score)
-    return jnp.sum(cell_map[first + k] * rhs, axis=-1) + c * outer_offset, best
 
 
 def walk_pair(walk: "FacetWalkPair", outer, outer_offset, inner, inner_offset, x, last):
@@ -197,7 +189,7 @@ def walk_pair(walk: "FacetWalkPair", outer, outer_offset, inner, inner_offset, x
     j, _, moves, _ = jax.lax.while_loop(going, step, (j0, best0, jnp.zeros((), jnp.int32), jnp.ones((), bool)))
     l_j = _ratios(pair, jnp.reshape(j, (1,)), x, outer_offset, inner_offset, tol)[0]
     c_walk = jnp.clip(l_j, 0.0, 1.0)
-    z_walk, weight = _decompose(pair, j, c_walk, x, outer_offset, inner_offset)
+    z_walk, weight = decompose_on_facet(pair, j, c_walk, x, outer_offset, inner_offset, weight=True)
     # The cell's system is consistent only at c = l_j (x on facet j's hyperplane at level c), so a
     # clipped l_j (x beyond P + p, or l_j < 0) certifies nothing whatever the weights. The weights
     # and l_j are dimensionless: their tolerance does not grow with the sets.
