@@ -106,7 +106,7 @@ def _array(a, ctype: str, precision: str) -> tuple[str, str, int]:
     if np.issubdtype(a.dtype, np.floating):
         size = a.size * (8 if precision == "double" else 4)
     else:
-        size = a.size * (1 if ctype == "unsigned char" else 4)
+        size = a.size * {"unsigned char": 1, "unsigned short": 2}.get(ctype, 4)
     return "".join(f"[{d}]" for d in a.shape), _braces(a, precision), size
 
 
@@ -458,8 +458,14 @@ def _footer(name: str, code: _Code, counts: dict, precision: str) -> str:
         f" *   (sizes and pointers to the arrays) add {ints} ints and {pointers} pointers, "
         f"{4 * (ints + pointers)} bytes with 4-byte ints and pointers.\n"
         f" * Worst-case cost of {name}_step: {sum(counts.values())} floating-point operations ({_describe(counts)}),\n"
-        f" *   no allocation, no data-dependent loop bounds, no global mutable state. The feedforward\n"
-        f" *   sums are compensated (Kahan): their error does not grow with the preview length.\n"
+        + (
+            " *   no allocation, no data-dependent loop bounds, no global mutable state."
+            if all(p.kind is None or p.kind.C_FIXED_COST for p in code.parts)
+            else " *   no allocation, no global mutable state; bounded loops (the facet walk's: its cost varies with\n"
+            " *   x up to this bound)."
+        )
+        + " The feedforward\n"
+        " *   sums are compensated (Kahan): their error does not grow with the preview length.\n"
         " */\n"
     )
 

@@ -34,7 +34,7 @@ def walker(ctrl, i: int = 0):
 
     def solve(x, r):
         po = jnp.zeros_like(x) if i == 0 else r
-        c, z, feasible, certified, fell_back, _, moves = walk_pair(pair, outer, po, inner, r, x, -jnp.ones((), jnp.int32))
+        c, z, feasible, certified, fell_back, _, moves, _ = walk_pair(pair, outer, po, inner, r, x, -jnp.ones((), jnp.int32))
         return Walked(c, z, feasible, certified, fell_back, moves)
 
     return jax.jit(jax.vmap(solve))

@@ -85,7 +85,8 @@ static void feedback(const struct part *part, const T x[], const T l[], T raw[])
 }
 
 #if HAS_PAIRS
-/* Pair p of the part's chain by its kind's solve: 1 feasible, 0 infeasible, -1 the pivot limit. */
+/* Pair p of the part's chain by its kind's solve: 1 feasible, 0 infeasible, -1 the pivot limit
+ * (not feasible), 2 feasible by a capped solve's fallback (flagged as the pivot limit). */
 static int solve_pair(const struct part *part, int p, const T x[], const T po[], const T io[], T *c, T z[])
 {
 @SOLVE@
@@ -116,7 +117,7 @@ static int chain(const struct part *part, const T x[], const T r[], T ff[MAX_NLA
     int i, p = 0, any = 0, maxed = 0;
     do {  /* pair 0 always blends (infeasible: c = 1, the low-gain law), the others where feasible */
         int got = solve_pair(part, p, x, p == 0 ? zero : r, r, &c, z);
-        maxed |= got < 0;
+        maxed |= got < 0 || got > 1;
         any |= got > 0;
         if (got > 0 || p == 0) {
             if (got <= 0) { c = 1; for (i = 0; i < NX_OF(part); ++i) z[i] = x[i]; }

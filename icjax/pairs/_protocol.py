@@ -79,6 +79,9 @@ class Pair(abc.ABC):
 
     #: The ``solver=`` name of the kind (`METHODS`).
     SOLVER: ClassVar[str] = ""
+    #: Whether the kind's C solve runs every loop over a fixed size of the design (else its
+    #: loops are bounded, its cost varies with ``x`` up to `c_operations`)
+    C_FIXED_COST: ClassVar[bool] = True
 
     @abc.abstractmethod
     def initial_memory(self, outer_rows: int, inner_rows: int, n: int, dtype):

@@ -37,6 +37,7 @@ not written yet (`FacetWalkPair.c_data` raises).
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -45,7 +46,7 @@ from scipy.spatial import ConvexHull, QhullError
 
 from .._linalg import matvec
 from .._validate import tolerance
-from ._protocol import Method, Pair, PairPlan, PairResult
+from ._protocol import Method, Pair, PairPlan, PairResult, operations
 from ._protocol import pad_leading as _pad
 from .closed_form import (
     ClosedFormError,
@@ -58,11 +59,23 @@ from .closed_form import (
     minkowski_hull,
 )
 
-__all__ = ["MAX_STEPS", "WalkStructure", "FacetWalkPair", "discover_walk", "facet_graph", "walk_pair"]
+__all__ = [
+    "MAX_STEPS",
+    "MAX_EVALUATIONS",
+    "WalkStructure",
+    "FacetWalkPair",
+    "WalkResult",
+    "discover_walk",
+    "facet_graph",
+    "walk_pair",
+]
 
 #: the most moves of one walk before the fallback (the prototype's longest walk: 423 facets
 #: evaluated at a mean degree of ~4, about 100 moves)
 MAX_STEPS = 256
+#: the most facet ratios one walk evaluates (the start facets, then each expanded facet's
+#: neighbours) before the fallback: the bound that fixes the C step's worst case
+MAX_EVALUATIONS = 1024
 
 
 def facet_graph(normals: np.ndarray, hull: ConvexHull) -> np.ndarray:
@@ -106,6 +119,8 @@ class WalkStructure(PairPlan):
     start: np.ndarray
     #: the most moves of one walk (static: kept by padding, stacking and redesign)
     max_steps: int = dataclasses.field(default=MAX_STEPS, metadata=dict(static=True))
+    #: the most facet ratios of one walk (static)
+    max_evaluations: int = dataclasses.field(default=MAX_EVALUATIONS, metadata=dict(static=True))
 
     def sizes(self) -> dict:
         return {**self.closed.sizes(), "degree": int(np.shape(self.neighbours)[1]), "starts": int(np.shape(self.start)[0])}
@@ -118,6 +133,7 @@ class WalkStructure(PairPlan):
             neighbours=nb,
             start=np.concatenate([start, np.full(sizes["starts"] - len(start), start[0], dtype=start.dtype)]),
             max_steps=self.max_steps,
+            max_evaluations=self.max_evaluations,
         )
 
     def key(self, name):
@@ -128,11 +144,17 @@ class WalkStructure(PairPlan):
             pair=self.closed.assemble(outer, V_outer, V_inner),
             neighbours=jnp.asarray(self.neighbours),
             start=jnp.asarray(self.start),
+            vertices=jnp.concatenate([V_outer, V_inner]),
+            cell_columns=jnp.asarray(self.closed.cell_columns),
+            n_outer=int(np.shape(V_outer)[0]),
             max_steps=self.max_steps,
+            max_evaluations=self.max_evaluations,
         )
 
 
-def discover_walk(V_outer: np.ndarray, V_inner: np.ndarray, max_steps: int = MAX_STEPS) -> WalkStructure:
+def discover_walk(
+    V_outer: np.ndarray, V_inner: np.ndarray, max_steps: int = MAX_STEPS, max_evaluations: int = MAX_EVALUATIONS
+) -> WalkStructure:
     """`discover_pair`, the facet graph and the start facets (those with the normals of the
     inner set's facets, from the hull of its vertices). Raises `ClosedFormError` where Qhull
     fails or the graph does not match the facets (as the closed form's discovery does)."""
@@ -146,7 +168,9 @@ def discover_walk(V_outer: np.ndarray, V_inner: np.ndarray, max_steps: int = MAX
         raise ClosedFormError(f"facet walk: {str(err).splitlines()[0]}") from None
     eq = eq / np.linalg.norm(eq, axis=1, keepdims=True)
     start = np.unique(np.argmax(eq @ normals.T, axis=1)).astype(np.int32)
-    return WalkStructure(closed=closed, neighbours=graph, start=start, max_steps=int(max_steps))
+    return WalkStructure(
+        closed=closed, neighbours=graph, start=start, max_steps=int(max_steps), max_evaluations=int(max_evaluations)
+    )
 
 
 def _ratios(pair: InterpolationPair, js, x, outer_offset, inner_offset, tol):
@@ -159,10 +183,26 @@ def _ratios(pair: InterpolationPair, js, x, outer_offset, inner_offset, tol):
     return jnp.where(pos, num / jnp.where(pos, den, 1.0), -jnp.inf)
 
 
-def walk_pair(walk: "FacetWalkPair", outer, outer_offset, inner, inner_offset, x, last):
-    """The certified walk (module docstring) at ``x``: ``(c, z, feasible, certified, fell_back,
-    final facet, moves)``; ``last`` the previous step's final facet (``-1``: none); ``fell_back``:
-    no certificate and ``x - p`` in ``P`` (the outer law was used)."""
+class WalkResult(NamedTuple):
+    """One walk (`walk_pair`): ``c`` and ``z`` of the decomposition, ``feasible``, ``certified``
+    (``c = c*`` proven), ``fell_back`` (no certificate and ``x - p`` in ``P``: the outer law),
+    the final ``facet``, the ``moves`` and the facet ratios evaluated (``evaluations``)."""
+
+    c: jax.Array
+    z: jax.Array
+    feasible: jax.Array
+    certified: jax.Array
+    fell_back: jax.Array
+    facet: jax.Array
+    moves: jax.Array
+    evaluations: jax.Array
+
+
+def walk_pair(walk: "FacetWalkPair", outer, outer_offset, inner, inner_offset, x, last) -> WalkResult:
+    """The certified walk (module docstring) at ``x``; ``last`` the previous step's final facet
+    (``-1``: none). The ascent stops where no neighbour is better, after ``max_steps`` moves, or
+    where expanding the current facet would take the ratios evaluated (the start candidates,
+    then each expanded facet's neighbours) past ``max_evaluations``: the C step's bound."""
     pair = walk.pair
     neighbours, start = jnp.asarray(walk.neighbours), jnp.asarray(walk.start)
     tol = tolerance(x.dtype, pair.tol_scale)
@@ -170,23 +210,28 @@ def walk_pair(walk: "FacetWalkPair", outer, outer_offset, inner, inner_offset, x
 
     xs, po, io = (jax.lax.stop_gradient(v) for v in (x, outer_offset, inner_offset))  # the loop finds j only
     ratio = lambda js: _ratios(pair, js, xs, po, io, tol)  # noqa: E731
+    degree = lambda j: jnp.sum(neighbours[j] >= 0).astype(jnp.int32)  # noqa: E731
     candidates = jnp.concatenate([start, jnp.reshape(last, (1,)).astype(start.dtype)])
     r0 = ratio(candidates)
     k0, best0 = _first_argmax(r0)
     j0 = jnp.where(candidates[k0] < 0, start[0], candidates[k0])  # (no facet with den > 0: any start)
+    # the start facets (and a last facet where there is one) count as evaluated
+    e0 = jnp.asarray(start.shape[0], jnp.int32) + (last >= 0).astype(jnp.int32)
 
     def step(state):
-        j, best, moves, _ = state
+        j, best, moves, _, evals = state
         around = neighbours[j]
         r = ratio(around)
         k, top = _first_argmax(r)
         up = top > best
-        return jnp.where(up, around[k], j), jnp.where(up, top, best), moves + up.astype(moves.dtype), up
+        return jnp.where(up, around[k], j), jnp.where(up, top, best), moves + up.astype(moves.dtype), up, evals + degree(j)
 
     def going(state):
-        return state[3] & (state[2] < walk.max_steps)
+        j, _, moves, up, evals = state
+        return up & (moves < walk.max_steps) & (evals + degree(j) <= walk.max_evaluations)
 
-    j, _, moves, _ = jax.lax.while_loop(going, step, (j0, best0, jnp.zeros((), jnp.int32), jnp.ones((), bool)))
+    zero = jnp.zeros((), jnp.int32)
+    j, _, moves, _, evals = jax.lax.while_loop(going, step, (j0, best0, zero, jnp.ones((), bool), e0))
     l_j = _ratios(pair, jnp.reshape(j, (1,)), x, outer_offset, inner_offset, tol)[0]
     c_walk = jnp.clip(l_j, 0.0, 1.0)
     z_walk, weight = decompose_on_facet(pair, j, c_walk, x, outer_offset, inner_offset, weight=True)
@@ -202,7 +247,7 @@ def walk_pair(walk: "FacetWalkPair", outer, outer_offset, inner, inner_offset, x
     z_face = jnp.where(c_walk > 0.0, z_walk, jnp.zeros_like(x))
     z = jnp.where(at_zero, jnp.zeros_like(x), jnp.where(certified, z_face, x))
     feasible = certified | in_outer
-    return c, z, feasible, certified, fell_back, j, moves
+    return WalkResult(c, z, feasible, certified, fell_back, j, moves, evals)
 
 
 @jax.tree_util.register_dataclass
@@ -218,17 +263,26 @@ class FacetWalkPair(Pair):
     pair: InterpolationPair
     neighbours: jax.Array
     start: jax.Array
+    #: ``(V, n)`` the outer set's vertices, then the inner's (the C step's cells index them)
+    vertices: jax.Array
+    #: ``(K, n+1)`` each cell's vertices (`PairStructure.cell_columns`, over ``vertices``)
+    cell_columns: jax.Array
+    #: how many of ``vertices`` are the outer set's (static)
+    n_outer: int = dataclasses.field(metadata=dict(static=True))
     #: the most moves of one walk before the fallback (static)
     max_steps: int = dataclasses.field(default=MAX_STEPS, metadata=dict(static=True))
+    #: the most facet ratios of one walk before the fallback (static)
+    max_evaluations: int = dataclasses.field(default=MAX_EVALUATIONS, metadata=dict(static=True))
 
     SOLVER = "facet_walk"
+    C_FIXED_COST = False  # the walk's loops are bounded (max_evaluations), not fixed
 
     def initial_memory(self, outer_rows, inner_rows, n, dtype):
         return -jnp.ones((), jnp.int32)
 
     def solve(self, outer, outer_offset, inner, inner_offset, x, memory) -> PairResult:
-        c, z, feasible, _, fell_back, j, moves = walk_pair(self, outer, outer_offset, inner, inner_offset, x, memory)
-        return PairResult(c, z, feasible, fell_back, j, moves)
+        w = walk_pair(self, outer, outer_offset, inner, inner_offset, x, memory)
+        return PairResult(w.c, w.z, w.feasible, w.fell_back, w.facet, w.moves)
 
     def describe(self) -> dict:
         return {
@@ -240,11 +294,112 @@ class FacetWalkPair(Pair):
 
     @classmethod
     def c_data(cls, ctrl):
-        raise NotImplementedError("export_c: the facet walk has no C template yet; design with solver='closed_form'")
+        """The members of ``struct facet_walk`` (icjax/_c/facet_walk.c): every pair's real
+        facets in one list (no padding to the largest pair), the graph and the cells as
+        compressed rows over it (a cell as its ``n + 1`` vertex indices, no reals: the C solves
+        its weights), the start facets, each pair's stacked vertices, and every set's rows
+        padded to the largest (``0'y <= 1``). Indices are ``unsigned short``: a ``ValueError``
+        where one does not fit."""
+        pairs = ctrl.pairs
+        n = np.shape(ctrl.A)[0]
+        S = max(np.shape(q.start)[0] for q in pairs)
+        NV = max(np.shape(q.vertices)[0] for q in pairs)
+        NR = max(np.shape(s_.g)[0] for s_ in ctrl.sets)
+        limits = {(q.max_evaluations, q.max_steps) for q in pairs}
+        if len(limits) != 1:
+            raise ValueError(
+                f"export_c: the walks of one controller must share max_evaluations and max_steps, got {sorted(limits)}"
+            )
+        (evals, steps) = limits.pop()
+        # one list of facets, pair after pair (ids offset by the facets before), and likewise
+        # of neighbours and cells
+        facets, nbr_start, nbr, cell_start, cells, start = [], [], [], [], [], []
+        base = used_n = used_c = 0
+        for q in pairs:
+            nb = np.asarray(q.neighbours)
+            real = np.flatnonzero(np.any(np.asarray(q.pair.normals) != 0, axis=1))
+            if not np.array_equal(real, np.arange(len(real))):
+                raise ValueError("export_c: the facet walk's padding facets must come last")
+            nb = nb[real]
+            degree = np.sum(nb >= 0, axis=1)
+            nbr.append(base + nb[nb >= 0])  # row by row: each facet's real neighbours, in order
+            nbr_start.append(used_n + np.concatenate([[0], np.cumsum(degree)])[:-1])
+            used_n += int(degree.sum())
+            first, count = np.asarray(q.pair.cell_start)[real], np.asarray(q.pair.cell_count)[real]
+            take = np.concatenate([np.arange(f, f + k) for f, k in zip(first, count)]).astype(int)
+            cells.append(np.asarray(q.cell_columns)[take])
+            cell_start.append(used_c + np.concatenate([[0], np.cumsum(count)])[:-1])
+            used_c += take.size
+            facets.append(tuple(np.asarray(v)[real] for v in (q.pair.normals, q.pair.h_outer, q.pair.h_inner)))
+            start.append(_pad(base + np.asarray(q.start), (S,), base + np.asarray(q.start)[0]))
+            base += len(real)
+        sets = [(np.asarray(s_.F), np.asarray(s_.g)) for s_ in ctrl.sets]
+        members = dict(
+            wj=base,
+            wstarts=S,
+            wrows=NR,
+            wverts=NV,
+            wevals=int(evals),
+            wsteps=int(steps),
+            wcells=int(max(np.max(np.asarray(q.pair.cell_count)) for q in pairs)),
+            normals=np.concatenate([f[0] for f in facets]),
+            h_outer=np.concatenate([f[1] for f in facets]),
+            h_inner=np.concatenate([f[2] for f in facets]),
+            tol_scale=np.asarray([np.asarray(q.pair.tol_scale) for q in pairs]),
+            nbr_start=np.concatenate([*nbr_start, [used_n]]),
+            nbr=np.concatenate(nbr),
+            start=np.stack(start),
+            nstart=np.asarray([np.shape(q.start)[0] for q in pairs], np.int32),
+            cell_start=np.concatenate([*cell_start, [used_c]]),
+            cells=np.concatenate(cells),
+            vertices=np.stack([_pad(q.vertices, (NV,), 0) for q in pairs]),
+            nouter=np.asarray([q.n_outer for q in pairs], np.int32),
+            setf=np.stack([np.vstack([F, np.zeros((NR - len(g), n))]) for F, g in sets]),
+            setg=np.stack([np.concatenate([g, np.ones(NR - len(g))]) for _, g in sets]),
+        )
+        index = ("nbr_start", "nbr", "start", "cell_start", "cells")
+        for key in index:
+            top = int(np.max(members[key], initial=0))
+            if top > 0xFFFF or np.min(members[key], initial=0) < 0:
+                raise ValueError(f"export_c: the facet walk's {key} needs indices up to {top}, over the 65535 of unsigned short")
+            members[key] = np.asarray(members[key], np.int64)
+        return members, {**{key: "unsigned short" for key in index}, "nstart": "int", "nouter": "int"}
 
     @classmethod
     def c_operations(cls, ctrl) -> np.ndarray:
-        raise NotImplementedError("the facet walk has no C template yet")
+        """A bound on one ``facet_walk_solve`` (icjax/_c/facet_walk.c): the inner set's rows; at
+        most ``E`` facet ratios, ``E`` the cap (``max_evaluations``, not below the start
+        facets) or, where smaller, the start facets and every facet's neighbours once (the
+        ascent expands each facet at most once) or ``max_steps + 1`` expansions of the largest
+        degree; the most cells of one facet; then the costlier of the decomposition and the
+        fallback's outer rows."""
+        n = np.shape(ctrl.A)[0]
+        d = n - 1
+        NR = max(np.shape(s_.g)[0] for s_ in ctrl.sets)
+        walks = []
+        for q in ctrl.pairs:
+            nb = np.asarray(q.neighbours)
+            degree = np.sum(nb >= 0, axis=1)
+            S = np.shape(q.start)[0]
+            walks.append(
+                min(max(q.max_evaluations, S), S + int(degree.sum()), S + (q.max_steps + 1) * int(degree.max(initial=0)))
+            )
+        E = max(walks)
+        steps = max(q.max_steps for q in ctrl.pairs)
+        C = int(max(np.max(np.asarray(q.pair.cell_count)) for q in ctrl.pairs))
+        rows = NR * operations(mul=n, add=n + 1, cmp=1)  # one set's rows
+        ops = operations(add=2 * n, mul=1) + rows  # x - io, po - io, tol; c = 0?
+        ops = ops + E * operations(mul=2 * n, add=2 * n + 3, div=1, cmp=2)  # the ratios and their maxima
+        ops = ops + operations(cmp=min(steps, E) + 1)  # is the best neighbour better?
+        ops = ops + operations(cmp=2, add=1) + n * operations(mul=2, add=2) + operations(cmp=2 * n)  # clip, rhs, drop
+        elim = sum((d - 1 - k) * (operations(div=1) + (d - k) * operations(mul=1, add=1)) for k in range(d))
+        back = sum((d - 1 - i) * operations(mul=1, add=1) + operations(div=1) for i in range(d))
+        cell = d * operations(mul=2, add=2) + operations(add=d * d) + operations(cmp=d * d) + elim + back
+        cell = cell + operations(add=d, cmp=d + 2)  # base weights, their minimum, the best cell
+        ops = ops + C * cell + operations(cmp=3, add=1)  # the certificate
+        decompose = n * (operations(mul=2, add=1) + d * operations(mul=1, add=2)) + operations(cmp=1)
+        fallback = operations(add=n) + rows
+        return ops + np.maximum(decompose, fallback)
 
 
 #: discovery of the walk: every vertex of both sets (the closed form's and the graph's)

@@ -1,0 +1,209 @@
+/* The pairs solved by the certified facet walk (icjax/pairs/facet_walk.py), a template of
+ * icjax/_c. The facets of every pair's P + O in one list (pair by pair, unpadded: wj in all),
+ * each with its normal a_j, h_P(a_j) and h_O(a_j); their graph as compressed rows (facet j's
+ * neighbours are nbr[nbr_start[j] .. nbr_start[j + 1])); pair p's nstart[p] start facets (those
+ * with O's facet normals); each facet's cells as nx + 1 indices into its pair's stacked vertices
+ * (P's nouter[p] first, then O's), facet j's from cell_start[j] to cell_start[j + 1]: no per-cell
+ * real is stored, the weights are solved online; and the rows of every set of the chain, padded
+ * to wrows (0'y <= 1). Facet ids and indices are unsigned short (the export checks that they
+ * fit). The loops are bounded, not fixed: at most wevals facet ratios, wsteps moves, wcells
+ * cells. */
+struct facet_walk {
+    int wj, wstarts, wrows, wverts, wevals, wsteps, wcells;
+    const T *normals;                  /* [wj][nx] */
+    const T *h_outer;                  /* [wj] */
+    const T *h_inner;                  /* [wj] */
+    const T *tol_scale;                /* [npairs] */
+    const unsigned short *nbr_start;   /* [wj + 1] */
+    const unsigned short *nbr;         /* the neighbour lists */
+    const unsigned short *start;       /* [npairs][wstarts] */
+    const int *nstart;                 /* [npairs] */
+    const unsigned short *cell_start;  /* [wj + 1] */
+    const unsigned short *cells;       /* [cells][nx + 1] */
+    const T *vertices;                 /* [npairs][wverts][nx] */
+    const int *nouter;                 /* [npairs] */
+    const T *setf;                     /* [npairs + 1][wrows][nx] */
+    const T *setg;                     /* [npairs + 1][wrows] */
+};
+
+/* Whether y lies in set s: F_s y <= g_s + tol on every row (all rows are tested). */
+static int facet_walk_in_set(const struct facet_walk *d, int nx, int s, const T y[], T tol)
+{
+    const int nr = WROWS_OF(d);
+    const T (*setf)[nr][nx] = (const T (*)[nr][nx])d->setf;
+    const T (*setg)[nr] = (const T (*)[nr])d->setg;
+    int i, j, in = 1;
+    for (i = 0; i < nr; ++i) {
+        T f = 0;
+        for (j = 0; j < nx; ++j) f += setf[s][i][j] * y[j];
+        if (!(f <= setg[s][i] + tol)) in = 0;
+    }
+    return in;
+}
+
+/* l_j = num_j / den_j of facet j (-BIG where den_j <= tol), dx = x - io, dp = po - io. */
+static T facet_walk_ratio(const struct facet_walk *d, int nx, int j, const T dx[], const T dp[], T tol)
+{
+    const T *a = d->normals + (long)j * nx, outer = d->h_outer[j], inner = d->h_inner[j];
+    T an = 0, ad = 0, num, den;
+    int i;
+    for (i = 0; i < nx; ++i) {
+        an += a[i] * dx[i];
+        ad += a[i] * dp[i];
+    }
+    num = an - inner;
+    den = outer - inner + ad;
+    return den > tol ? num / den : -BIG;
+}
+
+/* The weights of one cell (col: nx + 1 stacked vertices) at level c: with bp, bo its first vertex
+ * of P and of O and e_k = v_k - (bp or bo) for its other nx - 1 vertices, rhs - c bp - (1 - c) bo
+ * = sum_k alpha_k e_k on the facet's hyperplane, solved in the coordinates without `drop` (the
+ * normal's largest entry: an affine bijection of the hyperplane) by Gaussian elimination with
+ * partial pivoting. The base weights are c - (P's alphas) and 1 - c - (O's). Writes alpha and
+ * the cell's roles (role[0] = bp, role[1] = bo, role[2..] the others, as positions in col);
+ * returns the smallest weight. */
+static T facet_walk_cell(const struct facet_walk *d, int nx, int p, const unsigned short col[], int drop, T c, T oc,
+                         const T rhs[], T alpha[], int role[])
+{
+    const int nv = WVERTS_OF(d), no = d->nouter[p], nd = nx - 1;
+    const T (*V)[nv][nx] = (const T (*)[nv][nx])d->vertices;
+    T M[MAX_NX][MAX_NX] = {{0}}, b[MAX_NX] = {0}, wp = c, wo = oc, low;
+    int axis[MAX_NX] = {0}, i, j, k, m = 2, bp = -1, bo = -1;
+    for (i = 0, k = 0; i < nx; ++i)
+        if (i != drop) axis[k++] = i;
+    for (i = 0; i <= nx; ++i) {  /* the roles: the first of each set is its base */
+        if (col[i] < no && bp < 0) bp = i;
+        else if (col[i] >= no && bo < 0) bo = i;
+        else role[m++] = i;
+    }
+    role[0] = bp;
+    role[1] = bo;
+    for (i = 0; i < nd; ++i) {
+        const int u = axis[i];
+        b[i] = rhs[u] - c * V[p][col[bp]][u] - oc * V[p][col[bo]][u];
+        for (k = 0; k < nd; ++k) {
+            const int v = col[role[2 + k]], base = v < no ? col[bp] : col[bo];
+            M[i][k] = V[p][v][u] - V[p][base][u];
+        }
+    }
+    for (k = 0; k < nd; ++k) {  /* elimination, the largest pivot of column k */
+        int piv = k;
+        T big = M[k][k] < 0 ? -M[k][k] : M[k][k];
+        for (i = k + 1; i < nd; ++i) {
+            T a = M[i][k] < 0 ? -M[i][k] : M[i][k];
+            if (a > big) { big = a; piv = i; }
+        }
+        if (piv != k) {
+            T t;
+            for (j = 0; j < nd; ++j) { t = M[k][j]; M[k][j] = M[piv][j]; M[piv][j] = t; }
+            t = b[k]; b[k] = b[piv]; b[piv] = t;
+        }
+        for (i = k + 1; i < nd; ++i) {
+            T f = M[i][k] / M[k][k];
+            for (j = k + 1; j < nd; ++j) M[i][j] -= f * M[k][j];
+            b[i] -= f * b[k];
+        }
+    }
+    for (i = nd - 1; i >= 0; --i) {  /* back substitution */
+        T s = b[i];
+        for (j = i + 1; j < nd; ++j) s -= M[i][j] * alpha[j];
+        alpha[i] = s / M[i][i];
+    }
+    for (k = 0; k < nd; ++k) {
+        if (col[role[2 + k]] < no) wp -= alpha[k];
+        else wo -= alpha[k];
+    }
+    low = wp;
+    if (wo < low) low = wo;
+    for (k = 0; k < nd; ++k)
+        if (alpha[k] < low) low = alpha[k];
+    return low;
+}
+
+/* The optimum of min c s.t. x in c (P + po) + (1 - c)(O + io) for pair p by the certified walk
+ * (icjax.pairs.facet_walk.walk_pair without a last facet): c = 0 where x - io is in O; else the
+ * best start facet, then the ascent to the best neighbour while it is better, at most wsteps
+ * moves, and no expansion that would take the ratios evaluated past wevals; the certificate is
+ * the final facet's best cell at c = l_j having every weight >= -TOLF with l_j in [0, 1] (then
+ * c = c*). Without it, x - po in P gives the outer law (c = 1, z = x: feasible, the fallback);
+ * else the step is infeasible. Returns 1 certified, 2 the fallback, 0 infeasible. */
+static int facet_walk_solve(const struct facet_walk *d, int nx, int p, const T x[], const T po[], const T io[], T *c_out, T z[])
+{
+    const int ns = WSTARTS_OF(d), nv = WVERTS_OF(d), no = d->nouter[p];
+    const unsigned short *nbr_start = d->nbr_start, *cell_start = d->cell_start;
+    const unsigned short (*cells)[nx + 1] = (const unsigned short (*)[nx + 1])d->cells;
+    const T (*V)[nv][nx] = (const T (*)[nv][nx])d->vertices;
+    T dx[MAX_NX], dp[MAX_NX], rhs[MAX_NX], alpha[MAX_NX] = {0}, keep[MAX_NX] = {0}, tol = TOLF * d->tol_scale[p];
+    T best, c, oc, top = 0, amax = 0, score;
+    int i, k, j, q, drop = 0, moves = 0, evals, up = 1, certified, cell = -1;
+    int role[MAX_NX + 1] = {0}, roles[MAX_NX + 1] = {0};
+    for (i = 0; i < nx; ++i) {
+        dx[i] = x[i] - io[i];
+        dp[i] = po[i] - io[i];
+    }
+    if (facet_walk_in_set(d, nx, p + 1, dx, tol)) {  /* x - io in O: c = 0, exact */
+        for (i = 0; i < nx; ++i) z[i] = 0;
+        *c_out = 0;
+        return 1;
+    }
+    j = d->start[p * ns];
+    best = facet_walk_ratio(d, nx, j, dx, dp, tol);
+    for (k = 1; k < d->nstart[p]; ++k) {  /* the first best start */
+        const int s = d->start[p * ns + k];
+        T r = facet_walk_ratio(d, nx, s, dx, dp, tol);
+        if (r > best) { best = r; j = s; }
+    }
+    evals = d->nstart[p];
+    while (up && moves < WSTEPS_OF(d) && evals + (nbr_start[j + 1] - nbr_start[j]) <= WEVALS_OF(d)) {
+        const int first = nbr_start[j], deg = nbr_start[j + 1] - first;
+        int next = j;
+        T r;
+        top = -BIG;
+        for (k = 0; k < deg; ++k) {  /* the first best neighbour */
+            r = facet_walk_ratio(d, nx, d->nbr[first + k], dx, dp, tol);
+            if (k == 0 || r > top) { top = r; next = d->nbr[first + k]; }
+        }
+        evals += deg;
+        up = top > best;
+        if (up) { j = next; best = top; ++moves; }
+    }
+    c = best < 0 ? 0 : (best > 1 ? 1 : best);  /* best is l_j of the final facet */
+    oc = 1 - c;
+    for (i = 0; i < nx; ++i) rhs[i] = x[i] - c * po[i] - oc * io[i];
+    for (i = 0; i < nx; ++i) {  /* the normal's largest entry: the coordinate left out */
+        const T *a = d->normals + (long)j * nx;
+        T m = a[i] < 0 ? -a[i] : a[i];
+        if (i == 0 || m > amax) { amax = m; drop = i; }
+    }
+    top = -BIG;
+    for (q = cell_start[j]; q < cell_start[j + 1]; ++q) {  /* the cell with the largest smallest weight */
+        score = facet_walk_cell(d, nx, p, cells[q], drop, c, oc, rhs, alpha, role);
+        if (q == cell_start[j] || score > top) {
+            top = score;
+            cell = q;
+            for (i = 0; i < nx - 1; ++i) keep[i] = alpha[i];
+            for (i = 0; i <= nx; ++i) roles[i] = role[i];
+        }
+    }
+    certified = cell >= 0 && top >= -TOLF && best >= -TOLF && best <= 1 + TOLF;
+    if (certified) {
+        const unsigned short *col = cells[cell];
+        for (i = 0; i < nx; ++i) {  /* z = c (bp + po) + the P alphas' e_k */
+            T s = c * V[p][col[roles[0]]][i] + c * po[i];
+            for (k = 0; k < nx - 1; ++k)
+                if (col[roles[2 + k]] < no) s += keep[k] * (V[p][col[roles[2 + k]]][i] - V[p][col[roles[0]]][i]);
+            z[i] = s;
+        }
+        if (!(c > 0))
+            for (i = 0; i < nx; ++i) z[i] = 0;
+        *c_out = c;
+        return 1;
+    }
+    for (i = 0; i < nx; ++i) {
+        dx[i] = x[i] - po[i];
+        z[i] = x[i];
+    }
+    *c_out = 1;
+    return facet_walk_in_set(d, nx, p, dx, tol) ? 2 : 0;  /* x - po in P: the outer law */
+}
