@@ -75,8 +75,8 @@ def study(kind: str, count: int) -> list:
                 cold = -jnp.ones((), jnp.int32)  # no last facet
                 return walk_pair(walk, outer, po, inner, r, x, cold), solve_pair(walk.pair, x, po, r)
 
-            (c, _, feasible, certified, _, _, moves), scan = jax.jit(jax.vmap(both))(jnp.asarray(x), jnp.asarray(r))
-            c, feasible, certified, moves = (np.asarray(v) for v in (c, feasible, certified, moves))
+            w, scan = jax.jit(jax.vmap(both))(jnp.asarray(x), jnp.asarray(r))
+            c, feasible, certified, moves, evals = (np.asarray(v) for v in (w.c, w.feasible, w.certified, w.moves, w.evaluations))
             ok = np.asarray(scan.feasible)
             degree = np.sum(np.asarray(walk.neighbours) >= 0, axis=1)
             rows.append(
@@ -96,6 +96,10 @@ def study(kind: str, count: int) -> list:
                     "moves_mean": float(moves[ok].mean()),
                     "moves_p99": float(np.percentile(moves[ok], 99)),
                     "moves_max": int(moves.max()),
+                    "evaluations_mean": float(evals[ok].mean()),
+                    "evaluations_p99": float(np.percentile(evals[ok], 99)),
+                    "evaluations_max": int(evals.max()),
+                    "max_evaluations": int(walk.max_evaluations),
                     "solves_per_s": speed,
                 }
             )
@@ -134,7 +138,7 @@ def vehicle(runs: int, seed: int = 0) -> dict:
 
 def to_markdown(rows, meta, argv, fleet=None) -> str:
     header = ["kind", "axis", "pair", "facets", "degree mean / max", "start facets", "feasible of samples"]
-    header += ["disagree", "certified", "max abs c err", "moves mean / p99 / max"]
+    header += ["disagree", "certified", "max abs c err", "moves mean / p99 / max", "ratios evaluated mean / p99 / max (cap)"]
     header += [f"{s} [solves/s]" for s in SOLVERS]
     table = [
         [
@@ -147,6 +151,7 @@ def to_markdown(rows, meta, argv, fleet=None) -> str:
         ]
         + [f"{row['feasible']} / {row['samples']}", row["feasibility_disagreements"], row["certified_of_feasible"]]
         + [f"{row['max_c_error']:.1e}", f"{row['moves_mean']:.1f} / {row['moves_p99']:.0f} / {row['moves_max']}"]
+        + [f"{row['evaluations_mean']:.0f} / {row['evaluations_p99']:.0f} / {row['evaluations_max']} ({row['max_evaluations']})"]
         + [f"{row['solves_per_s'][s]:.3g}" for s in SOLVERS]
         for row in rows
     ]

@@ -67,9 +67,21 @@ def machine() -> dict:
     )
 
 
-def measure(ctrl, out=None, count: int = 1000, seed: int = 1, source: str = "given", name: str = "crazyflie") -> dict:
+def measure(
+    ctrl,
+    out=None,
+    count: int = 1000,
+    seed: int = 1,
+    source: str = "given",
+    name: str = "crazyflie",
+    tol64: float = 1e-5,
+    max_fallbacks: int = 0,
+    max_ties: int = None,
+) -> dict:
     """Run the bench on ``ctrl`` (the two axes, decoupled); the numbers as a dict. With ``out``
-    also write ``out/embedded.md`` and ``out/embedded.json`` (this controller alone)."""
+    also write ``out/embedded.md`` and ``out/embedded.json`` (this controller alone). ``tol64``
+    and ``max_fallbacks``: `icjax._qemu.compare`'s (the C against the float64 law; the vectors
+    where the C alone took a capped solve's fallback)."""
     missing = harness.missing_tools()
     if missing:
         raise SystemExit(
@@ -84,7 +96,15 @@ def measure(ctrl, out=None, count: int = 1000, seed: int = 1, source: str = "giv
             ctrl, Path(tmp) / "plain", name=name, count=count, seed=seed, kinematic=axes, transform=harness.plain_feedforward
         )
         header = (Path(tmp) / "compensated" / "src" / f"{name}.h").read_text()
-    report = harness.compare(run, ctrl, tol=1e-5, tol64=1e-5, max_ties=count // 100)
+    report = harness.compare(
+        run,
+        ctrl,
+        tol=1e-5,
+        tol64=tol64,
+        max_ties=count // 100 if max_ties is None else max_ties,
+        max_fallbacks=max_fallbacks,
+        max_status_mismatch=max_fallbacks,
+    )
     assert plain.arm_lines == plain.host_lines, "the plain variant: ARM and host differ"
     assert np.array_equal(plain.x, run.x) and np.array_equal(plain.preview, run.preview)
     u64, _ = harness.jax_law(ctrl, run.x.astype(float), run.preview.astype(float), np.float64)
@@ -153,6 +173,8 @@ def measure(ctrl, out=None, count: int = 1000, seed: int = 1, source: str = "giv
         "accuracy": {
             "arm_equals_host": True,
             "status_mismatch_jax32": len(report["status_mismatch"]),
+            "fallbacks": report["fallbacks"],
+            "tol64": tol64,
             "c_vs_jax32": report["max_rel_error"],
             "jax32_vs_jax64": report["jax32_rel_error_64"],
             "jax32_excused": len(report["jax32_excused"]),
@@ -164,10 +186,11 @@ def measure(ctrl, out=None, count: int = 1000, seed: int = 1, source: str = "giv
                 }
                 for i in ties
             },
-            "compensated_vs_jax64": _errors(run, u64, bound, ties),
-            "plain_vs_jax64": _errors(plain, u64, bound, ties),
+            "compensated_vs_jax64": _errors(run, u64, bound, ties + report["fallbacks"]),
+            "plain_vs_jax64": _errors(plain, u64, bound, ties + report["fallbacks"]),
         },
         "status_bits": {str(1 << b): int(np.sum(run.status & (1 << b) > 0)) for b in range(6)},
+        "fixed_cost": all(type(pair).C_FIXED_COST for p in ctrl.parts for pair in p.pairs),
     }
 
 
@@ -198,6 +221,13 @@ def _section(d: dict) -> str:
     cyc = b["cycles_per_op"]
     nx = sum(q["n"] for q in d["parts"])
     ties = ", ".join(f"vector {i}: C {v['c']:.2e}, float32 JAX {v['jax32']:.2e}" for i, v in a["tie_errors"].items()) or "none"
+    fallbacks = (
+        f"; {len(a['fallbacks'])} of them where the C alone took the facet walk's fallback, the outer law, flagged "
+        f"MAX_PIVOTS: float32 rounding ended its walk on a near-parallel neighbour without a certificate (vectors "
+        f"{', '.join(map(str, a['fallbacks']))})"
+        if a.get("fallbacks")
+        else ""
+    )
     return f"""## {d["controller"]}
 
 {parts}. One `icjax.decoupled` step over x ({nx}), preview (801 x {nx}), u (2), `precision="float"`,
@@ -220,7 +250,7 @@ frames {c["frames"]}): {100 * d["stack_measured"] / TASK_STACK:.0f} % of the sta
 
 Worst-case operations from the exported header: **{sum(ops.values())}** ({ops["mul"]} multiplications,
 {ops["add"]} additions/subtractions, {ops["div"]} divisions, {ops["cmp"]} comparisons; no square roots;
-fixed trip counts).
+{"fixed trip counts" if d.get("fixed_cost", True) else "bounded loops: a bound, the facet walk's cost varies with the state"}).
 
 - Estimate (cycle model, `icjax.embedded.operation_budget`: {cyc["mul"]} cycle per multiply and add,
   {cyc["div"]} per divide, {cyc["cmp"]} per compare, two {b["load_cycles"]:g}-cycle operand loads per multiply and
@@ -235,9 +265,9 @@ fixed trip counts).
 ### Accuracy ({d["vectors"]} vectors generated on the device, seed {d["seed"]})
 
 ARM == host bit for bit (inputs, status bits, the vectors' hashes); status bits equal to the
-float32 JAX law's ({a["status_mismatch_jax32"]} mismatches). max |u_C - u| / (the input's bound, 5 m/s^2):
+float32 JAX law's ({a["status_mismatch_jax32"]} mismatches{fallbacks}). max |u_C - u| / (the input's bound):
 
-| C float against the float64 JAX law | all | without ties | status 0, without ties | rms |
+| C float against the float64 JAX law | all | without ties{" and fallbacks" if a.get("fallbacks") else ""} | status 0, without ties | rms |
 |---|---:|---:|---:|---:|
 | Kahan-compensated feedforward (now) | {k["max"]:.2e} | {k["max_untied"]:.2e} | {k["max_status0_untied"]:.2e} | {k["rms_untied"]:.2e} |
 | plain running sum (before) | {p["max"]:.2e} | {p["max_untied"]:.2e} | {p["max_status0_untied"]:.2e} | {p["rms_untied"]:.2e} |
@@ -248,7 +278,7 @@ decomposition differs (the law is discontinuous there): {ties}.
 
 Against the float32 JAX law (`icjax.step`, feedforward by its backward recursion): max
 {a["c_vs_jax32"]:.2e}; that law is itself up to {a["jax32_vs_jax64"]:.2e} from float64 (with the ties), and at
-{a["jax32_excused"]} vectors the C and it differ by more than 1e-5 where the C is within 1e-5 of float64
+{a["jax32_excused"]} vectors the C and it differ by more than 1e-5 where the C is within {a.get("tol64", 1e-5):.0e} of float64
 (its recursion's rounding, not the C's).
 
 Status bits set (1 saturated, 2 infeasible, 4 filtered, 8 empty): {d["status_bits"]}.
@@ -298,9 +328,16 @@ def main():
     ap.add_argument("--out", default="results/crazyflie")
     ap.add_argument("--count", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument(
+        "--rate",
+        action="store_true",
+        help="the rate model's robust safe LQR, IC and eIC (IC by the facet walk) instead; --out results/crazyflie/rate",
+    )
     args = ap.parse_args()
     from icjax import quadrotor as q
 
+    if args.rate:
+        return rate(args)
     controllers = [
         harness.crazyflie_controller(N=800, stand_in=True),
         # the double integrator's robust safe IC of the study committed first (results/crazyflie/crazyflie.md)
@@ -311,6 +348,38 @@ def main():
         harness.crazyflie_controller(N=800),  # the rate model's robust safe saturated LQR: the one to fly
     ]
     runs = [measure(ctrl, count=args.count, seed=args.seed, source=source) for ctrl, source in controllers]
+    meta = {**machine(), "command": " ".join(["python", "experiments/embedded_crazyflie.py", *sys.argv[1:]])}
+    write(runs, args.out, meta)
+    print((Path(args.out) / "embedded.md").read_text())
+    return runs
+
+
+#: the C against the float64 law for the facet walk: its cells' weights are solved online in
+#: float32 (no per-cell reals stored), measured up to 2.8e-5 of the bound (the float32 JAX law,
+#: with weights from float64 pseudo-inverses, 7e-6)
+WALK_TOL64 = 5e-5
+
+
+def rate(args):
+    """The rate model's two-axis robust safe controllers at N = 800: the saturated LQR, IC and
+    eIC, IC and eIC by the facet walk (`icjax.pairs.facet_walk`, the C of icjax/_c/facet_walk.c)."""
+    from icjax import quadrotor as q
+
+    d = q.designs(800, kinds=("lqr", "ic", "eic"), solver="facet_walk")
+    lqr = "icjax.quadrotor.designs(N=800)['lqr'] (the rate model's robust safe saturated LQR)"
+    runs = [measure(d["lqr"].controller, count=args.count, seed=args.seed, source=lqr)]
+    for kind, title in (("ic", "IC"), ("eic", "eIC")):
+        source = f"icjax.quadrotor.designs(N=800, solver='facet_walk')['{kind}'] (the rate model's robust safe {title}, the facet walk)"
+        runs.append(
+            measure(
+                d[kind].controller,
+                count=args.count,
+                seed=args.seed,
+                source=source,
+                tol64=WALK_TOL64,
+                max_fallbacks=args.count // 100,
+            )
+        )
     meta = {**machine(), "command": " ".join(["python", "experiments/embedded_crazyflie.py", *sys.argv[1:]])}
     write(runs, args.out, meta)
     print((Path(args.out) / "embedded.md").read_text())

@@ -65,7 +65,7 @@ def paper_ic():
     return icjax.design_ic(icjax.paper_problem(), safe=True)
 
 
-def check_run(run, ctrl, tol=1e-5, tol64=None, max_ties=0):
+def check_run(run, ctrl, tol=1e-5, tol64=None, max_ties=0, max_fallbacks=0):
     """The claims common to every design: fits, ARM == host, C == JAX; the vectors' coverage."""
     print("\n" + run.summary())
     assert run.controller.flash > 0 and run.controller.ram == 0  # static const data only, no mutable state
@@ -74,13 +74,15 @@ def check_run(run, ctrl, tol=1e-5, tol64=None, max_ties=0):
     assert run.stack_bytes < run.arm_only["STACK"][1], "the step's stack reached the bottom of the probe"
     if run.precision == "float":  # no soft-float calls: the compiler's bound covers the whole step
         assert run.controller.external_calls == () and run.stack_bytes <= run.controller.stack, run.controller
-    report = harness.compare(run, ctrl, tol=tol, tol64=tol64, max_ties=max_ties)
+    report = harness.compare(
+        run, ctrl, tol=tol, tol64=tol64, max_ties=max_ties, max_fallbacks=max_fallbacks, max_status_mismatch=max_fallbacks
+    )
     print(
         f"  C vs JAX: max |u_C - u_JAX| / bound = {report['max_rel_error']:.3g}"
         + "".join(
             f", {k} {report[k]:.3g}" for k in ("max_rel_error_64", "max_rel_error_64_untied", "jax32_rel_error_64") if k in report
         )
-        + "".join(f", {k} {report[k]}" for k in ("ties", "jax32_excused") if k in report)
+        + "".join(f", {k} {report[k]}" for k in ("ties", "jax32_excused", "fallbacks") if k in report)
     )
     # the vectors: states inside and outside the domain, every shape of preview, flagged steps
     inside = np.asarray(ctrl.domain.contains(run.x.astype(float)))
@@ -174,3 +176,21 @@ def test_footprint_of_a_controller(paper_ic, tmp_path):
     assert fp.frames["ic_step"] <= fp.stack
     fd = icjax.embedded.footprint(paper_ic, name="icd", precision="double", workdir=tmp_path)
     assert (tmp_path / "icd.o").is_file() and fd.rodata > fp.rodata and "__aeabi_dmul" in fd.external_calls
+
+
+@pytest.mark.slow
+def test_rate_model_ic_by_the_facet_walk_on_stm32f405(tmp_path):
+    """The rate model's two-axis robust safe IC (n = 6, 6.7k and 6.5k facets per axis) by the
+    facet walk (icjax/_c/facet_walk.c: cells as vertex indices, weights solved online): it fits
+    the F405 with its stack and RAM within 4 kB and its worst case within a quarter of the
+    10 ms period at 168 MHz by the bench's cycle model; ARM == host; the C within 5e-5 of the
+    float64 law (the online float32 cell solve; the float32 JAX law, with float64 pseudo-inverses,
+    is within 1e-5), a C-only fallback (float32 rounding ending a walk without a certificate)
+    on at most 1 % of the vectors."""
+    from icjax import quadrotor
+
+    ctrl = quadrotor.designs(N=100, kinds=("ic",), solver="facet_walk")["ic"].controller
+    run = harness.run_embedded(ctrl, tmp_path, name="rate_ic", count=300, kinematic=harness.crazyflie_axes())
+    check_run(run, ctrl, tol64=5e-5, max_ties=3, max_fallbacks=3)
+    assert run.controller.ram + run.stack_bytes <= 4096, (run.controller, run.stack_bytes)
+    assert icjax.embedded.operation_budget(ctrl).fraction <= 0.25

@@ -2,6 +2,7 @@
 compared with the JAX law: closed loops, randomised states (inside and outside the domain)."""
 
 import ctypes
+import dataclasses
 import shutil
 import subprocess
 
@@ -63,18 +64,20 @@ def _cases():
     yield "2d-eIC", lambda safe: icjax.design_eic(p, safe=safe), icjax.references.step(150)
     yield "2d-LQR", lambda safe: icjax.design_lqr(p, safe=safe), icjax.references.triangle(150)
     yield "2d-eIC-as", lambda safe: icjax.design_eic(p, safe=safe, solver="active_set"), icjax.references.step(150)
+    yield "2d-eIC-walk", lambda safe: icjax.design_eic(p, safe=safe, solver="facet_walk"), icjax.references.step(150)
     for tag, (n, m, seed) in (("3d", (3, 1, 1)), ("2in", (3, 2, 1))):
         q = random_plant(n, m, seed)
         hi, lo = weights(q)
         t = np.arange(61)
         r = np.outer(3.0 * np.sin(2 * np.pi * t / 30), np.ones(n) / np.sqrt(n))
         yield f"{tag}-IC", lambda safe, q=q, hi=hi, lo=lo: icjax.design_ic(q, high=hi, low=lo, safe=safe), r
-        if tag == "3d":  # the active-set solver in C: eIC above, IC here
-            yield (
-                f"{tag}-IC-as",
-                lambda safe, q=q, hi=hi, lo=lo: icjax.design_ic(q, high=hi, low=lo, safe=safe, solver="active_set"),
-                r,
-            )
+        if tag == "3d":  # the active-set solver and the facet walk in C: eIC above, IC here
+            for solver, short in (("active_set", "as"), ("facet_walk", "walk")):
+                yield (
+                    f"{tag}-IC-{short}",
+                    lambda safe, q=q, hi=hi, lo=lo, solver=solver: icjax.design_ic(q, high=hi, low=lo, safe=safe, solver=solver),
+                    r,
+                )
         yield f"{tag}-LQR", lambda safe, q=q, hi=hi, lo=lo: icjax.design_lqr(q, law=hi, low=lo, safe=safe), r
 
 
@@ -99,7 +102,9 @@ def test_c_closed_loop_equals_simulate(name, design, r, safe, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["2d-IC-safe", "2d-eIC", "2in-IC-safe", "2d-eIC-as-safe", "3d-IC-as"])
+@pytest.mark.parametrize(
+    "name", ["2d-IC-safe", "2d-eIC", "2in-IC-safe", "2d-eIC-as-safe", "3d-IC-as", "3d-IC-walk-safe", "2d-eIC-walk"]
+)
 def test_c_randomised_states_equal_the_jax_step(name, tmp_path):
     """Random (x, r), a third of the states outside Omega_v: the same input and status bits as
     icjax.step at k = 0 along the preview window."""
@@ -437,6 +442,23 @@ def test_operation_counts_bound_the_code(name, tmp_path):
     counts, bound = counted_case(_case(name), tmp_path)
     assert np.all(counts <= bound), (counts.max(axis=0), bound)
     assert counts.max(axis=0).sum() > 0.25 * bound.sum()  # not vacuous: much of the code ran
+
+
+@pytest.mark.skipif(GXX is None, reason="no C++ compiler on this machine")
+@pytest.mark.parametrize("name", ["3d-IC-walk-safe", pytest.param("2d-eIC-walk", marks=pytest.mark.slow)])
+def test_operation_counts_bound_the_walk(name, tmp_path):
+    """The facet walk's loops are bounded, not fixed: its count bounds every state's; on the
+    states beyond the domain (no certificate, the fallback's rows) the rows, the start facets and
+    the certificates' cells are counted, so much of the bound is reached; and with a cap of
+    no expansion (max_evaluations = 0) the walk's part of the bound is the start facets'."""
+    ctrl = _case(name)
+    counts, bound = counted_case(ctrl, tmp_path)
+    assert np.all(counts <= bound), (counts.max(axis=0), bound)
+    assert counts.max(axis=0).sum() > 0.1 * bound.sum()  # not vacuous: the walks ran
+    capped = dataclasses.replace(ctrl, pairs=tuple(dataclasses.replace(q, max_evaluations=0) for q in ctrl.pairs))
+    counts_capped, bound_capped = counted_case(capped, tmp_path / "capped")
+    assert np.all(counts_capped <= bound_capped) and bound_capped.sum() < bound.sum()
+    assert counts_capped.max(axis=0).sum() > 0.25 * bound_capped.sum()
 
 
 @pytest.mark.slow

@@ -12,9 +12,11 @@ import pytest
 
 import icjax
 from icjax._linalg import cast
+from icjax._qemu import jax_law
 from icjax.examples import random_plant, states_and_references, weights
 from icjax.pairs.closed_form import assemble_pair, solve_pair
 from icjax.pairs.facet_walk import discover_walk, walk_pair
+from test_export_c import CC, build, random_states
 from test_interpolation import check_against_highs
 
 
@@ -184,9 +186,10 @@ def test_walk_on_the_rate_models_lateral_sets():
 
 
 @pytest.mark.slow
-def test_walk_designs_of_different_sets_stack():
+def test_walk_designs_of_different_sets_stack(tmp_path):
     """Two walk designs of different sets (facets, degree, start set padded to the larger) run
-    under vmap exactly as apart; the C export says it has no template for this kind yet."""
+    under vmap exactly as apart; the padded member of the stack exports to C (its padding facets
+    left out) whose step equals the JAX step of the unpadded design."""
     p = icjax.paper_problem()
     a = icjax.design_ic(p, solver="facet_walk")
     b = icjax.design_ic(p, low=(np.diag([1.0, 0.5]), np.array([[20.0]])), solver="facet_walk")
@@ -196,5 +199,11 @@ def test_walk_designs_of_different_sets_stack():
     tr = jax.vmap(lambda c, x0, r: icjax.simulate(c, x0, r))(both, jnp.zeros((2, 2)), jnp.stack([ref, ref]))
     for i, c in enumerate((a, b)):
         np.testing.assert_array_equal(np.asarray(tr.x[i]), np.asarray(icjax.simulate(c, jnp.zeros(2), ref).x))
-    with pytest.raises(NotImplementedError, match="no C template"):
-        icjax.export_c(a, str(Path(__file__).parent / "_no_such_dir_"), name="walk")
+    if CC is None:
+        pytest.skip("no C compiler on this machine")
+    padded = jax.tree.map(lambda leaf: leaf[1], both)
+    call, _ = build(padded, tmp_path)
+    x, refs = random_states(b, count=100)
+    u_jax, _ = jax_law(b, x, refs, np.float64)
+    u_c = np.array([call(x[i], refs[i].ravel())[0] for i in range(len(x))])
+    np.testing.assert_allclose(u_c, u_jax, atol=1e-12)

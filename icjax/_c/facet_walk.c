@@ -68,8 +68,8 @@ static T facet_walk_cell(const struct facet_walk *d, int nx, int p, const unsign
 {
     const int nv = WVERTS_OF(d), no = d->nouter[p], nd = nx - 1;
     const T (*V)[nv][nx] = (const T (*)[nv][nx])d->vertices;
-    T M[MAX_NX][MAX_NX] = {{0}}, b[MAX_NX] = {0}, wp = c, wo = oc, low;
-    int axis[MAX_NX] = {0}, i, j, k, m = 2, bp = -1, bo = -1;
+    T M[MAX_NX][MAX_NX], b[MAX_NX], wp = c, wo = oc, low;
+    int axis[MAX_NX], i, j, k, m = 2, bp = -1, bo = -1;
     for (i = 0, k = 0; i < nx; ++i)
         if (i != drop) axis[k++] = i;
     for (i = 0; i <= nx; ++i) {  /* the roles: the first of each set is its base */
@@ -121,23 +121,63 @@ static T facet_walk_cell(const struct facet_walk *d, int nx, int p, const unsign
     return low;
 }
 
+/* The certificate at facet j of pair p with l = l_j: c = l clipped to [0, 1] and the best of j's
+ * cells at c (the largest smallest weight); certified where that weight is >= -TOLF and l lies in
+ * [0, 1] (within TOLF): then x is in c (P + po) + (1 - c)(O + io), so c = c*, and z (0 at c = 0)
+ * and c are written. Returns whether certified. */
+static int facet_walk_face(const struct facet_walk *d, int nx, int p, int j, T l, const T x[], const T po[], const T io[],
+                           T *c_out, T z[])
+{
+    const int nv = WVERTS_OF(d), no = d->nouter[p];
+    const unsigned short (*cells)[nx + 1] = (const unsigned short (*)[nx + 1])d->cells;
+    const T (*V)[nv][nx] = (const T (*)[nv][nx])d->vertices;
+    const T *a = d->normals + (long)j * nx;
+    const T c = l < 0 ? 0 : (l > 1 ? 1 : l), oc = 1 - c;
+    T rhs[MAX_NX], alpha[MAX_NX], keep[MAX_NX], top = -BIG, amax = 0, score;
+    int i, k, q, drop = 0, cell = -1, role[MAX_NX + 1], roles[MAX_NX + 1];
+    for (i = 0; i < nx; ++i) rhs[i] = x[i] - c * po[i] - oc * io[i];
+    for (i = 0; i < nx; ++i) {  /* the normal's largest entry: the coordinate left out */
+        T m = a[i] < 0 ? -a[i] : a[i];
+        if (i == 0 || m > amax) { amax = m; drop = i; }
+    }
+    for (q = d->cell_start[j]; q < d->cell_start[j + 1]; ++q) {  /* the cell with the largest smallest weight */
+        score = facet_walk_cell(d, nx, p, cells[q], drop, c, oc, rhs, alpha, role);
+        if (q == d->cell_start[j] || score > top) {
+            top = score;
+            cell = q;
+            for (i = 0; i < nx - 1; ++i) keep[i] = alpha[i];
+            for (i = 0; i <= nx; ++i) roles[i] = role[i];
+        }
+    }
+    if (!(cell >= 0 && top >= -TOLF && l >= -TOLF && l <= 1 + TOLF)) return 0;
+    {
+        const unsigned short *col = cells[cell];
+        for (i = 0; i < nx; ++i) {  /* z = c (bp + po) + the P alphas' e_k */
+            T s = c * V[p][col[roles[0]]][i] + c * po[i];
+            for (k = 0; k < nx - 1; ++k)
+                if (col[roles[2 + k]] < no) s += keep[k] * (V[p][col[roles[2 + k]]][i] - V[p][col[roles[0]]][i]);
+            z[i] = s;
+        }
+    }
+    if (!(c > 0))
+        for (i = 0; i < nx; ++i) z[i] = 0;
+    *c_out = c;
+    return 1;
+}
+
 /* The optimum of min c s.t. x in c (P + po) + (1 - c)(O + io) for pair p by the certified walk
  * (icjax.pairs.facet_walk.walk_pair without a last facet): c = 0 where x - io is in O; else the
  * best start facet, then the ascent to the best neighbour while it is better, at most wsteps
  * moves, and no expansion that would take the ratios evaluated past wevals; the certificate is
- * the final facet's best cell at c = l_j having every weight >= -TOLF with l_j in [0, 1] (then
- * c = c*). Without it, x - po in P gives the outer law (c = 1, z = x: feasible, the fallback);
- * else the step is infeasible. Returns 1 certified, 2 the fallback, 0 infeasible. */
+ * the final facet's (facet_walk_face), else its best neighbour's where their ratios tie. Without
+ * one, x - po in P gives the outer law (c = 1, z = x: feasible, the fallback); else the step is
+ * infeasible. Returns 1 certified, 2 the fallback, 0 infeasible. */
 static int facet_walk_solve(const struct facet_walk *d, int nx, int p, const T x[], const T po[], const T io[], T *c_out, T z[])
 {
-    const int ns = WSTARTS_OF(d), nv = WVERTS_OF(d), no = d->nouter[p];
-    const unsigned short *nbr_start = d->nbr_start, *cell_start = d->cell_start;
-    const unsigned short (*cells)[nx + 1] = (const unsigned short (*)[nx + 1])d->cells;
-    const T (*V)[nv][nx] = (const T (*)[nv][nx])d->vertices;
-    T dx[MAX_NX], dp[MAX_NX], rhs[MAX_NX], alpha[MAX_NX] = {0}, keep[MAX_NX] = {0}, tol = TOLF * d->tol_scale[p];
-    T best, c, oc, top = 0, amax = 0, score;
-    int i, k, j, q, drop = 0, moves = 0, evals, up = 1, certified, cell = -1;
-    int role[MAX_NX + 1] = {0}, roles[MAX_NX + 1] = {0};
+    const int ns = WSTARTS_OF(d);
+    const unsigned short *nbr_start = d->nbr_start;
+    T dx[MAX_NX], dp[MAX_NX], tol = TOLF * d->tol_scale[p], best, top = -BIG;
+    int i, k, j, moves = 0, evals, up = 1, runner = -1;
     for (i = 0; i < nx; ++i) {
         dx[i] = x[i] - io[i];
         dp[i] = po[i] - io[i];
@@ -157,49 +197,23 @@ static int facet_walk_solve(const struct facet_walk *d, int nx, int p, const T x
     evals = d->nstart[p];
     while (up && moves < WSTEPS_OF(d) && evals + (nbr_start[j + 1] - nbr_start[j]) <= WEVALS_OF(d)) {
         const int first = nbr_start[j], deg = nbr_start[j + 1] - first;
-        int next = j;
         T r;
+        runner = j;
         top = -BIG;
         for (k = 0; k < deg; ++k) {  /* the first best neighbour */
             r = facet_walk_ratio(d, nx, d->nbr[first + k], dx, dp, tol);
-            if (k == 0 || r > top) { top = r; next = d->nbr[first + k]; }
+            if (k == 0 || r > top) { top = r; runner = d->nbr[first + k]; }
         }
         evals += deg;
         up = top > best;
-        if (up) { j = next; best = top; ++moves; }
+        if (up) { j = runner; best = top; ++moves; }
     }
-    c = best < 0 ? 0 : (best > 1 ? 1 : best);  /* best is l_j of the final facet */
-    oc = 1 - c;
-    for (i = 0; i < nx; ++i) rhs[i] = x[i] - c * po[i] - oc * io[i];
-    for (i = 0; i < nx; ++i) {  /* the normal's largest entry: the coordinate left out */
-        const T *a = d->normals + (long)j * nx;
-        T m = a[i] < 0 ? -a[i] : a[i];
-        if (i == 0 || m > amax) { amax = m; drop = i; }
-    }
-    top = -BIG;
-    for (q = cell_start[j]; q < cell_start[j + 1]; ++q) {  /* the cell with the largest smallest weight */
-        score = facet_walk_cell(d, nx, p, cells[q], drop, c, oc, rhs, alpha, role);
-        if (q == cell_start[j] || score > top) {
-            top = score;
-            cell = q;
-            for (i = 0; i < nx - 1; ++i) keep[i] = alpha[i];
-            for (i = 0; i <= nx; ++i) roles[i] = role[i];
-        }
-    }
-    certified = cell >= 0 && top >= -TOLF && best >= -TOLF && best <= 1 + TOLF;
-    if (certified) {
-        const unsigned short *col = cells[cell];
-        for (i = 0; i < nx; ++i) {  /* z = c (bp + po) + the P alphas' e_k */
-            T s = c * V[p][col[roles[0]]][i] + c * po[i];
-            for (k = 0; k < nx - 1; ++k)
-                if (col[roles[2 + k]] < no) s += keep[k] * (V[p][col[roles[2 + k]]][i] - V[p][col[roles[0]]][i]);
-            z[i] = s;
-        }
-        if (!(c > 0))
-            for (i = 0; i < nx; ++i) z[i] = 0;
-        *c_out = c;
+    /* best is l_j of the final facet; its best neighbour (the runner) is tried where j's
+     * certificate fails and their ratios tie within TOLF: near-parallel neighbours whose order
+     * rounding decides */
+    if (facet_walk_face(d, nx, p, j, best, x, po, io, c_out, z)) return 1;
+    if (runner >= 0 && runner != j && top >= best - TOLF && facet_walk_face(d, nx, p, runner, top, x, po, io, c_out, z))
         return 1;
-    }
     for (i = 0; i < nx; ++i) {
         dx[i] = x[i] - po[i];
         z[i] = x[i];

@@ -456,7 +456,9 @@ def _bounds(ctrl) -> np.ndarray:
     return np.maximum(np.abs(np.asarray(ctrl.box.lower, float)), np.abs(np.asarray(ctrl.box.upper, float)))
 
 
-def compare(run: EmbeddedRun, ctrl, tol: float = 1e-5, max_status_mismatch: int = 0, tol64=None, max_ties: int = 0) -> dict:
+def compare(
+    run: EmbeddedRun, ctrl, tol: float = 1e-5, max_status_mismatch: int = 0, tol64=None, max_ties: int = 0, max_fallbacks: int = 0
+) -> dict:
     """Assert the bench's claims; return the numbers.
 
     1. QEMU's output (but its ARM-only lines) equals the host's line by line: the same inputs
@@ -479,6 +481,10 @@ def compare(run: EmbeddedRun, ctrl, tol: float = 1e-5, max_status_mismatch: int 
        Reported: ``max_rel_error_64`` (the C against float64, all vectors),
        ``max_rel_error_64_untied`` (without the ties), ``jax32_rel_error_64`` (the float32 JAX
        law against float64), ``ties`` and ``jax32_excused`` (the vectors of either rule).
+    4. ``max_fallbacks``: at most that many vectors where the C alone sets MAX_PIVOTS (a capped
+       solve's fallback, e.g. the facet walk's outer law where float32 rounding left it without
+       a certificate): a different law by design, so their inputs are not compared (they are
+       reported as ``fallbacks``, and count as status mismatches).
     """
     import jax
 
@@ -501,22 +507,28 @@ def compare(run: EmbeddedRun, ctrl, tol: float = 1e-5, max_status_mismatch: int 
         "status_c": run.status[mismatch].tolist(),
         "status_jax": s_jax[mismatch].tolist(),
     }
-    excused = np.zeros(run.count, bool)
+    flag = int(icjax.Status.MAX_PIVOTS)
+    fallback = ((run.status & flag) > 0) & ((s_jax & flag) == 0)
+    report["fallbacks"] = np.flatnonzero(fallback).tolist()
+    assert fallback.sum() <= max_fallbacks, (
+        f"{int(fallback.sum())} C-only fallbacks (at most {max_fallbacks}): {report['fallbacks'][:10]}"
+    )
+    excused = fallback.copy()
     if tol64 is not None:
         if run.precision != "float" or not jax.config.jax_enable_x64:
             raise ValueError("compare: tol64 needs precision='float' and jax_enable_x64")
         u64, _ = jax_law(ctrl, run.x.astype(float), run.preview.astype(float), np.float64)  # exact to 1e-14
         e64, j64 = rel(run.u, u64), rel(u_jax, u64)
-        ties = (e64 > tol64) & (j64 > tol64) & (err <= tol)
-        excused = (err > tol) & (e64 <= tol64)
+        ties = (e64 > tol64) & (j64 > tol64) & (err <= tol) & ~fallback
+        excused = excused | ((err > tol) & (e64 <= tol64))
         report.update(
             max_rel_error_64=float(e64.max()),
-            max_rel_error_64_untied=float(e64[~ties].max(initial=0)),
+            max_rel_error_64_untied=float(e64[~ties & ~fallback].max(initial=0)),
             jax32_rel_error_64=float(j64.max()),
             ties=np.flatnonzero(ties).tolist(),
             jax32_excused=np.flatnonzero(excused).tolist(),
         )
-        bad = np.flatnonzero((e64 > tol64) & ~ties)
+        bad = np.flatnonzero((e64 > tol64) & ~ties & ~fallback)
         assert len(bad) == 0, (
             f"C float and JAX float64 differ by {e64[bad].max():.3g} of the bound at {len(bad)} vectors "
             f"(not float32 ties), e.g. {bad[:5].tolist()}"

@@ -183,6 +183,20 @@ def _ratios(pair: InterpolationPair, js, x, outer_offset, inner_offset, tol):
     return jnp.where(pos, num / jnp.where(pos, den, 1.0), -jnp.inf)
 
 
+def _face(pair: InterpolationPair, j, x, outer_offset, inner_offset, tol, unit):
+    """``(c, z, certified)`` at facet ``j``: ``c = l_j`` clipped to ``[0, 1]`` and the best of its
+    cells there; certified where that cell's weights are all ``>= -unit`` and ``l_j`` lies in
+    ``[0, 1]`` (within ``unit``): then ``x`` is in ``c (P + p) + (1 - c)(O + o)``, so ``c = c*``."""
+    l_j = _ratios(pair, jnp.reshape(j, (1,)), x, outer_offset, inner_offset, tol)[0]
+    c = jnp.clip(l_j, 0.0, 1.0)
+    z, weight = decompose_on_facet(pair, j, c, x, outer_offset, inner_offset, weight=True)
+    # The cell's system is consistent only at c = l_j (x on facet j's hyperplane at level c), so a
+    # clipped l_j (x beyond P + p, or l_j < 0) certifies nothing whatever the weights. The weights
+    # and l_j are dimensionless: their tolerance does not grow with the sets.
+    certified = (weight >= -unit) & (l_j >= -unit) & (l_j <= 1.0 + unit)
+    return c, jnp.where(c > 0.0, z, jnp.zeros_like(x)), certified
+
+
 class WalkResult(NamedTuple):
     """One walk (`walk_pair`): ``c`` and ``z`` of the decomposition, ``feasible``, ``certified``
     (``c = c*`` proven), ``fell_back`` (no certificate and ``x - p`` in ``P``: the outer law),
@@ -219,35 +233,43 @@ def walk_pair(walk: "FacetWalkPair", outer, outer_offset, inner, inner_offset, x
     e0 = jnp.asarray(start.shape[0], jnp.int32) + (last >= 0).astype(jnp.int32)
 
     def step(state):
-        j, best, moves, _, evals = state
+        j, best, moves, _, evals, _, _ = state
         around = neighbours[j]
         r = ratio(around)
         k, top = _first_argmax(r)
         up = top > best
-        return jnp.where(up, around[k], j), jnp.where(up, top, best), moves + up.astype(moves.dtype), up, evals + degree(j)
+        return (
+            jnp.where(up, around[k], j),
+            jnp.where(up, top, best),
+            moves + up.astype(moves.dtype),
+            up,
+            evals + degree(j),
+            jnp.where(degree(j) > 0, around[k], j),  # the best neighbour (the runner)
+            top,
+        )
 
     def going(state):
-        j, _, moves, up, evals = state
+        j, _, moves, up, evals, _, _ = state
         return up & (moves < walk.max_steps) & (evals + degree(j) <= walk.max_evaluations)
 
     zero = jnp.zeros((), jnp.int32)
-    j, _, moves, _, evals = jax.lax.while_loop(going, step, (j0, best0, zero, jnp.ones((), bool), e0))
-    l_j = _ratios(pair, jnp.reshape(j, (1,)), x, outer_offset, inner_offset, tol)[0]
-    c_walk = jnp.clip(l_j, 0.0, 1.0)
-    z_walk, weight = decompose_on_facet(pair, j, c_walk, x, outer_offset, inner_offset, weight=True)
-    # The cell's system is consistent only at c = l_j (x on facet j's hyperplane at level c), so a
-    # clipped l_j (x beyond P + p, or l_j < 0) certifies nothing whatever the weights. The weights
-    # and l_j are dimensionless: their tolerance does not grow with the sets.
+    state = (j0, best0, zero, jnp.ones((), bool), e0, -jnp.ones((), jnp.int32), jnp.asarray(-jnp.inf, x.dtype))
+    j, best, moves, _, evals, runner, top = jax.lax.while_loop(going, step, state)
+    # The certificate at the final facet, else at its best neighbour where their ratios tie
+    # within 1e3 eps (near-parallel neighbours whose order rounding decides: seen in float32).
     unit = 1e3 * jnp.finfo(x.dtype).eps
-    in_range = (l_j >= -unit) & (l_j <= 1.0 + unit)
-    certified = at_zero | ((weight >= -unit) & in_range)  # (a walk stopped by the cap may still end optimal)
+    c_j, z_j, cert_j = _face(pair, j, x, outer_offset, inner_offset, tol, unit)
+    c_r, z_r, cert_r = _face(pair, jnp.maximum(runner, 0), x, outer_offset, inner_offset, tol, unit)
+    use_r = ~cert_j & (runner >= 0) & (runner != j) & (top >= best - unit) & cert_r
+    c_walk, z_face = jnp.where(use_r, c_r, c_j), jnp.where(use_r, z_r, z_j)
+    final = jnp.where(use_r, runner, j)
+    certified = at_zero | cert_j | use_r  # (a walk stopped by the cap may still end optimal)
     in_outer = jnp.all(matvec(outer.F, x - outer_offset) <= outer.g + tol)
     fell_back = ~certified & in_outer  # the outer law, feasible; outside P + p the step is infeasible
     c = jnp.where(at_zero, 0.0, jnp.where(certified, c_walk, 1.0))
-    z_face = jnp.where(c_walk > 0.0, z_walk, jnp.zeros_like(x))
     z = jnp.where(at_zero, jnp.zeros_like(x), jnp.where(certified, z_face, x))
     feasible = certified | in_outer
-    return WalkResult(c, z, feasible, certified, fell_back, j, moves, evals)
+    return WalkResult(c, z, feasible, certified, fell_back, final, moves, evals)
 
 
 @jax.tree_util.register_dataclass
@@ -371,8 +393,8 @@ class FacetWalkPair(Pair):
         most ``E`` facet ratios, ``E`` the cap (``max_evaluations``, not below the start
         facets) or, where smaller, the start facets and every facet's neighbours once (the
         ascent expands each facet at most once) or ``max_steps + 1`` expansions of the largest
-        degree; the most cells of one facet; then the costlier of the decomposition and the
-        fallback's outer rows."""
+        degree; the certificate at the final facet and at its best neighbour (each over the most
+        cells of one facet); then the costlier of the decomposition and the fallback's rows."""
         n = np.shape(ctrl.A)[0]
         d = n - 1
         NR = max(np.shape(s_.g)[0] for s_ in ctrl.sets)
@@ -391,12 +413,14 @@ class FacetWalkPair(Pair):
         ops = operations(add=2 * n, mul=1) + rows  # x - io, po - io, tol; c = 0?
         ops = ops + E * operations(mul=2 * n, add=2 * n + 3, div=1, cmp=2)  # the ratios and their maxima
         ops = ops + operations(cmp=min(steps, E) + 1)  # is the best neighbour better?
-        ops = ops + operations(cmp=2, add=1) + n * operations(mul=2, add=2) + operations(cmp=2 * n)  # clip, rhs, drop
         elim = sum((d - 1 - k) * (operations(div=1) + (d - k) * operations(mul=1, add=1)) for k in range(d))
         back = sum((d - 1 - i) * operations(mul=1, add=1) + operations(div=1) for i in range(d))
         cell = d * operations(mul=2, add=2) + operations(add=d * d) + operations(cmp=d * d) + elim + back
         cell = cell + operations(add=d, cmp=d + 2)  # base weights, their minimum, the best cell
-        ops = ops + C * cell + operations(cmp=3, add=1)  # the certificate
+        # one facet's certificate: clip, rhs, the dropped coordinate, its cells, the test
+        face = operations(cmp=2, add=1) + n * operations(mul=2, add=2) + operations(cmp=2 * n) + C * cell
+        face = face + operations(cmp=3, add=1)
+        ops = ops + 2 * face + operations(add=1, cmp=1)  # the final facet's, the tie, the runner's
         decompose = n * (operations(mul=2, add=1) + d * operations(mul=1, add=2)) + operations(cmp=1)
         fallback = operations(add=n) + rows
         return ops + np.maximum(decompose, fallback)
