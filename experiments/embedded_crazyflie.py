@@ -7,8 +7,11 @@ accuracy against the JAX law.
 The controllers: the stand-in of icjax/_qemu (`crazyflie_controller`: safe IC
 per axis at N = 800, low-gain weights (Q, 10 R)), the double integrator's robust safe IC of the
 first study (`icjax.quadrotor.designs(model="double_integrator")`) and the rate model's robust
-safe saturated LQR, the one the second study flies (`crazyflie_controller()`; the rate model's
-IC needs more than 16 kB of stack and 117 % of the period at its pivot cap: not on this bench).
+safe saturated LQR, the one the second study flies (`crazyflie_controller()`). With ``--rate``
+(``--out results/crazyflie/rate``): the rate model's robust safe LQR, IC and eIC at N = 800, IC
+and eIC by the facet walk (`icjax.pairs.facet_walk`), whose C solves its cells' weights online
+in float32: held to 5e-5 of the float64 law (`WALK_TOL64`), and vectors where the C alone
+took the walk's fallback are counted apart (at most 1 %).
 Each is exported in float (`icjax.export_c`),
 cross-compiled with ``arm-none-eabi-gcc -std=c99 -O2 -mcpu=cortex-m4 -mthumb
 -mfpu=fpv4-sp-d16 -mfloat-abi=hard -Wall -Wextra -Werror -pedantic`` and run by the embedded
@@ -103,7 +106,6 @@ def measure(
         tol64=tol64,
         max_ties=count // 100 if max_ties is None else max_ties,
         max_fallbacks=max_fallbacks,
-        max_status_mismatch=max_fallbacks,
     )
     assert plain.arm_lines == plain.host_lines, "the plain variant: ARM and host differ"
     assert np.array_equal(plain.x, run.x) and np.array_equal(plain.preview, run.preview)
@@ -378,6 +380,7 @@ def rate(args):
                 source=source,
                 tol64=WALK_TOL64,
                 max_fallbacks=args.count // 100,
+                max_ties=args.count // 50,  # near-parallel facets: more float32 ties than the closed form's
             )
         )
     meta = {**machine(), "command": " ".join(["python", "experiments/embedded_crazyflie.py", *sys.argv[1:]])}

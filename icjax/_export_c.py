@@ -321,7 +321,7 @@ class _Part:
         )
         self.values = self._add(None, f"p{index}", own, {})
         if self.kind is not None:
-            members, ctypes = self.kind.c_data(ctrl)
+            members, ctypes = self.kind.c_data(ctrl, precision)
             self.bounds.update({k.upper(): v for k, v in members.items() if isinstance(v, (int, np.integer))})
             self._add(self.kind.SOLVER, f"p{index}", members, ctypes)
         if self.filter is not None:

@@ -74,9 +74,7 @@ def check_run(run, ctrl, tol=1e-5, tol64=None, max_ties=0, max_fallbacks=0):
     assert run.stack_bytes < run.arm_only["STACK"][1], "the step's stack reached the bottom of the probe"
     if run.precision == "float":  # no soft-float calls: the compiler's bound covers the whole step
         assert run.controller.external_calls == () and run.stack_bytes <= run.controller.stack, run.controller
-    report = harness.compare(
-        run, ctrl, tol=tol, tol64=tol64, max_ties=max_ties, max_fallbacks=max_fallbacks, max_status_mismatch=max_fallbacks
-    )
+    report = harness.compare(run, ctrl, tol=tol, tol64=tol64, max_ties=max_ties, max_fallbacks=max_fallbacks)
     print(
         f"  C vs JAX: max |u_C - u_JAX| / bound = {report['max_rel_error']:.3g}"
         + "".join(

@@ -6,20 +6,23 @@
  * (P's nouter[p] first, then O's), facet j's from cell_start[j] to cell_start[j + 1]: no per-cell
  * real is stored, the weights are solved online; and the rows of every set of the chain, padded
  * to wrows (0'y <= 1). Facet ids and indices are unsigned short (the export checks that they
- * fit). The loops are bounded, not fixed: at most wevals facet ratios, wsteps moves, wcells
- * cells. */
+ * fit); a cell's indices are packed, wbits bits each. With wfold = 1 every pair is centrally
+ * symmetric and facets 2h and 2h + 1 are mirrors (a_{2h+1} = -a_{2h}, the same support values,
+ * the mirrored neighbours: k ^ 1 for each neighbour k of 2h): only facet 2h's reals and
+ * neighbours are stored, at h. The loops are bounded, not fixed: at most wevals facet ratios
+ * and wsteps moves, then the cells of two facets (wcells: the most of one facet). */
 struct facet_walk {
-    int wj, wstarts, wrows, wverts, wevals, wsteps, wcells;
-    const T *normals;                  /* [wj][nx] */
-    const T *h_outer;                  /* [wj] */
-    const T *h_inner;                  /* [wj] */
+    int wj, wstarts, wrows, wverts, wevals, wsteps, wcells, wfold, wbits;
+    const T *normals;                  /* [wj >> wfold][nx] */
+    const T *h_outer;                  /* [wj >> wfold] */
+    const T *h_inner;                  /* [wj >> wfold] */
     const T *tol_scale;                /* [npairs] */
-    const unsigned short *nbr_start;   /* [wj + 1] */
+    const unsigned short *nbr_start;   /* [(wj >> wfold) + 1] */
     const unsigned short *nbr;         /* the neighbour lists */
     const unsigned short *start;       /* [npairs][wstarts] */
     const int *nstart;                 /* [npairs] */
     const unsigned short *cell_start;  /* [wj + 1] */
-    const unsigned short *cells;       /* [cells][nx + 1] */
+    const unsigned char *cells;        /* per cell nx + 1 indices of wbits bits, little-endian */
     const T *vertices;                 /* [npairs][wverts][nx] */
     const int *nouter;                 /* [npairs] */
     const T *setf;                     /* [npairs + 1][wrows][nx] */
@@ -41,15 +44,34 @@ static int facet_walk_in_set(const struct facet_walk *d, int nx, int s, const T 
     return in;
 }
 
-/* l_j = num_j / den_j of facet j (-BIG where den_j <= tol), dx = x - io, dp = po - io. */
+/* The vertex indices of cell q (nx + 1 of wbits bits; three bytes hold any one of them). */
+static void facet_walk_columns(const struct facet_walk *d, int nx, int q, int col[])
+{
+    const int bits = WBITS_OF(d), stride = ((nx + 1) * bits + 7) / 8;
+    const unsigned char *row = d->cells + (long)q * stride;
+    int k;
+    for (k = 0; k <= nx; ++k) {
+        const int at = k * bits;
+        const unsigned long w = row[at >> 3] | ((unsigned long)row[(at >> 3) + 1] << 8) | ((unsigned long)row[(at >> 3) + 2] << 16);
+        col[k] = (int)((w >> (at & 7)) & ((1ul << bits) - 1));
+    }
+}
+
+/* l_j = num_j / den_j of facet j (-BIG where den_j <= tol), dx = x - io, dp = po - io; a folded
+ * odd facet is its even mirror's with the normal negated (exact: negation does not round). */
 static T facet_walk_ratio(const struct facet_walk *d, int nx, int j, const T dx[], const T dp[], T tol)
 {
-    const T *a = d->normals + (long)j * nx, outer = d->h_outer[j], inner = d->h_inner[j];
+    const int f = j >> WFOLD_OF(d);
+    const T *a = d->normals + (long)f * nx, outer = d->h_outer[f], inner = d->h_inner[f];
     T an = 0, ad = 0, num, den;
     int i;
     for (i = 0; i < nx; ++i) {
         an += a[i] * dx[i];
         ad += a[i] * dp[i];
+    }
+    if (j & WFOLD_OF(d)) {
+        an = -an;
+        ad = -ad;
     }
     num = an - inner;
     den = outer - inner + ad;
@@ -63,7 +85,7 @@ static T facet_walk_ratio(const struct facet_walk *d, int nx, int j, const T dx[
  * partial pivoting. The base weights are c - (P's alphas) and 1 - c - (O's). Writes alpha and
  * the cell's roles (role[0] = bp, role[1] = bo, role[2..] the others, as positions in col);
  * returns the smallest weight. */
-static T facet_walk_cell(const struct facet_walk *d, int nx, int p, const unsigned short col[], int drop, T c, T oc,
+static T facet_walk_cell(const struct facet_walk *d, int nx, int p, const int col[], int drop, T c, T oc,
                          const T rhs[], T alpha[], int role[])
 {
     const int nv = WVERTS_OF(d), no = d->nouter[p], nd = nx - 1;
@@ -129,35 +151,36 @@ static int facet_walk_face(const struct facet_walk *d, int nx, int p, int j, T l
                            T *c_out, T z[])
 {
     const int nv = WVERTS_OF(d), no = d->nouter[p];
-    const unsigned short (*cells)[nx + 1] = (const unsigned short (*)[nx + 1])d->cells;
     const T (*V)[nv][nx] = (const T (*)[nv][nx])d->vertices;
-    const T *a = d->normals + (long)j * nx;
+    const T *a = d->normals + (long)(j >> WFOLD_OF(d)) * nx;  /* (a mirror's |a_i| are the same) */
     const T c = l < 0 ? 0 : (l > 1 ? 1 : l), oc = 1 - c;
     T rhs[MAX_NX], alpha[MAX_NX], keep[MAX_NX], top = -BIG, amax = 0, score;
-    int i, k, q, drop = 0, cell = -1, role[MAX_NX + 1], roles[MAX_NX + 1];
+    int i, k, q, drop = 0, cell = -1, role[MAX_NX + 1], roles[MAX_NX + 1], col[MAX_NX + 1], best[MAX_NX + 1];
     for (i = 0; i < nx; ++i) rhs[i] = x[i] - c * po[i] - oc * io[i];
     for (i = 0; i < nx; ++i) {  /* the normal's largest entry: the coordinate left out */
         T m = a[i] < 0 ? -a[i] : a[i];
         if (i == 0 || m > amax) { amax = m; drop = i; }
     }
     for (q = d->cell_start[j]; q < d->cell_start[j + 1]; ++q) {  /* the cell with the largest smallest weight */
-        score = facet_walk_cell(d, nx, p, cells[q], drop, c, oc, rhs, alpha, role);
+        facet_walk_columns(d, nx, q, col);
+        score = facet_walk_cell(d, nx, p, col, drop, c, oc, rhs, alpha, role);
+        if (!(score == score)) score = -BIG;  /* a NaN (a singular cell in T) never wins */
         if (q == d->cell_start[j] || score > top) {
             top = score;
             cell = q;
             for (i = 0; i < nx - 1; ++i) keep[i] = alpha[i];
-            for (i = 0; i <= nx; ++i) roles[i] = role[i];
+            for (i = 0; i <= nx; ++i) {
+                roles[i] = role[i];
+                best[i] = col[i];
+            }
         }
     }
     if (!(cell >= 0 && top >= -TOLF && l >= -TOLF && l <= 1 + TOLF)) return 0;
-    {
-        const unsigned short *col = cells[cell];
-        for (i = 0; i < nx; ++i) {  /* z = c (bp + po) + the P alphas' e_k */
-            T s = c * V[p][col[roles[0]]][i] + c * po[i];
-            for (k = 0; k < nx - 1; ++k)
-                if (col[roles[2 + k]] < no) s += keep[k] * (V[p][col[roles[2 + k]]][i] - V[p][col[roles[0]]][i]);
-            z[i] = s;
-        }
+    for (i = 0; i < nx; ++i) {  /* z = c (bp + po) + the P alphas' e_k */
+        T s = c * V[p][best[roles[0]]][i] + c * po[i];
+        for (k = 0; k < nx - 1; ++k)
+            if (best[roles[2 + k]] < no) s += keep[k] * (V[p][best[roles[2 + k]]][i] - V[p][best[roles[0]]][i]);
+        z[i] = s;
     }
     if (!(c > 0))
         for (i = 0; i < nx; ++i) z[i] = 0;
@@ -195,14 +218,17 @@ static int facet_walk_solve(const struct facet_walk *d, int nx, int p, const T x
         if (r > best) { best = r; j = s; }
     }
     evals = d->nstart[p];
-    while (up && moves < WSTEPS_OF(d) && evals + (nbr_start[j + 1] - nbr_start[j]) <= WEVALS_OF(d)) {
-        const int first = nbr_start[j], deg = nbr_start[j + 1] - first;
+    while (up && moves < WSTEPS_OF(d)) {
+        const int f = j >> WFOLD_OF(d), flip = j & WFOLD_OF(d);  /* a mirror's neighbours: k ^ 1 */
+        const int first = nbr_start[f], deg = nbr_start[f + 1] - first;
         T r;
+        if (evals + deg > WEVALS_OF(d)) break;
         runner = j;
         top = -BIG;
         for (k = 0; k < deg; ++k) {  /* the first best neighbour */
-            r = facet_walk_ratio(d, nx, d->nbr[first + k], dx, dp, tol);
-            if (k == 0 || r > top) { top = r; runner = d->nbr[first + k]; }
+            const int nk = d->nbr[first + k] ^ flip;
+            r = facet_walk_ratio(d, nx, nk, dx, dp, tol);
+            if (k == 0 || r > top) { top = r; runner = nk; }
         }
         evals += deg;
         up = top > best;

@@ -118,9 +118,8 @@ def crazyflie_controller(N: int = 800, stand_in: bool = False):
     the one the experiment flies, the robust safe saturated LQR of ``icjax.quadrotor.designs`` on
     the rate model (n = 6); with ``stand_in=True`` the safe IC per axis of
     `icjax.quadrotor.axis_problems` (double integrators, n = 4) with the low-gain weights
-    ``(Q, 10 R)`` of ``AXIS_WEIGHTS`` (as tests/axes.py). The rate model's IC solves its LP by the
-    active set, whose C step needs more than the probe's 16 kB of stack (the firmware's
-    stabilizer task has 1800 B) and 117 % of the period at its pivot cap: not flown here.
+    ``(Q, 10 R)`` of ``AXIS_WEIGHTS`` (as tests/axes.py). The rate model's IC and eIC run on the
+    bench by the facet walk (``experiments/embedded_crazyflie.py --rate``).
     ``(controller, source)``, ``source`` naming which."""
     from icjax import quadrotor as q
 
@@ -543,14 +542,27 @@ def compare(
             f"C and JAX ({dtype.__name__}) inputs differ by {err[i]:.3g} of the bound at {len(bad)} vectors, "
             f"e.g. {i}: C {run.u[i]}, JAX {u_jax[i]}, status C {run.status[i]} JAX {s_jax[i]}"
         )
-    assert len(mismatch) <= max_status_mismatch, f"status bits differ at {len(mismatch)} vectors: {report}"
+    other = np.setdiff1d(mismatch, report["fallbacks"])  # the fallbacks were counted above
+    assert len(other) <= max_status_mismatch, f"status bits differ at {len(other)} vectors (besides fallbacks): {report}"
     return report
 
 
-def bench(ctrl, workdir, *, tol: float = 1e-5, max_status_mismatch: int = 0, tol64=None, max_ties: int = 0, **kwargs):
+def bench(
+    ctrl,
+    workdir,
+    *,
+    tol: float = 1e-5,
+    max_status_mismatch: int = 0,
+    tol64=None,
+    max_ties: int = 0,
+    max_fallbacks: int = 0,
+    **kwargs,
+):
     """`run_embedded` then `compare`: ``(run, report)``; raises on any broken claim."""
     run = run_embedded(ctrl, workdir, **kwargs)
-    return run, compare(run, ctrl, tol=tol, max_status_mismatch=max_status_mismatch, tol64=tol64, max_ties=max_ties)
+    return run, compare(
+        run, ctrl, tol=tol, max_status_mismatch=max_status_mismatch, tol64=tol64, max_ties=max_ties, max_fallbacks=max_fallbacks
+    )
 
 
 def ci() -> bool:

@@ -8,8 +8,8 @@ online, its C data and operation count) and registers its discovery in `METHODS`
   fixed cost, branch-free (DESIGN section 4);
 * ``"active_set"`` (`active_set`): the warm-started dual simplex with a pivot cap;
 * ``"facet_walk"`` (`facet_walk`): the closed form's data, ``c*`` by a certified ascent on the
-  facet graph instead of the full scan, a capped fallback that keeps the guarantees (JAX only:
-  no C template yet).
+  facet graph instead of the full scan, a capped fallback that keeps the guarantees; its C step
+  (icjax/_c/facet_walk.c) stores a cell as its vertex indices and solves the weights online.
 """
 
 from . import active_set, closed_form, facet_walk

@@ -99,11 +99,12 @@ class Pair(abc.ABC):
     # ------------------------------------------------------------------ C export
     @classmethod
     @abc.abstractmethod
-    def c_data(cls, ctrl) -> tuple[dict, dict]:
+    def c_data(cls, ctrl, precision: str = "double") -> tuple[dict, dict]:
         """For the C step of ``ctrl`` (whose pairs are all of this kind): the members of the kind's
         ``struct SOLVER`` (``icjax/_c/SOLVER.c``) in its declaration order, ``{member: value}``
         with a size (int), an array the member points at, or None (a null pointer), and the
-        arrays' C types ``{member: "int" | "unsigned char"}`` (default ``T``)."""
+        arrays' C types ``{member: "int" | "unsigned short" | "unsigned char"}`` (default ``T``);
+        ``precision`` is the export's (``"double"`` or ``"float"``: what the data must resolve)."""
 
     @classmethod
     @abc.abstractmethod

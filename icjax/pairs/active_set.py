@@ -111,7 +111,7 @@ class ActiveSetPair(Pair, PairPlan):
 
     # ------------------------------------------------------------------ C export
     @classmethod
-    def c_data(cls, ctrl):
+    def c_data(cls, ctrl, precision: str = "double"):
         """The members of ``struct active_set`` (icjax/_c/active_set.c): every set's rows padded
         to the largest (``0'x <= 1``), the cold bases and their inverses."""
         n = np.shape(ctrl.A)[0]

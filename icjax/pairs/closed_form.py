@@ -225,7 +225,7 @@ class InterpolationPair(Pair):
         return {"solver": self.SOLVER, "facets": self.n_facets, "cells": int(self.n_cells), "cells_total": self.n_cells_total}
 
     @classmethod
-    def c_data(cls, ctrl):
+    def c_data(cls, ctrl, precision: str = "double"):
         """The members of ``struct closed_form`` (icjax/_c/closed_form.c): the pairs' facets padded
         to a common count (padding is inert). With one cell per facet (``nc = 1``), cell ``j`` of
         pair ``p`` is at ``p nj + j`` and no cell selection is made (no weights, no starts, no

@@ -30,8 +30,20 @@ most 423 facets evaluated (mean 144 / 135 per axis) against 6.7k.
 The walk's data are the closed form's (`InterpolationPair`) plus the graph (``(J, D)`` facet
 indices, ``-1`` padding) and the start facets: `discover_walk` records them offline, the online
 solve is pure JAX (a ``while_loop``; ``c`` is then recomputed from the final facet outside the
-loop, so ``grad`` flows through ``l_j(x)`` as in the closed form). The C export of this kind is
-not written yet (`FacetWalkPair.c_data` raises).
+loop, so ``grad`` flows through ``l_j(x)`` as in the closed form). Where the final facet's
+certificate fails and its best neighbour's ratio ties with it within ``1e3 eps``, that
+neighbour's certificate is tried (near-parallel neighbours whose order rounding decides: seen
+in float32 on the rate model's sets). The walk is capped twice: ``max_steps`` moves and
+``max_evaluations`` facet ratios (the start facets, then each expanded facet's neighbours; an
+expansion that would pass it is not made): the second bounds the C step.
+
+The C step (icjax/_c/facet_walk.c, `FacetWalkPair.c_data`) is the same walk without a last
+facet (the C step keeps no state): CSR neighbours, every pair's real facets in one list, and a
+cell as its ``n + 1`` vertex indices (``unsigned short``) whose weights it solves online (the
+``n - 1`` in-plane coordinates without the normal's largest entry, Gaussian elimination with
+partial pivoting), so no per-cell real is stored: on the rate model's two-axis robust safe IC
+0.63 MB of flash where the closed form's cell tables alone are 2.7 MB
+(``results/crazyflie/rate/embedded.md``).
 """
 
 from __future__ import annotations
@@ -42,7 +54,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.spatial import ConvexHull, QhullError
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from .._linalg import matvec
 from .._validate import tolerance
@@ -315,7 +327,7 @@ class FacetWalkPair(Pair):
         }
 
     @classmethod
-    def c_data(cls, ctrl):
+    def c_data(cls, ctrl, precision: str = "double"):
         """The members of ``struct facet_walk`` (icjax/_c/facet_walk.c): every pair's real
         facets in one list (no padding to the largest pair), the graph and the cells as
         compressed rows over it (a cell as its ``n + 1`` vertex indices, no reals: the C solves
@@ -327,6 +339,7 @@ class FacetWalkPair(Pair):
         S = max(np.shape(q.start)[0] for q in pairs)
         NV = max(np.shape(q.vertices)[0] for q in pairs)
         NR = max(np.shape(s_.g)[0] for s_ in ctrl.sets)
+        sets = [(np.asarray(s_.F), np.asarray(s_.g)) for s_ in ctrl.sets]
         limits = {(q.max_evaluations, q.max_steps) for q in pairs}
         if len(limits) != 1:
             raise ValueError(
@@ -334,28 +347,35 @@ class FacetWalkPair(Pair):
             )
         (evals, steps) = limits.pop()
         # one list of facets, pair after pair (ids offset by the facets before), and likewise
-        # of neighbours and cells
+        # of neighbours and cells; where every pair is centrally symmetric, mirror facets are
+        # numbered 2h, 2h + 1 and only the even one's reals and neighbours are stored
+        layouts = [_layout(q, 1e-7 if precision == "float" else 1e-13) for q in pairs]
+        fold = all(lay.mirror is not None for lay in layouts)
         facets, nbr_start, nbr, cell_start, cells, start = [], [], [], [], [], []
         base = used_n = used_c = 0
-        for q in pairs:
-            nb = np.asarray(q.neighbours)
-            real = np.flatnonzero(np.any(np.asarray(q.pair.normals) != 0, axis=1))
-            if not np.array_equal(real, np.arange(len(real))):
-                raise ValueError("export_c: the facet walk's padding facets must come last")
-            nb = nb[real]
+        for q, lay in zip(pairs, layouts):
+            order = _mirror_order(lay.mirror) if fold else np.arange(lay.count)
+            new = np.empty_like(order)
+            new[order] = np.arange(len(order))
+            stored = order[0::2] if fold else order  # the facets whose reals and lists are kept
+            nb = lay.neighbours[stored]
             degree = np.sum(nb >= 0, axis=1)
-            nbr.append(base + nb[nb >= 0])  # row by row: each facet's real neighbours, in order
+            nbr.append(base + new[nb[nb >= 0]])  # row by row: each facet's real neighbours, in order
             nbr_start.append(used_n + np.concatenate([[0], np.cumsum(degree)])[:-1])
             used_n += int(degree.sum())
-            first, count = np.asarray(q.pair.cell_start)[real], np.asarray(q.pair.cell_count)[real]
-            take = np.concatenate([np.arange(f, f + k) for f, k in zip(first, count)]).astype(int)
-            cells.append(np.asarray(q.cell_columns)[take])
+            count = lay.cell_count[order]
+            take = np.concatenate([np.arange(f, f + k) for f, k in zip(lay.cell_start[order], count)]).astype(int)
+            cols = np.asarray(q.cell_columns)[take]
+            outer = cols < q.n_outer
+            if not np.all(np.any(outer, axis=1) & np.any(~outer, axis=1)):  # the C's bases need both
+                raise ValueError("export_c: a facet walk cell lacks a vertex of one of its two sets")
+            cells.append(cols)
             cell_start.append(used_c + np.concatenate([[0], np.cumsum(count)])[:-1])
             used_c += take.size
-            facets.append(tuple(np.asarray(v)[real] for v in (q.pair.normals, q.pair.h_outer, q.pair.h_inner)))
-            start.append(_pad(base + np.asarray(q.start), (S,), base + np.asarray(q.start)[0]))
-            base += len(real)
-        sets = [(np.asarray(s_.F), np.asarray(s_.g)) for s_ in ctrl.sets]
+            facets.append(tuple(np.asarray(v)[stored] for v in (q.pair.normals, q.pair.h_outer, q.pair.h_inner)))
+            start.append(_pad(base + new[np.asarray(q.start)], (S,), base + new[np.asarray(q.start)[0]]))
+            base += lay.count
+        cells = np.concatenate(cells)
         members = dict(
             wj=base,
             wstarts=S,
@@ -364,6 +384,8 @@ class FacetWalkPair(Pair):
             wevals=int(evals),
             wsteps=int(steps),
             wcells=int(max(np.max(np.asarray(q.pair.cell_count)) for q in pairs)),
+            wfold=int(fold),
+            wbits=_index_bits(NV),
             normals=np.concatenate([f[0] for f in facets]),
             h_outer=np.concatenate([f[1] for f in facets]),
             h_inner=np.concatenate([f[2] for f in facets]),
@@ -373,19 +395,19 @@ class FacetWalkPair(Pair):
             start=np.stack(start),
             nstart=np.asarray([np.shape(q.start)[0] for q in pairs], np.int32),
             cell_start=np.concatenate([*cell_start, [used_c]]),
-            cells=np.concatenate(cells),
+            cells=_pack(cells, _index_bits(NV)),
             vertices=np.stack([_pad(q.vertices, (NV,), 0) for q in pairs]),
             nouter=np.asarray([q.n_outer for q in pairs], np.int32),
             setf=np.stack([np.vstack([F, np.zeros((NR - len(g), n))]) for F, g in sets]),
             setg=np.stack([np.concatenate([g, np.ones(NR - len(g))]) for _, g in sets]),
         )
-        index = ("nbr_start", "nbr", "start", "cell_start", "cells")
+        index = ("nbr_start", "nbr", "start", "cell_start")
         for key in index:
             top = int(np.max(members[key], initial=0))
             if top > 0xFFFF or np.min(members[key], initial=0) < 0:
                 raise ValueError(f"export_c: the facet walk's {key} needs indices up to {top}, over the 65535 of unsigned short")
             members[key] = np.asarray(members[key], np.int64)
-        return members, {**{key: "unsigned short" for key in index}, "nstart": "int", "nouter": "int"}
+        return members, {**{key: "unsigned short" for key in index}, "cells": "unsigned char", "nstart": "int", "nouter": "int"}
 
     @classmethod
     def c_operations(cls, ctrl) -> np.ndarray:
@@ -393,8 +415,9 @@ class FacetWalkPair(Pair):
         most ``E`` facet ratios, ``E`` the cap (``max_evaluations``, not below the start
         facets) or, where smaller, the start facets and every facet's neighbours once (the
         ascent expands each facet at most once) or ``max_steps + 1`` expansions of the largest
-        degree; the certificate at the final facet and at its best neighbour (each over the most
-        cells of one facet); then the costlier of the decomposition and the fallback's rows."""
+        degree; the certificates at the final facet and at its best neighbour (their cells at
+        most the most of two neighbouring facets); then the costlier of the decomposition and
+        the fallback's rows."""
         n = np.shape(ctrl.A)[0]
         d = n - 1
         NR = max(np.shape(s_.g)[0] for s_ in ctrl.sets)
@@ -408,7 +431,12 @@ class FacetWalkPair(Pair):
             )
         E = max(walks)
         steps = max(q.max_steps for q in ctrl.pairs)
-        C = int(max(np.max(np.asarray(q.pair.cell_count)) for q in ctrl.pairs))
+        # the cells of the two certificates: the final facet's and at most one neighbour's
+        C2 = 0
+        for q in ctrl.pairs:
+            nb, count = np.asarray(q.neighbours), np.asarray(q.pair.cell_count)
+            both = np.where(nb >= 0, count[:, None] + count[np.maximum(nb, 0)], count[:, None])
+            C2 = max(C2, int(both.max(initial=0)))
         rows = NR * operations(mul=n, add=n + 1, cmp=1)  # one set's rows
         ops = operations(add=2 * n, mul=1) + rows  # x - io, po - io, tol; c = 0?
         ops = ops + E * operations(mul=2 * n, add=2 * n + 3, div=1, cmp=2)  # the ratios and their maxima
@@ -416,14 +444,78 @@ class FacetWalkPair(Pair):
         elim = sum((d - 1 - k) * (operations(div=1) + (d - k) * operations(mul=1, add=1)) for k in range(d))
         back = sum((d - 1 - i) * operations(mul=1, add=1) + operations(div=1) for i in range(d))
         cell = d * operations(mul=2, add=2) + operations(add=d * d) + operations(cmp=d * d) + elim + back
-        cell = cell + operations(add=d, cmp=d + 2)  # base weights, their minimum, the best cell
-        # one facet's certificate: clip, rhs, the dropped coordinate, its cells, the test
-        face = operations(cmp=2, add=1) + n * operations(mul=2, add=2) + operations(cmp=2 * n) + C * cell
-        face = face + operations(cmp=3, add=1)
-        ops = ops + 2 * face + operations(add=1, cmp=1)  # the final facet's, the tie, the runner's
+        cell = cell + operations(add=d, cmp=d + 3)  # base weights, their minimum, NaN?, the best cell
+        # a facet's certificate: clip, rhs, the dropped coordinate, the test; and its cells
+        face = operations(cmp=2, add=1) + n * operations(mul=2, add=2) + operations(cmp=2 * n) + operations(cmp=3, add=1)
+        ops = ops + 2 * face + C2 * cell + operations(add=1, cmp=1)  # the final facet's, the tie, the runner's
         decompose = n * (operations(mul=2, add=1) + d * operations(mul=1, add=2)) + operations(cmp=1)
         fallback = operations(add=n) + rows
         return ops + np.maximum(decompose, fallback)
+
+
+class _Layout(NamedTuple):
+    """A pair's real facets for the C export: their count, neighbours (``-1`` padded), cells
+    (start and count in the flat list) and mirror map (None unless centrally symmetric)."""
+
+    count: int
+    neighbours: np.ndarray
+    cell_start: np.ndarray
+    cell_count: np.ndarray
+    mirror: np.ndarray | None
+
+
+def _layout(q: "FacetWalkPair", rel: float) -> _Layout:
+    """The real facets of ``q`` (padding facets, zero normals, must come last) and, where ``P``
+    and ``O`` are centrally symmetric, the mirror of each facet: the facet ``m(j)`` with
+    ``a_m = -a_j`` and the same support values to ``rel`` (relative: the C's folded facet
+    carries its mirror's reals, so ``rel`` is below the export's rounding), an involution
+    without fixed point whose neighbours are the mirrors of ``j``'s (else None: no folding)."""
+    normals = np.asarray(q.pair.normals, float)
+    real = np.flatnonzero(np.any(normals != 0, axis=1))
+    if not np.array_equal(real, np.arange(len(real))):
+        raise ValueError("export_c: the facet walk's padding facets must come last")
+    J = len(real)
+    a, nb = normals[:J], np.asarray(q.neighbours)[:J]
+    layout = _Layout(J, nb, np.asarray(q.pair.cell_start)[:J], np.asarray(q.pair.cell_count)[:J], None)
+    dist, m = cKDTree(a).query(-a)
+    h = [np.asarray(v, float)[:J] for v in (q.pair.h_outer, q.pair.h_inner)]
+    same = all(np.all(np.abs(v[m] - v) <= rel * (1 + np.abs(v))) for v in h)
+    if not (J % 2 == 0 and np.all(dist <= rel) and same and np.array_equal(m[m], np.arange(J)) and np.all(m != np.arange(J))):
+        return layout
+    for j in range(J):
+        if set(nb[m[j]][nb[m[j]] >= 0].tolist()) != set(m[nb[j][nb[j] >= 0]].tolist()):
+            return layout
+    return layout._replace(mirror=m)
+
+
+def _mirror_order(mirror: np.ndarray) -> np.ndarray:
+    """Old facet ids in the folded order: each facet (by increasing id) then its mirror."""
+    order, seen = [], np.zeros(len(mirror), bool)
+    for j in range(len(mirror)):
+        if not seen[j]:
+            order += [j, int(mirror[j])]
+            seen[j] = seen[mirror[j]] = True
+    return np.asarray(order)
+
+
+def _index_bits(count: int) -> int:
+    """Bits of a vertex index below ``count``."""
+    return max(1, int(np.ceil(np.log2(max(count, 2)))))
+
+
+def _pack(cells: np.ndarray, bits: int) -> np.ndarray:
+    """The cells' vertex indices, ``bits`` each, little-endian in ``ceil((n+1) bits / 8)`` bytes
+    per cell (facet_walk.c's ``facet_walk_columns``), and two zero bytes after the last cell
+    (a 24-bit read of its last index stays inside the array)."""
+    K, width = cells.shape
+    stride = (width * bits + 7) // 8
+    value = np.zeros(K, dtype=object)
+    for k in range(width):
+        value = value + (cells[:, k].astype(object) << (k * bits))
+    out = np.zeros(K * stride + 2, np.int64)
+    for b in range(stride):
+        out[np.arange(K) * stride + b] = [int(v >> (8 * b)) & 0xFF for v in value]
+    return out
 
 
 #: discovery of the walk: every vertex of both sets (the closed form's and the graph's)
