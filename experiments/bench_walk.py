@@ -133,7 +133,32 @@ def vehicle(runs: int, seed: int = 0) -> dict:
         "runs_with_e_outside_W": int(np.sum(ext["W"][:, 0] > 0)),
         "most_moves_in_a_step": int(np.max(ext["pivots"])),
         "mean_J": float(np.mean(np.asarray(summary.cost))),
+        "scenarios": scenarios(ic.controller, plant, output),
     }
+
+
+def scenarios(ctrl, plant, output) -> dict:
+    """The authors' step and the figure-eight (with the study's gusts, key 5) on the nonlinear
+    cascade from hover, as ``experiments/crazyflie.py`` flies them: the steps that took the
+    walk's fallback (``MAX_PIVOTS``), the violations of X and U, J."""
+    model, M = quadrotor.design_model("rate"), FAMILY["M"]
+    cases = {
+        "step": (icjax.references.crazyflie_step(M, 0.01), None),
+        "figure-eight": (icjax.references.figure_eight(M, 0.01), np.asarray(quadrotor.gusts(jax.random.key(5), M))),
+    }
+    x0 = np.asarray(model.state(quadrotor.hover_state()))
+    out = {}
+    for name, (r, w) in cases.items():
+        r = np.asarray(model.reference(r))
+        tr = icjax.simulate(ctrl, x0, r, w=w, plant=plant, output=output)
+        s = icjax.summarize(tr, r, ctrl)
+        out[name] = {
+            "fallback_steps": int(np.sum((np.asarray(tr.status) & int(icjax.Status.MAX_PIVOTS)) != 0)),
+            "violation_x": float(s.violation_x),
+            "violation_u": float(s.violation_u),
+            "J": float(s.cost),
+        }
+    return out
 
 
 def to_markdown(rows, meta, argv, fleet=None) -> str:
@@ -180,7 +205,13 @@ def to_markdown(rows, meta, argv, fleet=None) -> str:
                 f"{fleet['seconds']:.0f} s): runs violating X or U {fleet['runs_violating_X_or_U']}, steps that took "
                 f"the fallback {fleet['steps_with_fallback']} (in {fleet['runs_with_fallback']} runs), runs whose "
                 f"mismatch left W {fleet['runs_with_e_outside_W']}, the most moves of one step (both axes) "
-                f"{fleet['most_moves_in_a_step']}, mean J {fleet['mean_J']:.4g}.",
+                f"{fleet['most_moves_in_a_step']}, mean J {fleet['mean_J']:.4g}. From hover, "
+                + "; ".join(
+                    f"{name}: fallback steps {v['fallback_steps']}, X violation {v['violation_x']:.2g}, "
+                    f"U violation {v['violation_u']:.2g}, J {v['J']:.4g}"
+                    for name, v in fleet["scenarios"].items()
+                )
+                + ".",
                 "",
             ]
         )

@@ -44,6 +44,7 @@ import icjax  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 from icjax import _qemu as harness  # noqa: E402  (the QEMU bench)
 from icjax.reporting import machine as base_machine  # noqa: E402
+from icjax.reporting import markdown_table  # noqa: E402
 
 CLOCK_HZ, PERIOD_S = 168e6, 0.01  # the Crazyflie 2.x's STM32F405; the position loop at 100 Hz
 TASK_STACK = 3 * 150 * 4  # bytes: STABILIZER_TASK_STACKSIZE = 3 * configMINIMAL_STACK_SIZE words (see SOURCES)
@@ -287,12 +288,44 @@ Status bits set (1 saturated, 2 infeasible, 4 filtered, 8 empty): {d["status_bit
 """
 
 
+def _summary(runs: list) -> str:
+    """One row per controller: flash, RAM, stack, the worst case and its share of the period,
+    QEMU's instructions, the accuracy and the fallbacks (the sections below give the details)."""
+    header = [
+        "controller",
+        "flash [B]",
+        "RAM + stack [B]",
+        "worst-case operations",
+        "cycle model: share of 10 ms",
+        "QEMU instructions mean / max",
+        "C vs float64 law (untied)",
+        "C-only fallbacks",
+    ]
+    rows = []
+    for d in runs:
+        c, b, ins, a = d["controller_object"], d["budget"], d["instructions"], d["accuracy"]
+        rows.append(
+            [
+                d["controller"].split(" (")[0].replace("icjax.quadrotor.", ""),
+                str(c["flash"]),
+                str(c["ram"] + d["stack_measured"]),
+                str(sum(d["operations"].values())),
+                f"{100 * b['fraction']:.1f} %",
+                f"{ins['mean']:.0f} / {ins['max']:.0f}",
+                f"{a['compensated_vs_jax64']['max_untied']:.1e}",
+                f"{len(a.get('fallbacks', []))} of {d['vectors']}",
+            ]
+        )
+    return "## Summary\n\n" + "\n".join(markdown_table(header, rows)) + "\n\n"
+
+
 def write(runs: list, out, meta: dict):
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "embedded.json").write_text(json.dumps({"meta": meta, "sources": SOURCES, "runs": runs}, indent=2, default=float))
     m = meta
-    text = f"""# The Crazyflie's two-axis controller on the STM32F405 (Cortex-M4F, 168 MHz)
+    text = (
+        f"""# The Crazyflie's two-axis controller on the STM32F405 (Cortex-M4F, 168 MHz)
 
 `{m["command"]}` on {m["date"]} ({m["platform"]}, {m["cpus"]} CPUs; {m["arm-none-eabi-gcc"]}; {m["qemu-system-arm"]};
 host {m["host cc"]}; JAX {m["jax"]}).
@@ -321,7 +354,10 @@ Context (where each number comes from):
   the experiment's robust IC (302 and 208 facets, 230 and 139 filter rows); both now pass over
   facets and rows twice instead.
 
-""" + "\n".join(_section(d) for d in runs)
+"""
+        + _summary(runs)
+        + "\n".join(_section(d) for d in runs)
+    )
     (out / "embedded.md").write_text(text)
 
 

@@ -144,11 +144,12 @@ static T facet_walk_cell(const struct facet_walk *d, int nx, int p, const int co
 }
 
 /* The certificate at facet j of pair p with l = l_j: c = l clipped to [0, 1] and the best of j's
- * cells at c (the largest smallest weight); certified where that weight is >= -TOLF and l lies in
- * [0, 1] (within TOLF): then x is in c (P + po) + (1 - c)(O + io), so c = c*, and z (0 at c = 0)
+ * cells at c (the largest smallest weight); certified where that weight is >= -tol (the pair's
+ * tolerance: the weights' rounding grows with the sets' size) and l lies in [0, 1] (within
+ * TOLF, l is dimensionless): then x is in c (P + po) + (1 - c)(O + io), so c = c*, and z (0 at c = 0)
  * and c are written. Returns whether certified. */
 static int facet_walk_face(const struct facet_walk *d, int nx, int p, int j, T l, const T x[], const T po[], const T io[],
-                           T *c_out, T z[])
+                           T tol, T *c_out, T z[])
 {
     const int nv = WVERTS_OF(d), no = d->nouter[p];
     const T (*V)[nv][nx] = (const T (*)[nv][nx])d->vertices;
@@ -175,7 +176,7 @@ static int facet_walk_face(const struct facet_walk *d, int nx, int p, int j, T l
             }
         }
     }
-    if (!(cell >= 0 && top >= -TOLF && l >= -TOLF && l <= 1 + TOLF)) return 0;
+    if (!(cell >= 0 && top >= -tol && l >= -TOLF && l <= 1 + TOLF)) return 0;
     for (i = 0; i < nx; ++i) {  /* z = c (bp + po) + the P alphas' e_k */
         T s = c * V[p][best[roles[0]]][i] + c * po[i];
         for (k = 0; k < nx - 1; ++k)
@@ -237,8 +238,8 @@ static int facet_walk_solve(const struct facet_walk *d, int nx, int p, const T x
     /* best is l_j of the final facet; its best neighbour (the runner) is tried where j's
      * certificate fails and their ratios tie within TOLF: near-parallel neighbours whose order
      * rounding decides */
-    if (facet_walk_face(d, nx, p, j, best, x, po, io, c_out, z)) return 1;
-    if (runner >= 0 && runner != j && top >= best - TOLF && facet_walk_face(d, nx, p, runner, top, x, po, io, c_out, z))
+    if (facet_walk_face(d, nx, p, j, best, x, po, io, tol, c_out, z)) return 1;
+    if (runner >= 0 && runner != j && top >= best - TOLF && facet_walk_face(d, nx, p, runner, top, x, po, io, tol, c_out, z))
         return 1;
     for (i = 0; i < nx; ++i) {
         dx[i] = x[i] - po[i];

@@ -197,15 +197,17 @@ def _ratios(pair: InterpolationPair, js, x, outer_offset, inner_offset, tol):
 
 def _face(pair: InterpolationPair, j, x, outer_offset, inner_offset, tol, unit):
     """``(c, z, certified)`` at facet ``j``: ``c = l_j`` clipped to ``[0, 1]`` and the best of its
-    cells there; certified where that cell's weights are all ``>= -unit`` and ``l_j`` lies in
+    cells there; certified where that cell's weights are all ``>= -tol`` and ``l_j`` lies in
     ``[0, 1]`` (within ``unit``): then ``x`` is in ``c (P + p) + (1 - c)(O + o)``, so ``c = c*``."""
     l_j = _ratios(pair, jnp.reshape(j, (1,)), x, outer_offset, inner_offset, tol)[0]
     c = jnp.clip(l_j, 0.0, 1.0)
     z, weight = decompose_on_facet(pair, j, c, x, outer_offset, inner_offset, weight=True)
     # The cell's system is consistent only at c = l_j (x on facet j's hyperplane at level c), so a
-    # clipped l_j (x beyond P + p, or l_j < 0) certifies nothing whatever the weights. The weights
-    # and l_j are dimensionless: their tolerance does not grow with the sets.
-    certified = (weight >= -unit) & (l_j >= -unit) & (l_j <= 1.0 + unit)
+    # clipped l_j (x beyond P + p, or l_j < 0) certifies nothing whatever the weights. l_j is
+    # dimensionless (1e3 eps); the weights are pinv @ rhs, whose rounding grows with |rhs|, up to
+    # the sets' size: they get the pair's tolerance (1e3 eps tol_scale). Measured: on the authors'
+    # step a float64 weight of -2.27e-13 at the optimum (HiGHS's c and z), beyond 1e3 eps.
+    certified = (weight >= -tol) & (l_j >= -unit) & (l_j <= 1.0 + unit)
     return c, jnp.where(c > 0.0, z, jnp.zeros_like(x)), certified
 
 
