@@ -157,6 +157,7 @@ static int facet_walk_face(const struct facet_walk *d, int nx, int p, int j, T l
     const T c = l < 0 ? 0 : (l > 1 ? 1 : l), oc = 1 - c;
     T rhs[MAX_NX], alpha[MAX_NX], keep[MAX_NX], top = -BIG, amax = 0, score;
     int i, k, q, drop = 0, cell = -1, role[MAX_NX + 1], roles[MAX_NX + 1], col[MAX_NX + 1], best[MAX_NX + 1];
+    for (i = 0; i < MAX_NX; ++i) keep[i] = alpha[i] = 0;  /* (GCC cannot tell that keep is set before use) */
     for (i = 0; i < nx; ++i) rhs[i] = x[i] - c * po[i] - oc * io[i];
     for (i = 0; i < nx; ++i) {  /* the normal's largest entry: the coordinate left out */
         T m = a[i] < 0 ? -a[i] : a[i];
@@ -235,11 +236,12 @@ static int facet_walk_solve(const struct facet_walk *d, int nx, int p, const T x
         up = top > best;
         if (up) { j = runner; best = top; ++moves; }
     }
-    /* best is l_j of the final facet; its best neighbour (the runner) is tried where j's
-     * certificate fails and their ratios tie within TOLF: near-parallel neighbours whose order
-     * rounding decides */
+    /* best is l_j of the final facet; in single precision its best neighbour (the runner) is
+     * tried where j's certificate fails and their ratios tie within TOLF: near-parallel
+     * neighbours whose order float rounding decides (as walk_pair in float32) */
     if (facet_walk_face(d, nx, p, j, best, x, po, io, tol, c_out, z)) return 1;
-    if (runner >= 0 && runner != j && top >= best - TOLF && facet_walk_face(d, nx, p, runner, top, x, po, io, tol, c_out, z))
+    if (sizeof(T) <= 4 && runner >= 0 && runner != j && top >= best - TOLF
+        && facet_walk_face(d, nx, p, runner, top, x, po, io, tol, c_out, z))
         return 1;
     for (i = 0; i < nx; ++i) {
         dx[i] = x[i] - po[i];

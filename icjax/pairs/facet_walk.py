@@ -269,12 +269,17 @@ def walk_pair(walk: "FacetWalkPair", outer, outer_offset, inner, inner_offset, x
     zero = jnp.zeros((), jnp.int32)
     state = (j0, best0, zero, jnp.ones((), bool), e0, -jnp.ones((), jnp.int32), jnp.asarray(-jnp.inf, x.dtype))
     j, best, moves, _, evals, runner, top = jax.lax.while_loop(going, step, state)
-    # The certificate at the final facet, else at its best neighbour where their ratios tie
-    # within 1e3 eps (near-parallel neighbours whose order rounding decides: seen in float32).
+    # The certificate at the final facet, else (in single precision) at its best neighbour where
+    # their ratios tie within 1e3 eps: near-parallel neighbours whose order float32 rounding
+    # decides (seen on the rate model's sets; the C step, in float, does the same). In double the
+    # ties are 1e9 times narrower and the second decomposition would halve the batched rate.
     unit = 1e3 * jnp.finfo(x.dtype).eps
     c_j, z_j, cert_j = _face(pair, j, x, outer_offset, inner_offset, tol, unit)
-    c_r, z_r, cert_r = _face(pair, jnp.maximum(runner, 0), x, outer_offset, inner_offset, tol, unit)
-    use_r = ~cert_j & (runner >= 0) & (runner != j) & (top >= best - unit) & cert_r
+    if jnp.finfo(x.dtype).bits > 32:
+        c_r, z_r, use_r = c_j, z_j, jnp.zeros((), bool)
+    else:
+        c_r, z_r, cert_r = _face(pair, jnp.maximum(runner, 0), x, outer_offset, inner_offset, tol, unit)
+        use_r = ~cert_j & (runner >= 0) & (runner != j) & (top >= best - unit) & cert_r
     c_walk, z_face = jnp.where(use_r, c_r, c_j), jnp.where(use_r, z_r, z_j)
     final = jnp.where(use_r, runner, j)
     certified = at_zero | cert_j | use_r  # (a walk stopped by the cap may still end optimal)
