@@ -444,8 +444,9 @@ def test_operation_counts_bound_the_code(name, tmp_path):
     assert counts.max(axis=0).sum() > 0.25 * bound.sum()  # not vacuous: much of the code ran
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(GXX is None, reason="no C++ compiler on this machine")
-@pytest.mark.parametrize("name", ["3d-IC-walk-safe", pytest.param("2d-eIC-walk", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("name", ["3d-IC-walk-safe", "2d-eIC-walk"])
 def test_operation_counts_bound_the_walk(name, tmp_path):
     """The facet walk's loops are bounded, not fixed: its count bounds every state's; on the
     states beyond the domain (no certificate, the fallback's rows) the rows, the start facets and
