@@ -506,8 +506,12 @@ def _mirror_order(mirror: np.ndarray) -> np.ndarray:
 
 
 def _index_bits(count: int) -> int:
-    """Bits of a vertex index below ``count``."""
-    return max(1, int(np.ceil(np.log2(max(count, 2)))))
+    """Bits of a vertex index below ``count`` (at most 16: the C reads an index from three
+    bytes)."""
+    bits = max(1, int(np.ceil(np.log2(max(count, 2)))))
+    if bits > 16:
+        raise ValueError(f"export_c: the facet walk's pairs have {count} vertices, over the 65536 its cells can index")
+    return bits
 
 
 def _pack(cells: np.ndarray, bits: int) -> np.ndarray:
