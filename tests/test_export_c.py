@@ -82,10 +82,13 @@ def _cases():
 
 
 CASES = [(f"{name}{'-safe' if safe else ''}", design, r, safe) for name, design, r in _cases() for safe in (False, True)]
+#: the closed loops: the walk's safe variants only (its C solve is the same with and without the
+#: filter; its unsafe variants run in the randomised test)
+LOOPS = [c for c in CASES if not c[0].endswith("-walk")]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name,design,r,safe", CASES, ids=[c[0] for c in CASES])
+@pytest.mark.parametrize("name,design,r,safe", LOOPS, ids=[c[0] for c in LOOPS])
 def test_c_closed_loop_equals_simulate(name, design, r, safe, tmp_path):
     """Double: inputs and states equal icjax.simulate to 1e-9, the status bits equal its flags;
     from a start near the boundary of Omega_v so that saturation and the filter act."""

@@ -96,18 +96,16 @@ def facet_graph(normals: np.ndarray, hull: ConvexHull) -> np.ndarray:
     From the simplicial facets of its `minkowski_hull` and their neighbours, each simplex mapped
     to the facet of ``normals`` it lies on (`discover_pair`'s order)."""
     eq = hull.equations[:, :-1] / np.linalg.norm(hull.equations[:, :-1], axis=1, keepdims=True)
-    owner = np.argmax(eq @ normals.T, axis=1)
+    owner = cKDTree(normals).query(eq)[1]  # the nearest unit normal: the largest dot product
     if np.min(np.sum(eq * normals[owner], axis=1)) < 1 - 1e-9:
         raise ValueError("facet walk: a simplex of the Minkowski sum's hull matches no facet")
-    around = [set() for _ in range(len(normals))]
-    for s, nbrs in enumerate(hull.neighbors):
-        for t in nbrs:
-            if owner[s] != owner[t]:
-                around[owner[s]].add(int(owner[t]))
-    D = max(1, max(len(a) for a in around))
-    out = np.full((len(normals), D), -1, dtype=np.int32)
-    for j, a in enumerate(around):
-        out[j, : len(a)] = sorted(a)
+    nbrs = np.asarray(hull.neighbors)
+    edges = np.stack([np.repeat(owner, nbrs.shape[1]), owner[nbrs].ravel()], axis=1)
+    edges = np.unique(edges[edges[:, 0] != edges[:, 1]], axis=0)  # sorted by facet, then neighbour
+    degree = np.bincount(edges[:, 0], minlength=len(normals))
+    out = np.full((len(normals), max(1, int(degree.max(initial=0)))), -1, dtype=np.int32)
+    slot = np.arange(len(edges)) - np.concatenate([[0], np.cumsum(degree)[:-1]])[edges[:, 0]]
+    out[edges[:, 0], slot] = edges[:, 1]
     return out
 
 
