@@ -19,7 +19,10 @@ runs and parses. Claims:
    N = 800 are also held to 1e-5 of the float64 law (the exact law of the same vectors; the
    compensated feedforward sum keeps the C there, 5e-7 where neither the clip nor the filter
    acts), which arbitrates where the float32 JAX law's own rounding (~1e-5 at N = 800) is the
-   larger, and ties of the optimum that float32 resolves the other way are counted;
+   larger, and ties of the optimum that float32 resolves the other way are counted; the rate
+   model's IC by the facet walk (its cells' weights solved online in float32) is held to 5e-5,
+   and a vector where the C alone took the walk's fallback (float32 rounding left its walk
+   without a certificate: the outer law, flagged MAX_PIVOTS) is counted, at most 1 %;
 4. the step's stack, painted and scanned on the device, is within GCC's static bound
    (`icjax.embedded.footprint`, -fcallgraph-info): 216 B for the stand-in two axes, of the 1800 B the
    Crazyflie firmware gives its whole stabilizer task.
