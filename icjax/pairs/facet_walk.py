@@ -30,20 +30,20 @@ most 423 facets evaluated (mean 144 / 135 per axis) against 6.7k.
 The walk's data are the closed form's (`InterpolationPair`) plus the graph (``(J, D)`` facet
 indices, ``-1`` padding) and the start facets: `discover_walk` records them offline, the online
 solve is pure JAX (a ``while_loop``; ``c`` is then recomputed from the final facet outside the
-loop, so ``grad`` flows through ``l_j(x)`` as in the closed form). Where the final facet's
-certificate fails and its best neighbour's ratio ties with it within ``1e3 eps``, that
-neighbour's certificate is tried (near-parallel neighbours whose order rounding decides: seen
-in float32 on the rate model's sets). The walk is capped twice: ``max_steps`` moves and
+loop, so ``grad`` flows through ``l_j(x)`` as in the closed form). In single precision, where
+the final facet's certificate fails and its best neighbour's ratio ties with it within
+``1e3 eps``, that neighbour's certificate is tried (near-parallel neighbours whose order float32
+rounding decides, seen on the rate model's sets). The walk is capped twice: ``max_steps`` moves and
 ``max_evaluations`` facet ratios (the start facets, then each expanded facet's neighbours; an
 expansion that would pass it is not made): the second bounds the C step.
 
 The C step (icjax/_c/facet_walk.c, `FacetWalkPair.c_data`) is the same walk without a last
-facet (the C step keeps no state): CSR neighbours, every pair's real facets in one list, and a
-cell as its ``n + 1`` vertex indices (``unsigned short``) whose weights it solves online (the
-``n - 1`` in-plane coordinates without the normal's largest entry, Gaussian elimination with
-partial pivoting), so no per-cell real is stored: on the rate model's two-axis robust safe IC
-0.63 MB of flash where the closed form's cell tables alone are 2.7 MB
-(``results/crazyflie/rate/embedded.md``).
+facet (the C step keeps no state): CSR neighbours, every pair's real facets in one list (a
+centrally symmetric pair's mirror facets sharing one entry), and a cell as its ``n + 1`` vertex
+indices (packed, a few bits each) whose weights it solves online (the ``n - 1`` in-plane
+coordinates without the normal's largest entry, Gaussian elimination with partial pivoting), so
+no per-cell real is stored: on the rate model's two-axis robust safe IC 0.49 MB of flash where
+the closed form's cell tables alone are 2.7 MB (``results/crazyflie/rate/embedded.md``).
 """
 
 from __future__ import annotations
@@ -337,8 +337,8 @@ class FacetWalkPair(Pair):
         facets in one list (no padding to the largest pair), the graph and the cells as
         compressed rows over it (a cell as its ``n + 1`` vertex indices, no reals: the C solves
         its weights), the start facets, each pair's stacked vertices, and every set's rows
-        padded to the largest (``0'y <= 1``). Indices are ``unsigned short``: a ``ValueError``
-        where one does not fit."""
+        padded to the largest (``0'y <= 1``). Facet ids are ``unsigned short``, the cells'
+        vertex indices packed bytes (`_pack`): a ``ValueError`` where one does not fit."""
         pairs = ctrl.pairs
         n = np.shape(ctrl.A)[0]
         S = max(np.shape(q.start)[0] for q in pairs)
